@@ -1,0 +1,1 @@
+"""Machine Dr. cloud service: ingest, identify, tune, recommend, keep history."""

@@ -1,0 +1,1 @@
+"""Machine Dr. common package: machine description, feed-drive model, messages and topics."""

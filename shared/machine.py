@@ -1,0 +1,252 @@
+"""Machine description: a TOML file validated once, typed values for everything downstream.
+
+Display units live in the file (mm, deg, mm/min); everything a component gets from here is SI.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from .errors import ConfigError
+
+AXIS_NAMES = ("X", "Y", "Z", "U", "V", "W", "A", "B", "C")
+BUILTIN = ("mcu5x",)
+
+Pos = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNeg = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Plant(_Strict):
+    """The simulator's truth for one axis, SI units (linear-only fields None on rotary axes)."""
+
+    jm: Pos = Field(description="motor-side inertia, kg·m²")
+    bm: NonNeg = Field(description="motor-side viscous damping, N·m·s/rad")
+    mt: Pos | None = Field(None, description="table mass, kg")
+    ct: NonNeg | None = Field(None, description="table (guideway) damping, N·s/m")
+    k: Pos | None = Field(None, description="axial stiffness of screw/nut/bearings, N/m")
+
+
+class Gains(_Strict):
+    """Cascade gains: P position loop, PI velocity loop."""
+
+    kpp: Pos = Field(description="position gain, 1/s")
+    kvp: Pos = Field(description="velocity proportional gain, A/(rad/s)")
+    kvi: NonNeg = Field(description="velocity integral gain, A/rad")
+
+
+class GainBounds(_Strict):
+    """Absolute bounds on the gains a tuner may recommend and a driver may write."""
+
+    kpp: tuple[Pos, Pos] | None = None
+    kvp: tuple[Pos, Pos] | None = None
+    kvi: tuple[NonNeg, NonNeg] | None = None
+
+    @model_validator(mode="after")
+    def _ordered(self) -> "GainBounds":
+        for name in ("kpp", "kvp", "kvi"):
+            b = getattr(self, name)
+            if b is not None and not b[0] <= b[1]:
+                raise ValueError(f"{name} bounds must be [low, high] with low <= high, got {list(b)}")
+        return self
+
+
+class Tuning(_Strict):
+    """Tuning constraints (paper Section 4), configurable per machine and per axis."""
+
+    vel_peak_db: float = 0.0
+    vel_gm_db: float = 10.0
+    vel_pm_deg: float = 45.0
+    pos_peak_db: float = 0.0
+    pos_gm_db: float = 15.0
+    pos_pm_deg: float = 45.0
+    bw_ratio: Pos = Field(3.0, description="BWpos <= BWvel / bw_ratio")
+    gain_range: tuple[Pos, Pos] = Field((0.2, 5.0), description="default bounds, x current gain")
+
+
+class Realism(_Strict):
+    """What a measurement sees on a real drive; each effect can be switched off."""
+
+    enabled: bool = True
+    encoder_counts_per_rev: Annotated[int, Field(ge=0)] = 2**20
+    scale_resolution_nm: NonNeg = 5.0
+    position_noise_nm: NonNeg = 2.0
+    speed_noise_rad_s: NonNeg = 0.002
+    current_noise_a: NonNeg = 0.01
+    coulomb_friction: NonNeg = Field(
+        20.0, description="linear: N on the table; rotary: N·m on the motor")
+    seed: int = 0
+
+
+class Axis(_Strict):
+    """One feed-drive axis as written in the machine file."""
+
+    kind: Literal["linear", "rotary"]
+    lead_mm: Pos | None = Field(None, description="ball-screw lead, linear only")
+    kt: Pos = Field(description="drive constant, N·m/A")
+    current_loop_hz: Pos = 2000.0
+    delay_s: NonNeg = 0.0002
+    current_limit_a: Pos | None = None
+    travel_mm: tuple[float, float] | None = None
+    travel_deg: tuple[float, float] | None = None
+    max_following_error_mm: Pos | None = None
+    max_following_error_deg: Pos | None = None
+    plant: Plant
+    gains: Gains
+    bounds: GainBounds = GainBounds()
+    tuning: Tuning | None = None
+    realism: Realism = Realism()
+
+    @model_validator(mode="after")
+    def _kind_fields(self) -> "Axis":
+        lin = self.kind == "linear"
+        table = (self.plant.mt, self.plant.ct, self.plant.k)
+        if lin and (self.lead_mm is None or None in table):
+            raise ValueError("a linear axis needs lead_mm and plant.mt, plant.ct, plant.k")
+        if not lin and (self.lead_mm is not None or any(v is not None for v in table)):
+            raise ValueError("a rotary axis takes no lead_mm, plant.mt, plant.ct or plant.k")
+        if not lin and (self.travel_mm or self.max_following_error_mm):
+            raise ValueError("a rotary axis uses travel_deg / max_following_error_deg, not _mm")
+        if lin and (self.travel_deg or self.max_following_error_deg):
+            raise ValueError("a linear axis uses travel_mm / max_following_error_mm, not _deg")
+        for t in (self.travel_mm, self.travel_deg):
+            if t is not None and not t[0] < t[1]:
+                raise ValueError(f"travel must be [min, max] with min < max, got {list(t)}")
+        return self
+
+    @property
+    def r_m_rad(self) -> float:
+        """Lead conversion R = lead / 2π in m/rad (1 for rotary axes, position in rad)."""
+        return self.lead_mm * 1e-3 / (2 * math.pi) if self.kind == "linear" else 1.0
+
+    @property
+    def travel_si(self) -> tuple[float, float] | None:
+        """Travel limits in m (linear) or rad (rotary)."""
+        if self.travel_mm:
+            return (self.travel_mm[0] * 1e-3, self.travel_mm[1] * 1e-3)
+        if self.travel_deg:
+            return tuple(math.radians(v) for v in self.travel_deg)  # type: ignore[return-value]
+        return None
+
+    @property
+    def max_following_error_si(self) -> float | None:
+        """Following-error limit in m (linear) or rad (rotary)."""
+        if self.max_following_error_mm:
+            return self.max_following_error_mm * 1e-3
+        if self.max_following_error_deg:
+            return math.radians(self.max_following_error_deg)
+        return None
+
+
+class MachineInfo(_Strict):
+    """The [machine] table."""
+
+    id: str = Field(pattern=r"^[a-z0-9_-]+$", max_length=64)
+    name: str
+    controller: str = "TNC640"
+    sample_rate_hz: Annotated[float, Field(gt=0, le=100_000)]
+    sync_groups: list[list[str]] = []
+
+
+class Machine(_Strict):
+    """A whole machine file."""
+
+    machine: MachineInfo
+    axes: dict[str, Axis]
+    tuning: Tuning = Tuning()
+
+    @model_validator(mode="after")
+    def _groups(self) -> "Machine":
+        for name in self.axes:
+            if name not in AXIS_NAMES:
+                raise ValueError(f"axis name {name!r} is not one of {', '.join(AXIS_NAMES)}")
+        seen: set[str] = set()
+        for group in self.machine.sync_groups:
+            for a in group:
+                if a not in self.axes:
+                    raise ValueError(f"sync_groups names axis {a!r}, which has no [axes.{a}] table")
+                if a in seen:
+                    raise ValueError(f"axis {a!r} is in more than one sync group")
+                seen.add(a)
+        return self
+
+    @property
+    def id(self) -> str:
+        return self.machine.id
+
+    def axis(self, name: str) -> Axis:
+        """The named axis (case-insensitive), or a ConfigError listing the ones there are."""
+        key = name.upper()
+        if key not in self.axes:
+            raise ConfigError(f"machine {self.id!r} has no axis {name!r}",
+                              hint=f"use one of {', '.join(self.axes)}")
+        return self.axes[key]
+
+    def tuning_for(self, name: str) -> Tuning:
+        """Axis-level tuning constraints, falling back to the machine's."""
+        return self.axis(name).tuning or self.tuning
+
+    def groups(self) -> list[list[str]]:
+        """Sync groups, with every axis not in a group as a group of its own."""
+        grouped = {a for g in self.machine.sync_groups for a in g}
+        return [list(g) for g in self.machine.sync_groups] + [
+            [a] for a in self.axes if a not in grouped]
+
+    def with_gains(self, gains: dict[str, Gains]) -> "Machine":
+        """A copy with some axes' gains replaced."""
+        axes = {n: a.model_copy(update={"gains": gains[n]}) if n in gains else a
+                for n, a in self.axes.items()}
+        return self.model_copy(update={"axes": axes})
+
+
+def _loc(err: dict) -> str:
+    return ".".join(str(p) for p in err["loc"]) or "(top level)"
+
+
+def describe(exc: ValidationError, source: str) -> str:
+    """One line naming file, key, value and what is allowed, for the first error."""
+    err = exc.errors()[0]
+    more = len(exc.errors()) - 1
+    value = err.get("input")
+    shown = repr(value) if not isinstance(value, dict) else "{...}"
+    tail = f" (and {more} more)" if more else ""
+    return f"{source}: {_loc(err)} = {shown}: {err['msg']}{tail}"
+
+
+def parse(data: dict, source: str = "<machine>") -> Machine:
+    """Validate a decoded machine table."""
+    try:
+        return Machine.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(describe(exc, source)) from None
+
+
+def load(spec: str | Path) -> Machine:
+    """Load a machine by file path or built-in name (e.g. ``mcu5x``)."""
+    text, source = _read(spec)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: not valid TOML: {exc}",
+                          hint="check quoting and brackets at the position given") from None
+    return parse(data, source)
+
+
+def _read(spec: str | Path) -> tuple[str, str]:
+    name = str(spec)
+    if name in BUILTIN:
+        return resources.files("machdr.shared.machines").joinpath(f"{name}.toml").read_text(), name
+    path = Path(spec)
+    if not path.is_file():
+        raise ConfigError(f"machine file {name!r} not found",
+                          hint=f"give a TOML file path or a built-in name ({', '.join(BUILTIN)})")
+    return path.read_text(encoding="utf-8"), str(path)

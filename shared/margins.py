@@ -1,0 +1,143 @@
+"""Loop metrics: gain and phase margins, closed-loop peak, -3 dB bandwidth, stability; vectorised.
+
+Crossings are found on a log-spaced grid and refined by bisection on the analytic response, so
+the result does not depend on the grid's resolution. Conventions follow python-control's
+``stability_margins``: of several phase crossovers the gain margin closest to 0 dB is reported,
+of several gain crossovers the phase margin smallest in magnitude. Frequencies are rad/s inside,
+Hz at the edges (``*_hz`` names).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from . import model
+from .model import Drive, Gains
+
+Fn = Callable[[np.ndarray], np.ndarray]  # omega (P+(k,)) or (F,) -> complex response P+(k,)
+_ITER = 26
+
+
+@dataclass(frozen=True)
+class LoopMetrics:
+    """Metrics of one loop, arrays of the population shape (scalars for a single system)."""
+
+    gm_db: np.ndarray       # +inf where the phase never crosses -180°
+    pm_deg: np.ndarray      # +inf where |L| never crosses 1
+    peak_db: np.ndarray     # max |T| over the grid, dB
+    bw_hz: np.ndarray       # first -3 dB point of |T| relative to its DC gain; nan if none
+    wpc_rad_s: np.ndarray   # phase-crossover frequency of the reported GM (nan if none)
+    wgc_rad_s: np.ndarray   # gain-crossover frequency of the reported PM (nan if none)
+    stable: np.ndarray
+
+    def as_dict(self) -> dict:
+        """JSON-ready dict of scalars (single system); infinite margins become None."""
+        fin = lambda v: None if not np.isfinite(v) else float(v)  # noqa: E731
+        return {"gm_db": fin(self.gm_db), "pm_deg": fin(self.pm_deg),
+                "peak_db": fin(self.peak_db), "bw_hz": fin(self.bw_hz),
+                "stable": bool(self.stable)}
+
+
+def grid_hz(fmin_hz: float = 0.1, fmax_hz: float = 5000.0, points: int = 1200) -> np.ndarray:
+    """Log-spaced frequency grid in Hz."""
+    return np.geomspace(fmin_hz, fmax_hz, points)
+
+
+def _bisect(fn: Callable[[np.ndarray], np.ndarray], lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Root of a real fn in log-ω between lo and hi (fn(lo), fn(hi) of opposite sign), rows."""
+    flo = fn(lo)
+    for _ in range(_ITER):
+        mid = np.sqrt(lo * hi)
+        fm = fn(mid)
+        left = np.sign(fm) == np.sign(flo)
+        lo, flo = np.where(left, mid, lo), np.where(left, fm, flo)
+        hi = np.where(left, hi, mid)
+    return np.sqrt(lo * hi)
+
+
+def _rows(fn: Fn, w: np.ndarray) -> np.ndarray:
+    return fn(w[..., None])[..., 0]
+
+
+def _select(cand: np.ndarray, score: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Index of the candidate interval with the smallest score per row, and whether any."""
+    s = np.where(cand, score, np.inf)
+    return np.argmin(s, axis=-1), np.any(cand, axis=-1)
+
+
+def _pick(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    return np.take_along_axis(a, idx[..., None], axis=-1)[..., 0]
+
+
+def gain_margin(fn: Fn, w: np.ndarray, L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """GM in dB and its frequency from the open loop L on grid w (rad/s)."""
+    im, re = L.imag, L.real
+    cross = (np.sign(im[..., :-1]) != np.sign(im[..., 1:])) & (re[..., :-1] + re[..., 1:] < 0)
+    gm_grid = -20 * np.log10(np.abs(0.5 * (L[..., :-1] + L[..., 1:])) + 1e-300)
+    idx, anyc = _select(cross, np.abs(gm_grid))
+    lo, hi = w[idx], w[idx + 1]
+    wpc = _bisect(lambda x: _rows(fn, x).imag, lo, hi)
+    gm = -20 * np.log10(np.abs(_rows(fn, wpc)))
+    return np.where(anyc, gm, np.inf), np.where(anyc, wpc, np.nan)
+
+
+def phase_margin(fn: Fn, w: np.ndarray, L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """PM in degrees and its frequency from the open loop L on grid w (rad/s)."""
+    lm = np.log(np.abs(L) + 1e-300)
+    cross = np.sign(lm[..., :-1]) != np.sign(lm[..., 1:])
+    pm_grid = np.remainder(np.angle(L[..., :-1], deg=True), 360.0) - 180.0
+    idx, anyc = _select(cross, np.abs(pm_grid))
+    lo, hi = w[idx], w[idx + 1]
+    wgc = _bisect(lambda x: np.log(np.abs(_rows(fn, x))), lo, hi)
+    pm = np.remainder(np.angle(_rows(fn, wgc), deg=True), 360.0) - 180.0
+    return np.where(anyc, pm, np.inf), np.where(anyc, wgc, np.nan)
+
+
+def bandwidth(fn: Fn, w: np.ndarray, T: np.ndarray, dc: np.ndarray) -> np.ndarray:
+    """First frequency (rad/s) where |T| falls below |T(0)|/√2; nan where it never does."""
+    level = np.abs(dc)[..., None] / math.sqrt(2.0)
+    below = np.abs(T) < level
+    first = np.argmax(below, axis=-1)
+    found = np.any(below, axis=-1) & (first > 0)
+    i = np.maximum(first, 1)
+    lo, hi = w[i - 1], w[i]
+    wb = _bisect(lambda x: np.abs(_rows(fn, x)) - level[..., 0], lo, hi)
+    return np.where(found, wb, np.nan)
+
+
+def peak(fn: Fn, w: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """max |T| (linear), refined by golden-section search around the grid maximum."""
+    i = np.argmax(np.abs(T), axis=-1)
+    a = np.log(w[np.maximum(i - 1, 0)])
+    b = np.log(w[np.minimum(i + 1, w.size - 1)])
+    g = (math.sqrt(5) - 1) / 2
+    mag = lambda x: np.abs(_rows(fn, np.exp(x)))  # noqa: E731
+    for _ in range(_ITER):
+        c, e = b - g * (b - a), a + g * (b - a)
+        left = mag(c) > mag(e)
+        a, b = np.where(left, a, c), np.where(left, e, b)
+    return np.maximum(mag(0.5 * (a + b)), np.max(np.abs(T), axis=-1))
+
+
+def metrics_from(open_fn: Fn, closed_fn: Fn, omega: np.ndarray, stable) -> LoopMetrics:
+    """Metrics from callables giving the open and closed loop at any ω (rad/s)."""
+    L, T = open_fn(omega), closed_fn(omega)
+    gm, wpc = gain_margin(open_fn, omega, L)
+    pm, wgc = phase_margin(open_fn, omega, L)
+    dc = _rows(closed_fn, np.full(T.shape[:-1], 1e-4 * omega[0]))
+    bw = bandwidth(closed_fn, omega, T, dc)
+    pk = peak(closed_fn, omega, T)
+    return LoopMetrics(gm_db=gm, pm_deg=pm, peak_db=20 * np.log10(pk), bw_hz=bw / (2 * math.pi),
+                       wpc_rad_s=wpc, wgc_rad_s=wgc, stable=np.asarray(stable))
+
+
+def loop_metrics(d: Drive, g: Gains, loop: str, freq_hz: np.ndarray | None = None) -> LoopMetrics:
+    """Metrics of the velocity or position loop of the drive(s) at the gain(s)."""
+    w = 2 * math.pi * (grid_hz() if freq_hz is None else np.asarray(freq_hz, float))
+    return metrics_from(lambda x: model.response(d, g, loop, False, x),
+                        lambda x: model.response(d, g, loop, True, x),
+                        w, model.stable(d, g, loop))
