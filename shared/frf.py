@@ -1,0 +1,102 @@
+"""FRF estimation from a recorded excitation: H1 estimator with coherence on a log grid.
+
+Welch-style: Hann-windowed segments with 50 % overlap give per-bin auto and cross spectra, which
+are then summed over log-spaced bands, so every grid point averages over segments *and* bins
+(more averaging at high frequency, where a log sweep spends little time per bin).
+
+    H1 = S_uy / S_uu,    γ² = |S_uy|² / (S_uu · S_yy)
+
+H1 is unbiased by output noise; γ² near 1 means the output is explained linearly by the input.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import ModelError
+
+
+@dataclass(frozen=True)
+class FRF:
+    """A measured frequency response: ``h`` complex (output/input), ``coherence`` in [0, 1]."""
+
+    freq_hz: np.ndarray
+    h: np.ndarray
+    coherence: np.ndarray
+
+    @property
+    def omega_rad_s(self) -> np.ndarray:
+        return 2 * math.pi * self.freq_hz
+
+    @property
+    def mag_db(self) -> np.ndarray:
+        return 20 * np.log10(np.abs(self.h))
+
+    @property
+    def phase_deg(self) -> np.ndarray:
+        return np.degrees(np.unwrap(np.angle(self.h)))
+
+    def select(self, mask: np.ndarray) -> "FRF":
+        return FRF(self.freq_hz[mask], self.h[mask], self.coherence[mask])
+
+
+def spectra(u: np.ndarray, y: np.ndarray, nseg: int) -> tuple[np.ndarray, ...]:
+    """Per-bin S_uu, S_yy, S_uy summed over Hann-windowed, 50 %-overlapping, detrended segments."""
+    step = max(nseg // 2, 1)
+    starts = range(0, u.size - nseg + 1, step)
+    win = np.hanning(nseg)
+    suu = syy = 0.0
+    suy = 0.0j
+    for i in starts:
+        us, ys = u[i:i + nseg], y[i:i + nseg]
+        U = np.fft.rfft((us - us.mean()) * win)
+        Y = np.fft.rfft((ys - ys.mean()) * win)
+        suu = suu + np.abs(U) ** 2
+        syy = syy + np.abs(Y) ** 2
+        suy = suy + np.conj(U) * Y
+    return np.asarray(suu), np.asarray(syy), np.asarray(suy)
+
+
+def h1(u, y, fs_hz: float, freq_hz: np.ndarray | None = None, *, segment_s: float | None = None,
+       fmin_hz: float = 1.0, fmax_hz: float | None = None, points: int = 200) -> FRF:
+    """H1 estimate of y/u on a log grid (``freq_hz``, or ``points`` from fmin to fmax).
+
+    Parameters
+    ----------
+    u, y : input and output series sampled at ``fs_hz`` (same length, SI units).
+    segment_s : Welch segment length, s; default max(4/fmin, 1 s), capped at the record.
+    Returns only grid points whose band holds at least one FFT bin with input power.
+    """
+    u, y = np.asarray(u, float), np.asarray(y, float)
+    if u.shape != y.shape or u.ndim != 1 or u.size < 16:
+        raise ModelError("FRF input and output must be 1-D series of equal length (>= 16 samples)")
+    if not (np.all(np.isfinite(u)) and np.all(np.isfinite(y))):
+        raise ModelError("FRF input or output contains NaN or inf",
+                         hint="the capture is corrupt or was clipped; re-record it")
+    seg_s = segment_s or max(4.0 / fmin_hz, 1.0)
+    nseg = int(min(u.size, round(seg_s * fs_hz)))
+    suu, syy, suy = spectra(u, y, nseg)
+    fb = np.fft.rfftfreq(nseg, 1.0 / fs_hz)
+    if freq_hz is None:
+        freq_hz = np.geomspace(fmin_hz, fmax_hz or 0.4 * fs_hz, points)
+    return band_average(fb, suu, syy, suy, np.asarray(freq_hz, float))
+
+
+def band_average(fb, suu, syy, suy, grid_hz) -> FRF:
+    """Sum spectra over bands centred (geometrically) on the grid; empty bands are dropped."""
+    edges = np.sqrt(grid_hz[:-1] * grid_hz[1:])
+    lo = np.concatenate([[grid_hz[0] ** 2 / edges[0]], edges]) if grid_hz.size > 1 else grid_hz * 0.98
+    hi = np.concatenate([edges, [grid_hz[-1] ** 2 / edges[-1]]]) if grid_hz.size > 1 else grid_hz * 1.02
+    idx = np.searchsorted(fb, lo), np.searchsorted(fb, hi)
+    c_uu, c_yy, c_uy = (np.concatenate([[0], np.cumsum(a)]) for a in (suu, syy, suy))
+    band = lambda c: c[idx[1]] - c[idx[0]]  # noqa: E731
+    s_uu, s_yy, s_uy = band(c_uu), band(c_yy), band(c_uy)
+    ok = (idx[1] > idx[0]) & (s_uu > 1e-30 * max(float(np.max(suu)), 1e-300))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        h = s_uy / s_uu
+        coh = np.abs(s_uy) ** 2 / (s_uu * s_yy)
+    coh = np.clip(np.nan_to_num(coh), 0.0, 1.0)
+    return FRF(grid_hz[ok], h[ok], coh[ok])
