@@ -98,8 +98,11 @@ def phase_margin(fn: Fn, w: np.ndarray, L: np.ndarray) -> tuple[np.ndarray, np.n
 
 
 def bandwidth(fn: Fn, w: np.ndarray, T: np.ndarray, dc: np.ndarray) -> np.ndarray:
-    """First frequency (rad/s) where |T| falls below |T(0)|/√2; nan where it never does."""
-    level = np.abs(dc)[..., None] / math.sqrt(2.0)
+    """First frequency (rad/s) where |T| falls 3 dB below |T(0)|; nan where it never does.
+
+    Exactly -3 dB (10^(-3/20)), as python-control's ``bandwidth``, not -3.01 dB (1/√2).
+    """
+    level = np.abs(dc)[..., None] * 10 ** (-3 / 20)
     below = np.abs(T) < level
     first = np.argmax(below, axis=-1)
     found = np.any(below, axis=-1) & (first > 0)
