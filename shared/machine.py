@@ -213,12 +213,19 @@ def _loc(err: dict) -> str:
 
 
 def describe(exc: ValidationError, source: str) -> str:
-    """One line naming file, key, value and what is allowed, for the first error."""
-    err = exc.errors()[0]
-    more = len(exc.errors()) - 1
+    """One line naming file, key, value and what is allowed, for the most telling error.
+
+    Unknown keys come first: a typo (``ktt = 1``) also makes the real key look missing.
+    """
+    errs = sorted(exc.errors(), key=lambda e: {"extra_forbidden": 0, "missing": 2}.get(e["type"], 1))
+    err, more = errs[0], len(errs) - 1
+    tail = f" (and {more} more)" if more else ""
+    if err["type"] == "extra_forbidden":
+        return f"{source}: {_loc(err)}: unknown key (a typo?){tail}"
+    if err["type"] == "missing":
+        return f"{source}: {_loc(err)}: required key is missing{tail}"
     value = err.get("input")
     shown = repr(value) if not isinstance(value, dict) else "{...}"
-    tail = f" (and {more} more)" if more else ""
     return f"{source}: {_loc(err)} = {shown}: {err['msg']}{tail}"
 
 
