@@ -1,0 +1,307 @@
+"""Time-domain simulation of one feed drive under sampled P-PI control, exact ZOH discretisation.
+
+The continuous plant is the one of ``machdr.shared.model`` (two-mass linear axis or rigid rotary
+axis) with the first-order current loop as a state. It is discretised exactly at the sample time
+Ts; the dead time is a whole number of samples plus a fractional part handled exactly (see
+``docs/simulator.md``). The controllers and the sensors run once per sample in a numba loop whose
+state is carried between calls, so an excitation can be run block by block.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg
+from numba import njit
+
+from machdr.shared.machine import Axis, Gains
+
+VELOCITY, POSITION = 0, 1          # modes: speed command (position loop open) / position reference
+MODES = {"velocity": VELOCITY, "position": POSITION}
+OK, FOLLOWING_ERROR, TRAVEL = 0, 1, 2  # status codes of a block
+STATUS_TEXT = {FOLLOWING_ERROR: "following error limit exceeded", TRAVEL: "travel limit exceeded"}
+
+# Friction smoothing: the tanh slope Fc/v_eps, treated explicitly, may remove at most this
+# fraction of the speed of the mass it acts on per sample (see ``friction_v_eps``).
+FRICTION_STEP_FRACTION = 0.1
+
+
+@dataclass(frozen=True)
+class Plant:
+    """Discrete plant of one axis: z[k+1] = Φ z + Γa u[k-d-1] + Γb u[k-d] + Γf f[k].
+
+    ``u`` is the current command (A), ``f`` the friction force (N, on the table) or torque
+    (N·m, on the motor) held over the sample. States: linear [θ, θ', x, x', i], rotary [θ, θ', i].
+    """
+
+    phi: np.ndarray
+    gamma_a: np.ndarray
+    gamma_b: np.ndarray
+    gamma_f: np.ndarray
+    ts_s: float
+    delay_samples: int           # d, whole samples of pure delay
+    delay_frac_s: float          # fractional part of the pure delay, 0 <= frac < Ts
+    r_m_rad: float
+    linear: bool
+
+    @property
+    def pos_index(self) -> int:
+        """State index of the measured position (x on linear axes: full-closed loop)."""
+        return 2 if self.linear else 0
+
+    @property
+    def friction_index(self) -> int:
+        """State index of the speed the friction acts against (table x' or motor θ')."""
+        return 3 if self.linear else 1
+
+
+@dataclass(frozen=True)
+class Sensors:
+    """Measurement and friction model of one axis, SI (zeros switch an effect off)."""
+
+    pos_quant: float = 0.0       # m (linear scale) or rad (encoder)
+    speed_quant_rad_s: float = 0.0
+    pos_noise: float = 0.0       # standard deviation, m or rad
+    speed_noise_rad_s: float = 0.0
+    current_noise_a: float = 0.0
+    friction: float = 0.0        # Coulomb level, N (linear) or N·m (rotary)
+    v_eps: float = 1.0           # tanh smoothing speed, m/s or rad/s
+
+    @property
+    def noisy(self) -> bool:
+        return self.pos_noise > 0 or self.speed_noise_rad_s > 0 or self.current_noise_a > 0
+
+
+@dataclass
+class State:
+    """Everything carried from one block to the next (mutated in place by :func:`run`)."""
+
+    z: np.ndarray                # plant state
+    ubuf: np.ndarray             # current commands u[k-d-1] .. u[k-1], oldest first
+    ctrl: np.ndarray = field(default_factory=lambda: np.zeros(2))  # [PI integral A, vel-mode ref]
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Drive limits: current clamp (A) and the trips checked every sample (inf = none)."""
+
+    current_a: float = math.inf
+    following_error: float = math.inf   # m or rad
+    travel_lo: float = -math.inf
+    travel_hi: float = math.inf
+
+
+@dataclass
+class Block:
+    """Measured series of one block, and how it ended."""
+
+    speed_rad_s: np.ndarray
+    position: np.ndarray
+    current_a: np.ndarray
+    following_error: np.ndarray
+    n_done: int
+    status: int
+
+
+def continuous(axis: Axis) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """State matrices (A, B_u, B_f) of the axis with the current loop di/dt = ωc (u - i)."""
+    p, kt = axis.plant, axis.kt
+    wc = 2 * math.pi * axis.current_loop_hz
+    if axis.kind == "linear":
+        r = axis.r_m_rad
+        a = np.zeros((5, 5))
+        a[0, 1] = 1.0
+        a[1] = [-r * r * p.k / p.jm, -p.bm / p.jm, r * p.k / p.jm, 0.0, kt / p.jm]
+        a[2, 3] = 1.0
+        a[3] = [p.k * r / p.mt, 0.0, -p.k / p.mt, -p.ct / p.mt, 0.0]
+        a[4, 4] = -wc
+        bu, bf = np.zeros(5), np.zeros(5)
+        bu[4], bf[3] = wc, 1.0 / p.mt
+        return a, bu, bf
+    a = np.array([[0.0, 1.0, 0.0], [0.0, -p.bm / p.jm, kt / p.jm], [0.0, 0.0, -wc]])
+    return a, np.array([0.0, 0.0, wc]), np.array([0.0, 1.0 / p.jm, 0.0])
+
+
+def _zoh(a: np.ndarray, b: np.ndarray, h_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """(e^(A h), ∫0^h e^(A σ) dσ B) from one exponential of the augmented matrix."""
+    n = a.shape[0]
+    m = np.zeros((n + 1, n + 1))
+    m[:n, :n], m[:n, n] = a * h_s, b * h_s
+    e = scipy.linalg.expm(m)
+    return e[:n, :n], e[:n, n]
+
+
+def split_delay(delay_s: float, ts_s: float) -> tuple[int, float]:
+    """Pure delay delay_s − Ts/2 as (whole samples d, fraction in s); the ZOH supplies Ts/2.
+
+    A delay_s below Ts/2 cannot be represented (the sample-and-hold alone is longer); it is
+    clipped to zero pure delay.
+    """
+    pure = max(delay_s - ts_s / 2, 0.0)
+    d = int(math.floor(pure / ts_s + 1e-9))
+    frac = pure - d * ts_s
+    return d, (frac if frac > 1e-12 * ts_s else 0.0)
+
+
+def discretise(axis: Axis, ts_s: float) -> Plant:
+    """Exact discretisation of the axis at Ts with the delayed, sample-held current command.
+
+    Inside a step the delayed command switches from u[k-d-1] to u[k-d] after ``frac`` seconds,
+    so Γb integrates over the last Ts − frac and Γa over the first frac, propagated to the end.
+    """
+    a, bu, bf = continuous(axis)
+    d, frac = split_delay(axis.delay_s, ts_s)
+    phi, gamma_f = _zoh(a, bf, ts_s)
+    phi_late, gamma_b = _zoh(a, bu, ts_s - frac)
+    _, g_early = _zoh(a, bu, frac)
+    return Plant(phi=phi, gamma_a=phi_late @ g_early, gamma_b=gamma_b, gamma_f=gamma_f,
+                 ts_s=ts_s, delay_samples=d, delay_frac_s=frac, r_m_rad=axis.r_m_rad,
+                 linear=axis.kind == "linear")
+
+
+def friction_v_eps(axis: Axis, ts_s: float) -> float:
+    """Smoothing speed of −Fc·tanh(v/v_eps) so that the explicit friction step is stable.
+
+    Friction is evaluated at the start of a step and held, i.e. explicit Euler on its slope
+    Fc/v_eps acting on the mass M it pushes (table Mt, or motor Jm): the step is stable for
+    Fc·Ts/(M·v_eps) < 2 and free of sign-flipping chatter below 1. We keep it at
+    ``FRICTION_STEP_FRACTION``. On the linear axes M = Mt alone, not Mt + Jm/R²: the screw
+    resonance (≈150 Hz) is far below fs, so within one sample the table moves as a free mass;
+    the smaller mass is the conservative choice.
+    """
+    fc = axis.realism.coulomb_friction
+    mass = axis.plant.mt if axis.kind == "linear" else axis.plant.jm
+    return max(fc * ts_s / (mass * FRICTION_STEP_FRACTION), 1e-12)
+
+
+def sensors(axis: Axis, ts_s: float, realism: bool = True) -> Sensors:
+    """The measurement/friction model from ``axis.realism``; all off if disabled."""
+    rz = axis.realism
+    if not (realism and rz.enabled):
+        return Sensors()
+    enc = 2 * math.pi / rz.encoder_counts_per_rev if rz.encoder_counts_per_rev > 0 else 0.0
+    linear = axis.kind == "linear"
+    # rotary axes have no scale: the encoder is the position sensor, its noise read as nrad
+    return Sensors(pos_quant=rz.scale_resolution_nm * 1e-9 if linear else enc,
+                   speed_quant_rad_s=enc / ts_s,
+                   pos_noise=rz.position_noise_nm * 1e-9,
+                   speed_noise_rad_s=rz.speed_noise_rad_s,
+                   current_noise_a=rz.current_noise_a,
+                   friction=rz.coulomb_friction,
+                   v_eps=friction_v_eps(axis, ts_s))
+
+
+def limits(axis: Axis) -> Limits:
+    """Current clamp and trips from the machine file (None there = no limit)."""
+    lim = lambda v: math.inf if v is None else float(v)  # noqa: E731
+    travel = axis.travel_si or (-math.inf, math.inf)
+    return Limits(current_a=lim(axis.current_limit_a),
+                  following_error=lim(axis.max_following_error_si),
+                  travel_lo=travel[0], travel_hi=travel[1])
+
+
+def initial_state(plant: Plant, position: float = 0.0) -> State:
+    """An axis at rest at ``position`` (m or rad; motor angle consistent with the screw)."""
+    z = np.zeros(plant.phi.shape[0])
+    z[0] = position / plant.r_m_rad
+    if plant.linear:
+        z[2] = position
+    return State(z=z, ubuf=np.zeros(plant.delay_samples + 2))
+
+
+def noise(rng: np.random.Generator | None, s: Sensors, n: int) -> np.ndarray:
+    """Standard-normal-scaled noise rows (position, speed, current) for n samples."""
+    out = np.zeros((3, n))
+    if rng is not None and s.noisy:
+        out[:] = rng.standard_normal((3, n))
+        out *= np.array([[s.pos_noise], [s.speed_noise_rad_s], [s.current_noise_a]])
+    return out
+
+
+def run(plant: Plant, s: Sensors, gains: Gains, lim: Limits, state: State, mode: str,
+        command: np.ndarray, rng: np.random.Generator | None = None) -> Block:
+    """Run ``command`` sample by sample from ``state`` (updated in place).
+
+    Parameters
+    ----------
+    mode : "velocity" (command = speed command, rad/s, position loop open) or "position"
+        (command = absolute position reference, m or rad).
+    command : per-sample command, one value per Ts.
+    rng : noise source; None gives noise-free measurements.
+
+    Returns
+    -------
+    Block with the measured speed (rad/s), position (m or rad), current (A) and following error
+    per sample; ``n_done`` < len(command) when a trip (``status``) stopped the block.
+    """
+    cmd = np.ascontiguousarray(command, dtype=float)
+    n = cmd.size
+    out = np.zeros((4, n))
+    nz = noise(rng, s, n)
+    n_done, status = _loop(plant.phi, plant.gamma_a, plant.gamma_b, plant.gamma_f,
+                           state.z, state.ubuf, state.ctrl, MODES[mode], cmd, nz, out,
+                           plant.ts_s, plant.r_m_rad, plant.pos_index, plant.friction_index,
+                           float(gains.kpp), float(gains.kvp), float(gains.kvi),
+                           s.pos_quant, s.speed_quant_rad_s, s.friction, s.v_eps,
+                           lim.current_a, lim.following_error, lim.travel_lo, lim.travel_hi)
+    return Block(speed_rad_s=out[0, :n_done], position=out[1, :n_done],
+                 current_a=out[2, :n_done], following_error=out[3, :n_done],
+                 n_done=int(n_done), status=int(status))
+
+
+@njit(cache=True)
+def _quant(v, q):
+    return v if q <= 0.0 else q * np.round(v / q)
+
+
+@njit(cache=True)
+def _pi(e, integ, kvp, kvi, ts, i_lim):
+    """PI with backward-Euler integral; clamping anti-windup: no integration into saturation."""
+    trial = integ + kvi * ts * e
+    u = kvp * e + trial
+    if u > i_lim:
+        return i_lim, (integ if e > 0.0 else trial)
+    if u < -i_lim:
+        return -i_lim, (integ if e < 0.0 else trial)
+    return u, trial
+
+
+@njit(cache=True)
+def _loop(phi, ga, gb, gf, z, ubuf, ctrl, mode, cmd, nz, out, ts, r, ipos, ifric,
+          kpp, kvp, kvi, q_pos, q_speed, fc, v_eps, i_lim, fe_lim, lo, hi):  # pragma: no cover
+    nstate = z.size
+    nbuf = ubuf.size
+    znew = np.empty(nstate)
+    for k in range(cmd.size):
+        # sample: what the drive measures at t = k·Ts, before this step's command acts
+        pos_m = _quant(z[ipos] + nz[0, k], q_pos)
+        speed_m = _quant(z[1] + nz[1, k], q_speed)
+        cur_m = z[nstate - 1] + nz[2, k]
+        if mode == 1:
+            ref = cmd[k]
+            w_cmd = kpp * (ref - pos_m) / r
+        else:
+            ref = ctrl[1]
+            w_cmd = cmd[k]
+            ctrl[1] += r * w_cmd * ts
+        fe = ref - pos_m
+        out[0, k], out[1, k], out[2, k], out[3, k] = speed_m, pos_m, cur_m, fe
+        if abs(fe) > fe_lim:
+            return k + 1, 1
+        if pos_m < lo or pos_m > hi:
+            return k + 1, 2
+        u, ctrl[0] = _pi(w_cmd - speed_m, ctrl[0], kvp, kvi, ts, i_lim)
+        for j in range(nbuf - 1):
+            ubuf[j] = ubuf[j + 1]
+        ubuf[nbuf - 1] = u
+        # delayed command: ubuf[0] = u[k-d-1] (early part of the step), ubuf[1] = u[k-d]
+        f = -fc * np.tanh(z[ifric] / v_eps) if fc > 0.0 else 0.0
+        for a in range(nstate):
+            acc = ga[a] * ubuf[0] + gb[a] * ubuf[1] + gf[a] * f
+            for b in range(nstate):
+                acc += phi[a, b] * z[b]
+            znew[a] = acc
+        z[:] = znew
+    return cmd.size, 0
