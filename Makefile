@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: .venv
-	$(BIN)/machdr-sim demo
+	$(BIN)/machdr-sim margins --machine mcu5x
 
 test: .venv
 	$(BIN)/python -m pytest -q
