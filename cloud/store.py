@@ -1,0 +1,259 @@
+"""Cloud history in SQLite (sqlite-utils): versioned migrations, WAL, idempotent writes.
+
+Tables: machines, captures, models, recommendations, changes (as reported back by agents) and
+monitoring summaries. Every read-modify-write runs inside ``BEGIN IMMEDIATE`` so two writers can
+never lose an update (``../shared/notes/stack.md`` §4).
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, Iterator
+
+from sqlite_utils import Database, Migrations
+
+from machdr.shared.errors import MachdrError
+
+migrations = Migrations("machdr.cloud")
+
+
+class StoreError(MachdrError, RuntimeError):
+    """The history database cannot be opened or written."""
+
+    hint = "check that the data directory is writable and not full; `machdr-cloud run --help`"
+
+
+@migrations()
+def m001_initial(db: Database) -> None:
+    db["machines"].create({"machine_id": str, "name": str, "first_seen": float, "last_seen": float,
+                           "alive": int, "info": str}, pk="machine_id")
+    db["captures"].create({"capture_id": str, "machine_id": str, "axis": str, "loops": str,
+                           "sha256": str, "path": str, "bytes": int, "aborted": int,
+                           "received_at": float, "meta": str}, pk="capture_id")
+    db["captures"].create_index(["machine_id", "axis"])
+    db["models"].create({"model_id": int, "machine_id": str, "axis": str, "created_at": float,
+                         "capture_ids": str, "model": str, "drift": str}, pk="model_id")
+    db["models"].create_index(["machine_id", "axis"])
+    db["recommendations"].create({"rec_id": str, "machine_id": str, "created_at": float,
+                                  "status": str, "bw_hz": float, "payload": str}, pk="rec_id")
+    db["recommendations"].create_index(["machine_id"])
+    db["changes"].create({"change_id": str, "machine_id": str, "axis": str, "rec_id": str,
+                          "action": str, "before": str, "after": str, "reason": str, "at": float},
+                         pk="change_id")
+    db["changes"].create_index(["machine_id"])
+    db["monitoring"].create({"machine_id": str, "axis": str, "t0": float, "t1": float, "n": int,
+                             "fe_rms": float, "fe_max": float, "current_rms": float},
+                            pk=("machine_id", "axis", "t0"))
+
+
+@migrations()
+def m002_jobs(db: Database) -> None:
+    # Work that must survive a crash: a tuning interrupted by SIGKILL runs again after restart.
+    db["jobs"].create({"job_id": str, "kind": str, "machine_id": str, "state": str,
+                       "created_at": float, "updated_at": float, "detail": str}, pk="job_id")
+
+
+def _j(obj: Any) -> str:
+    return json.dumps(obj, sort_keys=True, default=str)
+
+
+def _put(db: Database, table: str, row: dict, replace: bool = False) -> None:
+    """Raw INSERT inside our own transaction (sqlite-utils' writes would commit it early)."""
+    cols = ", ".join(f"[{k}]" for k in row)
+    marks = ", ".join("?" for _ in row)
+    verb = "INSERT OR REPLACE" if replace else "INSERT"
+    db.execute(f"{verb} INTO [{table}] ({cols}) VALUES ({marks})", list(row.values()))
+
+
+class Store:
+    """The cloud's history; safe to share between threads of one process and between processes."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self._lock = threading.RLock()
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            conn = sqlite3.connect(str(self.path), check_same_thread=False, timeout=10.0,
+                                   isolation_level=None)
+            self.db = Database(conn)
+            self.db.enable_wal()
+            migrations.apply(self.db)
+        except (sqlite3.Error, OSError) as exc:
+            raise StoreError(f"cannot open history database {self.path}: {exc}") from None
+
+    def close(self) -> None:
+        with self._lock:
+            self.db.conn.close()
+
+    @contextmanager
+    def tx(self) -> Iterator[Database]:
+        """An immediate (write-locked) transaction: read-modify-write without lost updates."""
+        with self._lock:
+            try:
+                self.db.execute("BEGIN IMMEDIATE")
+            except sqlite3.Error as exc:
+                raise StoreError(f"history database busy or read-only: {exc}") from None
+            try:
+                yield self.db
+            except BaseException:
+                self.db.execute("ROLLBACK")
+                raise
+            else:
+                self.db.execute("COMMIT")
+
+    def integrity_ok(self) -> bool:
+        with self._lock:
+            return self.db.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+
+    # --- machines ---------------------------------------------------------------------------
+    def seen(self, machine_id: str, *, alive: bool = True, name: str = "", info: dict | None = None) -> None:
+        now = time.time()
+        with self.tx() as db:
+            row = db.execute("select first_seen, name, info from machines where machine_id = ?",
+                             [machine_id]).fetchone()
+            first = row[0] if row else now
+            _put(db, "machines", replace=True, row={"machine_id": machine_id, "name": name or (row[1] if row else ""),
+                                   "first_seen": first, "last_seen": now, "alive": int(alive),
+                                   "info": _j(info) if info is not None else (row[2] if row else "{}")},
+                                  )
+
+    def machines(self) -> list[dict]:
+        with self._lock:
+            return [dict(r, info=json.loads(r["info"] or "{}"))
+                    for r in self.db["machines"].rows_where(order_by="machine_id")]
+
+    # --- captures ---------------------------------------------------------------------------
+    def add_capture(self, capture_id: str, machine_id: str, axis: str, loops: list[str], sha256: str,
+                    path: str, nbytes: int, aborted: bool, meta: dict) -> bool:
+        """Record a stored capture; False (and nothing written) if it is already there."""
+        with self.tx() as db:
+            if db.execute("select 1 from captures where capture_id = ?", [capture_id]).fetchone():
+                return False
+            _put(db, "captures", row={"capture_id": capture_id, "machine_id": machine_id, "axis": axis,
+                                   "loops": _j(loops), "sha256": sha256, "path": path,
+                                   "bytes": nbytes, "aborted": int(aborted),
+                                   "received_at": time.time(), "meta": _j(meta)})
+            return True
+
+    def has_capture(self, capture_id: str) -> dict | None:
+        with self._lock:
+            rows = list(self.db["captures"].rows_where("capture_id = ?", [capture_id]))
+        return self._capture(rows[0]) if rows else None
+
+    def captures(self, machine_id: str, axis: str | None = None) -> list[dict]:
+        where, args = "machine_id = ?", [machine_id]
+        if axis:
+            where, args = where + " and axis = ?", args + [axis]
+        with self._lock:
+            return [self._capture(r) for r in
+                    self.db["captures"].rows_where(where, args, order_by="received_at")]
+
+    @staticmethod
+    def _capture(r: dict) -> dict:
+        return dict(r, loops=json.loads(r["loops"]), meta=json.loads(r["meta"]), aborted=bool(r["aborted"]))
+
+    # --- models -----------------------------------------------------------------------------
+    def add_model(self, machine_id: str, axis: str, capture_ids: list[str], model: dict,
+                  drift: dict | None = None) -> int:
+        with self.tx() as db:
+            _put(db, "models", row={"machine_id": machine_id, "axis": axis, "created_at": time.time(),
+                                 "capture_ids": _j(capture_ids), "model": _j(model),
+                                 "drift": _j(drift or {})})
+            return int(db.execute("select last_insert_rowid()").fetchone()[0])
+
+    def models(self, machine_id: str, axis: str | None = None) -> list[dict]:
+        where, args = "machine_id = ?", [machine_id]
+        if axis:
+            where, args = where + " and axis = ?", args + [axis]
+        with self._lock:
+            rows = self.db["models"].rows_where(where, args, order_by="model_id")
+            return [dict(r, capture_ids=json.loads(r["capture_ids"]), model=json.loads(r["model"]),
+                         drift=json.loads(r["drift"])) for r in rows]
+
+    def latest_models(self, machine_id: str) -> dict[str, dict]:
+        """The newest model of each axis."""
+        out: dict[str, dict] = {}
+        for m in self.models(machine_id):
+            out[m["axis"]] = m
+        return out
+
+    # --- recommendations --------------------------------------------------------------------
+    def add_recommendation(self, rec_id: str, machine_id: str, bw_hz: float | None, payload: dict,
+                           status: str = "published") -> bool:
+        with self.tx() as db:
+            if db.execute("select 1 from recommendations where rec_id = ?", [rec_id]).fetchone():
+                return False
+            _put(db, "recommendations", row={"rec_id": rec_id, "machine_id": machine_id,
+                                          "created_at": time.time(), "status": status,
+                                          "bw_hz": bw_hz, "payload": _j(payload)})
+            return True
+
+    def set_recommendation_status(self, rec_id: str, status: str) -> None:
+        with self.tx() as db:
+            db.execute("update recommendations set status = ? where rec_id = ?", [status, rec_id])
+
+    def recommendations(self, machine_id: str) -> list[dict]:
+        with self._lock:
+            rows = self.db["recommendations"].rows_where("machine_id = ?", [machine_id],
+                                                         order_by="created_at")
+            return [dict(r, payload=json.loads(r["payload"])) for r in rows]
+
+    # --- changes reported by agents ---------------------------------------------------------
+    def add_change(self, change: dict) -> bool:
+        """Record an agent's audit entry (apply, refuse, rollback); idempotent by change_id."""
+        row = {k: change.get(k) for k in ("change_id", "machine_id", "axis", "rec_id", "action",
+                                          "reason", "at")}
+        row["before"], row["after"] = _j(change.get("before")), _j(change.get("after"))
+        with self.tx() as db:
+            if db.execute("select 1 from changes where change_id = ?", [row["change_id"]]).fetchone():
+                return False
+            _put(db, "changes", row=row)
+            if row["rec_id"] and row["action"] in ("applied", "refused", "rolled_back", "pending"):
+                db.execute("update recommendations set status = ? where rec_id = ?",
+                           [row["action"], row["rec_id"]])
+            return True
+
+    def changes(self, machine_id: str) -> list[dict]:
+        with self._lock:
+            rows = self.db["changes"].rows_where("machine_id = ?", [machine_id], order_by="at")
+            return [dict(r, before=json.loads(r["before"]), after=json.loads(r["after"])) for r in rows]
+
+    # --- monitoring summaries ---------------------------------------------------------------
+    def add_monitoring(self, machine_id: str, axis: str, t0: float, t1: float, n: int,
+                       fe_rms: float, fe_max: float, current_rms: float) -> None:
+        with self.tx() as db:
+            _put(db, "monitoring", replace=True, row={"machine_id": machine_id, "axis": axis, "t0": t0, "t1": t1,
+                                     "n": n, "fe_rms": fe_rms, "fe_max": fe_max,
+                                     "current_rms": current_rms})
+
+    # --- jobs (crash-safe work queue) -------------------------------------------------------
+    def job(self, job_id: str, kind: str, machine_id: str, state: str, detail: dict | None = None) -> None:
+        now = time.time()
+        with self.tx() as db:
+            row = db.execute("select created_at from jobs where job_id = ?", [job_id]).fetchone()
+            _put(db, "jobs", replace=True, row={"job_id": job_id, "kind": kind, "machine_id": machine_id,
+                               "state": state, "created_at": row[0] if row else now,
+                               "updated_at": now, "detail": _j(detail or {})})
+
+    def open_jobs(self) -> list[dict]:
+        with self._lock:
+            rows = self.db["jobs"].rows_where("state in ('queued', 'running')", order_by="created_at")
+            return [dict(r, detail=json.loads(r["detail"])) for r in rows]
+
+    def history(self, machine_id: str) -> list[dict]:
+        """Captures, models, recommendations and changes of a machine in time order."""
+        ev = [{"at": c["received_at"], "kind": "capture", "axis": c["axis"], "id": c["capture_id"],
+               "detail": {"loops": c["loops"], "aborted": c["aborted"]}} for c in self.captures(machine_id)]
+        ev += [{"at": m["created_at"], "kind": "model", "axis": m["axis"], "id": str(m["model_id"]),
+                "detail": {"drift": m["drift"]}} for m in self.models(machine_id)]
+        ev += [{"at": r["created_at"], "kind": "recommendation", "axis": None, "id": r["rec_id"],
+                "detail": {"status": r["status"], "bw_hz": r["bw_hz"]}} for r in self.recommendations(machine_id)]
+        ev += [{"at": c["at"], "kind": c["action"], "axis": c["axis"], "id": c["change_id"],
+                "detail": {"rec_id": c["rec_id"], "before": c["before"], "after": c["after"],
+                           "reason": c["reason"]}} for c in self.changes(machine_id)]
+        return sorted(ev, key=lambda e: e["at"] or 0.0)
