@@ -1,0 +1,41 @@
+"""The agent's audit log is durable, ordered and cannot be rewritten."""
+
+import sqlite3
+
+import pytest
+
+from machdr.agent.audit import AuditError, AuditLog
+
+
+def test_entries_survive_reopen_in_order_and_queue_for_publishing(tmp_path):
+    log = AuditLog(tmp_path / "audit.db", "m1")
+    a = log.append("applied", axis="X", rec_id="r1", before={"kpp": 1.0}, after={"kpp": 2.0},
+                   reason="auto policy")
+    b = log.append("refused", axis="Y", rec_id="r2", reason="kpp above bound")
+    log.close()
+    log = AuditLog(tmp_path / "audit.db", "m1")
+    got = log.entries()
+    assert [e.change_id for e in got] == [a.change_id, b.change_id]
+    assert got[0].before == {"kpp": 1.0} and got[0].after == {"kpp": 2.0}
+    assert {e.change_id for e in log.unpublished()} == {a.change_id, b.change_id}
+    log.mark_published(a.change_id)
+    assert [e.change_id for e in log.unpublished()] == [b.change_id]
+    assert [e.action for e in log.entries(axis="Y")] == ["refused"]
+
+
+def test_log_is_append_only(tmp_path):
+    log = AuditLog(tmp_path / "audit.db", "m1")
+    log.append("applied", axis="X", reason="x")
+    for sql in ("UPDATE entries SET reason = 'forged'", "DELETE FROM entries"):
+        with pytest.raises(sqlite3.DatabaseError, match="append-only"):
+            log.db.execute(sql)
+    assert log.entries()[0].reason == "x"
+
+
+def test_unknown_action_and_unusable_path(tmp_path):
+    log = AuditLog(tmp_path / "audit.db", "m1")
+    with pytest.raises(ValueError):
+        log.append("deleted")
+    (tmp_path / "f").write_text("")
+    with pytest.raises(AuditError, match="cannot open audit log"):
+        AuditLog(tmp_path / "f" / "audit.db", "m1")
