@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import json
 import math
+import tomllib
 from enum import Enum
+from pathlib import Path
 from typing import Annotated, Optional
 
 import numpy as np
@@ -13,6 +16,8 @@ from machdr.shared import machine as machines
 from machdr.shared import margins, model
 from machdr.shared.clitools import debug_option, emit_json, main_of, set_debug
 from machdr.shared.errors import ConfigError
+
+# tnc640/trajectory pull in numba; imported inside the commands that need them
 
 app = typer.Typer(no_args_is_help=True, add_completion=False,
                   help="The virtual MCU-5X / any machine file: analytic FRFs, margins, trajectory tests.")
@@ -84,6 +89,197 @@ def margins_cmd(machine: MachineOpt = "mcu5x",
             x = r[lp]
             typer.echo(f"{r['axis']:4} {lp:8} {fmt(x['gm_db'], 1):>7} {fmt(x['pm_deg'], 1):>7} "
                        f"{fmt(x['peak_db'], 2):>8} {fmt(x['bw_hz'], 2):>8}  {x['stable']}")
+
+
+# --- trajectory tests (paper Section 5) ---------------------------------------------------------
+
+GainsOpt = Annotated[Optional[Path], typer.Option(
+    "--gains", help="TOML/JSON file: axis -> {kpp, kvp, kvi}, or `machdr-cloud tune --json` output.")]
+PeriodsOpt = Annotated[int, typer.Option(min=1, max=1000, help="Whole periods evaluated.")]
+RealismOpt = Annotated[bool, typer.Option(
+    "--realism/--no-realism", help="Quantisation, noise and friction on (default) or off.")]
+GAIN_KEYS = ("kpp", "kvp", "kvi")
+
+
+def _decode(path: Path) -> dict:
+    """A gains file as a dict: JSON by suffix .json, TOML by .toml, else whichever parses."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"gains file {str(path)!r} cannot be read: {exc.strerror}",
+                          hint="give the path of a TOML or JSON gains file") from None
+    parsers = {".json": (json.loads,), ".toml": (tomllib.loads,)}.get(
+        path.suffix.lower(), (json.loads, tomllib.loads))
+    for parse in parsers:
+        try:
+            doc = parse(text)
+        except ValueError:  # JSONDecodeError and TOMLDecodeError are both ValueErrors
+            continue
+        if isinstance(doc, dict):
+            return doc
+    raise ConfigError(f"gains file {str(path)!r} is neither a TOML nor a JSON table",
+                      hint="write axis -> {kpp, kvp, kvi}, e.g. X = {kpp = 50, kvp = 10, kvi = 1000}")
+
+
+def _tune_doc(doc: dict) -> dict:
+    """`machdr-cloud tune --json` output -> axis -> gains table."""
+    out = {}
+    for row in doc["axes"]:
+        if not isinstance(row, dict) or "axis" not in row or not isinstance(row.get("after"), dict):
+            raise ConfigError("gains file: every entry of 'axes' needs 'axis' and an 'after' table")
+        out[str(row["axis"])] = row["after"]
+    return out
+
+
+def load_gains(path: Path, m: machines.Machine) -> dict[str, machines.Gains]:
+    """Gains per axis from a file; missing gains keep the machine file's, unknown keys fail."""
+    doc = _decode(path)
+    table = _tune_doc(doc) if isinstance(doc.get("axes"), list) else doc
+    out = {}
+    for name, g in table.items():
+        ax = m.axis(name)
+        if not isinstance(g, dict) or set(g) - set(GAIN_KEYS):
+            extra = sorted(set(g) - set(GAIN_KEYS)) if isinstance(g, dict) else g
+            raise ConfigError(f"gains file: axis {name.upper()} has unknown entries {extra!r}",
+                              hint="use only kpp, kvp and kvi")
+        merged = {**ax.gains.model_dump(), **g}
+        try:
+            out[name.upper()] = machines.Gains(**merged)
+        except Exception as exc:  # pydantic ValidationError: a non-number or non-positive gain
+            raise ConfigError(f"gains file: axis {name.upper()}: "
+                              f"{' '.join(str(exc).splitlines()[1:3])}") from None
+    return out
+
+
+def _simulator(m: machines.Machine, gains: Optional[Path], realism: bool, seed: Optional[int]):
+    """The simulated TNC640 with the file's gains written (checked by the driver)."""
+    from machdr.simulator.tnc640 import SimulatedTNC640
+
+    chosen = load_gains(gains, m) if gains else {}
+    sim = SimulatedTNC640(m, realism=realism, seed=seed)
+    for name, g in chosen.items():
+        sim.write_gains(name, g)
+    return sim, chosen
+
+
+def _tracker(sim, limited: dict):
+    """sim.follow, also noting the fraction of samples each axis spent at its current limit."""
+    def track(axis: str, ref: np.ndarray) -> np.ndarray:
+        from machdr.shared.errors import SafetyAbort
+
+        rec = sim.track(axis, ref)
+        if rec.aborted:
+            raise SafetyAbort(f"axis {rec.axis}: {rec.reason}",
+                              hint="lower the radius or frequency, or check the gains")
+        limited[rec.axis] = rec.extra["current_limited_samples"] / max(len(rec), 1)
+        return rec.position - rec.extra["start_position"]
+    return track
+
+
+def _contour_doc(e, limited: dict, **meta) -> dict:
+    mm = lambda d: {k: v * 1e3 for k, v in d.items()}  # noqa: E731
+    return {"tracking_rmse_mm": mm(e.tracking_rmse), "tracking_max_mm": mm(e.tracking_max),
+            "contour_rmse_mm": e.contour_rmse * 1e3, "contour_max_mm": e.contour_max * 1e3,
+            "current_limited_fraction": limited, **meta}
+
+
+def _print_errors(title: str, doc: dict, unit: str) -> None:
+    typer.echo(title)
+    rmse, mx = doc[f"tracking_rmse_{unit}"], doc[f"tracking_max_{unit}"]
+    typer.echo(f"  {'axis':4} {f'tracking RMSE {unit}':>18} {f'max {unit}':>10}")
+    for a in rmse:
+        typer.echo(f"  {a:4} {rmse[a]:18.5f} {mx[a]:10.5f}")
+    if f"contour_rmse_{unit}" in doc:
+        typer.echo(f"  contour error RMSE {doc[f'contour_rmse_{unit}']:.5f} {unit}, "
+                   f"max {doc[f'contour_max_{unit}']:.5f} {unit}")
+    for a, frac in doc["current_limited_fraction"].items():
+        if frac > 0:
+            typer.echo(f"  note: axis {a} ran at its current limit in {100 * frac:.1f} % of the "
+                       "samples; the errors include that saturation")
+
+
+SeedOpt = Annotated[Optional[int], typer.Option(help="Noise seed (default: the machine file's).")]
+
+
+@app.command()
+def circle(machine: MachineOpt = "mcu5x",
+           plane: Annotated[str, typer.Option(help="Two linear axes, e.g. XY.")] = "XY",
+           radius_mm: Annotated[float, typer.Option(min=1e-6)] = 1.0,
+           freq_hz: Annotated[float, typer.Option(min=1e-3)] = 8.0,
+           gains: GainsOpt = None, periods: PeriodsOpt = 2, realism: RealismOpt = True,
+           seed: SeedOpt = None, json_: JsonOpt = False) -> None:
+    """Circular test (paper Table 8): tracking error per axis and radial contour error."""
+    from machdr.simulator import trajectory
+
+    m = machines.load(machine)
+    trajectory.linear_axes(m, plane, 2)
+    sim, chosen = _simulator(m, gains, realism, seed)
+    limited: dict = {}
+    e = trajectory.evaluate_circle(_tracker(sim, limited), m, plane, radius_mm * 1e-3, freq_hz,
+                                   periods, chosen)
+    doc = _contour_doc(e, limited, plane=plane.upper(), radius_mm=radius_mm, freq_hz=freq_hz,
+                       periods=periods, realism=realism)
+    if json_:
+        emit_json(doc)
+        return
+    _print_errors(f"circle {plane.upper()}, R = {radius_mm:g} mm at {freq_hz:g} Hz, last "
+                  f"{periods} periods, realism {'on' if realism else 'off'}", doc, "mm")
+
+
+@app.command()
+def spiral(machine: MachineOpt = "mcu5x",
+           axes: Annotated[str, typer.Option(help="Circle in the first two, feed in the third.")] = "XYZ",
+           radius_mm: Annotated[float, typer.Option(min=1e-6)] = 2.0,
+           freq_hz: Annotated[float, typer.Option(min=1e-3)] = 1.0,
+           pitch_mm: Annotated[float, typer.Option(help="Rise per turn.")] = 2.0,
+           gains: GainsOpt = None, periods: PeriodsOpt = 2, realism: RealismOpt = True,
+           seed: SeedOpt = None, json_: JsonOpt = False) -> None:
+    """Helix over three linear axes (paper Figure 12, Table 6): tracking and contour error."""
+    from machdr.simulator import trajectory
+
+    m = machines.load(machine)
+    trajectory.linear_axes(m, axes, 3)
+    sim, chosen = _simulator(m, gains, realism, seed)
+    limited: dict = {}
+    e = trajectory.evaluate_helix(_tracker(sim, limited), m, axes, radius_mm * 1e-3, freq_hz,
+                                  pitch_mm * 1e-3, periods, chosen)
+    doc = _contour_doc(e, limited, axes=axes.upper(), radius_mm=radius_mm, freq_hz=freq_hz,
+                       pitch_mm=pitch_mm, periods=periods, realism=realism)
+    if json_:
+        emit_json(doc)
+        return
+    _print_errors(f"spiral {axes.upper()}, R = {radius_mm:g} mm at {freq_hz:g} Hz, pitch "
+                  f"{pitch_mm:g} mm, last {periods} periods, realism {'on' if realism else 'off'}",
+                  doc, "mm")
+
+
+@app.command()
+def harmonic(machine: MachineOpt = "mcu5x",
+             axis: Annotated[str, typer.Option("--axis", "-a", help="A rotary axis.")] = "A",
+             amplitude_deg: Annotated[float, typer.Option(min=1e-9)] = 10.0,
+             freq_hz: Annotated[float, typer.Option(min=1e-3)] = 2.0,
+             gains: GainsOpt = None, periods: PeriodsOpt = 2, realism: RealismOpt = True,
+             seed: SeedOpt = None, json_: JsonOpt = False) -> None:
+    """Sine of a rotary axis (paper Table 7): tracking error RMSE and max."""
+    from machdr.simulator import trajectory
+
+    m = machines.load(machine)
+    name = trajectory.rotary_axis(m, axis)
+    sim, chosen = _simulator(m, gains, realism, seed)
+    limited: dict = {}
+    e = trajectory.evaluate_harmonic(_tracker(sim, limited), m, name,
+                                     math.radians(amplitude_deg), freq_hz, periods, chosen)
+    doc = {"axis": name, "tracking_rmse_deg": math.degrees(e.tracking_rmse[name]),
+           "tracking_max_deg": math.degrees(e.tracking_max[name]),
+           "current_limited_fraction": limited, "amplitude_deg": amplitude_deg,
+           "freq_hz": freq_hz, "periods": periods, "realism": realism}
+    if json_:
+        emit_json(doc)
+        return
+    _print_errors(f"harmonic {name}, {amplitude_deg:g} deg at {freq_hz:g} Hz, last {periods} "
+                  f"periods, realism {'on' if realism else 'off'}",
+                  {**doc, "tracking_rmse_deg": {name: doc["tracking_rmse_deg"]},
+                   "tracking_max_deg": {name: doc["tracking_max_deg"]}}, "deg")
 
 
 main = main_of(app, "machdr-sim")

@@ -80,7 +80,8 @@ class State:
 
     z: np.ndarray                # plant state
     ubuf: np.ndarray             # current commands u[k-d-1] .. u[k-1], oldest first
-    ctrl: np.ndarray = field(default_factory=lambda: np.zeros(2))  # [PI integral A, vel-mode ref]
+    # [PI integral (A), velocity-mode position reference (m or rad), samples at the current limit]
+    ctrl: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
 @dataclass(frozen=True)
@@ -293,6 +294,8 @@ def _loop(phi, ga, gb, gf, z, ubuf, ctrl, mode, cmd, nz, out, ts, r, ipos, ifric
         if pos_m < lo or pos_m > hi:
             return k + 1, 2
         u, ctrl[0] = _pi(w_cmd - speed_m, ctrl[0], kvp, kvi, ts, i_lim)
+        if abs(u) >= i_lim:
+            ctrl[2] += 1.0
         for j in range(nbuf - 1):
             ubuf[j] = ubuf[j + 1]
         ubuf[nbuf - 1] = u

@@ -1,0 +1,272 @@
+"""A simulated Heidenhain TNC640 implementing the driver protocol on top of the engine."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from machdr.shared.driver import AxisState, BlockCheck, Loop, Recording
+from machdr.shared.errors import DriverError, GainError, SafetyAbort
+from machdr.shared.machine import Axis, Gains, Machine
+
+from . import engine
+
+REST_RAMP_S = 0.05      # a speed command is ramped to zero over this time when stopping
+REST_HOLD_S = 0.2       # then the position loop holds the axis this long, so it is at rest
+DEFAULT_RANGE = (0.01, 100.0)  # allowed gains x machine-file gains when the axis has no bounds
+
+
+@dataclass
+class _AxisSim:
+    """One simulated axis: its discrete plant, sensors, gains and carried state."""
+
+    name: str
+    axis: Axis
+    plant: engine.Plant
+    sensors: engine.Sensors
+    limits: engine.Limits
+    gains: Gains
+    state: engine.State
+    rng: np.random.Generator | None
+    hold: float                         # position the axis holds when idle, m or rad
+    last: dict = field(default_factory=dict)
+    status: str = "idle"
+    stop_requested: bool = False
+
+
+def _start_position(axis: Axis) -> float:
+    """Mid-travel if zero is outside the travel, else zero."""
+    t = axis.travel_si
+    return 0.0 if t is None or t[0] <= 0.0 <= t[1] else 0.5 * (t[0] + t[1])
+
+
+def check_gains(axis: Axis, gains) -> Gains:
+    """The gains as a validated :class:`Gains`, or GainError naming the offending value.
+
+    Each gain must be finite, > 0 (kvi >= 0) and inside ``axis.bounds`` where given, else inside
+    0.01x-100x of the machine file's gains.
+    """
+    out = {}
+    for name in ("kpp", "kvp", "kvi"):
+        try:
+            v = float(getattr(gains, name))
+        except (AttributeError, TypeError, ValueError):
+            raise GainError(f"gain {name} is missing or not a number") from None
+        if not math.isfinite(v) or v < 0 or (v == 0 and name != "kvi"):
+            raise GainError(f"{name} = {v!r} must be finite and {'>= 0' if name == 'kvi' else '> 0'}")
+        bounds = getattr(axis.bounds, name)
+        if bounds is None:
+            ref = getattr(axis.gains, name)
+            bounds = (DEFAULT_RANGE[0] * ref, DEFAULT_RANGE[1] * ref)
+        if not bounds[0] <= v <= bounds[1]:
+            raise GainError(f"{name} = {v:g} is outside [{bounds[0]:g}, {bounds[1]:g}]")
+        out[name] = v
+    return Gains(**out)
+
+
+class SimulatedTNC640:
+    """A TNC640 with every axis of ``machine`` simulated at the machine's sample rate.
+
+    Parameters
+    ----------
+    machine : the machine file; its plant, drive and realism sections are the simulator's truth.
+    realism : False switches quantisation, noise and friction off on every axis.
+    seed : noise seed for all axes (each axis gets its own stream); None uses each axis's
+        ``realism.seed``.
+    """
+
+    name = "sim-tnc640"
+
+    def __init__(self, machine: Machine, realism: bool = True, seed: int | None = None):
+        self.machine = machine
+        self.sample_rate_hz = float(machine.machine.sample_rate_hz)
+        self._ts_s = 1.0 / self.sample_rate_hz
+        self._closed = False
+        self._axes = {n: self._make_axis(i, n, a, realism, seed)
+                      for i, (n, a) in enumerate(machine.axes.items())}
+
+    def _make_axis(self, index: int, name: str, axis: Axis, realism: bool,
+                   seed: int | None) -> _AxisSim:
+        plant = engine.discretise(axis, self._ts_s)
+        sens = engine.sensors(axis, self._ts_s, realism)
+        rng = np.random.default_rng([axis.realism.seed if seed is None else seed, index])
+        start = _start_position(axis)
+        return _AxisSim(name=name, axis=axis, plant=plant, sensors=sens,
+                        limits=engine.limits(axis), gains=axis.gains,
+                        state=engine.initial_state(plant, start), rng=rng if sens.noisy else None,
+                        hold=start, last=dict(position=start, following_error=0.0,
+                                              speed_rad_s=0.0, current_a=0.0))
+
+    # --- gains and state ---------------------------------------------------------------------
+
+    def _ax(self, axis: str) -> _AxisSim:
+        if self._closed:
+            raise DriverError("the simulated TNC640 is closed", hint="open a new driver")
+        key = str(axis).upper()
+        if key not in self._axes:
+            raise DriverError(f"machine {self.machine.id!r} has no axis {axis!r}",
+                              hint=f"use one of {', '.join(self._axes)}")
+        return self._axes[key]
+
+    def read_gains(self, axis: str) -> Gains:
+        """The gains the axis runs with now."""
+        return self._ax(axis).gains
+
+    def write_gains(self, axis: str, gains: Gains) -> None:
+        """Validate (see :func:`check_gains`) and write; on GainError nothing is changed."""
+        ax = self._ax(axis)
+        if ax.status == "exciting":
+            raise DriverError(f"axis {ax.name} is exciting; gains cannot change now",
+                              hint="wait for the excitation to end or stop the axis")
+        ax.gains = check_gains(ax.axis, gains)
+
+    def read_state(self, axis: str) -> AxisState:
+        """Last measured position, following error, speed and current of the axis."""
+        ax = self._ax(axis)
+        return AxisState(axis=ax.name, gains=ax.gains, state=ax.status,
+                         **{k: float(v) for k, v in ax.last.items()})
+
+    # --- motion ------------------------------------------------------------------------------
+
+    def excite(self, axis: str, loop: Loop, command: np.ndarray,
+               check: BlockCheck | None = None, block: int = 1000) -> Recording:
+        """Inject ``command`` (rad/s in the velocity loop, m or rad relative to the held position
+        in the position loop) block by block; ``check`` may abort after any block."""
+        ax = self._ax(axis)
+        if loop not in engine.MODES:
+            raise DriverError(f"unknown loop {loop!r}", hint="use 'velocity' or 'position'")
+        cmd = _as_command(command)
+        start = ax.hold
+        series = cmd + start if loop == "position" else cmd
+        return self._run(ax, loop, series, cmd, check, block, start)
+
+    def track(self, axis: str, reference: np.ndarray, relative: bool = True,
+              check: BlockCheck | None = None, block: int = 10_000) -> Recording:
+        """Run a position reference (m or rad) through the closed position loop.
+
+        With ``relative`` the reference is added to the held position, else it is absolute
+        (a first sample away from the held position is a step). ``Recording.command`` is the
+        reference relative to the start; ``extra["start_position"]`` is the start.
+        """
+        ax = self._ax(axis)
+        ref = _as_command(reference)
+        start = ax.hold
+        absolute = ref + start if relative else ref
+        return self._run(ax, "position", absolute, absolute - start, check, block, start)
+
+    def follow(self, axis: str, reference: np.ndarray) -> np.ndarray:
+        """Measured position relative to the start for a reference relative to the held
+        position (a ``trajectory.Tracker``); SafetyAbort if the drive tripped."""
+        rec = self.track(axis, reference)
+        if rec.aborted:
+            raise SafetyAbort(f"axis {rec.axis}: {rec.reason}",
+                              hint="lower the feed (radius or frequency) or check the gains")
+        return rec.position - rec.extra["start_position"]
+
+    def stop(self, axis: str) -> None:
+        """Bring the axis to rest: ends an excitation after the current block, or holds now."""
+        ax = self._ax(axis)
+        if ax.status == "exciting":
+            ax.stop_requested = True
+            return
+        self._rest(ax, hold=ax.hold)
+
+    def close(self) -> None:
+        """Bring every axis to rest and refuse further calls."""
+        if self._closed:
+            return
+        for ax in self._axes.values():
+            if ax.status != "exciting":
+                self._rest(ax, hold=ax.hold)
+        self._closed = True
+
+    def __enter__(self) -> "SimulatedTNC640":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # --- internals ---------------------------------------------------------------------------
+
+    def _run(self, ax: _AxisSim, loop: str, series: np.ndarray, recorded_cmd: np.ndarray,
+             check: BlockCheck | None, block: int, start: float) -> Recording:
+        if block < 1:
+            raise DriverError(f"block must be >= 1 sample, got {block}")
+        ax.status, ax.stop_requested = "exciting", False
+        ax.state.ctrl[1] = start            # velocity-mode following-error reference
+        ax.state.ctrl[2] = 0.0              # count of samples at the current limit
+        parts: list[engine.Block] = []
+        reason, done, tripped, saturated = "", 0, False, 0
+        try:
+            while done < series.size and not reason:
+                b = engine.run(ax.plant, ax.sensors, ax.gains, ax.limits, ax.state, loop,
+                               series[done:done + block], ax.rng)
+                parts.append(b)
+                self._remember(ax, b)
+                tripped = b.status != engine.OK
+                reason = self._block_reason(ax, loop, b, recorded_cmd[done:done + b.n_done],
+                                            check, block_start=done)
+                done += b.n_done
+            saturated = int(ax.state.ctrl[2])
+        finally:  # also when check raises: the axis never stays in motion
+            ax.status = "idle"
+            if loop == "velocity":
+                self._rest(ax, ramp_from=float(series[done - 1]) if done else 0.0)
+            else:
+                self._rest(ax, hold=None if reason else float(series[-1]))
+            ax.status = "fault" if tripped else "idle"
+        rec = self._recording(ax, loop, recorded_cmd[:done], parts, reason, start)
+        rec.extra["current_limited_samples"] = saturated
+        return rec
+
+    def _block_reason(self, ax: _AxisSim, loop: str, b: engine.Block, cmd: np.ndarray,
+                      check: BlockCheck | None, block_start: int) -> str:
+        """Why to stop after this block ('' to go on): a drive trip, the check, or stop()."""
+        if b.status != engine.OK:
+            return f"{engine.STATUS_TEXT[b.status]} at sample {block_start + b.n_done - 1}"
+        if check is not None:
+            why = check(self._recording(ax, loop, cmd, [b], "", math.nan))
+            if why:
+                return str(why)
+        return "stop requested" if ax.stop_requested else ""
+
+    def _rest(self, ax: _AxisSim, ramp_from: float = 0.0, hold: float | None = None) -> None:
+        """Bring the axis to rest without trips: ramp a speed command from ``ramp_from`` to
+        zero, then let the position loop hold ``hold`` (None: the measured position)."""
+        lim = engine.Limits(current_a=ax.limits.current_a)
+        if ramp_from:
+            ramp = ramp_from * np.linspace(1.0, 0.0, int(REST_RAMP_S * self.sample_rate_hz) + 1)
+            self._remember(ax, engine.run(ax.plant, ax.sensors, ax.gains, lim, ax.state,
+                                          "velocity", ramp, ax.rng))
+        ax.hold = float(ax.last["position"]) if hold is None else hold
+        steady = np.full(int(REST_HOLD_S * self.sample_rate_hz), ax.hold)
+        self._remember(ax, engine.run(ax.plant, ax.sensors, ax.gains, lim, ax.state,
+                                      "position", steady, ax.rng))
+
+    @staticmethod
+    def _remember(ax: _AxisSim, b: engine.Block) -> None:
+        if b.n_done:
+            ax.last = dict(position=b.position[-1], following_error=b.following_error[-1],
+                           speed_rad_s=b.speed_rad_s[-1], current_a=b.current_a[-1])
+
+    def _recording(self, ax: _AxisSim, loop: str, cmd: np.ndarray, parts: list[engine.Block],
+                   reason: str, start: float) -> Recording:
+        cat = lambda name: (np.concatenate([getattr(p, name) for p in parts])  # noqa: E731
+                            if parts else np.zeros(0))
+        return Recording(axis=ax.name, loop=loop, sample_rate_hz=self.sample_rate_hz,
+                         command=np.asarray(cmd, float), speed_rad_s=cat("speed_rad_s"),
+                         position=cat("position"), current_a=cat("current_a"),
+                         following_error=cat("following_error"), aborted=bool(reason),
+                         reason=reason, extra={"start_position": start})
+
+
+def _as_command(command) -> np.ndarray:
+    """A finite 1-D float array, or DriverError."""
+    cmd = np.asarray(command, dtype=float)
+    if cmd.ndim != 1 or cmd.size == 0:
+        raise DriverError(f"a command must be a non-empty 1-D series, got shape {cmd.shape}")
+    if not np.all(np.isfinite(cmd)):
+        raise DriverError("the command contains NaN or infinite samples")
+    return cmd
