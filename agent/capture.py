@@ -1,0 +1,341 @@
+"""A capture: plan a safe chirp per loop, excite through the driver, record to one MCAP file.
+
+    plan = plan_capture(machine, "Y", ["velocity", "position"], cfg, gains, start_position)
+    result = run(driver, plan, out_dir)        # -> CaptureResult(path, aborted, reason, ...)
+
+Planning uses the analytic model (:mod:`machdr.shared.model`) to predict the excursion, peak
+current and following error of each loop's chirp and, when no amplitude is configured, to choose
+it (docs/capture.md, "Amplitude"). ``run`` streams every block into the file as the driver reports
+it, checks it against the envelope, and in a ``finally`` brings the axis to rest, restores the
+gains and finishes the file, marked aborted if anything went wrong.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import secrets
+import socket
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from machdr.shared import model
+from machdr.shared.capturefile import CaptureWriter, _software_version
+from machdr.shared.chirp import Chirp, log_chirp
+from machdr.shared.driver import Driver, Recording
+from machdr.shared.errors import ConfigError, DriverError, MachdrError
+from machdr.shared.machine import Axis, Gains, Machine
+from machdr.shared.messages import SIGNALS, CaptureMeta, Excitation, Prediction
+
+from .config import AgentConfig, Limits, LoopExcitation
+from .safety import Envelope, GainGuard
+
+log = logging.getLogger("machdr.agent.capture")
+
+LOOPS = ("velocity", "position")
+Progress = Callable[[str, int, int], None]   # (loop, samples done, samples of this loop)
+
+
+def amplitude_unit(axis: Axis, loop: str) -> str:
+    if loop == "velocity":
+        return "rad/s"
+    return "m" if axis.kind == "linear" else "rad"
+
+
+def units(axis: Axis) -> dict[str, str]:
+    pos = "m" if axis.kind == "linear" else "rad"
+    return {"command": f"rad/s (velocity loop) or {pos} relative to start (position loop)",
+            "speed_rad_s": "rad/s (motor)", "position": f"{pos} (absolute)", "current_a": "A",
+            "following_error": pos}
+
+
+# --- prediction ------------------------------------------------------------------------------
+
+def predict_series(axis: Axis, gains: Gains, loop: str, command: np.ndarray,
+                   fs_hz: float) -> dict[str, np.ndarray]:
+    """Linear-model time series of a command: position relative to start, current, following error.
+
+    Velocity loop (position loop open): speed = T_v·u, position = R·∫T_v·T_x·u, current =
+    T_v·Q/(N·kt)·u, following error = R·∫(1 - T_v·T_x)·u. Position loop: position = T_p·u,
+    current = T_p·s·Q/(R·T_x·N·kt)·u, following error = (1 - T_p)·u. Zero-padded by 1 s so the
+    response settles without wrapping.
+    """
+    n = command.size
+    nfft = 1 << int(math.ceil(math.log2(n + int(fs_hz) + 1)))
+    U = np.fft.rfft(command, nfft)
+    w = 2 * math.pi * np.fft.rfftfreq(nfft, 1 / fs_hz)
+    w[0] = 1e-6  # the responses are finite at DC; avoid 0/0 in the model's 1/s terms
+    d, g = model.Drive.from_axis(axis), model.Gains.from_config(gains)
+    s = 1j * w
+    nn, q, tx = (np.broadcast_to(a, w.shape) for a in model.mechanics(d, s))
+    r = axis.r_m_rad
+    inv = lambda H: np.fft.irfft(H * U, nfft)[:n + int(fs_hz)]  # noqa: E731
+    if loop == "velocity":
+        tv = model.velocity_closed(d, g, w)
+        pos = r * np.cumsum(inv(tv * tx)) / fs_hz
+        cur = inv(tv * q / (nn * axis.kt))
+        fe = r * np.cumsum(inv(1 - tv * tx)) / fs_hz
+    elif loop == "position":
+        tp = model.position_closed(d, g, w)
+        pos = inv(tp)
+        cur = inv(tp * s * q / (r * tx * nn * axis.kt))
+        fe = inv(1 - tp)
+    else:
+        raise ConfigError(f"unknown loop {loop!r}", hint="use velocity, position or both")
+    return {"position": pos, "current_a": cur, "following_error": fe}
+
+
+def predict(axis: Axis, gains: Gains, loop: str, chirp: Chirp, fs_hz: float) -> Prediction:
+    p = predict_series(axis, gains, loop, log_chirp(chirp, fs_hz), fs_hz)
+    return Prediction(loop=loop, excursion_min=float(min(p["position"].min(), 0.0)),
+                      excursion_max=float(max(p["position"].max(), 0.0)),
+                      peak_current_a=float(np.max(np.abs(p["current_a"]))),
+                      peak_following_error=float(np.max(np.abs(p["following_error"]))),
+                      duration_s=chirp.duration_s * chirp.periods)
+
+
+def auto_amplitude(axis: Axis, gains: Gains, loop: str, chirp: Chirp, fs_hz: float,
+                   limits: Limits) -> float:
+    """The largest amplitude keeping the predicted excursion, peak current and following error
+    under the ``auto_*`` targets (linear model: everything scales with the amplitude)."""
+    unit = predict(axis, gains, loop, replace(chirp, amplitude=1.0), fs_hz)
+    exc_cap = (limits.auto_excursion_mm * 1e-3 if axis.kind == "linear"
+               else math.radians(limits.auto_excursion_deg))
+    caps = [exc_cap / max(abs(unit.excursion_min), abs(unit.excursion_max), 1e-300)]
+    if axis.current_limit_a:
+        caps.append(limits.auto_current_fraction * axis.current_limit_a
+                    / max(unit.peak_current_a, 1e-300))
+    if axis.max_following_error_si:
+        caps.append(0.5 * limits.following_error_fraction * axis.max_following_error_si
+                    / max(unit.peak_following_error, 1e-300))
+    a = min(caps)
+    mant = 10 ** math.floor(math.log10(a))
+    return math.floor(a / mant * 10) / 10 * mant  # two significant digits, rounded down
+
+
+# --- planning ----------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class LoopPlan:
+    loop: str
+    chirp: Chirp
+    excitation: Excitation
+    prediction: Prediction
+
+
+@dataclass(frozen=True)
+class Plan:
+    machine: Machine
+    machine_id: str
+    axis: str
+    gains: Gains
+    sample_rate_hz: float
+    block: int
+    start_position: float
+    loops: tuple[LoopPlan, ...]
+    envelope: Envelope
+    plot_rate_hz: float = 1000.0
+
+    @property
+    def duration_s(self) -> float:
+        return sum(lp.prediction.duration_s for lp in self.loops)
+
+    def check(self) -> None:
+        """The safety pre-check: SafetyAbort if any loop's prediction leaves the envelope."""
+        for lp in self.loops:
+            self.envelope.precheck(lp.prediction)
+
+    def summary(self) -> dict:
+        """The dry-run report: per loop settings and predictions (SI and display units)."""
+        ax = self.machine.axis(self.axis)
+        scale, unit = (1e3, "mm") if ax.kind == "linear" else (180 / math.pi, "deg")
+        loops = {}
+        for lp in self.loops:
+            p = lp.prediction
+            loops[lp.loop] = {
+                "excitation": lp.excitation.model_dump(exclude={"schema_version"}),
+                f"excursion_{unit}": [p.excursion_min * scale, p.excursion_max * scale],
+                "peak_current_a": p.peak_current_a,
+                f"peak_following_error_{unit}": p.peak_following_error * scale,
+                "duration_s": p.duration_s}
+        return {"machine_id": self.machine_id, "axis": self.axis, "gains": self.gains.model_dump(),
+                "sample_rate_hz": self.sample_rate_hz, "duration_s": self.duration_s,
+                "current_limit_a": ax.current_limit_a, "loops": loops}
+
+
+def loop_names(which: str) -> list[str]:
+    if which == "both":
+        return list(LOOPS)
+    if which not in LOOPS:
+        raise ConfigError(f"unknown loop {which!r}", hint="use velocity, position or both")
+    return [which]
+
+
+def plan_capture(machine: Machine, axis: str, loops: Sequence[str], cfg: AgentConfig,
+                 gains: Gains, start_position: float, *, duration_s: float | None = None,
+                 fixed: dict[str, Excitation] | None = None,
+                 machine_id: str | None = None) -> Plan:
+    """Chirp settings and predictions per loop; ``fixed`` pins a loop's settings (replay)."""
+    name = axis.upper()
+    ax = machine.axis(name)
+    fs = float(machine.machine.sample_rate_hz)
+    lim = cfg.limits
+    plans = []
+    for loop in loops:
+        if fixed and loop in fixed:
+            e = fixed[loop]
+            chirp = Chirp(e.f0_hz, e.f1_hz, e.duration_s, e.amplitude, e.fade_s, e.periods)
+            source = "file"
+        else:
+            le: LoopExcitation = getattr(cfg.excitation, loop)
+            f1 = le.f1_hz if le.f1_hz is not None else 0.4 * fs / 2
+            chirp = Chirp(le.f0_hz, f1, duration_s or le.duration_s, le.amplitude or 1.0,
+                          max(le.fade_s, lim.min_fade_s), le.periods)
+            chirp.check(fs)
+            source = "config"
+            if le.amplitude is None:
+                chirp = replace(chirp, amplitude=auto_amplitude(ax, gains, loop, chirp, fs, lim))
+                source = "auto"
+        chirp.check(fs)
+        exc = Excitation(loop=loop, f0_hz=chirp.f0_hz, f1_hz=chirp.f1_hz,
+                         duration_s=chirp.duration_s, amplitude=chirp.amplitude,
+                         amplitude_unit=amplitude_unit(ax, loop), amplitude_source=source,
+                         fade_s=chirp.fade_s, periods=chirp.periods)
+        plans.append(LoopPlan(loop, chirp, exc, predict(ax, gains, loop, chirp, fs)))
+    env = Envelope.of(name, ax, lim, start_position)
+    return Plan(machine=machine, machine_id=machine_id or machine.id, axis=name, gains=gains,
+                sample_rate_hz=fs, block=cfg.excitation.block, start_position=start_position,
+                loops=tuple(plans), envelope=env, plot_rate_hz=cfg.excitation.plot_rate_hz)
+
+
+# --- running -----------------------------------------------------------------------------------
+
+@dataclass
+class CaptureResult:
+    capture_id: str
+    path: Path
+    meta: CaptureMeta
+    aborted: bool
+    reason: str
+    interrupted: bool = False            # Ctrl-C
+    gains_restored: bool = False
+    samples: dict[str, int] = field(default_factory=dict)
+
+
+def new_capture_id(machine_id: str, axis: str) -> str:
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    return f"{machine_id}-{axis}-{stamp}-{secrets.token_hex(3)}"
+
+
+def _slice(rec: Recording, a: int, b: int) -> Recording:
+    return Recording(axis=rec.axis, loop=rec.loop, sample_rate_hz=rec.sample_rate_hz,
+                     **{s: np.asarray(getattr(rec, s))[a:b] for s in SIGNALS})
+
+
+def run(driver: Driver, plan: Plan, out_dir: str | Path, *, capture_id: str | None = None,
+        progress: Progress | None = None, driver_name: str | None = None) -> CaptureResult:
+    """Excite each planned loop and record it; the file is written whatever happens.
+
+    Crossing the envelope, a driver error or Ctrl-C ends the capture marked aborted (Ctrl-C sets
+    ``interrupted``); the axis is brought to rest and its gains restored in every case. Errors that
+    are not Machine Dr. errors are re-raised after the file is finished.
+    """
+    axis = plan.axis
+    cid = capture_id or new_capture_id(plan.machine_id, axis)
+    ax = plan.machine.axis(axis)
+    guard = GainGuard(driver, axis).__enter__()
+    if guard.before != plan.gains:
+        raise DriverError(f"axis {axis}: gains {guard.before} differ from the planned {plan.gains}",
+                          hint="plan the capture again")
+    meta = CaptureMeta(
+        capture_id=cid, machine_id=plan.machine_id, machine_name=plan.machine.machine.name,
+        axis=axis, axis_kind=ax.kind, loops=[lp.loop for lp in plan.loops], gains=guard.before,
+        driver=driver_name or getattr(driver, "name", type(driver).__name__),
+        sample_rate_hz=plan.sample_rate_hz, block_size=plan.block,
+        excitation={lp.loop: lp.excitation for lp in plan.loops},
+        predicted={lp.loop: lp.prediction for lp in plan.loops},
+        start_position=plan.start_position, units=units(ax), software_version=_software_version(),
+        created_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), host=socket.gethostname())
+    writer = CaptureWriter(Path(out_dir) / f"{cid}.mcap", meta, plot_rate_hz=plan.plot_rate_hz)
+    aborted, reason, interrupted, pending = False, "", False, None
+    try:
+        for lp in plan.loops:
+            loop_aborted, loop_reason = _excite(driver, plan, lp, writer, progress)
+            aborted, reason = loop_aborted, loop_reason
+            if aborted:
+                break
+    except KeyboardInterrupt:
+        aborted, reason, interrupted = True, "interrupted by the user (Ctrl-C)", True
+    except MachdrError as exc:
+        aborted, reason = True, f"{type(exc).__name__}: {exc.oneline()}"
+    except BaseException as exc:  # a bug or SystemExit: finish the file, then re-raise
+        aborted, reason, pending = True, f"{type(exc).__name__}: {exc}", exc
+    finally:
+        if aborted:
+            _rest(driver, axis)
+        restore_error = None
+        try:
+            guard.restore()
+        except Exception as exc:
+            restore_error = exc
+            reason = (reason + "; " if reason else "") + f"gains not restored: {exc}"
+            aborted = True
+        path = writer.finish(aborted, reason, gains_after=guard.after,
+                             gains_restored=guard.restored)
+    if restore_error is not None:
+        raise restore_error
+    if pending is not None:
+        raise pending
+    log.info("capture %s written to %s (aborted=%s %s)", cid, path, aborted, reason)
+    return CaptureResult(capture_id=cid, path=path, meta=meta, aborted=aborted, reason=reason,
+                         interrupted=interrupted, gains_restored=guard.restored,
+                         samples={lp.loop: writer.samples(lp.loop) for lp in plan.loops})
+
+
+def _excite(driver: Driver, plan: Plan, lp: LoopPlan, writer: CaptureWriter,
+            progress: Progress | None) -> tuple[bool, str]:
+    """One loop: stream blocks into the writer while checking them; returns (aborted, reason)."""
+    cmd = log_chirp(lp.chirp, plan.sample_rate_hz)
+    total = cmd.size
+    writer.begin_loop(lp.loop)
+    env = plan.envelope
+
+    def check(block: Recording) -> str | None:
+        writer.add_block(block)
+        if progress:
+            progress(lp.loop, writer.samples(lp.loop), total)
+        return env.check_block(block)
+
+    try:
+        rec = driver.excite(plan.axis, lp.loop, cmd, check=check, block=plan.block)
+    except KeyboardInterrupt:
+        writer.end_loop(lp.loop, True, "interrupted by the user (Ctrl-C)")
+        raise
+    except Exception as exc:
+        why = exc.oneline() if isinstance(exc, MachdrError) else f"{type(exc).__name__}: {exc}"
+        writer.end_loop(lp.loop, True, f"driver error: {why}")
+        raise
+    done = writer.samples(lp.loop)
+    if len(rec) > done:  # samples the driver did not pass to check (e.g. a block that tripped)
+        for a in range(done, len(rec), plan.block):
+            writer.add_block(_slice(rec, a, min(a + plan.block, len(rec))))
+    elif len(rec) < done:
+        raise DriverError(f"driver returned {len(rec)} samples but reported {done} in blocks",
+                          hint="the driver breaks the protocol; report it")
+    aborted = bool(rec.aborted) or len(rec) < total
+    reason = rec.reason or ("" if not aborted else f"stopped after {len(rec)} of {total} samples")
+    writer.end_loop(lp.loop, aborted, reason)
+    if progress:
+        progress(lp.loop, total, total)
+    return aborted, reason
+
+
+def _rest(driver: Driver, axis: str) -> None:
+    try:
+        driver.stop(axis)
+    except Exception as exc:  # keep going: gains must still be restored and the file finished
+        log.error("axis %s: stop failed: %s", axis, exc)

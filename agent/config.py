@@ -1,0 +1,163 @@
+"""agent.toml: the agent's configuration, validated once; unknown keys are errors.
+
+Relative paths (machine file, spool, output, replay file) are relative to the config file's folder.
+Without a file, :func:`default` gives the simulated built-in ``mcu5x`` and no Zenoh endpoint.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from machdr.shared.errors import ConfigError
+from machdr.shared.machine import describe
+
+Pos = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+Frac = Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class AgentSection(_Strict):
+    """[agent]"""
+
+    machine: str = Field("mcu5x", description="machine file path or built-in name")
+    machine_id: str | None = Field(None, pattern=r"^[a-z0-9_-]+$",
+                                   description="defaults to the machine file's [machine] id")
+    driver: Literal["sim", "replay"] = "sim"
+    out_dir: str = "captures"
+    spool_dir: str = "spool"
+
+
+class ZenohSection(_Strict):
+    """[zenoh]: explicit endpoints only (multicast scouting is always off)."""
+
+    mode: Literal["client", "peer"] = "client"
+    connect: list[str] = []
+    listen: list[str] = []
+    connect_timeout_ms: int = Field(5000, ge=-1, description="-1 waits for the router forever")
+    lease_ms: int | None = Field(None, gt=0)
+
+    @model_validator(mode="after")
+    def _endpoints(self) -> "ZenohSection":
+        for e in self.connect + self.listen:
+            if "/" not in e or e.split("/", 1)[0] not in ("tcp", "udp", "tls", "quic", "unixsock-stream"):
+                raise ValueError(f"endpoint {e!r} must look like tcp/127.0.0.1:7447")
+        return self
+
+
+class UploadSection(_Strict):
+    """[upload]: how a capture is sent and how long to wait for the cloud's ack."""
+
+    chunk_size_bytes: int = Field(1 << 20, ge=4096, le=64 << 20)
+    match_timeout_s: Pos = Field(2.0, description="wait this long for a cloud subscriber")
+    ack_timeout_s: Pos = Field(5.0, description="wait this long for the ack (all attempts)")
+    attempts: int = Field(2, ge=1, le=10)
+
+
+class LoopExcitation(_Strict):
+    """[excitation.velocity] / [excitation.position]: one loop's chirp."""
+
+    f0_hz: Pos = 1.0
+    f1_hz: Pos | None = Field(None, description="default: 0.4 x half the sample rate")
+    duration_s: Pos = 10.0
+    amplitude: Pos | None = Field(None, description="rad/s or m/rad; default: chosen per axis "
+                                  "from the model (see docs/capture.md)")
+    fade_s: Annotated[float, Field(ge=0)] = 0.1
+    periods: Annotated[int, Field(ge=1, le=20)] = 1
+
+
+class ExcitationSection(_Strict):
+    """[excitation]"""
+
+    velocity: LoopExcitation = LoopExcitation()
+    position: LoopExcitation = LoopExcitation()
+    block: Annotated[int, Field(ge=10, le=100_000)] = 1000
+    plot_rate_hz: Annotated[float, Field(ge=0, le=100_000)] = 1000.0
+
+
+class Limits(_Strict):
+    """[limits]: the safety envelope, as fractions of the machine file's limits."""
+
+    travel_margin_mm: Annotated[float, Field(ge=0)] = 5.0
+    travel_margin_deg: Annotated[float, Field(ge=0)] = 2.0
+    current_fraction: Frac = Field(0.9, description="abort when |current| exceeds this x limit")
+    following_error_fraction: Frac = 0.8
+    predicted_current_fraction: Frac = Field(0.6, description="refuse a plan predicting more")
+    auto_current_fraction: Frac = Field(0.25, description="auto amplitude: target peak current")
+    auto_excursion_mm: Pos = Field(2.0, description="auto amplitude: max excursion, linear axes")
+    auto_excursion_deg: Pos = Field(2.0, description="auto amplitude: max excursion, rotary axes")
+    min_fade_s: Annotated[float, Field(ge=0)] = 0.02
+
+
+class SimSection(_Strict):
+    """[sim]: options of the simulated TNC640 driver."""
+
+    realism: bool = True
+    seed: int | None = None
+
+
+class ReplaySection(_Strict):
+    """[replay]: the capture file the replay driver plays back."""
+
+    file: str | None = None
+
+
+class AgentConfig(_Strict):
+    """A whole agent.toml."""
+
+    agent: AgentSection = AgentSection()
+    zenoh: ZenohSection = ZenohSection()
+    upload: UploadSection = UploadSection()
+    excitation: ExcitationSection = ExcitationSection()
+    limits: Limits = Limits()
+    sim: SimSection = SimSection()
+    replay: ReplaySection = ReplaySection()
+    base_dir: str = Field(".", exclude=True, description="folder relative paths start from")
+
+    def path(self, p: str | None) -> Path | None:
+        """A configured path resolved against the config file's folder."""
+        if p is None:
+            return None
+        q = Path(p).expanduser()
+        return q if q.is_absolute() else Path(self.base_dir) / q
+
+    def machine_spec(self) -> str:
+        """The machine file path (resolved) or a built-in name."""
+        from machdr.shared.machine import BUILTIN
+        m = self.agent.machine
+        return m if m in BUILTIN else str(self.path(m))
+
+
+def parse(data: dict, source: str = "<agent.toml>", base_dir: str = ".") -> AgentConfig:
+    if "base_dir" in data:
+        raise ConfigError(f"{source}: base_dir = {data['base_dir']!r}: extra inputs are not permitted")
+    try:
+        return AgentConfig.model_validate({**data, "base_dir": base_dir})
+    except ValidationError as exc:
+        raise ConfigError(describe(exc, source),
+                          hint="fix the named key; see deploy/agent.toml for every key") from None
+
+
+def load(path: str | Path) -> AgentConfig:
+    """Read and validate agent.toml; a one-line ConfigError names file, key and value."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"agent config {str(path)!r} not found",
+                          hint="give a TOML file, e.g. deploy/agent.toml")
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}",
+                          hint="check quoting and brackets at the position given") from None
+    return parse(data, str(p), str(p.parent))
+
+
+def default() -> AgentConfig:
+    """No config file: simulated mcu5x, outputs under the current folder, no endpoint."""
+    return AgentConfig()

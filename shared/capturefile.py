@@ -1,0 +1,412 @@
+"""Capture files: one MCAP file per capture, written block by block, read back into typed data.
+
+Layout (docs/capture.md): profile ``machdr.capture``; JSON channels whose JSON Schemas are generated
+from :mod:`machdr.shared.messages`::
+
+    /capture/meta              CaptureMeta   (first message; also metadata record "machdr.capture")
+    /axis/<A>/<loop>/series    SeriesBlock   (``block`` samples per message, the source of truth)
+    /axis/<A>/<loop>/plot      PlotSample    (decimated, one sample per message, for Foxglove plots)
+    /capture/end               CaptureEnd    (last message; also metadata record "machdr.capture_end")
+
+zstd chunks, chunk and data-section CRCs on. The writer flushes a chunk after every block, so a
+killed process loses at most the block in flight, and writes to ``<name>.part`` until the end
+record is down, then renames. The strict reader accepts only complete files whose per-loop sha256
+digests match the end record; ``recover=True`` returns the complete prefix of an interrupted file,
+every loop marked aborted.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from mcap.exceptions import InvalidMagic
+from mcap.records import Channel, Footer, Header, Message, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from .driver import Recording
+from .errors import CaptureFileError
+from .machine import Gains
+from .messages import (SIGNALS, CaptureEnd, CaptureMeta, LoopEnd, MessageError, PlotSample,
+                       SeriesBlock)
+
+PROFILE = "machdr.capture"
+META_TOPIC = "/capture/meta"
+END_TOPIC = "/capture/end"
+_SERIES = re.compile(r"^/axis/([A-Za-z]+)/(velocity|position)/series$")
+_RECORD_LIMIT = 256 << 20  # a corrupt length field must not make us allocate gigabytes
+
+
+def series_topic(axis: str, loop: str) -> str:
+    return f"/axis/{axis}/{loop}/series"
+
+
+def plot_topic(axis: str, loop: str) -> str:
+    return f"/axis/{axis}/{loop}/plot"
+
+
+def digest(arrays: dict[str, np.ndarray]) -> str:
+    """sha256 over the float64 little-endian bytes of the signals in SIGNALS order (NaN canonical)."""
+    h = hashlib.sha256()
+    for name in SIGNALS:
+        a = np.asarray(arrays[name], dtype="<f8")
+        h.update(np.where(np.isnan(a), np.nan, a).astype("<f8").tobytes())
+    return h.hexdigest()
+
+
+def sha256_file(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for piece in iter(lambda: f.read(1 << 20), b""):
+            h.update(piece)
+    return h.hexdigest()
+
+
+def _software_version() -> str:
+    try:
+        from importlib.metadata import version
+        return version("machdr")
+    except Exception:  # running from a checkout without an install
+        return "0+unknown"
+
+
+# --- writing ---------------------------------------------------------------------------------
+
+class _LoopState:
+    def __init__(self, t0_ns: int):
+        self.t0_ns = t0_ns
+        self.n = 0
+        self.seq = 0
+        self.parts: dict[str, list[np.ndarray]] = {s: [] for s in SIGNALS}
+        self.end: LoopEnd | None = None
+
+
+class CaptureWriter:
+    """Streams one capture into ``path`` (via ``path.part``); call :meth:`finish` exactly once.
+
+    ``plot_rate_hz`` sets the decimated plot channel's rate (0 turns it off); ``flush_blocks``
+    closes a chunk after every block (recoverability over a few percent of file size).
+    """
+
+    def __init__(self, path: str | Path, meta: CaptureMeta, *, chunk_size: int = 1 << 20,
+                 plot_rate_hz: float = 1000.0, flush_blocks: bool = True,
+                 compression: CompressionType = CompressionType.ZSTD):
+        self.path = Path(path)
+        self.part = self.path.with_name(self.path.name + ".part")
+        self.meta = meta
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._f = open(self.part, "wb")
+        self._w = Writer(self._f, chunk_size=chunk_size, compression=compression,
+                         enable_data_crcs=True)
+        self._w.start(profile=PROFILE, library=f"machdr {_software_version()}")
+        self._flush = flush_blocks
+        self._step = max(1, int(round(meta.sample_rate_hz / plot_rate_hz))) if plot_rate_hz > 0 else 0
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._loops: dict[str, _LoopState] = {}
+        self.finished = False
+        self._w.add_metadata("machdr.capture", {
+            "schema_version": str(meta.schema_version), "capture_id": meta.capture_id,
+            "machine_id": meta.machine_id, "axis": meta.axis, "loops": ",".join(meta.loops),
+            "meta_json": meta.model_dump_json()})
+        self._put(META_TOPIC, CaptureMeta, meta, time_ns(), 0)
+        self._w.flush()
+
+    def _channel(self, topic: str, model) -> int:
+        if topic not in self._channels:
+            if model.NAME not in self._schemas:
+                self._schemas[model.NAME] = self._w.register_schema(
+                    name=model.NAME, encoding="jsonschema", data=model.schema_bytes())
+            self._channels[topic] = self._w.register_channel(
+                topic=topic, message_encoding="json", schema_id=self._schemas[model.NAME],
+                metadata={"capture_id": self.meta.capture_id, "axis": self.meta.axis})
+        return self._channels[topic]
+
+    def _put(self, topic: str, model, msg, t_ns: int, seq: int) -> None:
+        self._w.add_message(self._channel(topic, model), log_time=t_ns, publish_time=t_ns,
+                            sequence=seq, data=msg.to_bytes())
+
+    def begin_loop(self, loop: str) -> None:
+        if loop in self._loops:
+            raise CaptureFileError(f"loop {loop!r} is already in this capture")
+        self._loops[loop] = _LoopState(time_ns())
+
+    def add_block(self, rec: Recording) -> None:
+        """Append the samples of ``rec`` (one block) to its loop's series."""
+        if rec.loop not in self._loops:
+            self.begin_loop(rec.loop)
+        st = self._loops[rec.loop]
+        arrays = {s: np.asarray(getattr(rec, s), dtype=float).ravel() for s in SIGNALS}
+        n = arrays["command"].size
+        if any(a.size != n for a in arrays.values()):
+            raise CaptureFileError(f"block {st.seq} of loop {rec.loop}: signals differ in length",
+                                   hint="the driver returned an inconsistent block")
+        fs = self.meta.sample_rate_hz
+        t0 = st.t0_ns + int(round(st.n * 1e9 / fs))
+        block = SeriesBlock(loop=rec.loop, seq=st.seq, start=st.n, t0_ns=t0, sample_rate_hz=fs,
+                            **{s: arrays[s].tolist() for s in SIGNALS})
+        self._put(series_topic(self.meta.axis, rec.loop), SeriesBlock, block, t0, st.seq)
+        if self._step:
+            self._plot(rec.loop, st, arrays, n)
+        for s in SIGNALS:
+            st.parts[s].append(arrays[s])
+        st.n += n
+        st.seq += 1
+        if self._flush:
+            self._w.flush()
+
+    def _plot(self, loop: str, st: _LoopState, arrays: dict, n: int) -> None:
+        fs = self.meta.sample_rate_hz
+        first = (-st.n) % self._step
+        topic = plot_topic(self.meta.axis, loop)
+        for i in range(first, n, self._step):
+            k = st.n + i
+            vals = {s: float(arrays[s][i]) for s in SIGNALS}
+            t_ns = st.t0_ns + int(round(k * 1e9 / fs))
+            self._put(topic, PlotSample, PlotSample(loop=loop, t_s=k / fs, **vals), t_ns,
+                      k // self._step)
+
+    def end_loop(self, loop: str, aborted: bool, reason: str = "") -> LoopEnd:
+        if loop not in self._loops:
+            self.begin_loop(loop)
+        st = self._loops[loop]
+        arrays = {s: np.concatenate(st.parts[s]) if st.parts[s] else np.zeros(0) for s in SIGNALS}
+        st.end = LoopEnd(loop=loop, n_samples=st.n, n_blocks=st.seq, aborted=aborted,
+                         reason=reason, digest=digest(arrays))
+        return st.end
+
+    def samples(self, loop: str) -> int:
+        return self._loops[loop].n if loop in self._loops else 0
+
+    def finish(self, aborted: bool, reason: str = "", gains_after: Gains | None = None,
+               gains_restored: bool = False) -> Path:
+        """Write the end record, close, fsync and rename to the final name; returns the path."""
+        for loop, st in self._loops.items():
+            if st.end is None:
+                self.end_loop(loop, aborted=True, reason=reason or "not ended")
+        end = CaptureEnd(capture_id=self.meta.capture_id,
+                         loops={lp: st.end for lp, st in self._loops.items()},
+                         aborted=aborted, reason=reason, gains_after=gains_after,
+                         gains_restored=gains_restored)
+        self._put(END_TOPIC, CaptureEnd, end, time_ns(), 0)
+        self._w.add_metadata("machdr.capture_end", {"capture_id": end.capture_id,
+                                                    "aborted": str(aborted).lower(),
+                                                    "end_json": end.model_dump_json()})
+        self._w.finish()
+        self._f.flush()
+        os.fsync(self._f.fileno())
+        self._f.close()
+        os.replace(self.part, self.path)
+        _fsync_dir(self.path.parent)
+        self.finished = True
+        return self.path
+
+    def close_incomplete(self) -> Path:
+        """Close without an end record (only when finish itself failed); leaves ``.part``."""
+        if not self._f.closed:
+            self._f.close()
+        return self.part
+
+
+def time_ns() -> int:
+    import time
+    return time.time_ns()
+
+
+def _fsync_dir(d: Path) -> None:
+    try:
+        fd = os.open(d, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+# --- reading ---------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Capture:
+    """A capture read back: metadata and one Recording per loop name ("velocity", "position")."""
+
+    meta: CaptureMeta
+    recordings: dict[str, Recording]
+    end: CaptureEnd | None
+    path: Path
+    recovered: bool = False
+
+
+class _Blocks:
+    def __init__(self):
+        self.blocks: list[SeriesBlock] = []
+        self.broken = ""  # why the series stopped being contiguous
+
+
+def read(path: str | Path, *, recover: bool = False) -> Capture:
+    """Read a capture file into typed data.
+
+    Strict (default): the file must be complete (footer, end record, digests); anything else is a
+    CaptureFileError naming the problem. ``recover=True``: return the complete blocks of an
+    interrupted file, every loop marked aborted (``Capture.recovered`` is True).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CaptureFileError(f"{path}: no such capture file", hint="check the path")
+    size = path.stat().st_size
+    meta: CaptureMeta | None = None
+    end: CaptureEnd | None = None
+    series: dict[str, _Blocks] = {}
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    footer = False
+    problem = ""
+    with open(path, "rb") as f:
+        reader = StreamReader(f, validate_crcs=True, record_size_limit=_RECORD_LIMIT)
+        try:
+            for rec in reader.records:
+                if isinstance(rec, Header):
+                    if rec.profile != PROFILE:
+                        raise CaptureFileError(
+                            f"{path}: an MCAP file but not a Machine Dr. capture "
+                            f"(profile {rec.profile!r}, library {rec.library!r})",
+                            hint="give a file written by `machdr-agent capture`")
+                elif isinstance(rec, Schema):
+                    schemas[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                elif isinstance(rec, Message):
+                    meta, end = _message(path, rec, channels, schemas, meta, end, series)
+                elif isinstance(rec, Footer):
+                    footer = True
+        except CaptureFileError:
+            raise
+        except MessageError as exc:
+            raise CaptureFileError(f"{path}: {exc}") from None
+        except Exception as exc:  # the mcap reader raises many types on damaged input
+            if meta is None and (size < 8 or isinstance(exc, InvalidMagic)):
+                raise CaptureFileError(f"{path}: not an MCAP file ({_why(exc)})",
+                                       hint="give a file written by `machdr-agent capture`") from None
+            problem = f"truncated or corrupt near byte {f.tell()} of {size} ({_why(exc)})"
+    if meta is None:
+        raise CaptureFileError(f"{path}: not a Machine Dr. capture: no capture metadata"
+                               + (f"; {problem}" if problem else ""),
+                               hint="give a file written by `machdr-agent capture`")
+    if not recover:
+        if problem:
+            raise CaptureFileError(f"{path}: {problem}", hint=_RECOVER_HINT)
+        if not footer or end is None:
+            raise CaptureFileError(f"{path}: incomplete capture: no end record "
+                                   "(was the write interrupted?)", hint=_RECOVER_HINT)
+    return _assemble(path, meta, end, series, strict=not recover,
+                     why=problem or ("" if footer and end else "no end record"))
+
+
+_RECOVER_HINT = ("re-record the capture, or read what was recorded with "
+                 "`machdr-agent inspect --recover FILE`")
+
+
+def _why(exc: Exception) -> str:
+    return f"{type(exc).__name__}: {exc}".strip().rstrip(":")[:160]
+
+
+def _message(path, rec, channels, schemas, meta, end, series):
+    ch = channels.get(rec.channel_id)
+    if ch is None:
+        raise CaptureFileError(f"{path}: message on unknown channel {rec.channel_id}",
+                               hint=_RECOVER_HINT)
+    sch = schemas.get(ch.schema_id)
+    name = sch.name if sch else ""
+    if ch.topic == META_TOPIC:
+        if name != CaptureMeta.NAME or meta is not None:
+            raise CaptureFileError(f"{path}: unexpected or repeated capture metadata")
+        return CaptureMeta.from_bytes(rec.data, f"{path} {META_TOPIC}"), end
+    if meta is None:
+        raise CaptureFileError(f"{path}: not a Machine Dr. capture: data before metadata",
+                               hint="give a file written by `machdr-agent capture`")
+    if ch.topic == END_TOPIC and name == CaptureEnd.NAME:
+        return meta, CaptureEnd.from_bytes(rec.data, f"{path} {END_TOPIC}")
+    m = _SERIES.match(ch.topic)
+    if m and name == SeriesBlock.NAME:
+        blk = SeriesBlock.from_bytes(rec.data, f"{path} {ch.topic}")
+        b = series.setdefault(blk.loop, _Blocks())
+        if not b.broken:
+            want_seq = len(b.blocks)
+            want_start = sum(len(x.command) for x in b.blocks)
+            lens = {len(getattr(blk, s)) for s in SIGNALS}
+            if blk.seq != want_seq or blk.start != want_start:
+                b.broken = f"block {blk.seq} starts at {blk.start}, expected {want_seq}/{want_start}"
+            elif len(lens) != 1 or blk.sample_rate_hz != meta.sample_rate_hz or m[2] != blk.loop:
+                b.broken = f"block {blk.seq} is inconsistent (lengths/rate/loop)"
+            else:
+                b.blocks.append(blk)
+    return meta, end
+
+
+def _assemble(path: Path, meta: CaptureMeta, end: CaptureEnd | None, series: dict[str, _Blocks],
+              strict: bool, why: str) -> Capture:
+    recordings: dict[str, Recording] = {}
+    for loop, b in series.items():
+        if b.broken and strict:
+            raise CaptureFileError(f"{path}: loop {loop}: {b.broken}", hint=_RECOVER_HINT)
+        arrays = {s: np.concatenate([np.asarray(getattr(blk, s), dtype=float) for blk in b.blocks])
+                  if b.blocks else np.zeros(0) for s in SIGNALS}
+        le = end.loops.get(loop) if end else None
+        ok = le is not None and le.n_samples == arrays["command"].size and le.digest == digest(arrays)
+        if strict and not ok:
+            raise CaptureFileError(f"{path}: loop {loop}: samples do not match the end record "
+                                   "(count or sha256 digest)", hint=_RECOVER_HINT)
+        if ok:
+            aborted, reason = le.aborted, le.reason
+        else:
+            aborted, reason = True, f"recovered {arrays['command'].size} samples from an " \
+                                    f"incomplete file ({b.broken or why})"
+        recordings[loop] = Recording(
+            axis=meta.axis, loop=loop, sample_rate_hz=meta.sample_rate_hz, aborted=aborted,
+            reason=reason, extra={"capture_id": meta.capture_id,
+                                  "t0_ns": b.blocks[0].t0_ns if b.blocks else 0}, **arrays)
+    if strict and end is not None:
+        missing = set(end.loops) - set(recordings)
+        if any(end.loops[lp].n_samples for lp in missing):
+            raise CaptureFileError(f"{path}: loops {sorted(missing)} are in the end record but "
+                                   "have no samples", hint=_RECOVER_HINT)
+    recovered = not strict and (end is None or any(r.aborted and r.reason.startswith("recovered")
+                                                   for r in recordings.values()) or bool(why))
+    if recovered and not recordings:
+        raise CaptureFileError(f"{path}: nothing recoverable ({why})", hint="re-record the capture")
+    if end is not None and not recovered:
+        meta = meta.model_copy(update={"aborted": end.aborted, "reason": end.reason})
+    else:
+        meta = meta.model_copy(update={"aborted": True, "reason": f"incomplete file ({why})"})
+    return Capture(meta=meta, recordings=recordings, end=end, path=path, recovered=recovered)
+
+
+def read_meta(path: str | Path) -> CaptureMeta:
+    """Only the capture metadata (first message), without reading the series."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            channels: dict[int, Channel] = {}
+            for rec in StreamReader(f, validate_crcs=True, record_size_limit=_RECORD_LIMIT).records:
+                if isinstance(rec, Header) and rec.profile != PROFILE:
+                    break
+                if isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                elif isinstance(rec, Message):
+                    ch = channels.get(rec.channel_id)
+                    if ch is not None and ch.topic == META_TOPIC:
+                        return CaptureMeta.from_bytes(rec.data, f"{path} {META_TOPIC}")
+                    break
+    except MessageError as exc:
+        raise CaptureFileError(str(exc)) from None
+    except Exception as exc:
+        raise CaptureFileError(f"{path}: cannot read capture metadata ({_why(exc)})") from None
+    raise CaptureFileError(f"{path}: not a Machine Dr. capture: no capture metadata",
+                           hint="give a file written by `machdr-agent capture`")
