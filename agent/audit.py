@@ -20,7 +20,7 @@ from sqlite_utils import Database, Migrations
 from machdr.shared.errors import MachdrError
 
 migrations = Migrations("machdr.agent.audit")
-ACTIONS = ("capture", "received", "pending", "applied", "refused", "rolled_back", "restored",
+ACTIONS = ("capture", "received", "pending", "applying", "applied", "refused", "rolled_back", "restored",
            "aborted", "verified")
 
 

@@ -1,0 +1,113 @@
+"""The agent's own check of a recommendation, before any gain reaches the drive.
+
+Independent of the cloud's tuner: bounds from the agent's machine file, a maximum change per step,
+and the margins recomputed here from the model the recommendation carries. A recommendation
+passes only if every axis passes (a sync group is applied whole or not at all).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from machdr.shared import margins
+from machdr.shared.machine import Gains, Machine
+from machdr.shared.model import Gains as ModelGains
+from machdr.shared.recommendation import AxisRecommendation, Recommendation
+
+GAINS = ("kpp", "kvp", "kvi")
+
+
+@dataclass(frozen=True)
+class Policy:
+    """How recommendations are handled: ``manual`` keeps them pending, ``auto`` applies them."""
+
+    mode: str = "manual"
+    max_step_ratio: float = 2.0      # each gain may change by at most this factor per step
+    margin_slack_db: float = 0.5     # tolerance on GM (dB) and, ×2, on PM (deg) vs the machine's
+    check_peaks: bool = True         # enforce peak limits unless the cloud reported them infeasible
+
+
+def bounds(machine: Machine, axis: str) -> dict[str, tuple[float, float]]:
+    """Allowed range per gain: the file's absolute bounds, else gain_range × the file's gains."""
+    ax = machine.axis(axis)
+    lo, hi = machine.tuning_for(axis).gain_range
+    out = {}
+    for g in GAINS:
+        given = getattr(ax.bounds, g)
+        ref = getattr(ax.gains, g)
+        out[g] = tuple(given) if given else (lo * ref, hi * ref)
+    return out
+
+
+def check_axis(machine: Machine, rec: AxisRecommendation, current: Gains,
+               policy: Policy) -> list[str]:
+    """Reasons this axis's recommendation is refused (empty: it passes)."""
+    if rec.axis not in machine.axes:
+        return [f"axis {rec.axis} is not on machine {machine.id}"]
+    reasons = _bounds(machine, rec) + _steps(rec, current, policy)
+    if rec.model.kind != machine.axes[rec.axis].kind:
+        reasons.append(f"{rec.axis}: model kind {rec.model.kind} does not match the machine")
+    return reasons or _margins(machine, rec, policy)
+
+
+def _bounds(machine: Machine, rec: AxisRecommendation) -> list[str]:
+    out = []
+    for g, (lo, hi) in bounds(machine, rec.axis).items():
+        v = getattr(rec.after, g)
+        if not math.isfinite(v) or not lo <= v <= hi:
+            out.append(f"{rec.axis}.{g} = {v:g} outside the allowed [{lo:g}, {hi:g}]")
+    return out
+
+
+def _steps(rec: AxisRecommendation, current: Gains, policy: Policy) -> list[str]:
+    out = []
+    for g in GAINS:
+        new, old = getattr(rec.after, g), getattr(current, g)
+        if old > 0 and new > 0 and max(new / old, old / new) > policy.max_step_ratio * (1 + 1e-9):
+            out.append(f"{rec.axis}.{g} changes {old:g} -> {new:g}, more than "
+                       f"x{policy.max_step_ratio:g} in one step")
+        elif (old == 0) != (new == 0):
+            out.append(f"{rec.axis}.{g} switches between zero and non-zero ({old:g} -> {new:g})")
+    return out
+
+
+def _margins(machine: Machine, rec: AxisRecommendation, policy: Policy) -> list[str]:
+    t = machine.tuning_for(rec.axis)
+    d = rec.model.drive()
+    g = ModelGains(kpp=rec.after.kpp, kvp=rec.after.kvp, kvi=rec.after.kvi)
+    grid = margins.grid_hz(0.1, machine.machine.sample_rate_hz / 2)
+    out = []
+    limits = {"velocity": (t.vel_gm_db, t.vel_pm_deg, t.vel_peak_db),
+              "position": (t.pos_gm_db, t.pos_pm_deg, t.pos_peak_db)}
+    infeasible = " ".join(rec.infeasible)
+    for loop, (gm_min, pm_min, peak_max) in limits.items():
+        m = margins.loop_metrics(d, g, loop, grid)
+        if not bool(m.stable):
+            out.append(f"{rec.axis} {loop} loop unstable on the recommendation's own model")
+            continue
+        if float(m.gm_db) < gm_min - policy.margin_slack_db:
+            out.append(f"{rec.axis} {loop} GM {float(m.gm_db):.1f} dB < {gm_min:g} dB")
+        if float(m.pm_deg) < pm_min - 2 * policy.margin_slack_db:
+            out.append(f"{rec.axis} {loop} PM {float(m.pm_deg):.1f} deg < {pm_min:g} deg")
+        prefix = "vel" if loop == "velocity" else "pos"
+        if (policy.check_peaks and f"{prefix}_peak" not in infeasible
+                and float(m.peak_db) > peak_max + policy.margin_slack_db):
+            out.append(f"{rec.axis} {loop} peak {float(m.peak_db):.2f} dB > {peak_max:g} dB")
+    return out
+
+
+def check(machine: Machine, rec: Recommendation, current: dict[str, Gains],
+          policy: Policy) -> dict[str, list[str]]:
+    """Refusal reasons per axis (only axes with reasons); empty dict: the whole set passes."""
+    if rec.machine_id != machine.id:
+        return {"*": [f"recommendation is for machine {rec.machine_id!r}, this is {machine.id!r}"]}
+    out = {}
+    for ax in rec.axes:
+        if ax.axis not in current:
+            out[ax.axis] = [f"axis {ax.axis} is not on machine {machine.id}"]
+            continue
+        reasons = check_axis(machine, ax, current[ax.axis], policy)
+        if reasons:
+            out[ax.axis] = reasons
+    return out
