@@ -1,0 +1,191 @@
+"""Daemons as components on one asyncio loop (after Moonraker): start in order, close in reverse.
+
+SIGTERM and SIGINT set a stop event; every component's ``close`` runs, guarded, so one failing
+close does not keep the others from closing. Zenoh callbacks arrive on Zenoh's threads: hand them
+to the loop with :meth:`Daemon.post`. Heavy numerics go to :meth:`Daemon.offload`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import signal
+import time
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, Awaitable, Callable, Protocol, Sequence
+
+import zenoh
+
+from .zconf import config as zconfig
+
+log = logging.getLogger("machdr")
+
+
+class Component(Protocol):
+    name: str
+
+    async def start(self, daemon: "Daemon") -> None: ...
+
+    async def close(self) -> None: ...
+
+
+def setup_logging(level: str = "INFO") -> None:
+    """One line per event on stderr (journald adds the time stamp when run under systemd)."""
+    logging.basicConfig(level=getattr(logging, level.upper(), logging.INFO),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+
+class Daemon:
+    """Runs components until SIGTERM/SIGINT or :meth:`stop`; exit code 0 on a clean stop."""
+
+    def __init__(self, name: str, components: Sequence[Component], workers: int = 2):
+        self.name = name
+        self.components = list(components)
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self.pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix=f"{name}-work")
+        self._stop: asyncio.Event | None = None
+        self._tasks: list[asyncio.Task] = []
+
+    def run(self) -> int:
+        return asyncio.run(self._main())
+
+    async def _main(self) -> int:
+        self.loop = asyncio.get_running_loop()
+        self._stop = asyncio.Event()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            self.loop.add_signal_handler(sig, self._on_signal, sig)
+        started: list[Component] = []
+        code = 0
+        try:
+            for c in self.components:
+                await c.start(self)
+                started.append(c)
+                log.info("%s: started %s", self.name, c.name)
+            log.info("%s: running", self.name)
+            await self._stop.wait()
+        except Exception as exc:  # a component that cannot start stops the daemon, cleanly
+            log.error("%s: %s", self.name, getattr(exc, "oneline", lambda: str(exc))())
+            code = 1
+        finally:
+            for t in self._tasks:
+                t.cancel()
+            await asyncio.gather(*self._tasks, return_exceptions=True)
+            for c in reversed(started):
+                try:
+                    await c.close()
+                    log.info("%s: closed %s", self.name, c.name)
+                except Exception:  # guarded: the others must still close
+                    log.exception("%s: closing %s failed", self.name, c.name)
+            self.pool.shutdown(wait=True, cancel_futures=True)
+            log.info("%s: stopped", self.name)
+        return code
+
+    def _on_signal(self, sig: int) -> None:
+        log.info("%s: %s received, shutting down", self.name, signal.Signals(sig).name)
+        self.stop()
+
+    def stop(self) -> None:
+        if self._stop is not None:
+            self._stop.set()
+
+    def post(self, fn: Callable[..., Any], *args: Any) -> None:
+        """Run ``fn(*args)`` on the loop; safe from any thread (Zenoh callbacks)."""
+        if self.loop is not None and not self.loop.is_closed():
+            try:
+                self.loop.call_soon_threadsafe(fn, *args)
+            except RuntimeError:  # loop closing during shutdown
+                pass
+
+    def spawn(self, coro: Awaitable[Any], name: str) -> asyncio.Task:
+        """A background task that is cancelled at shutdown; crashes are logged, not silent."""
+        task = asyncio.ensure_future(coro)
+        task.set_name(name)
+        task.add_done_callback(self._done)
+        self._tasks.append(task)
+        return task
+
+    def _done(self, task: asyncio.Task) -> None:
+        if not task.cancelled() and task.exception() is not None:
+            log.error("%s: task %s crashed: %r", self.name, task.get_name(), task.exception())
+
+    async def offload(self, fn: Callable[..., Any], *args: Any) -> Any:
+        """Run blocking work (numerics, file I/O) in the worker pool."""
+        return await asyncio.get_running_loop().run_in_executor(self.pool, fn, *args)
+
+    def every(self, period_s: float, fn: Callable[[], Any], name: str) -> asyncio.Task:
+        """Call ``fn`` (sync or async) every ``period_s``; an exception is logged and retried."""
+        async def tick() -> None:
+            while True:
+                try:
+                    r = fn()
+                    if asyncio.iscoroutine(r):
+                        await r
+                except asyncio.CancelledError:
+                    raise
+                except Exception:
+                    log.exception("%s: %s failed", self.name, name)
+                await asyncio.sleep(period_s)
+        return self.spawn(tick(), name)
+
+
+class ZenohComponent:
+    """The daemon's Zenoh session, with link state logged once per change.
+
+    Daemons open a *peer* with explicit endpoints and gossip off: unlike a client it opens while
+    the router is down and reconnects by itself after a router restart; with ``listen=[]`` and no
+    scouting it talks only to the router it is given. Set ``router_listen`` to host the router
+    in-process instead (the cloud's default).
+    """
+
+    name = "zenoh"
+
+    def __init__(self, connect: Sequence[str] = (), router_listen: Sequence[str] = (),
+                 lease_ms: int | None = 2000, watch_s: float = 0.5):
+        self.connect, self.router_listen = list(connect), list(router_listen)
+        self.lease_ms, self.watch_s = lease_ms, watch_s
+        self.session: zenoh.Session | None = None
+        self.connected: bool | None = None
+        self.on_link: list[Callable[[bool], None]] = []
+
+    async def start(self, daemon: Daemon) -> None:
+        from .zconf import ZenohError
+        if self.router_listen:
+            c = zconfig("router", listen=self.router_listen, connect=self.connect, lease_ms=self.lease_ms)
+        else:
+            c = zconfig("peer", connect=self.connect, lease_ms=self.lease_ms)
+            c.insert_json5("scouting/gossip/enabled", "false")
+        try:
+            self.session = await daemon.offload(zenoh.open, c)
+        except zenoh.ZError as exc:
+            where = ", ".join(self.router_listen or self.connect) or "(no endpoint)"
+            raise ZenohError(f"cannot open Zenoh on {where}: {exc}") from None
+        if not self.router_listen:
+            daemon.every(self.watch_s, self._watch, "zenoh-link")
+
+    def _watch(self) -> None:
+        up = bool(list(self.session.info.routers_zid())) if self.session else False
+        if up != self.connected:
+            if up:
+                log.info("zenoh: connected to router (%s)", ", ".join(self.connect))
+            elif self.connected is None:
+                log.warning("zenoh: router %s not reachable yet; retrying in the background",
+                            ", ".join(self.connect))
+            else:
+                log.warning("zenoh: lost the router; reconnecting in the background")
+            self.connected = up
+            for cb in self.on_link:
+                cb(up)
+
+    async def close(self) -> None:
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+
+
+def dumps(obj: Any) -> bytes:
+    return json.dumps(obj, default=str).encode()
+
+
+def now() -> float:
+    return time.time()
