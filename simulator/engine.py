@@ -216,7 +216,8 @@ def noise(rng: np.random.Generator | None, s: Sensors, n: int) -> np.ndarray:
     """Standard-normal-scaled noise rows (position, speed, current) for n samples."""
     out = np.zeros((3, n))
     if rng is not None and s.noisy:
-        out[:] = rng.standard_normal((3, n))
+        # drawn sample-major, so the noise sequence does not depend on how a run is blocked
+        out[:] = rng.standard_normal((n, 3)).T
         out *= np.array([[s.pos_noise], [s.speed_noise_rad_s], [s.current_noise_a]])
     return out
 
