@@ -1,19 +1,263 @@
-"""`machdr-agent`: the edge agent's command line."""
+"""`machdr-agent`: the edge agent's command line (a thin layer over agent.capture/spool/publish)."""
 
 from __future__ import annotations
 
-from typing import Annotated
+import logging
+import math
+import sys
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Optional
 
 import typer
 
-from machdr.shared.clitools import debug_option, main_of, set_debug
+from machdr.shared.clitools import debug_option, emit_json, main_of, set_debug
+from machdr.shared.errors import SafetyAbort
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help="Machine Dr. edge agent.")
+
+
+class LoopOpt(str, Enum):
+    velocity = "velocity"
+    position = "position"
+    both = "both"
+
+
+class DriverOpt(str, Enum):
+    sim = "sim"
+    replay = "replay"
+
+
+ConfigOpt = Annotated[Optional[Path], typer.Option("--config", "-c",
+                                                   help="agent.toml (default: simulated mcu5x).")]
+ConnectOpt = Annotated[Optional[list[str]], typer.Option(
+    "--connect", help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable; "
+    "overrides [zenoh] connect).")]
+SpoolOpt = Annotated[Optional[Path], typer.Option("--spool", help="Spool folder (overrides config).")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON document.")]
 
 
 @app.callback()
 def _root(debug: Annotated[bool, debug_option()] = False) -> None:
     set_debug(debug)
+    logging.basicConfig(level=logging.DEBUG if debug else logging.WARNING,
+                        format="%(name)s: %(levelname)s: %(message)s")
+
+
+def _config(path: Path | None):
+    from . import config
+    return config.load(path) if path else config.default()
+
+
+def _spool(cfg, spool: Path | None):
+    from .spool import Spool
+    return Spool(spool or cfg.path(cfg.agent.spool_dir), cfg.upload.chunk_size_bytes)
+
+
+def _upload(cfg, spool, machine_id: str, endpoints: list[str], only: set[str] | None = None):
+    """Send pending captures; returns {capture_id: UploadResult-or-note}."""
+    from machdr.shared import zconf
+    from .publish import UploadResult, flush
+    try:
+        with zconf.session(cfg.zenoh.mode, connect=endpoints, listen=cfg.zenoh.listen,
+                           connect_timeout_ms=cfg.zenoh.connect_timeout_ms,
+                           lease_ms=cfg.zenoh.lease_ms) as s:
+            return {r.capture_id: r for r in flush(spool, s, machine_id, cfg.upload, only)}
+    except zconf.ZenohError as exc:
+        note = f"router unreachable ({exc.oneline()})"
+        return {e.capture_id: UploadResult(e.capture_id, None, note) for e in spool.pending()
+                if only is None or e.capture_id in only}
+
+
+@app.command()
+def capture(
+    axis: Annotated[str, typer.Option("--axis", "-a", help="Axis to excite, e.g. Y.")],
+    loop: Annotated[LoopOpt, typer.Option("--loop", "-l", help="Which loop(s).")] = LoopOpt.both,
+    config_: ConfigOpt = None,
+    machine: Annotated[Optional[str], typer.Option("--machine", "-m",
+                       help="Machine TOML file or built-in name (overrides [agent] machine).")] = None,
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Folder for the MCAP file.")] = None,
+    no_publish: Annotated[bool, typer.Option("--no-publish", help="Do not spool or upload.")] = False,
+    dry_run: Annotated[bool, typer.Option("--dry-run",
+                       help="Predict excursion, current and duration; move nothing.")] = False,
+    json_: JsonOpt = False,
+    duration_s: Annotated[Optional[float], typer.Option("--duration-s", min=0.1, max=600.0,
+                          help="Chirp duration per loop (overrides the config).")] = None,
+    connect: ConnectOpt = None,
+    spool: SpoolOpt = None,
+    driver: Annotated[Optional[DriverOpt], typer.Option("--driver",
+                      help="Driver (overrides [agent] driver).")] = None,
+    replay: Annotated[Optional[Path], typer.Option("--replay",
+                      help="Capture file for the replay driver.")] = None,
+    seed: Annotated[Optional[int], typer.Option("--seed", help="Simulator noise seed.")] = None,
+) -> None:
+    """Excite one axis with a safe chirp, record it to MCAP and publish it to the cloud."""
+    from machdr.shared import machine as machines
+    from . import capture as cap
+    from .drivers import open_driver
+    from .replay import excitation_of
+
+    cfg = _config(config_)
+    m = machines.load(machine or cfg.machine_spec())
+    name = axis.upper()
+    m.axis(name)
+    machine_id = cfg.agent.machine_id or m.id
+    loops = cap.loop_names(loop.value)
+    drv_name = (driver.value if driver else cfg.agent.driver)
+    if replay and drv_name != "replay":
+        drv_name = "replay"
+    fixed = None
+    if drv_name == "replay":
+        fixed = excitation_of(replay or cfg.path(cfg.replay.file)) if (replay or cfg.replay.file) else None
+    drv = open_driver(drv_name, m, cfg, file=replay, seed=seed)
+    try:
+        state = drv.read_state(name)
+        plan = cap.plan_capture(m, name, loops, cfg, drv.read_gains(name), state.position,
+                                duration_s=duration_s, fixed=fixed, machine_id=machine_id)
+        if dry_run:
+            return _dry_run(plan, json_)
+        plan.check()
+        result = _run_with_progress(cap, drv, plan, out or cfg.path(cfg.agent.out_dir), drv_name,
+                                    show=not json_)
+    finally:
+        drv.close()
+    published, upload = False, "not published (--no-publish)" if no_publish else ""
+    endpoints = list(connect or cfg.zenoh.connect)
+    if not no_publish and not endpoints:
+        upload = "not published (no Zenoh endpoint: give --connect or [zenoh] connect)"
+    elif not no_publish:
+        sp = _spool(cfg, spool)
+        sp.add(result.path)
+        results = _upload(cfg, sp, machine_id, endpoints)
+        mine = results.get(result.capture_id)
+        published = bool(mine and mine.delivered)
+        left = len(sp.pending())
+        if published:
+            upload = f"published and acknowledged ({mine.ack.status})"
+        elif mine and mine.ack is not None:
+            upload = f"rejected by the cloud: {mine.ack.reason}"
+        else:
+            upload = f"upload pending: {mine.note if mine else 'not sent'}"
+        if left:
+            upload += f"; {left} capture(s) pending in {sp.pending_dir}"
+    if json_:
+        emit_json({"capture_id": result.capture_id, "files": [str(result.path)],
+                   "published": published, "aborted": result.aborted, "reason": result.reason,
+                   "upload": upload})
+    else:
+        typer.echo(f"capture {result.capture_id}: {result.path}")
+        typer.echo(f"  {', '.join(f'{k} {v} samples' for k, v in result.samples.items())}"
+                   + (", gains restored" if result.gains_restored else ""))
+        typer.echo(f"  {upload}")
+    if result.aborted:
+        typer.echo(f"machdr-agent: capture aborted: {result.reason} (hint: the file is written and "
+                   "marked aborted; check the axis, then lower the amplitude or fix the cause)",
+                   err=True)
+        raise typer.Exit(130 if result.interrupted else 1)
+
+
+def _run_with_progress(cap, drv, plan, out_dir: Path, drv_name: str, show: bool):
+    if not show:
+        return cap.run(drv, plan, out_dir, driver_name=drv_name)
+    total = sum(lp.chirp.samples(plan.sample_rate_hz) for lp in plan.loops)
+    seen = {lp.loop: 0 for lp in plan.loops}
+    with typer.progressbar(length=total, label=f"exciting {plan.axis}", file=sys.stderr) as bar:
+        def progress(loop: str, done: int, _n: int) -> None:
+            bar.update(done - seen[loop])
+            seen[loop] = done
+        return cap.run(drv, plan, out_dir, progress=progress, driver_name=drv_name)
+
+
+def _dry_run(plan, json_: bool) -> None:
+    doc = plan.summary()
+    try:
+        plan.check()
+        doc["safe"], doc["problem"] = True, ""
+    except SafetyAbort as exc:
+        doc["safe"], doc["problem"] = False, exc.oneline()
+    if json_:
+        emit_json(doc)
+    else:
+        unit = "mm" if plan.machine.axis(plan.axis).kind == "linear" else "deg"
+        typer.echo(f"dry run: axis {plan.axis} of {plan.machine_id}, {doc['duration_s']:g} s, "
+                   f"gains {doc['gains']}")
+        for loop, d in doc["loops"].items():
+            e = d["excitation"]
+            lo, hi = d[f"excursion_{unit}"]
+            typer.echo(f"  {loop:8} chirp {e['f0_hz']:g}-{e['f1_hz']:g} Hz, {e['duration_s']:g} s, "
+                       f"amplitude {e['amplitude']:.3g} {e['amplitude_unit']} ({e['amplitude_source']})"
+                       f"; excursion [{lo:.4f}, {hi:.4f}] {unit}, peak current "
+                       f"{d['peak_current_a']:.2f} A, following error "
+                       f"{d[f'peak_following_error_{unit}']:.4f} {unit}")
+        typer.echo("  envelope: " + ("ok" if doc["safe"] else doc["problem"]))
+    if not doc["safe"]:
+        raise SafetyAbort(doc["problem"].split(" (hint:")[0], hint="see the dry-run report")
+
+
+@app.command()
+def upload(config_: ConfigOpt = None, connect: ConnectOpt = None, spool: SpoolOpt = None,
+           json_: JsonOpt = False) -> None:
+    """Send every pending capture in the spool again; acknowledged ones leave it."""
+    from machdr.shared import machine as machines
+    from machdr.shared.errors import ConfigError
+    cfg = _config(config_)
+    endpoints = list(connect or cfg.zenoh.connect)
+    if not endpoints:
+        raise ConfigError("no Zenoh endpoint to upload to",
+                          hint="give --connect tcp/HOST:PORT or [zenoh] connect in agent.toml")
+    machine_id = cfg.agent.machine_id or machines.load(cfg.machine_spec()).id
+    sp = _spool(cfg, spool)
+    results = _upload(cfg, sp, machine_id, endpoints)
+    rows = [{"capture_id": cid, "published": r.delivered,
+             "status": r.ack.status if r.ack else "pending", "note": r.note}
+            for cid, r in results.items()]
+    if json_:
+        emit_json({"results": rows, "pending": [e.capture_id for e in sp.pending()]})
+        return
+    for r in rows:
+        typer.echo(f"{r['capture_id']}: {r['status']} {r['note']}".rstrip())
+    typer.echo(f"{len(sp.pending())} capture(s) pending")
+
+
+@app.command(name="spool")
+def spool_cmd(config_: ConfigOpt = None, spool: SpoolOpt = None, json_: JsonOpt = False) -> None:
+    """List the captures waiting for the cloud's acknowledgement."""
+    cfg = _config(config_)
+    sp = _spool(cfg, spool)
+    rows = [{"capture_id": e.capture_id, "axis": e.manifest.axis, "size_bytes": e.manifest.size_bytes,
+             "sha256": e.manifest.sha256, "file": str(e.path)} for e in sp.pending()]
+    if json_:
+        emit_json(rows)
+        return
+    for r in rows:
+        typer.echo(f"{r['capture_id']}  {r['axis']}  {r['size_bytes']} B  {r['file']}")
+    typer.echo(f"{len(rows)} capture(s) pending in {sp.pending_dir}")
+
+
+@app.command()
+def inspect(file: Annotated[Path, typer.Argument(help="A capture file (.mcap or .mcap.part).")],
+            recover: Annotated[bool, typer.Option("--recover",
+                               help="Read what an interrupted file holds.")] = False,
+            json_: JsonOpt = False) -> None:
+    """Check a capture file and summarise it (metadata, samples per loop, abort state)."""
+    import numpy as np
+    from machdr.shared import capturefile
+    c = capturefile.read(file, recover=recover)
+    loops = {k: {"samples": len(r), "aborted": r.aborted, "reason": r.reason,
+                 "peak_current_a": float(np.max(np.abs(r.current_a))) if len(r) else math.nan}
+             for k, r in c.recordings.items()}
+    doc = {"file": str(file), "capture_id": c.meta.capture_id, "machine_id": c.meta.machine_id,
+           "axis": c.meta.axis, "driver": c.meta.driver, "sample_rate_hz": c.meta.sample_rate_hz,
+           "gains": c.meta.gains.model_dump(), "aborted": c.meta.aborted, "reason": c.meta.reason,
+           "recovered": c.recovered, "loops": loops}
+    if json_:
+        emit_json(doc)
+        return
+    typer.echo(f"{file}: capture {doc['capture_id']} of {doc['machine_id']} axis {doc['axis']} "
+               f"({doc['driver']}, {doc['sample_rate_hz']:g} Hz)"
+               + (" [recovered]" if c.recovered else ""))
+    for k, v in loops.items():
+        typer.echo(f"  {k:8} {v['samples']} samples" + (f", aborted: {v['reason']}" if v["aborted"] else ""))
 
 
 @app.command()

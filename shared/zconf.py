@@ -45,7 +45,8 @@ def session(mode: str = "client", listen: Sequence[str] = (), connect: Sequence[
         s = zenoh.open(config(mode, listen, connect, connect_timeout_ms, lease_ms))
     except zenoh.ZError as exc:
         where = ", ".join(connect or listen) or "(no endpoint)"
-        raise ZenohError(f"cannot open a Zenoh {mode} session to {where}: {exc}") from None
+        why = str(exc).split(" at /")[0]  # drop the Rust source location
+        raise ZenohError(f"cannot open a Zenoh {mode} session to {where}: {why}") from None
     try:
         yield s
     finally:

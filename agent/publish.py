@@ -1,0 +1,135 @@
+"""Publishing captures over Zenoh: manifest plus chunks, then wait for the cloud's ack.
+
+Protocol (docs/capture.md, "Upload"): the agent subscribes to its ack key first, waits (up to
+``match_timeout_s``) until a cloud subscriber matches the manifest key, puts the manifest and the
+chunks (congestion control BLOCK: nothing dropped), and waits for a CaptureAck carrying the same
+capture id and sha256. No subscriber or no ack → the entry stays in the spool ("upload pending")
+and is sent again later; the cloud is idempotent, so a repeat costs bandwidth, never a duplicate.
+Only channel subscribers are used (no callbacks), so a process can always exit.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import time
+from dataclasses import dataclass
+
+import zenoh
+
+from machdr.shared import topics
+from machdr.shared.messages import CaptureAck, CaptureChunk, MessageError
+
+from .config import UploadSection
+from .spool import Spool, SpoolEntry
+
+log = logging.getLogger("machdr.agent.publish")
+
+
+@dataclass(frozen=True)
+class UploadResult:
+    capture_id: str
+    ack: CaptureAck | None
+    note: str = ""          # why there is no ack, or the ack's reason
+
+    @property
+    def delivered(self) -> bool:
+        return self.ack is not None and self.ack.accepted
+
+
+class Uploader:
+    """Sends spooled captures of one machine through an open session."""
+
+    def __init__(self, session: zenoh.Session, machine_id: str,
+                 settings: UploadSection = UploadSection()):
+        self.session, self.machine_id, self.settings = session, machine_id, settings
+
+    def send(self, entry: SpoolEntry) -> UploadResult:
+        man = entry.manifest
+        data = entry.path.read_bytes()
+        if len(data) != man.size_bytes or hashlib.sha256(data).hexdigest() != man.sha256:
+            return UploadResult(man.capture_id, None, "spooled file does not match its manifest")
+        key = topics.capture_manifest(self.machine_id, man.axis, man.capture_id)
+        pub = self.session.declare_publisher(key, encoding=zenoh.Encoding.APPLICATION_JSON,
+                                             congestion_control=zenoh.CongestionControl.BLOCK)
+        acks = self.session.declare_subscriber(topics.capture_ack(self.machine_id, man.capture_id))
+        try:
+            if not self._wait_match(pub):
+                return UploadResult(man.capture_id, None, f"no cloud subscriber on {key}")
+            per_try = self.settings.ack_timeout_s / self.settings.attempts
+            for attempt in range(self.settings.attempts):
+                self._put_all(pub, man, data)
+                ack = self._wait_ack(acks, man.capture_id, man.sha256, per_try)
+                if ack is not None:
+                    return UploadResult(man.capture_id, ack, ack.reason)
+                log.info("no ack for %s after attempt %d", man.capture_id, attempt + 1)
+            return UploadResult(man.capture_id, None,
+                                f"no ack within {self.settings.ack_timeout_s:g} s")
+        finally:
+            acks.undeclare()
+            pub.undeclare()
+
+    def _wait_match(self, pub) -> bool:
+        deadline = time.monotonic() + self.settings.match_timeout_s
+        while not pub.matching_status.matching:
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.02)
+        return True
+
+    def _put_all(self, pub, man, data: bytes) -> None:
+        pub.put(man.to_bytes())
+        size = man.chunk_size
+        for i in range(man.n_chunks):
+            part = data[i * size:(i + 1) * size]
+            head = CaptureChunk(capture_id=man.capture_id, sha256=man.sha256, index=i,
+                                n_chunks=man.n_chunks, offset=i * size,
+                                chunk_sha256=hashlib.sha256(part).hexdigest())
+            self.session.put(topics.capture_chunk(self.machine_id, man.axis, man.capture_id, i),
+                             part, encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM,
+                             congestion_control=zenoh.CongestionControl.BLOCK,
+                             attachment=head.to_bytes())
+
+    @staticmethod
+    def _wait_ack(acks, cid: str, sha: str, timeout_s: float) -> CaptureAck | None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            smp = acks.try_recv()
+            if smp is None:
+                time.sleep(0.01)
+                continue
+            try:
+                ack = CaptureAck.from_bytes(smp.payload.to_bytes(), str(smp.key_expr))
+            except MessageError as exc:
+                log.warning("ignoring a bad ack: %s", exc)
+                continue
+            if ack.capture_id == cid and ack.sha256 == sha:
+                return ack
+        return None
+
+
+def flush(spool: Spool, session: zenoh.Session, machine_id: str,
+          settings: UploadSection = UploadSection(), only: set[str] | None = None
+          ) -> list[UploadResult]:
+    """Send every pending entry (or those in ``only``); acknowledged ones leave the spool."""
+    up = Uploader(session, machine_id, settings)
+    results = []
+    for entry in spool.pending():
+        if only is not None and entry.capture_id not in only:
+            continue
+        if entry.manifest.machine_id != machine_id:
+            results.append(UploadResult(entry.capture_id, None,
+                                        f"spooled for machine {entry.manifest.machine_id}"))
+            continue
+        res = up.send(entry)
+        if res.ack is not None:
+            spool.acknowledge(res.ack)
+        results.append(res)
+        if res.ack is None and res.note.startswith("no cloud subscriber"):
+            # nobody is listening: the rest would wait just as long for nothing
+            results.extend(UploadResult(e.capture_id, None, res.note) for e in spool.pending()
+                           if e.capture_id != entry.capture_id
+                           and (only is None or e.capture_id in only)
+                           and e.capture_id not in {r.capture_id for r in results})
+            break
+    return results
