@@ -1,0 +1,109 @@
+"""`machdr-sim` circle / spiral / harmonic: JSON shapes, gains files, one-line errors."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from machdr.simulator.cli import main
+
+FAST = ["--periods", "1"]
+
+
+def run(capsys, *argv) -> tuple[int, str, str]:
+    try:
+        main(list(argv))
+        rc = 0
+    except SystemExit as exc:
+        rc = exc.code
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def doc(capsys, *argv) -> dict:
+    rc, out, err = run(capsys, *argv, "--json")
+    assert rc == 0, err
+    return json.loads(out)
+
+
+def test_circle_json(capsys):
+    d = doc(capsys, "circle", "--plane", "XZ", "--radius-mm", "0.5", "--freq-hz", "4", *FAST)
+    assert set(d["tracking_rmse_mm"]) == set(d["tracking_max_mm"]) == {"X", "Z"}
+    for a in "XZ":
+        assert 0 < d["tracking_rmse_mm"][a] < d["tracking_max_mm"][a] < 0.5 * 2
+    assert 0 < d["contour_rmse_mm"] <= d["contour_max_mm"]
+
+
+def test_spiral_json(capsys):
+    d = doc(capsys, "spiral", "--radius-mm", "1", "--freq-hz", "2", "--pitch-mm", "1", *FAST)
+    assert set(d["tracking_rmse_mm"]) == {"X", "Y", "Z"}
+    assert 0 < d["contour_rmse_mm"] <= d["contour_max_mm"]
+
+
+def test_harmonic_json(capsys):
+    d = doc(capsys, "harmonic", "--axis", "c", "--amplitude-deg", "2", "--freq-hz", "1", *FAST)
+    assert d["axis"] == "C" and 0 < d["tracking_rmse_deg"] < d["tracking_max_deg"] < 2
+
+
+def test_human_output(capsys):
+    rc, out, _ = run(capsys, "circle", "--no-realism", *FAST)
+    assert rc == 0 and "contour error RMSE" in out and out.count("\n") >= 4
+
+
+@pytest.mark.parametrize("fmt", ["toml", "json", "tune"])
+def test_gains_files_change_the_result(capsys, tmp_path, fmt):
+    base = doc(capsys, "circle", "--no-realism", "--radius-mm", "0.2", "--freq-hz", "3", *FAST)
+    g = {"kpp": 70.0, "kvp": 10.0, "kvi": 1000.0}
+    path = tmp_path / ("gains.toml" if fmt == "toml" else "gains.json")
+    if fmt == "toml":
+        path.write_text("[X]\nkpp = 70.0\n\n[Y]\nkpp = 45.0\n")
+    elif fmt == "json":
+        path.write_text(json.dumps({"X": g, "Y": {**g, "kpp": 45.0}}))
+    else:
+        path.write_text(json.dumps({"axes": [{"axis": "X", "before": g, "after": g},
+                                             {"axis": "Y", "after": {**g, "kpp": 45.0}}]}))
+    tuned = doc(capsys, "circle", "--no-realism", "--radius-mm", "0.2", "--freq-hz", "3",
+                "--gains", str(path), *FAST)
+    for a in "XY":   # a higher Kpp tracks better
+        assert tuned["tracking_rmse_mm"][a] < 0.9 * base["tracking_rmse_mm"][a]
+
+
+@pytest.mark.parametrize("args, text", [
+    (["circle", "--plane", "XA"], "rotary"),
+    (["circle", "--plane", "YY"], "twice"),
+    (["circle", "--plane", "XW"], "no axis"),
+    (["harmonic", "--axis", "Y"], "linear"),
+    (["circle", "--machine", "/nonexistent.toml"], "not found"),
+])
+def test_bad_input_one_line_exit_1(capsys, args, text):
+    rc, out, err = run(capsys, *args, "--json")
+    assert rc == 1 and out == ""
+    assert err.count("\n") == 1 and err.startswith("machdr-sim: error:") and text in err
+
+
+@pytest.mark.parametrize("content, text", [
+    ("{not json nor toml", "neither"),
+    ('{"W": {"kpp": 1}}', "no axis"),
+    ('{"X": {"kpp": 50, "kvpp": 3}}', "unknown entries"),
+    ('{"X": {"kpp": -5}}', "axis X"),
+    ('{"X": {"kpp": 100000}}', "outside"),                 # GainError from the driver
+    ('{"axes": [{"axis": "X"}]}', "after"),
+])
+def test_bad_gains_file(capsys, tmp_path, content, text):
+    path = tmp_path / "g.txt"
+    path.write_text(content)
+    rc, _, err = run(capsys, "circle", "--gains", str(path), *FAST)
+    assert rc == 1 and err.count("\n") == 1 and text in err, err
+
+
+def test_missing_gains_file(capsys, tmp_path):
+    rc, _, err = run(capsys, "circle", "--gains", str(tmp_path / "none.toml"))
+    assert rc == 1 and "cannot be read" in err
+
+
+def test_existing_commands_still_work(capsys):
+    d = doc(capsys, "margins", "--axis", "X")
+    assert d[0]["axis"] == "X" and d[0]["stable"]
+    d = doc(capsys, "frf", "--axis", "A", "--points", "5")
+    assert len(d["mag"]) == 5
