@@ -1,0 +1,61 @@
+"""Shared fixtures: an in-process Zenoh router on a free 127.0.0.1 port (multicast scouting off),
+client sessions that are always closed, and per-test folders."""
+
+from __future__ import annotations
+
+import socket
+from pathlib import Path
+
+import pytest
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def zenoh_router():
+    """Endpoint (``tcp/127.0.0.1:PORT``) of a router running in this process for one test."""
+    from machdr.shared import zconf
+    for _ in range(5):  # the port may be taken between probing and listening
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        cm = zconf.router([endpoint])
+        try:
+            cm.__enter__()
+        except zconf.ZenohError:
+            continue
+        break
+    else:
+        pytest.fail("could not start an in-process Zenoh router")
+    try:
+        yield endpoint
+    finally:
+        cm.__exit__(None, None, None)
+
+
+@pytest.fixture
+def zenoh_client(zenoh_router):
+    """Factory of client sessions to the test router; all closed at teardown."""
+    from machdr.shared import zconf
+    opened = []
+
+    def make():
+        cm = zconf.session("client", connect=[zenoh_router], connect_timeout_ms=5000)
+        s = cm.__enter__()
+        opened.append(cm)
+        return s
+
+    yield make
+    for cm in reversed(opened):
+        cm.__exit__(None, None, None)
+
+
+@pytest.fixture
+def dirs(tmp_path: Path) -> dict[str, Path]:
+    """Per-test folders: out (capture files), spool (agent), data (cloud)."""
+    d = {k: tmp_path / k for k in ("out", "spool", "data")}
+    for p in d.values():
+        p.mkdir()
+    return d
