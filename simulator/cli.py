@@ -228,7 +228,8 @@ def circle(machine: MachineOpt = "mcu5x",
 
 @app.command()
 def spiral(machine: MachineOpt = "mcu5x",
-           axes: Annotated[str, typer.Option(help="Circle in the first two, feed in the third.")] = "XYZ",
+           axes: Annotated[str, typer.Option(
+               help="Three linear axes: circle in the first two, feed in the third.")] = "XYZ",
            radius_mm: Annotated[float, typer.Option(min=1e-6)] = 2.0,
            freq_hz: Annotated[float, typer.Option(min=1e-3)] = 1.0,
            pitch_mm: Annotated[float, typer.Option(help="Rise per turn.")] = 2.0,

@@ -33,7 +33,8 @@ class Plant:
     """Discrete plant of one axis: z[k+1] = Φ z + Γa u[k-d-1] + Γb u[k-d] + Γf f[k].
 
     ``u`` is the current command (A), ``f`` the friction force (N, on the table) or torque
-    (N·m, on the motor) held over the sample. States: linear [θ, θ', x, x', i], rotary [θ, θ', i].
+    (N·m, on the motor) held over the sample.
+    States: linear [θ, θ', x, x', i], rotary [θ, θ', i].
     """
 
     phi: np.ndarray

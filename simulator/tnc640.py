@@ -55,7 +55,8 @@ def check_gains(axis: Axis, gains) -> Gains:
         except (AttributeError, TypeError, ValueError):
             raise GainError(f"gain {name} is missing or not a number") from None
         if not math.isfinite(v) or v < 0 or (v == 0 and name != "kvi"):
-            raise GainError(f"{name} = {v!r} must be finite and {'>= 0' if name == 'kvi' else '> 0'}")
+            need = ">= 0" if name == "kvi" else "> 0"
+            raise GainError(f"{name} = {v!r} must be finite and {need}")
         bounds = getattr(axis.bounds, name)
         if bounds is None:
             ref = getattr(axis.gains, name)

@@ -9,12 +9,13 @@ import pytest
 
 from machdr.shared import model
 from machdr.shared.errors import ConfigError
+from machdr.shared.machine import Machine
 from machdr.simulator import trajectory as tr
 from machdr.simulator.tnc640 import SimulatedTNC640
 from simhelp import FS_HZ, MCU5X, with_axis
 
 
-def twin_x() -> "Machine":  # noqa: F821
+def twin_x() -> Machine:
     """Y (and Z) made identical to X, no current limit: the linear, symmetric case."""
     x = MCU5X.axes["X"].model_dump()
     x["current_limit_a"] = None
