@@ -141,7 +141,7 @@ def capture(
         if left:
             upload += f"; {left} capture(s) pending in {sp.pending_dir}"
     if json_:
-        emit_json({"capture_id": result.capture_id, "files": [str(result.path)],
+        emit_json({"capture_id": result.capture_id, "files": [str(result.path.resolve())],
                    "published": published, "aborted": result.aborted, "reason": result.reason,
                    "upload": upload})
     else:
@@ -153,7 +153,9 @@ def capture(
         typer.echo(f"machdr-agent: capture aborted: {result.reason} (hint: the file is written and "
                    "marked aborted; check the axis, then lower the amplitude or fix the cause)",
                    err=True)
-        raise typer.Exit(130 if result.interrupted else 1)
+        # SystemExit, not typer.Exit: main_of runs click with standalone_mode=False, which turns
+        # typer.Exit into a return value that the entry point drops
+        raise SystemExit(130 if result.interrupted else 1)
 
 
 def _run_with_progress(cap, drv, plan, out_dir: Path, drv_name: str, show: bool):
