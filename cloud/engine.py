@@ -1,0 +1,315 @@
+"""The engine: capture files → axis models → synchronised recommendation. Pure pipeline.
+
+    models = identify_files(["X.mcap", "Y.mcap"], machine)          # list[AxisModel]
+    doc = tune_machine(machine, [m.as_dict() for m in models])     # the `tune --json` document
+
+Capture files are read with :mod:`machdr.shared.capturefile`; everything numerical lives in
+:mod:`.identify` and :mod:`.tune`. Synchronisation (paper Section 4): per sync group the slowest
+axis's best position bandwidth is the group's, every other axis is redesigned to exactly that
+bandwidth with the largest margins.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+
+from machdr.shared import capturefile, margins, model
+from machdr.shared.driver import Recording
+from machdr.shared.errors import ModelError
+from machdr.shared.machine import Machine
+from machdr.shared.model import Drive, Gains
+
+from . import identify as idf
+from . import tune
+
+METHODS = ("two-step", "joint")
+CIRCLE = {"radius_m": 1e-3, "freq_hz": 8.0}   # the paper's circular test (Section 5)
+
+
+# --- identification -----------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class LoopData:
+    """One loop's recording with what identification needs to know about its excitation."""
+
+    recording: Recording
+    gains: Gains
+    f0_hz: float = 1.0
+    f1_hz: float | None = None
+    amplitude: float | None = None
+    periods: int = 1
+
+
+def loops_of(captures: Iterable[capturefile.Capture]) -> dict[str, dict[str, LoopData]]:
+    """{axis: {loop: LoopData}} from captures; a loop captured twice keeps the later capture."""
+    out: dict[str, dict[str, LoopData]] = {}
+    for cap in captures:
+        g = cap.meta.gains
+        for loop, rec in cap.recordings.items():
+            e = cap.meta.excitation.get(loop)
+            out.setdefault(cap.meta.axis.upper(), {})[loop] = LoopData(
+                recording=rec, gains=Gains(g.kpp, g.kvp, g.kvi),
+                f0_hz=e.f0_hz if e else 1.0, f1_hz=e.f1_hz if e else None,
+                amplitude=e.amplitude if e else None, periods=e.periods if e else 1)
+    return out
+
+
+def identify_loops(machine: Machine, axis: str, loops: dict[str, LoopData],
+                   known_mt: float | None = None, solver: str = "lsq") -> idf.AxisModel:
+    """Identify one axis from its loop recordings (Mt used only when ``known_mt`` is given)."""
+    ax = machine.axis(axis)
+    frfs, amps, gains = {}, {}, {}
+    for loop, ld in loops.items():
+        frfs[loop] = idf.frf_of(ld.recording, ld.f0_hz, ld.f1_hz,
+                                current_limit_a=ax.current_limit_a, periods=ld.periods)
+        amps[loop] = ld.amplitude if ld.amplitude else _amplitude(ld.recording)
+        gains[loop] = ld.gains
+    return idf.identify_axis(axis.upper(), idf.Known.from_axis(ax, known_mt), gains, frfs,
+                             solver=solver, amplitudes=amps)
+
+
+def _amplitude(rec: Recording) -> float:
+    """The sweep amplitude read off the command (its 99.9th percentile of |command|)."""
+    return float(np.quantile(np.abs(rec.command), 0.999))
+
+
+def identify_captures(machine: Machine, captures: Iterable[capturefile.Capture],
+                      known_mt: dict[str, float] | None = None,
+                      solver: str = "lsq") -> list[idf.AxisModel]:
+    """One model per axis found in the captures, in machine-file axis order."""
+    caps = list(captures)
+    for cap in caps:
+        if cap.meta.machine_id != machine.id:
+            raise ModelError(f"capture {cap.meta.capture_id} is of machine {cap.meta.machine_id!r}, "
+                             f"not {machine.id!r}", hint="pass the matching --machine file")
+    by_axis = loops_of(caps)
+    order = [a for a in machine.axes if a in by_axis]
+    return [identify_loops(machine, a, by_axis[a], (known_mt or {}).get(a), solver) for a in order]
+
+
+def identify_files(machine: Machine, paths: Iterable[str | Path],
+                   known_mt: dict[str, float] | None = None,
+                   solver: str = "lsq") -> list[idf.AxisModel]:
+    """Read capture files and identify every axis in them."""
+    return identify_captures(machine, [capturefile.read(p) for p in paths], known_mt, solver)
+
+
+# --- tuning ----------------------------------------------------------------------------------------
+
+def drives(machine: Machine, models: list[dict] | None = None) -> dict[str, tuple[Drive, dict]]:
+    """{axis: (Drive, model description)}: the identified models or the machine file's plant."""
+    out = {}
+    if models is None:
+        for name, ax in machine.axes.items():
+            out[name] = (Drive.from_axis(ax), {"source": "machine file plant"})
+        return out
+    for doc in models:
+        name = str(doc.get("axis", "")).upper()
+        ax = machine.axis(name)
+        kind = doc.get("kind", ax.kind)
+        if kind != ax.kind:
+            raise ModelError(f"model of axis {name} is {kind}, the machine file says {ax.kind}",
+                             hint="identify with the same machine file")
+        out[name] = (idf.drive_of(doc, idf.Known.from_axis(ax)),
+                     {"source": "identified", "params": doc.get("params"),
+                      "groups": doc.get("groups"), "gains": doc.get("gains")})
+    return out
+
+
+def _gains_dict(g) -> dict:
+    return {"kpp": float(g.kpp), "kvp": float(g.kvp), "kvi": float(g.kvi)}
+
+
+def _before(machine: Machine, name: str, info: dict) -> Gains:
+    g = info.get("gains") or _gains_dict(machine.axes[name].gains)
+    return Gains(float(g["kpp"]), float(g["kvp"]), float(g["kvi"]))
+
+
+def tune_machine(machine: Machine, models: list[dict] | None = None, method: str = "auto",
+                 verify: bool = True, circle: bool = True) -> dict:
+    """The recommendation document of ``machdr-cloud tune --json`` (see docs/tuning.md)."""
+    if method not in ("auto",) + METHODS:
+        raise ModelError(f"unknown method {method!r}", hint="use auto, two-step or joint")
+    plants = drives(machine, models)
+    results, axes_out = {}, {}
+    for name, (d, info) in plants.items():
+        ax = machine.axes[name]
+        t = machine.tuning_for(name)
+        before = _before(machine, name, info)
+        box = tune.Box.of(ax, t, before)
+        lim = tune.Limits.from_tuning(t)
+        at = tune.tune_axis(d, box, lim)
+        results[name] = (d, box, at, before, info)
+    groups = []
+    for grp in machine.groups():
+        members = [a for a in grp if a in results]
+        if not members:
+            continue
+        chosen = {a: results[a][2].best(method) for a in members}
+        bw = min(c.bw_hz for c in chosen.values())
+        for a in members:
+            d, box, at, before, info = results[a]
+            design = chosen[a]
+            if not design.gains:    # the method found nothing: keep the current gains, say so
+                design = tune._design(d, at.limits, box, design.method, before,
+                                      at.relaxed + design.infeasible)
+            if design.bw_hz > bw * (1 + 1e-3) and len(members) > 1:
+                redo, _ = tune.redesign_at(d, box, at.limits, bw, design.method, at.relaxed)
+                if redo is not None:
+                    redo = tune.Design(**{**redo.__dict__, "method": f"{design.method}, synchronised"})
+                    design = redo
+                else:
+                    design.infeasible.append({"constraint": "sync", "limit": bw, "needed": None,
+                                              "relaxed_by": None,
+                                              "reason": f"no gains reach the group bandwidth "
+                                                        f"{bw:.3g} Hz exactly; kept {design.bw_hz:.3g} Hz"})
+            axes_out[a] = _axis_doc(a, d, before, design, at, info, verify)
+        groups.append({"axes": members, "bw_hz": bw,
+                       "limited_by": min(members, key=lambda a: chosen[a].bw_hz)})
+    doc = {"machine": machine.id, "method": method, "groups": groups,
+           "axes": [axes_out[a] for a in machine.axes if a in axes_out]}
+    if circle:
+        doc["circle"] = circle_prediction(machine, plants, axes_out)
+    return doc
+
+
+def _metrics(d: Drive, g: Gains) -> dict:
+    return {lp: {k: v for k, v in margins.loop_metrics(d, g, lp).as_dict().items()}
+            for lp in model.LOOPS}
+
+
+def _axis_doc(name, d, before, design, at, info, verify) -> dict:
+    g = Gains(**design.gains)
+    doc = {"axis": name, "before": _gains_dict(before), "after": design.gains,
+           "method": design.method,
+           "predicted": {"velocity": _public(design.velocity), "position": _public(design.position)},
+           "predicted_before": {k: _public(v) for k, v in _metrics(d, before).items()},
+           "binding": design.binding, "infeasible": design.infeasible,
+           "limits": design.limits,
+           "methods": {m: {"after": x.gains, "bw_hz": x.bw_hz, "feasible": x.feasible,
+                           "infeasible": x.infeasible,
+                           "velocity_bw_hz": x.velocity.get("bw_hz")} for m, x in at.designs.items()},
+           "model": {"kind": d.kind, "jm": float(d.jm), "bm": float(d.bm),
+                     **({"mt": float(d.mt), "ct": float(d.ct), "k": float(d.k)} if d.linear else {}),
+                     "kt": float(d.kt), "r": float(d.r), "current_loop_hz": float(d.current_loop_hz),
+                     "delay_s": float(d.delay_s), **info}}
+    if verify:
+        doc["verified"] = check_with_control(d, g, design)
+    return doc
+
+
+def _public(m: dict) -> dict:
+    return {k: m.get(k) for k in ("gm_db", "pm_deg", "peak_db", "bw_hz", "stable")}
+
+
+# --- python-control cross-check -------------------------------------------------------------------
+
+def control_loops(d: Drive, g: Gains, pade_order: int = 3):
+    """(L_v, L_p) as python-control transfer functions, dead time by a Padé approximant.
+
+    Built from the polynomials of docs/model.md independently of :mod:`machdr.shared.model`,
+    with C = Cn/s and A = An/Ad: L_v = Cn·An·N/(s·Ad·Q), L_p = Kpp·K·Cn·An/(s·(s·Ad·Q + Cn·An·N))
+    (rotary: N = 1, Q = Jm·s + Bm, K = 1).
+    """
+    import control as ct
+    s = ct.tf("s")
+    num, den = ct.pade(float(d.delay_s), pade_order) if d.delay_s > 0 else ([1.0], [1.0])
+    poly = lambda c: ct.tf(np.atleast_1d(c), [1.0])  # noqa: E731  (a polynomial as a tf)
+    An = float(d.kt) * poly(num)
+    Ad = poly(den) * poly([1 / (2 * math.pi * float(d.current_loop_hz)), 1.0])
+    Cn = float(g.kvp) * s + float(g.kvi)          # C = Cn / s
+    jm, bm = float(d.jm), float(d.bm)
+    if d.linear:
+        mt, c, k, r2 = float(d.mt), float(d.ct), float(d.k), float(d.r) ** 2
+        N = mt * s ** 2 + c * s + k
+        Q = jm * mt * s ** 3 + (jm * c + bm * mt) * s ** 2 + (jm * k + bm * c + r2 * k * mt) * s \
+            + (bm * k + r2 * k * c)
+    else:
+        N, Q, k = poly(1.0), jm * s + bm, 1.0
+    Lv = _ratio(Cn * An * N, s * Ad * Q)
+    Lp = _ratio(float(g.kpp) * k * Cn * An, s * (s * Ad * Q + Cn * An * N))
+    return Lv, Lp
+
+
+def _ratio(num, den):
+    """num/den of two polynomial tfs as one tf (no spurious common factors)."""
+    import control as ct
+    n = np.atleast_1d(np.squeeze(num.num[0][0])) / float(np.squeeze(num.den[0][0]))
+    d = np.atleast_1d(np.squeeze(den.num[0][0])) / float(np.squeeze(den.den[0][0]))
+    return ct.tf(n, d)
+
+
+def check_with_control(d: Drive, g: Gains, design=None, pade_order: int = 3) -> dict:
+    """Margins, peaks, bandwidths and stability of the design by python-control, and whether
+    they agree with the engine's (GM 0.1 dB, PM 0.5°, peak 0.05 dB, bandwidth 1 %)."""
+    import control as ct
+    Lv, Lp = control_loops(d, g, pade_order)
+    w = 2 * math.pi * np.geomspace(0.05, 5000.0, 4000)
+    out = {}
+    for name, L in (("velocity", Lv), ("position", Lp)):
+        T = ct.feedback(L, 1)
+        gm, pm = ct.stability_margins(L)[:2]
+        mag = np.abs(T(1j * w))
+        bw = ct.bandwidth(T)
+        out[name] = {"gm_db": 20 * math.log10(gm) if np.isfinite(gm) and gm > 0 else None,
+                     "pm_deg": float(pm) if np.isfinite(pm) else None,
+                     "peak_db": float(20 * np.log10(mag.max())),
+                     "bw_hz": float(bw) / (2 * math.pi) if np.isfinite(bw) else None,
+                     "stable": bool(np.all(np.real(ct.poles(T)) < 0))}
+    if design is not None:
+        tol = {"gm_db": 0.1, "pm_deg": 0.5, "peak_db": 0.05}
+        diffs, agree = {}, True
+        for lp in ("velocity", "position"):
+            ours = getattr(design, lp)
+            for k in ("gm_db", "pm_deg", "peak_db", "bw_hz"):
+                a, b = ours.get(k), out[lp][k]
+                if a is None or b is None:
+                    ok = a is None and b is None
+                    diffs[f"{lp}.{k}"] = None
+                else:
+                    diffs[f"{lp}.{k}"] = b - a
+                    ok = abs(b - a) <= (tol[k] if k in tol else 0.01 * abs(a))
+                agree &= ok
+            agree &= out[lp]["stable"] == ours.get("stable")
+        out["agree"], out["diff"] = bool(agree), diffs
+    return out
+
+
+# --- circular test prediction ------------------------------------------------------------------
+
+def circle_error(d1: Drive, g1: Gains, d2: Drive, g2: Gains, radius_m: float,
+                 freq_hz: float) -> dict:
+    """Steady-state radial (contour) error of a circle x = R cos ωt, y = R sin ωt followed by
+    two axes with closed position loops G1, G2: r(t) − R over one period, in µm."""
+    w = np.array([2 * math.pi * freq_hz])
+    G1 = model.position_closed(d1, g1, w)[0]
+    G2 = model.position_closed(d2, g2, w)[0]
+    t = np.linspace(0, 2 * math.pi, 721)
+    x = radius_m * np.real(G1 * np.exp(1j * t))
+    y = radius_m * np.real(-1j * G2 * np.exp(1j * t))
+    e = np.hypot(x, y) - radius_m
+    track = radius_m * np.array([abs(1 - G1), abs(1 - G2)])
+    return {"radial_error_um_mean": float(1e6 * e.mean()),
+            "radial_error_um_max_abs": float(1e6 * np.abs(e).max()),
+            "tracking_error_um": [float(1e6 * v) for v in track]}
+
+
+def circle_prediction(machine: Machine, plants, axes_out) -> list[dict]:
+    """The paper's 1 mm / 8 Hz circle in every plane of two linear axes, before and after."""
+    lin = [a for a in machine.axes if machine.axes[a].kind == "linear" and a in axes_out]
+    out = []
+    for i, a in enumerate(lin):
+        for b in lin[i + 1:]:
+            da, db = plants[a][0], plants[b][0]
+            gb = {k: Gains(**axes_out[k]["before"]) for k in (a, b)}
+            ga = {k: Gains(**axes_out[k]["after"]) for k in (a, b)}
+            out.append({"plane": a + b, "radius_mm": CIRCLE["radius_m"] * 1e3,
+                        "freq_hz": CIRCLE["freq_hz"], "source": "analytic steady state",
+                        "before": circle_error(da, gb[a], db, gb[b], **CIRCLE),
+                        "after": circle_error(da, ga[a], db, ga[b], **CIRCLE)})
+    return out

@@ -1,0 +1,582 @@
+"""Servo tuning of one axis: the largest position bandwidth under margin and peak constraints.
+
+The open position loop is linear in Kpp, L_p = Kpp·L1 with L1 = Gv·Tx/s fixed by (Kvp, Kvi). So
+for each velocity design every position constraint becomes a closed-form upper bound on Kpp,
+frequency by frequency (``docs/tuning.md``):
+
+* GM ≥ g:      Kpp ≤ 10^(-g/20) / |L1(ω_pc)| at every phase crossover ω_pc
+* PM ≥ p:      Kpp ≤ 1 / |L1(ω)| at every ω where arg L1 is within p of -180°
+* |Gp| ≤ M:    Kpp ≤ the smallest positive root of |k·L1|² = M²·|1 + k·L1|², min over ω
+* BWpos ≤ BWvel/r: Kpp ≤ the k with |Gp(j·ω_t)| = 1/√2 at ω_t = 2π·BWvel/r
+
+and the best Kpp is the smallest of them (the bandwidth grows with Kpp). The search is then only
+over (Kvp, Kvi): a log grid evaluated as one population, zoomed in around the best point a few
+times. Both methods use it: the paper's two-step (maximise BWvel, then Kpp) and the joint search
+(maximise BWpos over all three gains). An axis whose constraints cannot all be met gets the
+smallest relaxation that makes it feasible, named, and is tuned under the relaxed limits.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+
+from machdr.shared import margins, model
+from machdr.shared.model import Drive, Gains
+
+CONSTRAINTS = ("vel_peak_db", "vel_gm_db", "vel_pm_deg", "pos_peak_db", "pos_gm_db",
+               "pos_pm_deg", "bw_ratio")
+# how much of each constraint's unit counts as "one unit" when relaxations are compared
+_SCALE = {"vel_peak_db": 1.0, "vel_gm_db": 1.0, "vel_pm_deg": 5.0, "pos_peak_db": 1.0,
+          "pos_gm_db": 1.0, "pos_pm_deg": 5.0, "bw_ratio": 0.5}
+# a constraint is "binding" when its slack is below this (same units)
+_BIND = {"vel_peak_db": 0.02, "vel_gm_db": 0.1, "vel_pm_deg": 0.5, "pos_peak_db": 0.02,
+         "pos_gm_db": 0.1, "pos_pm_deg": 0.5, "bw_ratio": 0.01}
+# metric tolerances accepted as "satisfied" (the grid search works to about this precision)
+_TOL = {"vel_peak_db": 2e-3, "vel_gm_db": 0.01, "vel_pm_deg": 0.05, "pos_peak_db": 2e-3,
+        "pos_gm_db": 0.01, "pos_pm_deg": 0.05, "bw_ratio": 1e-3}
+GRID = 12          # points per gain of the first grid
+ZOOM = 7           # points per gain of each zoom level
+LEVELS = 6
+FREQ_HZ = np.geomspace(0.2, 4000.0, 200)
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Constraint thresholds (``machdr.shared.machine.Tuning`` without the gain range)."""
+
+    vel_peak_db: float = 0.0
+    vel_gm_db: float = 10.0
+    vel_pm_deg: float = 45.0
+    pos_peak_db: float = 0.0
+    pos_gm_db: float = 15.0
+    pos_pm_deg: float = 45.0
+    bw_ratio: float = 3.0
+
+    @classmethod
+    def from_tuning(cls, t) -> "Limits":
+        return cls(**{c: getattr(t, c) for c in CONSTRAINTS})
+
+    def relaxed(self, **kw) -> "Limits":
+        return replace(self, **kw)
+
+
+@dataclass(frozen=True)
+class Box:
+    """Gain bounds (lo, hi) per gain."""
+
+    kpp: tuple[float, float]
+    kvp: tuple[float, float]
+    kvi: tuple[float, float]
+
+    @classmethod
+    def of(cls, axis, tuning, current) -> "Box":
+        """``axis.bounds`` where given, else ``tuning.gain_range`` × the current gains."""
+        lo, hi = tuning.gain_range
+        out = {}
+        for name in ("kpp", "kvp", "kvi"):
+            b = getattr(axis.bounds, name)
+            out[name] = tuple(float(v) for v in b) if b is not None else (
+                lo * float(getattr(current, name)), hi * float(getattr(current, name)))
+        if out["kvi"][0] <= 0:      # a log grid needs a positive floor; Kvi = 0 is P-only
+            out["kvi"] = (max(out["kvi"][1] * 1e-4, 1e-9), out["kvi"][1])
+        return cls(**out)
+
+    def contains(self, g: Gains, rel: float = 1e-9) -> bool:
+        return all(lo * (1 - rel) <= float(getattr(g, n)) <= hi * (1 + rel)
+                   for n, (lo, hi) in (("kpp", self.kpp), ("kvp", self.kvp), ("kvi", self.kvi)))
+
+
+@dataclass
+class Design:
+    """One recommended gain set with its predicted metrics and constraint status."""
+
+    method: str
+    gains: dict
+    velocity: dict
+    position: dict
+    binding: list = field(default_factory=list)
+    infeasible: list = field(default_factory=list)
+    limits: dict = field(default_factory=dict)
+
+    @property
+    def bw_hz(self) -> float:
+        return float(self.position["bw_hz"] or 0.0)
+
+    @property
+    def feasible(self) -> bool:
+        return not self.infeasible
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+# --- population evaluation ------------------------------------------------------------------
+
+def _wrap_deg(a):
+    return np.remainder(a + 180.0, 360.0) - 180.0
+
+
+def _segments(mask: np.ndarray):
+    """(row index tuple, column) of every True entry of a (..., F-1) segment mask."""
+    idx = np.nonzero(mask)
+    return idx[:-1], idx[-1]
+
+
+def _reduce(shape, rows, vals, fn, fill):
+    out = np.full(shape, fill, float)
+    if vals.size:
+        fn.at(out, rows, vals)
+    return out
+
+
+def _phase_cross(L: np.ndarray):
+    """Segments where L crosses the negative real axis, and |L| there (interpolated)."""
+    im, re = L.imag, L.real
+    cross = (np.signbit(im[..., :-1]) != np.signbit(im[..., 1:])) & (re[..., :-1] + re[..., 1:] < 0)
+    rows, c = _segments(cross)
+    a, b = L[rows + (c,)], L[rows + (c + 1,)]
+    t = a.imag / (a.imag - b.imag)
+    return rows, np.abs((a + t * (b - a)).real)
+
+
+def _gain_cross(L: np.ndarray):
+    """Segments where |L| crosses 1, and the phase margin there (deg, log-interpolated)."""
+    up = (L.real ** 2 + L.imag ** 2) > 1
+    rows, c = _segments(up[..., :-1] != up[..., 1:])
+    a, b = L[rows + (c,)], L[rows + (c + 1,)]
+    la, lb = np.log(np.abs(a)), np.log(np.abs(b))
+    t = la / (la - lb)
+    ph = np.angle(a, deg=True) + t * _wrap_deg(np.angle(b / a, deg=True))
+    return rows, np.remainder(ph, 360.0) - 180.0
+
+
+def k_gm(L1: np.ndarray, gm_db: float) -> np.ndarray:
+    """Largest Kpp with every phase crossover at least gm_db below 0 dB."""
+    rows, mag = _phase_cross(L1)
+    return _reduce(L1.shape[:-1], rows, 10 ** (-gm_db / 20) / np.maximum(mag, 1e-300),
+                   np.minimum, np.inf)
+
+
+def k_pm(L1: np.ndarray, pm_deg: float) -> np.ndarray:
+    """Largest Kpp with no gain crossover where arg L1 is within pm_deg of -180°:
+    1/max|L1| over that phase sector, its edges interpolated."""
+    a, b = -L1.real, L1.imag                 # -L1 = a + j·(-b); within the sector: |b| < a·tan
+    bad = (a > 0) & (np.abs(b) < a * math.tan(math.radians(min(pm_deg, 89.999))))
+    a2 = np.where(bad, L1.real ** 2 + L1.imag ** 2, 0.0)
+    k = 1 / np.sqrt(np.max(a2, axis=-1))
+    rows, c = _segments(bad[..., :-1] != bad[..., 1:])
+    if c.size:
+        p, q = L1[rows + (c,)], L1[rows + (c + 1,)]
+        fp, fq = (np.abs(np.angle(-v, deg=True)) for v in (p, q))
+        t = np.clip((pm_deg - fp) / (fq - fp), 0.0, 1.0)
+        mag = np.exp(np.log(np.abs(p)) + t * (np.log(np.abs(q)) - np.log(np.abs(p))))
+        k = np.minimum(k, _reduce(L1.shape[:-1], rows, 1 / mag, np.minimum, np.inf))
+    return k
+
+
+def k_peak(L1: np.ndarray, peak_db: float) -> np.ndarray:
+    """Largest Kpp with |k·L1/(1 + k·L1)| <= M for all gains in [0, Kpp], at every ω."""
+    m2 = 10 ** (peak_db / 10)
+    a2, re = np.abs(L1) ** 2, L1.real
+    with np.errstate(all="ignore"):
+        if abs(m2 - 1) < 1e-12:
+            k = np.where(re < 0, -1 / (2 * re), np.inf)
+        else:
+            A, B, C = a2 * (1 - m2), -2 * m2 * re, -m2
+            disc = B * B - 4 * A * C
+            sq = np.sqrt(np.maximum(disc, 0))
+            r1, r2 = (-B - sq) / (2 * A), (-B + sq) / (2 * A)
+            if m2 < 1:          # one positive root
+                k = np.maximum(r1, r2)
+            else:               # roots of one sign; the region [0, smaller root] if positive
+                pos = (disc >= 0) & (re < 0)
+                k = np.where(pos, np.minimum(r1, r2), np.inf)
+    k = np.where(np.isnan(k), np.inf, k)
+    return np.min(np.where(k > 0, k, 0.0), axis=-1)
+
+
+def k_bandwidth(d: Drive, kvp, kvi, bw_hz) -> np.ndarray:
+    """Kpp at which |Gp(j·2π·bw)| = 1/√2 (the bandwidth equals bw when |Gp| is monotone)."""
+    w = 2 * math.pi * np.asarray(bw_hz, float)
+    L = model.position_open(d, Gains(1.0, kvp, kvi), w[..., None])[..., 0]
+    a2, re = np.abs(L) ** 2, L.real
+    return (re + np.sqrt(re * re + a2)) / a2
+
+
+@dataclass(frozen=True)
+class GridMetrics:
+    """Loop metrics of a population from the frequency grid alone (crossings interpolated),
+    without bisection or poles: the cheap metrics the search ranks candidates by. The final
+    design is re-evaluated exactly with :func:`machdr.shared.margins.loop_metrics`."""
+
+    gm_db: np.ndarray
+    pm_deg: np.ndarray
+    peak_db: np.ndarray
+    bw_hz: np.ndarray
+
+
+def grid_metrics(L: np.ndarray, T: np.ndarray, w: np.ndarray) -> GridMetrics:
+    """GM (largest |L| at a -180° crossing), PM (smallest at a 0 dB crossing), peak |T|
+    (parabola through the grid maximum in log ω) and first -3 dB point of |T| re its low end.
+    Transcendental functions are evaluated only at the crossing segments."""
+    shape = L.shape[:-1]
+    rows, mag = _phase_cross(L)
+    with np.errstate(all="ignore"):
+        gm = -20 * np.log10(_reduce(shape, rows, mag, np.maximum, 0.0))
+        rows, pmc = _gain_cross(L)
+        pm = _reduce(shape, rows, pmc, np.minimum, np.inf)
+        m2 = T.real ** 2 + T.imag ** 2
+        i = np.clip(np.argmax(m2, axis=-1), 1, w.size - 2)
+        y = 10 * np.log10(np.take_along_axis(m2, np.stack([i - 1, i, i + 1], -1), -1))
+        den = y[..., 0] - 2 * y[..., 1] + y[..., 2]
+        top = y[..., 1] - np.where(den < 0, (y[..., 2] - y[..., 0]) ** 2 / (8 * den), 0.0)
+        peak = np.maximum(top, y[..., 1])
+        level = 0.5 * m2[..., :1]
+        below = m2 < level
+        first = np.argmax(below, axis=-1)
+        found = np.any(below, axis=-1) & (first > 0)
+        j = np.maximum(first, 1)
+        a = np.log(np.take_along_axis(m2, (j - 1)[..., None], -1)[..., 0])
+        b = np.log(np.take_along_axis(m2, j[..., None], -1)[..., 0])
+        f = (a - np.log(level[..., 0])) / (a - b)
+        lw = np.log(w)
+        bw = np.exp(lw[j - 1] + f * (lw[j] - lw[j - 1])) / (2 * math.pi)
+    return GridMetrics(gm_db=gm, pm_deg=pm, peak_db=peak, bw_hz=np.where(found, bw, np.nan))
+
+
+@dataclass
+class Population:
+    """Every candidate's gains, metrics and violations (positive = violated), arrays (P,)."""
+
+    kvp: np.ndarray
+    kvi: np.ndarray
+    kpp: np.ndarray
+    vel: GridMetrics
+    pos: GridMetrics
+    kmax: np.ndarray
+    viol: dict
+
+
+def _violations(lim: Limits, vel, pos) -> dict:
+    with np.errstate(all="ignore"):
+        ratio = np.where(pos.bw_hz > 0, vel.bw_hz / pos.bw_hz, np.inf)
+    v = {"vel_peak_db": vel.peak_db - lim.vel_peak_db, "vel_gm_db": lim.vel_gm_db - vel.gm_db,
+         "vel_pm_deg": lim.vel_pm_deg - vel.pm_deg, "pos_peak_db": pos.peak_db - lim.pos_peak_db,
+         "pos_gm_db": lim.pos_gm_db - pos.gm_db, "pos_pm_deg": lim.pos_pm_deg - pos.pm_deg,
+         "bw_ratio": lim.bw_ratio - ratio}
+    return {k: np.where(np.isnan(a), np.inf, a) - _TOL[k] for k, a in v.items()}
+
+
+def evaluate(d: Drive, box: Box, lim: Limits, kvp, kvi, bw_target_hz: float | None = None,
+             w: np.ndarray | None = None) -> Population:
+    """Evaluate (Kvp, Kvi) candidates; Kpp = the largest allowed (or the one giving the target
+    bandwidth), clipped to its bounds."""
+    w = 2 * math.pi * FREQ_HZ if w is None else w
+    kvp, kvi = np.asarray(kvp, float), np.asarray(kvi, float)
+    s = 1j * w
+    g1 = Gains(1.0, kvp, kvi)
+    Lv = model.velocity_open(d, g1, w)
+    Tv = Lv / (1 + Lv)
+    vel = grid_metrics(Lv, Tv, w)
+    _, _, tx = model.mechanics(d, s)
+    L1 = Tv * tx / s
+    with np.errstate(all="ignore"):
+        bwv = np.where(np.isfinite(vel.bw_hz), vel.bw_hz, 0.0)
+        kmax = np.minimum.reduce([k_gm(L1, lim.pos_gm_db), k_pm(L1, lim.pos_pm_deg),
+                                  k_peak(L1, lim.pos_peak_db),
+                                  np.where(bwv > 0, k_bandwidth(d, kvp, kvi,
+                                                                np.maximum(bwv, 1e-9) / lim.bw_ratio),
+                                           0.0),
+                                  np.full(kvp.shape, box.kpp[1])])
+        if bw_target_hz is None:
+            kpp = np.clip(kmax, *box.kpp)
+        else:
+            kpp = np.clip(k_bandwidth(d, kvp, kvi, np.full(kvp.shape, bw_target_hz)), *box.kpp)
+        Lp = kpp[..., None] * L1
+        pos = grid_metrics(Lp, Lp / (1 + Lp), w)
+    return Population(kvp, kvi, kpp, vel, pos, kmax, _violations(lim, vel, pos))
+
+
+def _feasible(pop: Population, names=CONSTRAINTS) -> np.ndarray:
+    return np.all([pop.viol[c] <= 0 for c in names], axis=0)
+
+
+def _grid(lo, hi, n):
+    a, b = np.meshgrid(np.geomspace(*lo, n), np.geomspace(*hi, n), indexing="ij")
+    return a.ravel(), b.ravel()
+
+
+def first_grid(d, box, lim, bw_target_hz=None) -> Population:
+    """The level-0 population over the whole box (shared by the methods)."""
+    kvp, kvi = _grid(box.kvp, box.kvi, GRID)
+    return evaluate(d, box, lim, kvp, kvi, bw_target_hz)
+
+
+def _zoom(d, box, lim, score_fn, bw_target_hz=None,
+          start: Population | None = None) -> tuple[Population, int, int]:
+    """Maximise score_fn(pop) (-inf where not allowed) over (Kvp, Kvi): grid, then zooms.
+
+    Returns the population holding the best candidate, its index and the candidates evaluated.
+    """
+    pop = start if start is not None else first_grid(d, box, lim, bw_target_hz)
+    evals = 0 if start is not None else pop.kvp.size
+    n = GRID
+    s = score_fn(pop)
+    i = int(np.argmax(s))
+    best = (float(s[i]), pop, i)
+    kvp_b, kvi_b = box.kvp, box.kvi
+    for _ in range(LEVELS):
+        if not np.isfinite(best[0]):
+            break
+        _, bp, bi = best
+        step_p = (kvp_b[1] / kvp_b[0]) ** (1.5 / (n - 1))
+        step_i = (kvi_b[1] / kvi_b[0]) ** (1.5 / (n - 1))
+        kvp_b = (max(bp.kvp[bi] / step_p, box.kvp[0]), min(bp.kvp[bi] * step_p, box.kvp[1]))
+        kvi_b = (max(bp.kvi[bi] / step_i, box.kvi[0]), min(bp.kvi[bi] * step_i, box.kvi[1]))
+        n = ZOOM
+        kvp, kvi = _grid(kvp_b, kvi_b, n)
+        pop = evaluate(d, box, lim, kvp, kvi, bw_target_hz)
+        evals += kvp.size
+        s = score_fn(pop)
+        i = int(np.argmax(s))
+        if s[i] > best[0]:
+            best = (float(s[i]), pop, i)
+    return best[1], best[2], evals
+
+
+# --- relaxation --------------------------------------------------------------------------------
+
+def relaxation(d: Drive, box: Box, lim: Limits) -> tuple[Limits, list[dict], int]:
+    """The smallest relaxation making the axis feasible, and what was relaxed.
+
+    For each constraint alone: the least violation among first-grid candidates meeting all the
+    others; the cheapest (in units of ``_SCALE``) is then zoomed to its smallest value. If no single
+    constraint suffices, every constraint violated at the least-violating candidate is relaxed to
+    its violation there. Returns (relaxed limits, report, candidates evaluated).
+    """
+    pop0 = first_grid(d, box, lim)
+    evals = pop0.kvp.size
+    coarse = {}
+    for c in CONSTRAINTS:            # on the first grid: which constraint alone could be relaxed
+        ok = _feasible(pop0, [o for o in CONSTRAINTS if o != c])
+        if np.any(ok):
+            coarse[c] = float(np.min(np.maximum(pop0.viol[c][ok], 0.0)))
+    if coarse:
+        c = min(coarse, key=lambda k: coarse[k] / _SCALE[k])
+        others = [o for o in CONSTRAINTS if o != c]
+        pop, i, n = _zoom(d, box, lim, lambda p: np.where(_feasible(p, others), -p.viol[c], -np.inf),
+                          start=pop0)
+        need = {c: max(float(pop.viol[c][i]), 0.0)}
+    else:
+        total = lambda p: -sum(np.maximum(p.viol[k], 0) / _SCALE[k] for k in CONSTRAINTS)  # noqa
+        pop, i, n = _zoom(d, box, lim, total, start=pop0)
+        need = {k: float(pop.viol[k][i]) for k in CONSTRAINTS if pop.viol[k][i] > 0}
+    evals += n
+    new, report = {}, []
+    for c, v in need.items():
+        sign = -1 if c in ("vel_gm_db", "vel_pm_deg", "pos_gm_db", "pos_pm_deg", "bw_ratio") else 1
+        pad = 2 * _TOL[c]
+        value = getattr(lim, c) + sign * (v + _TOL[c] + pad)
+        new[c] = value
+        report.append({"constraint": c, "limit": getattr(lim, c),
+                       "needed": round(value, 3) if abs(value) > 1e-3 else value,
+                       "relaxed_by": round(v + _TOL[c] + pad, 4),
+                       "reason": _why(c, d, box)})
+    return lim.relaxed(**new), report, evals
+
+
+def _why(c: str, d: Drive, box: Box) -> str:
+    if c == "vel_peak_db" and not d.linear and float(np.asarray(d.bm)) == 0.0:
+        return ("with Bm = 0 a PI velocity loop on a rigid motor peaks above 0 dB for any "
+                "Kvi > 0 (Bm² + 2·Kt·(Bm·Kvp − Jm·Kvi) < 0), and Kvi >= "
+                f"{box.kvi[0]:g} by its bounds")
+    side = "velocity" if c.startswith("vel") else "position"
+    return f"no gains inside the bounds meet the {side}-loop limit together with the others"
+
+
+# --- the methods -------------------------------------------------------------------------------
+
+def _design(d: Drive, lim: Limits, box: Box, method: str, g: Gains, infeasible: list,
+            w: np.ndarray | None = None) -> Design:
+    """Exact metrics (with stability from the poles) of one gain set, and what binds."""
+    w = 2 * math.pi * FREQ_HZ if w is None else w
+    vel = margins.loop_metrics(d, g, "velocity", w / (2 * math.pi)).as_dict()
+    pos = margins.loop_metrics(d, g, "position", w / (2 * math.pi)).as_dict()
+    slack = constraint_slack(lim, vel, pos)
+    binding = [c for c, s in slack.items() if abs(s) <= _BIND[c]]
+    for name, (lo, hi) in (("kpp", box.kpp), ("kvp", box.kvp), ("kvi", box.kvi)):
+        v = float(getattr(g, name))
+        if v <= lo * 1.005:
+            binding.append(f"{name}_min")
+        elif v >= hi * 0.995:
+            binding.append(f"{name}_max")
+    infeasible = list(infeasible)
+    broken = [c for c, s in slack.items() if s < -_TOL[c] * 5
+              and c not in {i["constraint"] for i in infeasible}]
+    for c in broken:   # never silent: anything the search could not hold is reported
+        infeasible.append({"constraint": c, "limit": getattr(lim, c), "needed": None,
+                           "relaxed_by": None, "reason": "violated by the best design found"})
+    if not (vel["stable"] and pos["stable"]):
+        infeasible.append({"constraint": "stability", "limit": None, "needed": None,
+                           "relaxed_by": None, "reason": "the design is unstable"})
+    return Design(method=method, gains={"kpp": float(g.kpp), "kvp": float(g.kvp),
+                                        "kvi": float(g.kvi)},
+                  velocity=vel, position=pos, binding=binding, infeasible=infeasible,
+                  limits=asdict(lim))
+
+
+def constraint_slack(lim: Limits, vel: dict, pos: dict) -> dict:
+    """Slack of each constraint (>= 0 met), from metric dicts (None = infinite margin)."""
+    inf = lambda v: math.inf if v is None else v  # noqa: E731
+    ratio = (inf(vel["bw_hz"]) / pos["bw_hz"]) if pos["bw_hz"] else math.inf
+    return {"vel_peak_db": lim.vel_peak_db - vel["peak_db"],
+            "vel_gm_db": inf(vel["gm_db"]) - lim.vel_gm_db,
+            "vel_pm_deg": inf(vel["pm_deg"]) - lim.vel_pm_deg,
+            "pos_peak_db": lim.pos_peak_db - pos["peak_db"],
+            "pos_gm_db": inf(pos["gm_db"]) - lim.pos_gm_db,
+            "pos_pm_deg": inf(pos["pm_deg"]) - lim.pos_pm_deg,
+            "bw_ratio": ratio - lim.bw_ratio}
+
+
+def polish(d: Drive, box: Box, lim: Limits, g: Gains, w: np.ndarray | None = None) -> Gains:
+    """The largest Kpp near g.kpp meeting the position constraints by the exact metrics.
+
+    The search ranks candidates by grid metrics; here 57 Kpp values from 0.88× to 1.03× are
+    evaluated with the bisection-refined metrics of :mod:`machdr.shared.margins` at once.
+    """
+    w = 2 * math.pi * FREQ_HZ if w is None else w
+    vel = margins.metrics_from(lambda x: model.response(d, g, "velocity", False, x),
+                               lambda x: model.response(d, g, "velocity", True, x), w, True)
+    ks = np.clip(float(g.kpp) * np.geomspace(0.88, 1.03, 57), *box.kpp)
+    gk = Gains(ks, float(g.kvp), float(g.kvi))
+    pos = margins.metrics_from(lambda x: model.response(d, gk, "position", False, x),
+                               lambda x: model.response(d, gk, "position", True, x), w,
+                               np.ones(ks.shape, bool))
+    bwv = float(vel.bw_hz) if np.isfinite(vel.bw_hz) else math.inf
+    with np.errstate(all="ignore"):
+        ok = ((pos.peak_db <= lim.pos_peak_db + _TOL["pos_peak_db"])
+              & (pos.gm_db >= lim.pos_gm_db - _TOL["pos_gm_db"])
+              & (pos.pm_deg >= lim.pos_pm_deg - _TOL["pos_pm_deg"])
+              & (bwv / pos.bw_hz >= lim.bw_ratio - _TOL["bw_ratio"]))
+    if not np.any(ok):
+        return g
+    return Gains(float(ks[np.nonzero(ok)[0][-1]]), float(g.kvp), float(g.kvi))
+
+
+def _pick(pop: Population, i: int) -> Gains:
+    return Gains(float(pop.kpp[i]), float(pop.kvp[i]), float(pop.kvi[i]))
+
+
+def joint(d: Drive, box: Box, lim: Limits, start=None) -> tuple[Gains | None, int]:
+    """Maximise BWpos over (Kvp, Kvi, Kpp) under every constraint; None if infeasible."""
+    score = lambda p: np.where(_feasible(p), np.nan_to_num(p.pos.bw_hz, nan=-np.inf), -np.inf)  # noqa
+    pop, i, n = _zoom(d, box, lim, score, start=start)
+    return (_pick(pop, i) if np.isfinite(score(pop)[i]) else None), n
+
+
+def two_step(d: Drive, box: Box, lim: Limits, start=None) -> tuple[Gains | None, int]:
+    """The paper's method: maximise BWvel under the velocity constraints, then the largest Kpp."""
+    vel_c = [c for c in CONSTRAINTS if c.startswith("vel")]
+    score = lambda p: np.where(_feasible(p, vel_c), np.nan_to_num(p.vel.bw_hz, nan=-np.inf), -np.inf)  # noqa
+    pop, i, n = _zoom(d, box, lim, score, start=start)
+    if not np.isfinite(score(pop)[i]):
+        return None, n
+    return _pick(pop, i), n   # Kpp: the largest the position constraints allow (maybe none)
+
+
+def at_bandwidth(d: Drive, box: Box, lim: Limits, bw_hz: float) -> tuple[Gains | None, int]:
+    """Gains giving exactly ``bw_hz`` with the largest margins (min relative slack of GM and PM
+    of both loops), under every constraint."""
+    def score(p):
+        s = np.minimum.reduce([(p.vel.gm_db - lim.vel_gm_db) / lim.vel_gm_db,
+                               (p.vel.pm_deg - lim.vel_pm_deg) / lim.vel_pm_deg,
+                               (p.pos.gm_db - lim.pos_gm_db) / lim.pos_gm_db,
+                               (p.pos.pm_deg - lim.pos_pm_deg) / lim.pos_pm_deg])
+        hit = np.abs(p.pos.bw_hz / bw_hz - 1) < 2e-3
+        return np.where(_feasible(p) & hit, np.nan_to_num(s, nan=-np.inf), -np.inf)
+    pop, i, n = _zoom(d, box, lim, score, bw_target_hz=bw_hz)
+    return (_pick(pop, i) if np.isfinite(score(pop)[i]) else None), n
+
+
+@dataclass
+class AxisTuning:
+    """Both methods' results for one axis, the limits they ran under and what was relaxed."""
+
+    designs: dict
+    limits: Limits
+    relaxed: list
+    evaluations: int
+
+    def best(self, method: str = "auto") -> Design:
+        if method != "auto":
+            return self.designs[method]
+        return max(self.designs.values(), key=lambda x: (x.feasible or bool(self.relaxed)
+                                                         and _only_relaxed(x, self.relaxed),
+                                                         x.bw_hz))
+
+
+def _only_relaxed(x: Design, relaxed: list) -> bool:
+    names = {r["constraint"] for r in relaxed}
+    return all(i["constraint"] in names for i in x.infeasible)
+
+
+def tune_axis(d: Drive, box: Box, lim: Limits, methods=("two-step", "joint")) -> AxisTuning:
+    """Run the methods on one axis; relax the limits first if nothing meets them."""
+    pop0 = first_grid(d, box, lim)
+    evals = pop0.kvp.size
+    g, n = joint(d, box, lim, start=pop0)
+    evals += n
+    relaxed: list = []
+    run_lim = lim
+    if g is None:
+        run_lim, relaxed, n = relaxation(d, box, lim)
+        pop0 = first_grid(d, box, run_lim)
+        g, n2 = joint(d, box, run_lim, start=pop0)
+        evals += n + n2 + pop0.kvp.size
+    designs = {}
+    for m in methods:
+        if m == "joint":
+            gm = g
+        elif m == "two-step":
+            gm, n = two_step(d, box, run_lim, start=pop0)
+            evals += n
+        else:
+            raise ValueError(f"unknown method {m!r}")
+        if gm is None:
+            designs[m] = Design(method=m, gains={}, velocity={}, position={"bw_hz": 0.0},
+                                infeasible=[{"constraint": "method", "limit": None,
+                                             "needed": None, "relaxed_by": None,
+                                             "reason": f"{m} found no design meeting the limits"}],
+                                limits=asdict(run_lim))
+        else:
+            designs[m] = _design(d, run_lim, box, m, polish(d, box, run_lim, gm), relaxed)
+    return AxisTuning(designs=designs, limits=run_lim, relaxed=relaxed, evaluations=evals)
+
+
+def redesign_at(d: Drive, box: Box, lim: Limits, bw_hz: float, method: str,
+                relaxed: list) -> tuple[Design | None, int]:
+    """The design of an axis brought to the group bandwidth ``bw_hz`` (best margins)."""
+    g, n = at_bandwidth(d, box, lim, bw_hz)
+    if g is None:
+        return None, n
+    return _design(d, lim, box, method, match_bandwidth(d, box, g, bw_hz), relaxed), n
+
+
+def match_bandwidth(d: Drive, box: Box, g: Gains, bw_hz: float) -> Gains:
+    """Kpp adjusted so that the exact position bandwidth equals ``bw_hz`` (interpolated
+    between 61 exact evaluations from 0.98× to 1.02×; Kvp and Kvi kept)."""
+    w = 2 * math.pi * FREQ_HZ
+    ks = np.clip(float(g.kpp) * np.geomspace(0.98, 1.02, 61), *box.kpp)
+    gk = Gains(ks, float(g.kvp), float(g.kvi))
+    bw = margins.metrics_from(lambda x: model.response(d, gk, "position", False, x),
+                              lambda x: model.response(d, gk, "position", True, x), w,
+                              np.ones(ks.shape, bool)).bw_hz
+    ok = np.isfinite(bw)
+    if np.sum(ok) < 2 or not (bw[ok].min() <= bw_hz <= bw[ok].max()):
+        return g
+    order = np.argsort(bw[ok])
+    k = float(np.exp(np.interp(math.log(bw_hz), np.log(bw[ok][order]), np.log(ks[ok][order]))))
+    return Gains(k, float(g.kvp), float(g.kvi))
