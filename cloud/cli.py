@@ -1,14 +1,34 @@
-"""`machdr-cloud`: the cloud service command line."""
+"""`machdr-cloud`: the cloud service command line (identify, tune)."""
 
 from __future__ import annotations
 
-from typing import Annotated
+import json
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Optional
 
 import typer
 
-from machdr.shared.clitools import debug_option, main_of, set_debug
+from machdr.shared.clitools import debug_option, emit_json, main_of, set_debug
+from machdr.shared.errors import ConfigError
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help="Machine Dr. cloud service.")
+
+MachineOpt = Annotated[str, typer.Option("--machine", "-m",
+                                         help="Machine TOML file or built-in name (mcu5x).")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON document.")]
+
+
+class Method(str, Enum):
+    auto = "auto"
+    two_step = "two-step"
+    joint = "joint"
+
+
+class Solver(str, Enum):
+    lsq = "lsq"
+    pso = "pso"
+    pso_lsq = "pso+lsq"
 
 
 @app.callback()
@@ -21,6 +41,111 @@ def version() -> None:
     """Print the installed version."""
     from importlib.metadata import version as v
     typer.echo(v("machdr"))
+
+
+def _masses(specs: list[str], machine, known: bool) -> dict[str, float]:
+    """--mass-kg X=250 ... and --known-mass (the machine file's plant.mt of every linear axis)."""
+    out = {}
+    if known:
+        out = {n: a.plant.mt for n, a in machine.axes.items() if a.kind == "linear"}
+    for spec in specs:
+        name, _, value = spec.partition("=")
+        try:
+            mass = float(value)
+        except ValueError:
+            raise ConfigError(f"--mass-kg {spec!r} is not AXIS=KG", hint="e.g. --mass-kg X=250.8") from None
+        ax = machine.axis(name)
+        if ax.kind != "linear" or not mass > 0:
+            raise ConfigError(f"--mass-kg {spec!r}: needs a linear axis and a positive mass")
+        out[name.upper()] = mass
+    return out
+
+
+@app.command()
+def identify(files: Annotated[list[Path], typer.Argument(help="Capture files (.mcap).")],
+             machine: MachineOpt = "mcu5x",
+             mass_kg: Annotated[Optional[list[str]], typer.Option(
+                 "--mass-kg", help="Known table mass of a linear axis, AXIS=KG (repeatable).")] = None,
+             known_mass: Annotated[bool, typer.Option(
+                 "--known-mass", help="Take every linear axis's table mass from the machine file.")] = False,
+             solver: Annotated[Solver, typer.Option(help="lsq (default), pso (the paper's) or pso+lsq.")] = Solver.lsq,
+             json_: JsonOpt = False) -> None:
+    """Identify each axis found in the capture files (velocity and position loops)."""
+    from machdr.shared import machine as machines
+
+    from . import engine
+    m = machines.load(machine)
+    models = engine.identify_files(m, files, _masses(mass_kg or [], m, known_mass), solver.value)
+    docs = [x.as_dict() for x in models]
+    if json_:
+        emit_json(docs)
+        return
+    typer.echo(f"{'axis':4} {'kind':7} {'jm':>10} {'bm':>9} {'mt':>9} {'k':>10} {'ct':>9} "
+               f"{'f_res Hz':>9} {'zeta':>6} {'fit':>6} {'coh':>5} {'bw Hz':>6}")
+    num = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
+    for d in docs:
+        p = d["params"]
+        typer.echo(f"{d['axis']:4} {d['kind']:7} {num(p['jm'], '10.4g')} {num(p['bm'], '9.4g')} "
+                   f"{num(p.get('mt'), '9.4g')} {num(p.get('k'), '10.4g')} {num(p.get('ct'), '9.4g')} "
+                   f"{num(d['resonance_hz'], '9.2f')} {num(d['damping_ratio'], '6.3f')} "
+                   f"{d['fit_error']:6.3f} {d['coherence_mean']:5.2f} {num(d['bw_hz'], '6.2f')}")
+        for w in d["warnings"]:
+            typer.echo(f"     ! {w}")
+
+
+def _load_models(path: Path) -> list[dict]:
+    try:
+        docs = json.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"models file {str(path)!r} not found",
+                          hint="write it with `machdr-cloud identify ... --json > models.json`") from None
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"models file {str(path)!r} is not JSON: {exc}",
+                          hint="pass the JSON that `machdr-cloud identify --json` prints") from None
+    if not isinstance(docs, list) or not all(isinstance(d, dict) and "axis" in d for d in docs):
+        raise ConfigError(f"models file {str(path)!r} is not a list of axis models",
+                          hint="pass the JSON that `machdr-cloud identify --json` prints")
+    return docs
+
+
+@app.command()
+def tune(machine: MachineOpt = "mcu5x",
+         models: Annotated[Optional[Path], typer.Option(
+             "--models", help="Identified models (identify --json); default: the machine file's plant.")] = None,
+         method: Annotated[Method, typer.Option(help="auto (better of both), two-step or joint.")] = Method.auto,
+         verify: Annotated[bool, typer.Option(help="Cross-check each design with python-control.")] = True,
+         json_: JsonOpt = False) -> None:
+    """Recommend synchronised gains for every axis (nothing is written to the machine)."""
+    from machdr.shared import machine as machines
+
+    from . import engine
+    m = machines.load(machine)
+    doc = engine.tune_machine(m, _load_models(models) if models else None, method.value,
+                              verify=verify)
+    if json_:
+        emit_json(doc)
+        return
+    for g in doc["groups"]:
+        typer.echo(f"group {'+'.join(g['axes'])}: common position bandwidth {g['bw_hz']:.3f} Hz "
+                   f"(set by {g['limited_by']})")
+    typer.echo(f"{'axis':4} {'':6} {'Kpp':>9} {'Kvp':>9} {'Kvi':>10} {'BWpos':>7} {'BWvel':>7} "
+               f"{'GMv':>6} {'PMv':>6} {'GMp':>6} {'PMp':>6}  method / binding")
+    f = lambda v, p=1: "inf" if v is None else f"{v:.{p}f}"  # noqa: E731
+    for a in doc["axes"]:
+        for label, g, pr in (("before", a["before"], a["predicted_before"]),
+                             ("after", a["after"], a["predicted"])):
+            v, p = pr["velocity"], pr["position"]
+            tail = f"  {a['method']}; {', '.join(a['binding'])}" if label == "after" else ""
+            typer.echo(f"{a['axis']:4} {label:6} {g['kpp']:9.3f} {g['kvp']:9.3f} {g['kvi']:10.2f} "
+                       f"{f(p['bw_hz'], 2):>7} {f(v['bw_hz'], 1):>7} {f(v['gm_db']):>6} "
+                       f"{f(v['pm_deg']):>6} {f(p['gm_db']):>6} {f(p['pm_deg']):>6}{tail}")
+        for i in a["infeasible"]:
+            need = "" if i.get("needed") is None else f": needs {i['constraint']} = {i['needed']}"
+            typer.echo(f"     ! infeasible {i['constraint']} (limit {i['limit']}){need} — {i['reason']}")
+        if "verified" in a and not a["verified"].get("agree", True):
+            typer.echo("     ! python-control disagrees with the engine's metrics: "
+                       + json.dumps(a["verified"]["diff"]))
+    typer.echo("nothing was written to the machine; apply with the agent after review")
 
 
 main = main_of(app, "machdr-cloud")

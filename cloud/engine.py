@@ -89,7 +89,20 @@ def identify_captures(machine: Machine, captures: Iterable[capturefile.Capture],
                              f"not {machine.id!r}", hint="pass the matching --machine file")
     by_axis = loops_of(caps)
     order = [a for a in machine.axes if a in by_axis]
-    return [identify_loops(machine, a, by_axis[a], (known_mt or {}).get(a), solver) for a in order]
+    return _map(lambda a: identify_loops(machine, a, by_axis[a], (known_mt or {}).get(a), solver),
+                order)
+
+
+WORKERS = 1   # axes are independent; numpy releases the GIL in the larger array operations
+
+
+def _map(fn, items):
+    items = list(items)
+    if WORKERS <= 1 or len(items) < 2:
+        return [fn(i) for i in items]
+    from concurrent.futures import ThreadPoolExecutor
+    with ThreadPoolExecutor(WORKERS) as ex:
+        return list(ex.map(fn, items))
 
 
 def identify_files(machine: Machine, paths: Iterable[str | Path],
@@ -136,15 +149,16 @@ def tune_machine(machine: Machine, models: list[dict] | None = None, method: str
     if method not in ("auto",) + METHODS:
         raise ModelError(f"unknown method {method!r}", hint="use auto, two-step or joint")
     plants = drives(machine, models)
-    results, axes_out = {}, {}
-    for name, (d, info) in plants.items():
-        ax = machine.axes[name]
+    axes_out: dict = {}
+
+    def one(name):
+        d, info = plants[name]
         t = machine.tuning_for(name)
         before = _before(machine, name, info)
-        box = tune.Box.of(ax, t, before)
-        lim = tune.Limits.from_tuning(t)
-        at = tune.tune_axis(d, box, lim)
-        results[name] = (d, box, at, before, info)
+        box = tune.Box.of(machine.axes[name], t, before)
+        return d, box, tune.tune_axis(d, box, tune.Limits.from_tuning(t)), before, info
+
+    results = dict(zip(plants, _map(one, plants)))
     groups = []
     for grp in machine.groups():
         members = [a for a in grp if a in results]

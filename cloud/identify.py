@@ -39,7 +39,7 @@ MU_TRUST = 0.1        # a fitted Mt is reported when its 1-σ error is below thi
 COH_MAX = 0.999       # coherence weights are capped here (γ² = 1 would weigh infinitely)
 COH_GOOD = 0.5        # a point counts as measured when γ² reaches this
 MIN_GOOD_POINTS = 10
-REFUSE_FIT_ERROR = 0.5
+REFUSE_FIT_ERROR = 0.1   # weighted RMS of the complex log error (≈ 10 % of |G| or 6° of phase)
 PAPER_PSO = dict(particles=35, iterations=4000)
 
 
@@ -308,9 +308,17 @@ def _lsq(space, gains, data, x0, free: np.ndarray, rigid=False) -> np.ndarray:
         x[free] = z
         return _residuals(space, gains, data, x[None], rigid)[0]
 
+    def jac(z):   # forward differences, all perturbed points in one population call
+        h = 1e-7 * np.maximum(1.0, np.abs(z))
+        X = np.tile(x0, (z.size + 1, 1))
+        X[:, free] = z
+        X[1:, np.nonzero(free)[0]] += np.diag(h)
+        r = _residuals(space, gains, data, X, rigid)
+        return ((r[1:] - r[0]) / h[:, None]).T
+
     lo, hi = space.lo[free], space.hi[free]
     z0 = np.clip(x0[free], lo + 1e-9 * (hi - lo), hi - 1e-9 * (hi - lo))
-    sol = least_squares(fun, z0, bounds=(lo, hi), method="trf", x_scale="jac",
+    sol = least_squares(fun, z0, jac=jac, bounds=(lo, hi), method="trf", x_scale="jac",
                         xtol=1e-10, ftol=1e-12, gtol=1e-12, max_nfev=200)
     x = x0.copy()
     x[free] = sol.x
@@ -532,8 +540,11 @@ def identify_axis(axis: str, known: Known, gains: Gains, frfs: dict[str, FRF],
     coh_mean = float(np.mean(np.concatenate([dd.coherence for dd in data])))
     warnings: list[str] = []
     if fit_error > REFUSE_FIT_ERROR:
-        raise IdentificationRefused(f"{axis}: the model does not fit the FRF "
-                                    f"(weighted RMS error {fit_error:.2f})")
+        raise IdentificationRefused(
+            f"{axis}: the linear model does not fit the measured FRF (weighted RMS error "
+            f"{fit_error:.2f} > {REFUSE_FIT_ERROR}); the response is not linear enough to identify",
+            hint="re-record with a larger amplitude: the excitation may be below the speed "
+                 "resolution or dominated by friction")
     one = lambda v: float(np.asarray(v).ravel()[0])  # noqa: E731
     if isinstance(gains, dict):   # metrics at the gains of the position loop's capture
         gains = gains.get("position") or next(iter(gains.values()))
@@ -576,8 +587,10 @@ def identify_axis(axis: str, known: Known, gains: Gains, frfs: dict[str, FRF],
                             f"({'no viscous damping measurable' if name == 'be' else 'check the data'})")
     for name, val in (("jm", der["je"]), ("bm", der["be"])):
         s = err["je" if name == "jm" else "be"]
-        if val > 0 and s / val > 0.05:
+        if val > 1e-6 * space.b_scale and s / val > 0.05:
             warnings.append(f"{name} is poorly identifiable: ±{100 * s / val:.0f} % (1σ)")
+        elif val <= 1e-6 * space.b_scale and name == "bm":
+            warnings.append(f"bm is zero within ±{s:.3g} N·m·s/rad (1σ)")
     if table:
         for name in ("k_mt", "ct_mt"):
             if err[name] / der[name] > 0.05:

@@ -7,7 +7,7 @@ frequency by frequency (``docs/tuning.md``):
 * GM ≥ g:      Kpp ≤ 10^(-g/20) / |L1(ω_pc)| at every phase crossover ω_pc
 * PM ≥ p:      Kpp ≤ 1 / |L1(ω)| at every ω where arg L1 is within p of -180°
 * |Gp| ≤ M:    Kpp ≤ the smallest positive root of |k·L1|² = M²·|1 + k·L1|², min over ω
-* BWpos ≤ BWvel/r: Kpp ≤ the k with |Gp(j·ω_t)| = 1/√2 at ω_t = 2π·BWvel/r
+* BWpos ≤ BWvel/r: Kpp ≤ the k with |Gp(j·ω_t)| = -3 dB at ω_t = 2π·BWvel/r
 
 and the best Kpp is the smallest of them (the bandwidth grows with Kpp). The search is then only
 over (Kvp, Kvi): a log grid evaluated as one population, zoomed in around the best point a few
@@ -41,6 +41,8 @@ GRID = 12          # points per gain of the first grid
 ZOOM = 7           # points per gain of each zoom level
 LEVELS = 6
 FREQ_HZ = np.geomspace(0.2, 4000.0, 200)
+FREQ_FINE_HZ = np.geomspace(0.2, 4000.0, 3000)
+BW_LEVEL = 10 ** (-3 / 20)   # bandwidth at exactly -3 dB, as python-control and shared.margins
 
 
 @dataclass(frozen=True)
@@ -199,11 +201,12 @@ def k_peak(L1: np.ndarray, peak_db: float) -> np.ndarray:
 
 
 def k_bandwidth(d: Drive, kvp, kvi, bw_hz) -> np.ndarray:
-    """Kpp at which |Gp(j·2π·bw)| = 1/√2 (the bandwidth equals bw when |Gp| is monotone)."""
+    """Kpp at which |Gp(j·2π·bw)| = 10^(-3/20) (the bandwidth equals bw when |Gp| falls
+    monotonically): the positive root of k²|L1|²(1 − ℓ²) − 2ℓ²k·Re L1 − ℓ² = 0."""
     w = 2 * math.pi * np.asarray(bw_hz, float)
     L = model.position_open(d, Gains(1.0, kvp, kvi), w[..., None])[..., 0]
-    a2, re = np.abs(L) ** 2, L.real
-    return (re + np.sqrt(re * re + a2)) / a2
+    a2, re, l2 = np.abs(L) ** 2, L.real, BW_LEVEL ** 2
+    return (l2 * re + np.sqrt(l2 * l2 * re * re + l2 * a2 * (1 - l2))) / (a2 * (1 - l2))
 
 
 @dataclass(frozen=True)
@@ -218,10 +221,10 @@ class GridMetrics:
     bw_hz: np.ndarray
 
 
-def grid_metrics(L: np.ndarray, T: np.ndarray, w: np.ndarray) -> GridMetrics:
+def grid_metrics(L: np.ndarray, T: np.ndarray, w: np.ndarray, dc=None) -> GridMetrics:
     """GM (largest |L| at a -180° crossing), PM (smallest at a 0 dB crossing), peak |T|
-    (parabola through the grid maximum in log ω) and first -3 dB point of |T| re its low end.
-    Transcendental functions are evaluated only at the crossing segments."""
+    (parabola through the grid maximum in log ω) and first -3 dB point of |T| re ``dc`` (the
+    closed loop near ω = 0, as margins.bandwidth; default: its first grid value). Transcendental functions are evaluated only at the crossing segments."""
     shape = L.shape[:-1]
     rows, mag = _phase_cross(L)
     with np.errstate(all="ignore"):
@@ -234,7 +237,7 @@ def grid_metrics(L: np.ndarray, T: np.ndarray, w: np.ndarray) -> GridMetrics:
         den = y[..., 0] - 2 * y[..., 1] + y[..., 2]
         top = y[..., 1] - np.where(den < 0, (y[..., 2] - y[..., 0]) ** 2 / (8 * den), 0.0)
         peak = np.maximum(top, y[..., 1])
-        level = 0.5 * m2[..., :1]
+        level = BW_LEVEL ** 2 * (m2[..., :1] if dc is None else np.abs(dc)[..., None] ** 2)
         below = m2 < level
         first = np.argmax(below, axis=-1)
         found = np.any(below, axis=-1) & (first > 0)
@@ -280,7 +283,7 @@ def evaluate(d: Drive, box: Box, lim: Limits, kvp, kvi, bw_target_hz: float | No
     g1 = Gains(1.0, kvp, kvi)
     Lv = model.velocity_open(d, g1, w)
     Tv = Lv / (1 + Lv)
-    vel = grid_metrics(Lv, Tv, w)
+    vel = grid_metrics(Lv, Tv, w, _dc(d, g1))
     _, _, tx = model.mechanics(d, s)
     L1 = Tv * tx / s
     with np.errstate(all="ignore"):
@@ -296,7 +299,7 @@ def evaluate(d: Drive, box: Box, lim: Limits, kvp, kvi, bw_target_hz: float | No
         else:
             kpp = np.clip(k_bandwidth(d, kvp, kvi, np.full(kvp.shape, bw_target_hz)), *box.kpp)
         Lp = kpp[..., None] * L1
-        pos = grid_metrics(Lp, Lp / (1 + Lp), w)
+        pos = grid_metrics(Lp, Lp / (1 + Lp), w, 1.0)
     return Population(kvp, kvi, kpp, vel, pos, kmax, _violations(lim, vel, pos))
 
 
@@ -389,10 +392,14 @@ def relaxation(d: Drive, box: Box, lim: Limits) -> tuple[Limits, list[dict], int
 
 
 def _why(c: str, d: Drive, box: Box) -> str:
-    if c == "vel_peak_db" and not d.linear and float(np.asarray(d.bm)) == 0.0:
-        return ("with Bm = 0 a PI velocity loop on a rigid motor peaks above 0 dB for any "
-                "Kvi > 0 (Bm² + 2·Kt·(Bm·Kvp − Jm·Kvi) < 0), and Kvi >= "
-                f"{box.kvi[0]:g} by its bounds")
+    if c == "vel_peak_db" and not d.linear:
+        jm, bm, kt = float(d.jm), float(d.bm), float(d.kt)
+        crit = bm * bm + 2 * kt * (bm * box.kvp[1] - jm * box.kvi[0])
+        if crit < 0:
+            return ("a PI velocity loop on a rigid motor stays below 0 dB only if "
+                    "Bm² + 2·Kt·(Bm·Kvp − Jm·Kvi) >= 0; with "
+                    f"Bm = {bm:.3g}, Kvp <= {box.kvp[1]:g} and Kvi >= {box.kvi[0]:g} (bounds) "
+                    f"it is {crit:.3g}")
     side = "velocity" if c.startswith("vel") else "position"
     return f"no gains inside the bounds meet the {side}-loop limit together with the others"
 
@@ -441,26 +448,36 @@ def constraint_slack(lim: Limits, vel: dict, pos: dict) -> dict:
             "bw_ratio": ratio - lim.bw_ratio}
 
 
-def polish(d: Drive, box: Box, lim: Limits, g: Gains, w: np.ndarray | None = None) -> Gains:
-    """The largest Kpp near g.kpp meeting the position constraints by the exact metrics.
+def _fine(d: Drive, g: Gains) -> tuple[GridMetrics, GridMetrics]:
+    """Grid metrics of both loops on the dense grid FREQ_FINE_HZ (population of gains)."""
+    w = 2 * math.pi * FREQ_FINE_HZ
+    Lv = model.velocity_open(d, g, w)
+    Tv = Lv / (1 + Lv)
+    _, _, tx = model.mechanics(d, 1j * w)
+    Lp = np.asarray(g.kpp, float)[..., None] * Tv * tx / (1j * w)
+    Lv, Tv = (np.broadcast_to(a, Lp.shape) for a in (Lv, Tv))
+    dc = np.broadcast_to(_dc(d, g), Lp.shape[:-1])
+    return grid_metrics(Lv, Tv, w, dc), grid_metrics(Lp, Lp / (1 + Lp), w, 1.0)
 
-    The search ranks candidates by grid metrics; here 57 Kpp values from 0.88× to 1.03× are
-    evaluated with the bisection-refined metrics of :mod:`machdr.shared.margins` at once.
+
+def _dc(d: Drive, g: Gains) -> np.ndarray:
+    """|Gv| near ω = 0 (1 with an integral gain; kt·Kvp/(Bm + kt·Kvp) without)."""
+    return np.abs(model.velocity_closed(d, g, np.array([1e-5]))[..., 0])
+
+
+def polish(d: Drive, box: Box, lim: Limits, g: Gains) -> Gains:
+    """The largest Kpp near g.kpp meeting the position constraints on the dense grid.
+
+    The search ranks candidates on a 200-point grid; here 57 Kpp values from 0.88× to 1.03× are
+    checked on 3000 points at once (the final design is then evaluated exactly).
     """
-    w = 2 * math.pi * FREQ_HZ if w is None else w
-    vel = margins.metrics_from(lambda x: model.response(d, g, "velocity", False, x),
-                               lambda x: model.response(d, g, "velocity", True, x), w, True)
     ks = np.clip(float(g.kpp) * np.geomspace(0.88, 1.03, 57), *box.kpp)
-    gk = Gains(ks, float(g.kvp), float(g.kvi))
-    pos = margins.metrics_from(lambda x: model.response(d, gk, "position", False, x),
-                               lambda x: model.response(d, gk, "position", True, x), w,
-                               np.ones(ks.shape, bool))
-    bwv = float(vel.bw_hz) if np.isfinite(vel.bw_hz) else math.inf
+    vel, pos = _fine(d, Gains(ks, float(g.kvp), float(g.kvi)))
     with np.errstate(all="ignore"):
-        ok = ((pos.peak_db <= lim.pos_peak_db + _TOL["pos_peak_db"])
-              & (pos.gm_db >= lim.pos_gm_db - _TOL["pos_gm_db"])
-              & (pos.pm_deg >= lim.pos_pm_deg - _TOL["pos_pm_deg"])
-              & (bwv / pos.bw_hz >= lim.bw_ratio - _TOL["bw_ratio"]))
+        ok = ((pos.peak_db <= lim.pos_peak_db + _TOL["pos_peak_db"] / 2)
+              & (pos.gm_db >= lim.pos_gm_db - _TOL["pos_gm_db"] / 2)
+              & (pos.pm_deg >= lim.pos_pm_deg - _TOL["pos_pm_deg"] / 2)
+              & (vel.bw_hz / pos.bw_hz >= lim.bw_ratio - _TOL["bw_ratio"] / 2))
     if not np.any(ok):
         return g
     return Gains(float(ks[np.nonzero(ok)[0][-1]]), float(g.kvp), float(g.kvi))
@@ -566,14 +583,10 @@ def redesign_at(d: Drive, box: Box, lim: Limits, bw_hz: float, method: str,
 
 
 def match_bandwidth(d: Drive, box: Box, g: Gains, bw_hz: float) -> Gains:
-    """Kpp adjusted so that the exact position bandwidth equals ``bw_hz`` (interpolated
-    between 61 exact evaluations from 0.98× to 1.02×; Kvp and Kvi kept)."""
-    w = 2 * math.pi * FREQ_HZ
+    """Kpp adjusted so that the position bandwidth equals ``bw_hz`` (interpolated between 61
+    dense-grid evaluations from 0.98× to 1.02×; Kvp and Kvi kept)."""
     ks = np.clip(float(g.kpp) * np.geomspace(0.98, 1.02, 61), *box.kpp)
-    gk = Gains(ks, float(g.kvp), float(g.kvi))
-    bw = margins.metrics_from(lambda x: model.response(d, gk, "position", False, x),
-                              lambda x: model.response(d, gk, "position", True, x), w,
-                              np.ones(ks.shape, bool)).bw_hz
+    bw = _fine(d, Gains(ks, float(g.kvp), float(g.kvi)))[1].bw_hz
     ok = np.isfinite(bw)
     if np.sum(ok) < 2 or not (bw[ok].min() <= bw_hz <= bw[ok].max()):
         return g
