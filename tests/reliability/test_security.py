@@ -1,0 +1,606 @@
+"""Security: TLS with mutual authentication, per-role access control, signed recommendations.
+
+Zenoh runs for real on 127.0.0.1 (multicast scouting off, routers in-process, the hostile clients
+in a separate process) with the role configs of deploy/zenoh/*.json5, of which only placeholders
+(ports, certificate paths) and the fleet lists are filled in. Certificates are made with
+``openssl`` by the commands of deploy/zenoh/README.md.
+"""
+
+from __future__ import annotations
+
+import base64
+import datetime as dt
+import json
+import logging
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from machdr.shared import signing, zconf, zsecurity
+from machdr.shared.errors import MachdrError
+
+ROUTE_S = 0.4  # time for declarations and data to cross the router
+FLEET = {"upstream": [], "machine": ["m1", "m2"], "monitor": ["ops"], "router": ["site1"]}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# --- certificates (the README's openssl recipe) --------------------------------------------------
+
+def _openssl(*args: str, cwd: Path) -> None:
+    subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True)
+
+
+def make_ca(d: Path, name: str) -> None:
+    _openssl("req", "-x509", "-new", "-nodes", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256",
+             "-keyout", f"{name}.key", "-out", f"{name}.pem", "-days", "2", "-subj", f"/CN={name}",
+             cwd=d)
+
+
+def make_cert(d: Path, ca: str, cn: str) -> None:
+    """A certificate for ``cn`` (router, agent-<m>, monitor-<n>, cloud), signed by ``ca``."""
+    (d / f"{cn}.ext").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n"
+                                 "extendedKeyUsage=serverAuth,clientAuth\n"
+                                 "basicConstraints=critical,CA:FALSE\n")
+    _openssl("req", "-new", "-nodes", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256",
+             "-keyout", f"{cn}.key", "-out", f"{cn}.csr", "-subj", f"/CN={cn}", cwd=d)
+    _openssl("x509", "-req", "-in", f"{cn}.csr", "-CA", f"{ca}.pem", "-CAkey", f"{ca}.key",
+             "-CAcreateserial", "-out", f"{cn}.pem", "-days", "2", "-extfile", f"{cn}.ext", cwd=d)
+
+
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("pki")
+    make_ca(d, "fleet-ca")
+    make_ca(d, "other-ca")
+    for cn in ("router-cloud", "router-site1", "cloud", "agent-m1", "agent-m2", "monitor-ops"):
+        make_cert(d, "fleet-ca", cn)
+    make_cert(d, "other-ca", "agent-m1-forged")  # right name, wrong CA
+    return d
+
+
+# --- role configs ----------------------------------------------------------------------------------
+
+def router_config(pki: Path, port: int, name: str = "cloud", **each) -> zenoh.Config:
+    lists = {**FLEET, **each}
+    return zsecurity.load_role("router", {
+        "LISTEN_HOST": "127.0.0.1", "LISTEN_PORT": port, "CA_CERT": pki / "fleet-ca.pem",
+        "ROUTER_CERT": pki / f"router-{name}.pem", "ROUTER_KEY": pki / f"router-{name}.key"}, lists)
+
+
+def agent_config(pki: Path, port: int, machine: str, ca: str = "fleet-ca", cert: str | None = None):
+    cert = cert or f"agent-{machine}"
+    return zsecurity.load_role("agent", {
+        "ROUTER_HOST": "localhost", "ROUTER_PORT": port, "CA_CERT": pki / f"{ca}.pem",
+        "AGENT_CERT": pki / f"{cert}.pem", "AGENT_KEY": pki / f"{cert}.key"})
+
+
+def monitor_config(pki: Path, port: int, name: str = "ops"):
+    return zsecurity.load_role("monitor", {
+        "ROUTER_HOST": "localhost", "ROUTER_PORT": port, "CA_CERT": pki / "fleet-ca.pem",
+        "MONITOR_CERT": pki / f"monitor-{name}.pem", "MONITOR_KEY": pki / f"monitor-{name}.key"})
+
+
+def drain(sub) -> list[tuple[str, bytes]]:
+    out = []
+    while (s := sub.try_recv()) is not None:
+        out.append((str(s.key_expr), s.payload.to_bytes()))
+    return out
+
+
+class Sessions:
+    """Opened sessions, closed in reverse order whatever happens."""
+
+    def __init__(self):
+        self.opened: list[zenoh.Session] = []
+
+    def open(self, config: zenoh.Config) -> zenoh.Session:
+        s = zenoh.open(config)
+        self.opened.append(s)
+        return s
+
+    def close(self) -> None:
+        for s in reversed(self.opened):
+            try:
+                s.close()
+            except Exception:
+                pass
+
+
+@pytest.fixture
+def sessions():
+    ss = Sessions()
+    try:
+        yield ss
+    finally:
+        ss.close()
+
+
+# --- 0. the role files ------------------------------------------------------------------------------
+
+def test_role_files_resolve_and_refuse_mistakes(pki, tmp_path):
+    cfg = router_config(pki, 7447)
+    acl = json.loads(cfg.get_json("access_control"))
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+    cns = {cn for s in acl["subjects"] for cn in s["cert_common_names"]}
+    assert cns == {"cloud", "router-site1", "monitor-ops", "agent-m1", "agent-m2"}
+    tls = json.loads(cfg.get_json("transport/link/tls"))
+    assert tls["enable_mtls"] is True and json.loads(cfg.get_json("transport/link/protocols")) == ["tls"]
+
+    agent = agent_config(pki, 7447, "m1")
+    assert json.loads(agent.get_json("listen/endpoints")) == []  # nobody can dial into an agent
+    assert json.loads(agent.get_json("connect/endpoints")) == ["tls/localhost:7447"]
+
+    with pytest.raises(zsecurity.SecurityConfigError, match=r"no value for placeholder.*\$\{AGENT_KEY\}"):
+        zsecurity.load_role("agent", {"ROUTER_HOST": "h", "ROUTER_PORT": 1, "CA_CERT": "x", "AGENT_CERT": "y"})
+    with pytest.raises(zsecurity.SecurityConfigError, match="unknown placeholder.*ROUTER_PROT"):
+        zsecurity.render_role(zsecurity.role_path("monitor"), {
+            "ROUTER_HOST": "h", "ROUTER_PORT": 1, "ROUTER_PROT": 1, "CA_CERT": "x",
+            "MONITOR_CERT": "y", "MONITOR_KEY": "z"})
+    with pytest.raises(zsecurity.SecurityConfigError, match="no list given for '// @each machine'"):
+        zsecurity.render_role(zsecurity.role_path("router"), {}, {"upstream": []})
+    with pytest.raises(MachdrError, match="cannot be used in a Zenoh key"):
+        router_config(pki, 7447, machine=["m1/**"])
+    with pytest.raises(zsecurity.SecurityConfigError, match="no such file"):
+        agent_config(pki, 7447, "m9")
+    bad = tmp_path / "typo.json5"
+    bad.write_text('{ mode: "client", tranport: {} }')
+    with pytest.raises(zsecurity.SecurityConfigError, match="unknown field `tranport`"):
+        zsecurity.load_role(bad, {})
+    wide = tmp_path / "wide.json5"
+    wide.write_text('{ mode: "router", access_control: { enabled: true, default_permission: "deny",'
+                    ' rules: [], subjects: [{ id: "anyone" }], policies: [] } }')
+    with pytest.raises(zsecurity.SecurityConfigError, match="would match every link"):
+        zsecurity.load_role(wide, {})
+    wide.write_text(wide.read_text().replace('id: "anyone"', 'id: "anyone", cert_common_names: []'))
+    with pytest.raises(zsecurity.SecurityConfigError, match="Given collection was empty"):
+        zsecurity.load_role(wide, {})  # Zenoh itself refuses an empty list
+    # What may be logged or put in MCAP metadata about a session names files, not contents.
+    s = json.dumps(zsecurity.summary(cfg))
+    assert "connect_private_key" in s and str(pki) not in s and "BEGIN" not in s
+
+
+# --- 1. TLS with mutual authentication ------------------------------------------------------------
+
+def test_mtls_admits_fleet_certificates_and_refuses_others(pki, sessions):
+    port = free_port()
+    router = sessions.open(router_config(pki, port))
+    agent = sessions.open(agent_config(pki, port, "m1"))
+    monitor = sessions.open(monitor_config(pki, port))
+    sub = monitor.declare_subscriber("machdr/**")
+    time.sleep(ROUTE_S)
+    agent.put("machdr/m1/status", b"idle")
+    time.sleep(ROUTE_S)
+    assert drain(sub) == [("machdr/m1/status", b"idle")]
+
+    def client(tls: dict, mode: str = "client") -> zenoh.Config:
+        c = zconf.config(mode, connect=[f"tls/localhost:{port}"], connect_timeout_ms=500)
+        c.insert_json5("listen/endpoints", "[]")
+        c.insert_json5("transport/link/tls", json.dumps(tls))
+        return c
+
+    ca = str(pki / "fleet-ca.pem")
+    no_cert = {"root_ca_certificate": ca}
+    forged = {"root_ca_certificate": ca, "enable_mtls": True,
+              "connect_certificate": str(pki / "agent-m1-forged.pem"),
+              "connect_private_key": str(pki / "agent-m1-forged.key")}
+    # A client's certificate is sent only with enable_mtls on its own side as well.
+    unsent = {**forged, "enable_mtls": False, "connect_certificate": str(pki / "agent-m1.pem"),
+              "connect_private_key": str(pki / "agent-m1.key")}
+    for name, tls in (("no certificate", no_cert), ("other CA", forged), ("cert not sent", unsent)):
+        # A client session fails to open: the router ends the TLS handshake.
+        t0 = time.monotonic()
+        with pytest.raises(zenoh.ZError, match="Unable to connect to any of"):
+            zenoh.open(client(tls))
+        assert time.monotonic() - t0 < 2, name
+        # A peer (how daemons connect) opens anyway, but has no router and its data goes nowhere.
+        peer = sessions.open(client(tls, "peer"))
+        peer.put("machdr/m1/status", f"from {name}".encode())
+        time.sleep(0.2)
+        assert list(peer.info.routers_zid()) == [], name
+    time.sleep(ROUTE_S)
+    assert drain(sub) == []
+    sub.undeclare()
+    del router
+
+
+# --- 2. access control per role --------------------------------------------------------------------
+
+HOSTILE = r"""
+import json, sys, time, zenoh
+from machdr.shared import zsecurity
+a = json.loads(sys.argv[1])
+base = {"ROUTER_HOST": "localhost", "ROUTER_PORT": a["port"], "CA_CERT": a["pki"] + "/fleet-ca.pem"}
+mon = zenoh.open(zsecurity.load_role("monitor", {**base, "MONITOR_CERT": a["pki"] + "/monitor-ops.pem",
+                                                 "MONITOR_KEY": a["pki"] + "/monitor-ops.key"}))
+m2 = zenoh.open(zsecurity.load_role("agent", {**base, "AGENT_CERT": a["pki"] + "/agent-m2.pem",
+                                              "AGENT_KEY": a["pki"] + "/agent-m2.key"}))
+try:
+    tok = m2.liveliness().declare_token("machdr/alive/m1")         # impersonates m1's presence
+    qbl = mon.declare_queryable("machdr/svc/m1/gains")               # monitors may not serve
+    time.sleep(0.4)
+    mon.put("machdr/m1/recommendation/XY", b"monitor-rec")
+    m2.put("machdr/m1/recommendation/XY", b"m2-rec")
+    m2.put("machdr/m1/status", b"m2-as-m1")
+    m2.put("machdr/m1/ack/capture/c1", b"m2-ack")
+    mon.put("machdr/m2/status", b"monitor-as-m2")
+    mon.delete("machdr/m1/status")
+    m2.put("machdr/m2/status", b"m2-own")                            # allowed: proves the link works
+    mon.get("machdr/svc/m2/gains", timeout=0.3)                      # allowed for a monitor
+    time.sleep(0.6)
+    print("done", flush=True)
+finally:
+    m2.close(); mon.close()
+"""
+
+
+def test_acl_only_the_cloud_recommends_and_agents_publish_only_their_own_keys(pki, sessions):
+    port = free_port()
+    cloud = sessions.open(router_config(pki, port))     # machdr-cloud hosts the router in-process
+    seen_by_cloud = cloud.declare_subscriber("machdr/**")
+    svc = cloud.declare_queryable("machdr/svc/*/gains")
+    m1 = sessions.open(agent_config(pki, port, "m1"))
+    recs = m1.declare_subscriber("machdr/m1/recommendation/**")
+    acks = m1.declare_subscriber("machdr/m1/ack/capture/*")
+    monitor = sessions.open(monitor_config(pki, port))
+    seen_by_monitor = monitor.declare_subscriber("machdr/**")
+    alive = monitor.liveliness().declare_subscriber("machdr/alive/**", history=True)
+    m1_token = m1.liveliness().declare_token("machdr/alive/m1")
+    # A cloud in its own process connects with the "cloud" certificate (add_tls on a plain config).
+    remote_cloud = sessions.open(zsecurity.add_tls(
+        zconf.config("client", connect=[f"tls/localhost:{port}"], connect_timeout_ms=3000),
+        pki / "fleet-ca.pem", pki / "cloud.pem", pki / "cloud.key"))
+    time.sleep(ROUTE_S)
+
+    proc = subprocess.run([sys.executable, "-c", HOSTILE, json.dumps({"port": port, "pki": str(pki)})],
+                          capture_output=True, text=True, timeout=20)
+    assert proc.stdout.strip() == "done", proc.stderr[-2000:]
+    queries = []
+    while (q := svc.try_recv()) is not None:
+        queries.append(str(q.key_expr))
+        q.drop()
+    m1.put("machdr/m1/recommendation/XY", b"m1-self-rec")  # an agent may not recommend, even to itself
+    m1.put("machdr/m1/status", b"m1-status")
+    cloud.put("machdr/m1/recommendation/XY", b"cloud-rec")
+    remote_cloud.put("machdr/m1/recommendation/XY", b"remote-cloud-rec")
+    remote_cloud.put("machdr/m1/ack/capture/c1", b"cloud-ack")
+    time.sleep(ROUTE_S)
+
+    # Only the cloud's recommendations and acks reach the agent; the agent's own put arrives only
+    # in its own session (Zenoh delivers locally before routing; the router never forwards it).
+    assert drain(recs) == [("machdr/m1/recommendation/XY", b"m1-self-rec"),
+                           ("machdr/m1/recommendation/XY", b"cloud-rec"),
+                           ("machdr/m1/recommendation/XY", b"remote-cloud-rec")]
+    assert drain(acks) == [("machdr/m1/ack/capture/c1", b"cloud-ack")]
+    by_cloud = drain(seen_by_cloud)
+    assert ("machdr/m2/status", b"m2-own") in by_cloud and ("machdr/m1/status", b"m1-status") in by_cloud
+    allowed = {b"m2-own", b"m1-status", b"cloud-rec", b"remote-cloud-rec", b"cloud-ack"}
+    assert {p for _, p in by_cloud} == allowed
+    assert {p for _, p in drain(seen_by_monitor)} == allowed
+    assert queries == ["machdr/svc/m2/gains"]  # the monitor's query arrived
+    # Liveliness: m1's token is seen, m2's impersonation was never forwarded.
+    tokens = [(str(s.key_expr), s.kind) for s in iter(alive.try_recv, None)]
+    assert tokens == [("machdr/alive/m1", zenoh.SampleKind.PUT)]
+    # A query from the cloud does not reach the monitor's queryable.
+    assert [r for r in cloud.get("machdr/svc/m1/gains", timeout=0.3) if r.ok] == []
+    m1_token.undeclare()
+    for s in (seen_by_cloud, svc, recs, acks, seen_by_monitor, alive):
+        s.undeclare()
+
+
+def test_acl_keeps_monitoring_history_working(pki, sessions):
+    """The monitoring stream's advanced pub/sub (cache, late joiner history) passes the ACL."""
+    import zenoh.ext as zx
+    port = free_port()
+    sessions.open(router_config(pki, port))
+    m1 = sessions.open(agent_config(pki, port, "m1"))
+    pub = zx.declare_advanced_publisher(
+        m1, "machdr/m1/monitor/Y", cache=zx.CacheConfig(max_samples=100),
+        sample_miss_detection=zx.MissDetectionConfig(heartbeat=0.5, sporadic_heartbeat=None),
+        publisher_detection=True)
+    time.sleep(0.2)
+    for i in range(10):
+        pub.put(f"{i}".encode())
+    monitor = sessions.open(monitor_config(pki, port))
+    got: list[bytes] = []
+    sub = zx.declare_advanced_subscriber(
+        monitor, "machdr/m1/monitor/*", lambda s: got.append(s.payload.to_bytes()),
+        history=zx.HistoryConfig(detect_late_publishers=True, max_samples=100),
+        recovery=zx.RecoveryConfig(heartbeat=True, periodic_queries=None), subscriber_detection=False)
+    try:
+        deadline = time.monotonic() + 2
+        while len(got) < 10 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert got == [f"{i}".encode() for i in range(10)]
+    finally:
+        sub.undeclare()
+        pub.undeclare()
+
+
+def test_fleet_of_two_routers_enforces_the_acl_at_the_edge(pki, sessions):
+    """A site router (agents connect there) linked upstream to the cloud's router."""
+    cloud_port, site_port = free_port(), free_port()
+    # Each router names the other's certificate CN (router-<name>): on the site router the link
+    # upstream is identified by the cloud router's certificate.
+    routers = ["cloud", "site1"]
+    cloud = sessions.open(router_config(pki, cloud_port, router=routers))
+    seen = cloud.declare_subscriber("machdr/**")
+    sessions.open(router_config(pki, site_port, name="site1", upstream=[f"localhost:{cloud_port}"],
+                                router=routers))
+    m1 = sessions.open(agent_config(pki, site_port, "m1"))
+    m2 = sessions.open(agent_config(pki, site_port, "m2"))
+    recs = m1.declare_subscriber("machdr/m1/recommendation/**")
+    time.sleep(0.8)  # two hops of declarations
+    m1.put("machdr/m1/status", b"m1-via-site")
+    m2.put("machdr/m1/status", b"m2-as-m1-via-site")
+    m2.put("machdr/m1/recommendation/XY", b"m2-rec-via-site")
+    cloud.put("machdr/m1/recommendation/XY", b"cloud-rec-via-site")
+    time.sleep(ROUTE_S)
+    # (the cloud's own put is delivered to its own subscriber locally, as in any session)
+    assert sorted(p for _, p in drain(seen)) == [b"cloud-rec-via-site", b"m1-via-site"]
+    assert drain(recs) == [("machdr/m1/recommendation/XY", b"cloud-rec-via-site")]
+    seen.undeclare()
+    recs.undeclare()
+
+
+# --- 3. signed recommendations ----------------------------------------------------------------------
+
+class Clock:
+    def __init__(self, t: float = 1_800_000_000.0):
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def rec_bytes(machine_id: str = "m1", seq: int = 1) -> bytes:
+    """A real Recommendation (one axis of the mcu5x machine file)."""
+    from machdr.shared import machine
+    from machdr.shared.recommendation import AxisModel, AxisRecommendation, LoopPrediction, Recommendation
+    mcu = machine.load("mcu5x")
+    ax = mcu.axes["Y"]
+    return Recommendation(
+        rec_id=f"r{seq}", machine_id=machine_id, seq=seq,
+        created_utc=dt.datetime.now(dt.timezone.utc).isoformat(),
+        axes=[AxisRecommendation(axis="Y", before=ax.gains, after=ax.gains,
+                                 model=AxisModel.from_axis("Y", ax),
+                                 predicted={"velocity": LoopPrediction(), "position": LoopPrediction()})],
+    ).to_bytes()
+
+
+@pytest.fixture(scope="module")
+def keys():
+    k = signing.generate_key()
+    return k, signing.key_id(k.public_key())
+
+
+def verifier(keys, clock, state=None):
+    k, kid = keys
+    return signing.Verifier({kid: k.public_key()}, clock=clock, state_path=state)
+
+
+def reason(fn, *args) -> str:
+    with pytest.raises(signing.SignatureError) as ei:
+        fn(*args)
+    return ei.value.reason
+
+
+def test_sign_verify_round_trip_with_a_recommendation(keys, tmp_path):
+    from machdr.shared.recommendation import Recommendation
+    k, kid = keys
+    clock = Clock()
+    payload = rec_bytes(seq=7)
+    env = signing.sign(payload, k, kid, ttl_s=300, clock=clock)
+    v = verifier(keys, clock, tmp_path / "state.json")
+    got = v.verify(env, "m1", seq=7)
+    assert got == payload and Recommendation.from_bytes(got).seq == 7
+    assert v.last_seq("m1") == 7
+
+
+def test_forged_tampered_expired_replayed_and_misdirected_are_refused(keys, tmp_path):
+    k, kid = keys
+    clock = Clock()
+    v = verifier(keys, clock, tmp_path / "state.json")
+    good = signing.sign(rec_bytes(seq=5), k, kid, ttl_s=60, clock=clock)
+
+    # Forged: signed by another key, under the configured key id, or under its own unknown id.
+    other = signing.generate_key()
+    assert reason(v.verify, signing.sign(rec_bytes(seq=5), other, kid, 60, clock=clock), "m1") == "bad_signature"
+    assert reason(v.verify, signing.sign(rec_bytes(seq=5), other, "ed25519-0000000000000000", 60,
+                                         clock=clock), "m1") == "unknown_key"
+    # Tampered: one byte of the payload changed, the envelope re-encoded.
+    env = json.loads(good)
+    raw = bytearray(base64.b64decode(env["payload_b64"]))
+    raw[len(raw) // 2] ^= 0x01
+    assert reason(v.verify, json.dumps({**env, "payload_b64": base64.b64encode(bytes(raw)).decode()}).encode(),
+                  "m1") == "bad_signature"
+    # Header fields are signed too.
+    assert reason(v.verify, json.dumps({**env, "seq": 99}).encode(), "m1") == "bad_signature"
+    assert reason(v.verify, json.dumps({**env, "expires_s": env["expires_s"] + 3600}).encode(),
+                  "m1") == "bad_signature"
+    assert reason(v.verify, good[:-5], "m1") == "malformed"
+    assert reason(v.verify, b"\xff" * 10, "m1") == "malformed"
+    # Wrong machine: a valid envelope for m2 shown to m1's agent.
+    assert reason(v.verify, signing.sign(rec_bytes("m2", 5), k, kid, 60, clock=clock), "m1") == "wrong_machine"
+    # The caller's parsed seq must be the signed one.
+    assert reason(v.verify, good, "m1", 6) == "payload_mismatch"
+    # Expired: one second past its expiry.
+    late = Clock(clock.t)
+    vl = verifier(keys, late)
+    late.t = env["expires_s"] + 1
+    assert reason(vl.verify, good, "m1") == "expired"
+    future = signing.sign(rec_bytes(seq=5), k, kid, 60, clock=Clock(clock.t + 3600))
+    assert reason(v.verify, future, "m1") == "not_yet_valid"
+
+    # None of the refusals consumed anything: the genuine envelope still passes, once.
+    assert v.verify(good, "m1") == base64.b64decode(env["payload_b64"])
+    assert reason(v.verify, good, "m1") == "replayed_nonce"
+    # Replayed with a fresh nonce but an old or equal seq (e.g. a re-signed old recommendation).
+    assert reason(v.verify, signing.sign(rec_bytes(seq=5), k, kid, 60, clock=clock), "m1") == "stale_seq"
+    assert reason(v.verify, signing.sign(rec_bytes(seq=4), k, kid, 60, clock=clock), "m1") == "stale_seq"
+    assert v.verify(signing.sign(rec_bytes(seq=6), k, kid, 60, clock=clock), "m1")
+    # A signer refuses a payload that names no machine and seq, and an unbounded lifetime.
+    with pytest.raises(signing.SignatureError, match="machine_id and seq"):
+        signing.sign(b"[1, 2]", k, kid, 60)
+    with pytest.raises(ValueError, match="ttl_s"):
+        signing.sign(rec_bytes(), k, kid, 10 * 24 * 3600)
+
+
+def test_replay_state_survives_a_restart(keys, tmp_path):
+    k, kid = keys
+    clock = Clock()
+    state = tmp_path / "replay.json"
+    first = signing.sign(rec_bytes(seq=10), k, kid, 600, clock=clock)
+    verifier(keys, clock, state).verify(first, "m1")
+    assert oct(state.stat().st_mode & 0o777) == "0o600"
+    assert not list(tmp_path.glob(".*.tmp"))  # replaced atomically, nothing left behind
+    v2 = verifier(keys, clock, state)                    # the agent restarted
+    assert v2.last_seq("m1") == 10
+    assert reason(v2.verify, first, "m1") == "replayed_nonce"
+    assert reason(v2.verify, signing.sign(rec_bytes(seq=9), k, kid, 600, clock=clock), "m1") == "stale_seq"
+    v2.verify(signing.sign(rec_bytes(seq=11), k, kid, 600, clock=clock), "m1")
+    assert verifier(keys, clock, state).last_seq("m1") == 11
+    # Nonces are forgotten once their envelope has expired anyway; the seq still guards.
+    clock.t += 601 + 30
+    v3 = verifier(keys, clock, state)
+    v3.verify(signing.sign(rec_bytes(seq=12), k, kid, 600, clock=clock), "m1")
+    assert len(json.loads(state.read_text())["nonces"]) == 1
+    # A damaged state file stops the verifier instead of silently forgetting what it saw.
+    state.write_text("{not json")
+    with pytest.raises(MachdrError, match="replay state .* is unreadable"):
+        verifier(keys, clock, state)
+
+
+_ENVELOPE: dict = {}
+
+
+def _envelope(keys) -> bytes:
+    if "b" not in _ENVELOPE:
+        k, kid = keys
+        _ENVELOPE["b"] = signing.sign(rec_bytes(seq=3), k, kid, 600, clock=Clock())
+    return _ENVELOPE["b"]
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_any_single_bit_flip_is_refused(keys, data):
+    env = _envelope(keys)
+    bit = data.draw(st.integers(0, len(env) * 8 - 1))
+    flipped = bytearray(env)
+    flipped[bit // 8] ^= 1 << (bit % 8)
+    v = verifier(keys, Clock())
+    with pytest.raises(signing.SignatureError):
+        v.verify(bytes(flipped), "m1")
+    assert v.verify(env, "m1")  # and the original still passes on a fresh verifier
+
+
+def test_every_bit_flip_of_the_signature_and_header_is_refused(keys):
+    """Exhaustive over the whole envelope (a few thousand flips): no byte is unprotected."""
+    env = _envelope(keys)
+    v = verifier(keys, Clock())
+    accepted = []
+    for bit in range(len(env) * 8):
+        b = bytearray(env)
+        b[bit // 8] ^= 1 << (bit % 8)
+        try:
+            v.verify(bytes(b), "m1")
+            accepted.append(bit)
+        except signing.SignatureError:
+            pass
+    assert accepted == []
+
+
+# --- no secrets in logs, errors, reprs or metadata -----------------------------------------------------
+
+def test_no_secret_in_logs_errors_reprs_or_metadata(keys, tmp_path, caplog):
+    k, kid = keys
+    raw = k.private_bytes_raw()
+    pem_path = tmp_path / "cloud-signing.key"
+    signing.save_private_key(k, pem_path)
+    pem = pem_path.read_text()
+    body = "".join(pem.splitlines()[1:-1])
+    secrets_ = [raw.hex(), base64.b64encode(raw).decode(), body, body[:24]]
+    assert oct(pem_path.stat().st_mode & 0o777) == "0o600"
+    assert signing.load_private_key(pem_path).private_bytes_raw() == raw
+
+    texts: list[str] = [repr(k), str(k), repr(signing.load_private_key(pem_path))]
+    caplog.set_level(logging.DEBUG)
+    clock = Clock()
+    v = verifier(keys, clock, tmp_path / "state.json")
+    env = signing.sign(rec_bytes(seq=1), k, kid, 60, clock=clock)
+    texts += [env.decode(), repr(signing.SignedEnvelope.model_validate_json(env)), repr(v)]
+    v.verify(env, "m1")
+    for bad in (env, b"junk", signing.sign(rec_bytes("m2", 2), k, kid, 60, clock=clock)):
+        try:
+            v.verify(bad, "m1")
+        except signing.SignatureError as exc:
+            texts += [str(exc), exc.oneline(), repr(exc)]
+    # Key files that are corrupt, encrypted with another password, or not Ed25519.
+    broken = tmp_path / "broken.key"
+    broken.write_text(pem.replace(body[10:20], "A" * 10))
+    enc = tmp_path / "enc.key"
+    signing.save_private_key(k, enc, password=b"correct horse")
+    for fn, args in ((signing.load_private_key, (broken,)), (signing.load_private_key, (enc, b"wrong")),
+                     (signing.load_public_key, (pem_path,)), (signing.load_private_key, (tmp_path / "none",))):
+        with pytest.raises(signing.KeyFileError) as ei:
+            fn(*args)
+        texts += [str(ei.value), ei.value.oneline(), repr(ei.value)]
+        assert ei.value.__cause__ is None and ei.value.__suppress_context__  # no chained traceback
+    texts += [r.getMessage() for r in caplog.records]
+    texts += [json.dumps(zsecurity.summary(zsecurity.load_role("router", {
+        "LISTEN_HOST": "127.0.0.1", "LISTEN_PORT": 1, "CA_CERT": pem_path, "ROUTER_CERT": pem_path,
+        "ROUTER_KEY": pem_path}, FLEET)))]
+    # MCAP metadata: a capture file written in a process holding the key carries none of it.
+    texts += [_capture_metadata(tmp_path, raw.hex())]
+    joined = "\n".join(texts)
+    assert any("refused" in r.getMessage() for r in caplog.records)
+    for s in secrets_:
+        assert s not in joined
+    assert "correct horse" not in joined
+
+
+def _capture_metadata(tmp_path: Path, secret: str) -> str:
+    """Header, metadata records and channel metadata of a capture file written while the secret
+    is in the environment (where a careless writer would pick it up), as one text."""
+    import numpy as np
+    from mcap.reader import make_reader
+
+    from machdr.shared.capturefile import CaptureWriter
+    from machdr.shared.driver import Recording
+    from machdr.shared.machine import Gains
+    from machdr.shared.messages import SIGNALS, CaptureMeta, Excitation
+
+    exc = Excitation(loop="velocity", f0_hz=1, f1_hz=200, duration_s=0.1, amplitude=1.0,
+                     amplitude_unit="rad/s", fade_s=0.01, periods=1)
+    meta = CaptureMeta(capture_id="m1-Y-sec-000001", machine_id="m1", axis="Y", axis_kind="linear",
+                       loops=["velocity"], gains=Gains(kpp=30, kvp=10, kvi=1000), driver="test",
+                       sample_rate_hz=1000.0, block_size=100, excitation={"velocity": exc},
+                       software_version="test", created_utc="2026-12-13T00:00:00Z")
+    os.environ["MACHDR_SIGNING_KEY_SECRET"] = secret
+    try:
+        w = CaptureWriter(tmp_path / "cap.mcap", meta)
+        w.add_block(Recording(axis="Y", loop="velocity", sample_rate_hz=1000.0,
+                              **{s: np.zeros(100) for s in SIGNALS}))
+        w.end_loop("velocity", False, "")
+        path = w.finish(False, "")
+    finally:
+        del os.environ["MACHDR_SIGNING_KEY_SECRET"]
+    with open(path, "rb") as fh:
+        r = make_reader(fh)
+        out = [repr(r.get_header())]
+        out += [json.dumps(m.metadata) for m in r.iter_metadata()]
+        out += [json.dumps(c.metadata) for c in r.get_summary().channels.values()]
+    assert any("m1-Y-sec-000001" in s for s in out)  # the metadata was really read
+    return "\n".join(out)
