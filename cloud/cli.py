@@ -70,12 +70,21 @@ def identify(files: Annotated[list[Path], typer.Argument(help="Capture files (.m
                  "--known-mass", help="Take every linear axis's table mass from the machine file.")] = False,
              solver: Annotated[Solver, typer.Option(help="lsq (default), pso (the paper's) or pso+lsq.")] = Solver.lsq,
              json_: JsonOpt = False) -> None:
-    """Identify each axis found in the capture files (velocity and position loops)."""
+    """Identify each axis found in the capture files (velocity and position loops).
+
+    An axis whose data cannot give a model is refused with the reason on stderr; the models of
+    the other axes are still printed (all refused: exit 1)."""
     from machdr.shared import machine as machines
 
     from . import engine
     m = machines.load(machine)
-    models = engine.identify_files(m, files, _masses(mass_kg or [], m, known_mass), solver.value)
+    refused: list = []
+    models = engine.identify_files(m, files, _masses(mass_kg or [], m, known_mass), solver.value,
+                                   refused)
+    if refused and not models:
+        raise refused[0][1]
+    for axis, exc in refused:   # the other axes' models are still printed
+        typer.echo(f"machdr-cloud: refused axis {axis}: {exc.oneline()}", err=True)
     docs = [x.as_dict() for x in models]
     if json_:
         emit_json(docs)

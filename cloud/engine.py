@@ -28,6 +28,7 @@ from . import identify as idf
 from . import tune
 
 METHODS = ("two-step", "joint")
+DISCRETE_PI = True   # the TNC (and the simulator) integrates the PI by backward Euler
 CIRCLE = {"radius_m": 1e-3, "freq_hz": 8.0}   # the paper's circular test (Section 5)
 
 
@@ -69,8 +70,10 @@ def identify_loops(machine: Machine, axis: str, loops: dict[str, LoopData],
                                 current_limit_a=ax.current_limit_a, periods=ld.periods)
         amps[loop] = ld.amplitude if ld.amplitude else _amplitude(ld.recording)
         gains[loop] = ld.gains
+    ts = 1.0 / next(iter(loops.values())).recording.sample_rate_hz
     return idf.identify_axis(axis.upper(), idf.Known.from_axis(ax, known_mt), gains, frfs,
-                             solver=solver, amplitudes=amps)
+                             solver=solver, amplitudes=amps,
+                             integrator_ts_s=ts if DISCRETE_PI else None)
 
 
 def _amplitude(rec: Recording) -> float:
@@ -79,9 +82,13 @@ def _amplitude(rec: Recording) -> float:
 
 
 def identify_captures(machine: Machine, captures: Iterable[capturefile.Capture],
-                      known_mt: dict[str, float] | None = None,
-                      solver: str = "lsq") -> list[idf.AxisModel]:
-    """One model per axis found in the captures, in machine-file axis order."""
+                      known_mt: dict[str, float] | None = None, solver: str = "lsq",
+                      refused: list | None = None) -> list[idf.AxisModel]:
+    """One model per axis found in the captures, in machine-file axis order.
+
+    ``refused``: if a list is given, axes whose data are refused are appended to it as
+    (axis, IdentificationRefused) and left out; otherwise the first refusal is raised.
+    """
     caps = list(captures)
     for cap in caps:
         if cap.meta.machine_id != machine.id:
@@ -89,8 +96,15 @@ def identify_captures(machine: Machine, captures: Iterable[capturefile.Capture],
                              f"not {machine.id!r}", hint="pass the matching --machine file")
     by_axis = loops_of(caps)
     order = [a for a in machine.axes if a in by_axis]
-    return _map(lambda a: identify_loops(machine, a, by_axis[a], (known_mt or {}).get(a), solver),
-                order)
+    def one(a):
+        try:
+            return identify_loops(machine, a, by_axis[a], (known_mt or {}).get(a), solver)
+        except idf.IdentificationRefused as exc:
+            if refused is None:
+                raise
+            refused.append((a, exc))
+            return None
+    return [x for x in _map(one, order) if x is not None]
 
 
 WORKERS = 1   # axes are independent; numpy releases the GIL in the larger array operations
@@ -106,10 +120,11 @@ def _map(fn, items):
 
 
 def identify_files(machine: Machine, paths: Iterable[str | Path],
-                   known_mt: dict[str, float] | None = None,
-                   solver: str = "lsq") -> list[idf.AxisModel]:
-    """Read capture files and identify every axis in them."""
-    return identify_captures(machine, [capturefile.read(p) for p in paths], known_mt, solver)
+                   known_mt: dict[str, float] | None = None, solver: str = "lsq",
+                   refused: list | None = None) -> list[idf.AxisModel]:
+    """Read capture files and identify every axis in them (see :func:`identify_captures`)."""
+    return identify_captures(machine, [capturefile.read(p) for p in paths], known_mt, solver,
+                             refused)
 
 
 # --- tuning ----------------------------------------------------------------------------------------

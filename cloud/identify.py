@@ -516,7 +516,8 @@ def _check_data(axis: str, frfs: dict[str, FRF]) -> None:
 
 def identify_axis(axis: str, known: Known, gains: Gains, frfs: dict[str, FRF],
                   solver: str = "lsq", pso_settings: dict | None = None,
-                  seed: int = 0, amplitudes: dict[str, float] | None = None) -> AxisModel:
+                  seed: int = 0, amplitudes: dict[str, float] | None = None,
+                  integrator_ts_s: float | None = None) -> AxisModel:
     """Identify one axis from its closed-loop FRFs measured at ``gains``.
 
     Parameters
@@ -527,9 +528,17 @@ def identify_axis(axis: str, known: Known, gains: Gains, frfs: dict[str, FRF],
     solver : "lsq" (default), "pso" (the paper's swarm alone) or "pso+lsq".
     amplitudes : excitation amplitude per loop (rad/s, m or rad); given for every loop, the
         Coulomb friction is fitted too (reported as ``friction``), else it is not modelled.
+    integrator_ts_s : sample time of a backward-Euler PI integrator (the TNC's, and the
+        simulator's): its z/(z−1) acts as Kvi/s plus Kvi·Ts/2 added to Kvp, which the fit then
+        uses (without it Je comes out low by Kvi·Ts/(2·Kvp), 0.5 % on mcu5x).
     """
     _check_data(axis, frfs)
-    space, x, data = fit(known, gains, frfs, solver, pso_settings, seed, amplitudes)
+    fit_gains = gains
+    if integrator_ts_s:
+        per = gains if isinstance(gains, dict) else {lp: gains for lp in frfs}
+        fit_gains = {lp: Gains(g.kpp, float(g.kvp) + float(g.kvi) * integrator_ts_s / 2, g.kvi)
+                     for lp, g in per.items()}
+    space, x, data = fit(known, fit_gains, frfs, solver, pso_settings, seed, amplitudes)
     der = _derived(space, x)
     err, _ = _uncertainty(space, gains, data, x)
     d = _scalar(space.drive(x[None]))

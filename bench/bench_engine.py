@@ -1,0 +1,221 @@
+"""Engine benchmark: identification accuracy and speed, tuning optimality and speed, baselines.
+
+    python -m bench engine
+
+Captures of every mcu5x axis are recorded with the simulated TNC640 (realism on: quantisation,
+noise, Coulomb friction) through the agent's planner (auto amplitude), written to MCAP, read back
+and identified; the machine is then tuned and synchronised. Baselines in the same run: the paper's
+PSO settings for identification (35 particles × 4000 iterations, one axis, extrapolated), a
+per-candidate python-control implementation of the same tuning search (a subset timed and
+extrapolated), and a dense brute-force grid for the attainable common bandwidth.
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from machdr.shared import capturefile, machine as machines, margins, model
+from machdr.shared.model import Drive, Gains
+
+TARGET = {"je_bm_pct": 1.0, "groups_pct": 2.0, "bw_pct": 1.0, "wall_s": 1.0}
+
+
+def record(m, out: Path, realism: bool = True, seed: int = 7) -> list[Path]:
+    """Velocity- and position-loop captures of every axis, one MCAP file per axis."""
+    from machdr.agent.capture import plan_capture, run
+    from machdr.agent.config import AgentConfig
+    from machdr.simulator.tnc640 import SimulatedTNC640
+    cfg, paths = AgentConfig(), []
+    with SimulatedTNC640(m, realism=realism, seed=seed) as sim:
+        for n in m.axes:
+            plan = plan_capture(m, n, ["velocity", "position"], cfg, sim.read_gains(n),
+                                sim.read_state(n).position)
+            paths.append(run(sim, plan, out).path)
+    return paths
+
+
+def truth(ax) -> dict:
+    p, r2 = ax.plant, ax.r_m_rad ** 2
+    if ax.kind != "linear":
+        return {"je": p.jm, "be": p.bm}
+    return {"je": p.jm + p.mt * r2, "be": p.bm + p.ct * r2, "k_mt": p.k / p.mt,
+            "ct_mt": p.ct / p.mt, "k": p.k, "ct": p.ct}
+
+
+def errors_pct(model_doc: dict, ax) -> dict:
+    t = truth(ax)
+    got = {"je": model_doc["effective"]["jm"], "be": model_doc["effective"]["bm"]}
+    if model_doc["groups"]:
+        got.update(k_mt=model_doc["groups"]["k_mt"], ct_mt=model_doc["groups"]["ct_mt"])
+    if model_doc["mt_source"] == "given":
+        got.update(k=model_doc["params"]["k"], ct=model_doc["params"]["ct"])
+    return {k: 100 * (got[k] - t[k]) / t[k] for k in got if t.get(k)}
+
+
+def brute_force(d: Drive, box, lim, n_vel: int = 50, n_kpp: int = 60) -> float:
+    """Best position bandwidth on a dense (Kvp, Kvi, Kpp) grid with shared.margins metrics."""
+    from machdr.cloud import tune
+    w = 2 * math.pi * np.geomspace(0.2, 4000.0, 600)
+    kvp, kvi = (a.ravel() for a in np.meshgrid(np.geomspace(*box.kvp, n_vel),
+                                                 np.geomspace(*box.kvi, n_vel), indexing="ij"))
+    gv = Gains(1.0, kvp, kvi)
+    vel = margins.metrics_from(lambda x: model.response(d, gv, "velocity", False, x),
+                               lambda x: model.response(d, gv, "velocity", True, x), w,
+                               np.ones(kvp.shape, bool))
+    ok_v = ((vel.peak_db <= lim.vel_peak_db + 2e-3) & (vel.gm_db >= lim.vel_gm_db - 0.01)
+            & (vel.pm_deg >= lim.vel_pm_deg - 0.05))
+    best = 0.0
+    kvp, kvi, bwv = kvp[ok_v], kvi[ok_v], vel.bw_hz[ok_v]
+    for k in np.geomspace(*box.kpp, n_kpp):
+        g = Gains(np.full(kvp.shape, k), kvp, kvi)
+        pos = margins.metrics_from(lambda x: model.response(d, g, "position", False, x),
+                                   lambda x: model.response(d, g, "position", True, x), w,
+                                   np.ones(kvp.shape, bool))
+        ok = ((pos.peak_db <= lim.pos_peak_db + 2e-3) & (pos.gm_db >= lim.pos_gm_db - 0.01)
+              & (pos.pm_deg >= lim.pos_pm_deg - 0.05) & (bwv / pos.bw_hz >= lim.bw_ratio - 1e-3))
+        if np.any(ok):
+            best = max(best, float(np.nanmax(pos.bw_hz[ok])))
+    _ = tune
+    return best
+
+
+def control_per_candidate(d: Drive, n: int = 20) -> float:
+    """Seconds per candidate of a straightforward python-control evaluation (build the loops,
+    margins of both, peaks on a 400-point response, bandwidth)."""
+    import control as ct
+
+    from machdr.cloud.engine import control_loops
+    w = 2 * math.pi * np.geomspace(0.2, 4000.0, 400)
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    for _ in range(n):
+        g = Gains(float(rng.uniform(20, 100)), float(rng.uniform(5, 20)), float(rng.uniform(300, 2000)))
+        lv, lp = control_loops(d, g)
+        for L in (lv, lp):
+            ct.stability_margins(L)
+            T = ct.feedback(L, 1)
+            np.abs(ct.frequency_response(T, w).magnitude).max()
+            ct.bandwidth(T)
+    return (time.perf_counter() - t0) / n
+
+
+def main() -> bool:
+    from machdr.cloud import engine, tune
+    ok = True
+    m = machines.load("mcu5x")
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        paths = record(m, Path(tmp))
+        t_rec = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        caps = [capturefile.read(p) for p in paths]
+        t_read = time.perf_counter() - t0
+    print(f"captures: {len(paths)} files recorded in {t_rec:.2f} s, read in {t_read:.2f} s "
+          "(not counted below)")
+
+    # --- identification quality ---------------------------------------------------------------
+    engine.identify_captures(m, caps, refused=[])            # warm-up (imports, caches)
+    for label, mt in (("Mt unknown", None),
+                      ("Mt given", {n: a.plant.mt for n, a in m.axes.items() if a.kind == "linear"})):
+        refused: list = []
+        models = engine.identify_captures(m, caps, mt, refused=refused)
+        print(f"identification, {label}:")
+        for x in models:
+            e = errors_pct(x.as_dict(), m.axes[x.axis])
+            print(f"  {x.axis} ({x.kind}, mt {x.mt_source}): " +
+                  ", ".join(f"{k} {v:+.2f} %" for k, v in e.items()) +
+                  f"; fit {x.fit_error:.3f}, coherence {x.coherence_mean:.2f}")
+            if x.kind == "linear":
+                for k, v in e.items():
+                    lim = TARGET["je_bm_pct"] if k in ("je", "be") else TARGET["groups_pct"]
+                    if abs(v) > lim:
+                        print(f"    TARGET MISSED: {x.axis} {k} {v:+.2f} % (target ±{lim} %)")
+                        ok = False
+        for a, exc in refused:
+            print(f"  {a}: refused — {exc}")
+
+    # --- speed: identification of all axes + synchronised tuning -------------------------------
+    times = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        refused = []
+        models = engine.identify_captures(m, caps, refused=refused)
+        t1 = time.perf_counter()
+        docs = [x.as_dict() for x in models]
+        got = {d["axis"] for d in docs}
+        docs += [{"axis": n, "kind": a.kind, "params": {"jm": a.plant.jm, "bm": a.plant.bm}}
+                 for n, a in m.axes.items() if n not in got and a.kind == "rotary"]
+        doc = engine.tune_machine(m, docs, verify=False, circle=False)
+        t2 = time.perf_counter()
+        times.append((t1 - t0, t2 - t1, t2 - t0))
+    ti, tt, tw = min(times, key=lambda x: x[2])
+    print(f"wall: identification {ti:.3f} s + tuning {tt:.3f} s = {tw:.3f} s "
+          f"(best of 3; target < {TARGET['wall_s']} s; refused axes tuned on the machine plant)")
+    if tw > TARGET["wall_s"]:
+        print("  TARGET MISSED: wall time")
+        ok = False
+
+    # --- baseline: the paper's PSO settings for identification (one axis) ----------------------
+    lin = [c for c in caps if c.meta.axis == "X"]
+    t0 = time.perf_counter()
+    px = engine.identify_captures(m, lin, solver="pso")[0]
+    t_pso = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    lx = engine.identify_captures(m, lin)[0]
+    t_lsq = time.perf_counter() - t0
+    print(f"identification of X: lsq {t_lsq:.3f} s, paper's PSO (35 × 4000 per stage) {t_pso:.2f} s "
+          f"→ {t_pso / t_lsq:.0f}× ; cost ratio (fit error) PSO/lsq "
+          f"{px.fit_error / lx.fit_error:.3f}; X errors PSO: " +
+          ", ".join(f"{k} {v:+.2f} %" for k, v in errors_pct(px.as_dict(), m.axes['X']).items()))
+
+    # --- tuning optimality against a dense brute-force grid (machine plant) -------------------
+    doc = engine.tune_machine(m, None, verify=True, circle=False)
+    plants = engine.drives(m)
+    bests, evals = {}, 0
+    t0 = time.perf_counter()
+    for n, ax in m.axes.items():
+        d = plants[n][0]
+        t = m.tuning_for(n)
+        box = tune.Box.of(ax, t, ax.gains)
+        at = tune.tune_axis(d, box, tune.Limits.from_tuning(t))
+        evals += at.evaluations
+        bests[n] = (at.best().bw_hz, brute_force(d, box, at.limits), at.relaxed)
+    t_bf = time.perf_counter() - t0
+    for n, (ours, bf, rel) in bests.items():
+        note = f" (under relaxed {', '.join(r['constraint'] + '=' + str(r['needed']) for r in rel)})" if rel else ""
+        print(f"  {n}: engine best BWpos {ours:.3f} Hz, brute force {bf:.3f} Hz, "
+              f"{100 * (ours / bf - 1):+.2f} %{note}")
+    grp_ours = doc["groups"][0]["bw_hz"]
+    grp_bf = min(b for _, b, _ in bests.values())
+    print(f"common bandwidth: engine {grp_ours:.3f} Hz, brute force {grp_bf:.3f} Hz "
+          f"({100 * (grp_ours / grp_bf - 1):+.2f} %; brute force took {t_bf:.1f} s)")
+    if grp_ours < grp_bf * (1 - TARGET["bw_pct"] / 100):
+        print("  TARGET MISSED: common bandwidth")
+        ok = False
+    for a in doc["axes"]:
+        broken = [i["constraint"] for i in a["infeasible"]]
+        if not a["verified"]["agree"]:
+            print(f"  TARGET MISSED: {a['axis']}: python-control disagrees {a['verified']['diff']}")
+            ok = False
+        print(f"  {a['axis']}: after {a['after']}, reported infeasible {broken or 'none'}, "
+              f"python-control agrees: {a['verified']['agree']}")
+    two = {a["axis"]: a["methods"]["two-step"]["bw_hz"] for a in doc["axes"]}
+    joint = {a["axis"]: a["methods"]["joint"]["bw_hz"] for a in doc["axes"]}
+    print("two-step vs joint BWpos (Hz): " +
+          ", ".join(f"{n} {two[n]:.2f}/{joint[n]:.2f}" for n in two))
+
+    # --- baseline: per-candidate python-control search -------------------------------------------
+    per = control_per_candidate(plants["X"][0])
+    print(f"python-control per candidate: {1e3 * per:.1f} ms; the engine's search evaluated "
+          f"{evals} candidates for 5 axes → {per * evals:.1f} s with python-control vs "
+          f"{tt:.3f} s here ({per * evals / tt:.0f}×; paper: 200–513 s per machine)")
+    return ok
+
+
+if __name__ == "__main__":
+    main()
