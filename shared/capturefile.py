@@ -148,8 +148,11 @@ class CaptureWriter:
                                    hint="the driver returned an inconsistent block")
         fs = self.meta.sample_rate_hz
         t0 = st.t0_ns + int(round(st.n * 1e9 / fs))
-        block = SeriesBlock(loop=rec.loop, seq=st.seq, start=st.n, t0_ns=t0, sample_rate_hz=fs,
-                            **{s: arrays[s].tolist() for s in SIGNALS})
+        # model_construct: the values are ours and already typed (floats from numpy); validating
+        # 5000 floats per block would double the write time
+        block = SeriesBlock.model_construct(loop=rec.loop, seq=st.seq, start=st.n, t0_ns=t0,
+                                            sample_rate_hz=fs,
+                                            **{s: arrays[s].tolist() for s in SIGNALS})
         self._put(series_topic(self.meta.axis, rec.loop), SeriesBlock, block, t0, st.seq)
         if self._step:
             self._plot(rec.loop, st, arrays, n)
@@ -164,12 +167,14 @@ class CaptureWriter:
         fs = self.meta.sample_rate_hz
         first = (-st.n) % self._step
         topic = plot_topic(self.meta.axis, loop)
-        for i in range(first, n, self._step):
+        idx = np.arange(first, n, self._step)
+        cols = [arrays[s][idx].tolist() for s in SIGNALS]
+        for j, i in enumerate(idx.tolist()):
             k = st.n + i
-            vals = {s: float(arrays[s][i]) for s in SIGNALS}
             t_ns = st.t0_ns + int(round(k * 1e9 / fs))
-            self._put(topic, PlotSample, PlotSample(loop=loop, t_s=k / fs, **vals), t_ns,
-                      k // self._step)
+            msg = PlotSample.model_construct(loop=loop, t_s=k / fs,
+                                             **{s: cols[c][j] for c, s in enumerate(SIGNALS)})
+            self._put(topic, PlotSample, msg, t_ns, k // self._step)
 
     def end_loop(self, loop: str, aborted: bool, reason: str = "") -> LoopEnd:
         if loop not in self._loops:
@@ -247,6 +252,7 @@ class Capture:
 class _Blocks:
     def __init__(self):
         self.blocks: list[SeriesBlock] = []
+        self.n = 0          # samples in the contiguous blocks so far
         self.broken = ""  # why the series stopped being contiguous
 
 
@@ -339,7 +345,7 @@ def _message(path, rec, channels, schemas, meta, end, series):
         b = series.setdefault(blk.loop, _Blocks())
         if not b.broken:
             want_seq = len(b.blocks)
-            want_start = sum(len(x.command) for x in b.blocks)
+            want_start = b.n
             lens = {len(getattr(blk, s)) for s in SIGNALS}
             if blk.seq != want_seq or blk.start != want_start:
                 b.broken = f"block {blk.seq} starts at {blk.start}, expected {want_seq}/{want_start}"
@@ -347,6 +353,7 @@ def _message(path, rec, channels, schemas, meta, end, series):
                 b.broken = f"block {blk.seq} is inconsistent (lengths/rate/loop)"
             else:
                 b.blocks.append(blk)
+                b.n += len(blk.command)
     return meta, end
 
 
