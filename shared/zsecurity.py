@@ -116,7 +116,8 @@ def _expand_each(text: str, each: Mapping[str, Iterable[str]], source: str) -> s
             block, name = [], m.group(1)
             if name not in each:
                 raise SecurityConfigError(f"{source}:{n}: no list given for '// @each {name}'",
-                                          hint=f"pass each={{'{name}': [...]}} (may be empty)")
+                                          hint=f"give the list, possibly empty: each={{'{name}': [...]}} "
+                                               f"or --each {name}=a,b")
             used.add(name)
         elif _END.match(line):
             if block is None:

@@ -507,7 +507,7 @@ def test_any_single_bit_flip_is_refused(keys, data):
 
 
 def test_every_bit_flip_of_the_signature_and_header_is_refused(keys):
-    """Exhaustive over the whole envelope (a few thousand flips): no byte is unprotected."""
+    """Exhaustive over the whole envelope (about 10,000 flips): no byte is unprotected."""
     env = _envelope(keys)
     v = verifier(keys, Clock())
     accepted = []
