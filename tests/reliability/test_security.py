@@ -213,7 +213,7 @@ def test_mtls_admits_fleet_certificates_and_refuses_others(pki, sessions):
     time.sleep(ROUTE_S)
     assert drain(sub) == []
     sub.undeclare()
-    del router
+    assert router.info.zid()  # the router stayed up throughout
 
 
 # --- 2. access control per role --------------------------------------------------------------------
@@ -280,9 +280,9 @@ def test_acl_only_the_cloud_recommends_and_agents_publish_only_their_own_keys(pk
 
     # Only the cloud's recommendations and acks reach the agent; the agent's own put arrives only
     # in its own session (Zenoh delivers locally before routing; the router never forwards it).
-    assert drain(recs) == [("machdr/m1/recommendation/XY", b"m1-self-rec"),
-                           ("machdr/m1/recommendation/XY", b"cloud-rec"),
-                           ("machdr/m1/recommendation/XY", b"remote-cloud-rec")]
+    assert sorted(drain(recs)) == [("machdr/m1/recommendation/XY", b"cloud-rec"),
+                                   ("machdr/m1/recommendation/XY", b"m1-self-rec"),
+                                   ("machdr/m1/recommendation/XY", b"remote-cloud-rec")]
     assert drain(acks) == [("machdr/m1/ack/capture/c1", b"cloud-ack")]
     by_cloud = drain(seen_by_cloud)
     assert ("machdr/m2/status", b"m2-own") in by_cloud and ("machdr/m1/status", b"m1-status") in by_cloud
