@@ -548,10 +548,14 @@ def identify_axis(axis: str, known: Known, gains: Gains, frfs: dict[str, FRF],
     fit_error = float(math.sqrt(np.sum(r[:n] ** 2 + r[n:] ** 2) / np.sum(wts ** 2)))
     coh_mean = float(np.mean(np.concatenate([dd.coherence for dd in data])))
     warnings: list[str] = []
+    dtau = _delay_mismatch_s(space, gains, data, x)
     if fit_error > REFUSE_FIT_ERROR:
+        why = (f"; its phase suggests {1e6 * dtau:+.0f} µs more dead time than delay_s"
+               if abs(dtau) > max(0.2 * known.delay_s, 20e-6) else "")
         raise IdentificationRefused(
             f"{axis}: the linear model does not fit the measured FRF (weighted RMS error "
-            f"{fit_error:.2f} > {REFUSE_FIT_ERROR}); the response is not linear enough to identify",
+            f"{fit_error:.2f} > {REFUSE_FIT_ERROR}){why}; the response is not linear enough "
+            "to identify",
             hint="re-record with a larger amplitude: the excitation may be below the speed "
                  "resolution or dominated by friction")
     one = lambda v: float(np.asarray(v).ravel()[0])  # noqa: E731
@@ -621,7 +625,6 @@ def identify_axis(axis: str, known: Known, gains: Gains, frfs: dict[str, FRF],
                             "check the given table mass")
     elif linear:
         warnings.append("no position-loop capture: the table (K, Ct) is not identified")
-    dtau = _delay_mismatch_s(space, gains, data, x)
     if abs(dtau) > max(0.2 * known.delay_s, 20e-6):
         warnings.append(f"the phase suggests {1e6 * dtau:+.0f} µs more dead time than the "
                         f"machine file's delay_s ({1e6 * known.delay_s:.0f} µs)")

@@ -130,6 +130,8 @@ def _segments(mask: np.ndarray):
 def _reduce(shape, rows, vals, fn, fill):
     out = np.full(shape, fill, float)
     if vals.size:
+        if shape == ():      # a single system: plain reduction
+            return np.asarray(fn.reduce(np.append(vals, fill)))
         fn.at(out, rows, vals)
     return out
 
@@ -381,12 +383,12 @@ def relaxation(d: Drive, box: Box, lim: Limits) -> tuple[Limits, list[dict], int
     new, report = {}, []
     for c, v in need.items():
         sign = -1 if c in ("vel_gm_db", "vel_pm_deg", "pos_gm_db", "pos_pm_deg", "bw_ratio") else 1
-        pad = 2 * _TOL[c]
-        value = getattr(lim, c) + sign * (v + _TOL[c] + pad)
-        new[c] = value
-        report.append({"constraint": c, "limit": getattr(lim, c),
-                       "needed": round(value, 3) if abs(value) > 1e-3 else value,
-                       "relaxed_by": round(v + _TOL[c] + pad, 4),
+        # reported: what the delivered design meets (search tolerance included), rounded outwards
+        value = getattr(lim, c) + sign * (v + 3 * _TOL[c])
+        shown = (math.ceil(value * 1000) if sign > 0 else math.floor(value * 1000)) / 1000
+        new[c] = shown - sign * _TOL[c]        # the search adds its tolerance back
+        report.append({"constraint": c, "limit": getattr(lim, c), "needed": shown,
+                       "relaxed_by": round(abs(shown - getattr(lim, c)), 4),
                        "reason": _why(c, d, box)})
     return lim.relaxed(**new), report, evals
 

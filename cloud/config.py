@@ -1,0 +1,116 @@
+"""cloud.toml: the cloud service's configuration, validated once; unknown keys are errors.
+
+Relative paths are relative to the config file's folder. Without a file, :func:`default` hosts a
+router on tcp/127.0.0.1:7447, keeps its data under ./machdr-data and knows the built-in mcu5x.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from machdr.shared.errors import ConfigError
+from machdr.shared.machine import BUILTIN, describe
+
+Pos = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class CloudSection(_Strict):
+    """[cloud]"""
+
+    data_dir: str = "machdr-data"
+    workers: Annotated[int, Field(ge=1, le=64)] = 2
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+
+
+class ZenohSection(_Strict):
+    """[zenoh]: host a router in-process (``listen``) or join an existing one (``connect``)."""
+
+    listen: list[str] = ["tcp/127.0.0.1:7447"]
+    connect: list[str] = []
+    lease_ms: int | None = Field(2000, gt=0)
+
+    @model_validator(mode="after")
+    def _endpoints(self) -> "ZenohSection":
+        if not self.listen and not self.connect:
+            raise ValueError("give listen (in-process router) or connect (existing router)")
+        for e in self.listen + self.connect:
+            if "/" not in e or e.split("/", 1)[0] not in ("tcp", "udp", "tls", "quic", "unixsock-stream"):
+                raise ValueError(f"endpoint {e!r} must look like tcp/127.0.0.1:7447")
+        return self
+
+
+class TuningSection(_Strict):
+    """[tuning]"""
+
+    method: Literal["auto", "two-step", "joint"] = "auto"
+    auto_tune: bool = Field(True, description="tune a group as soon as all its axes have models")
+    drift_threshold: Annotated[float, Field(gt=0, lt=1)] = Field(
+        0.05, description="relative change of an identified group that flags drift")
+
+
+class MachineEntry(_Strict):
+    """[machines.<id>]: where the cloud finds a machine's description."""
+
+    file: str
+    mass_kg: dict[str, Pos] = Field({}, description="known table masses per linear axis")
+
+
+class MonitorSection(_Strict):
+    """[monitor]: how monitoring streams are summarised into the history."""
+
+    summary_s: Pos = 10.0
+
+
+class CloudConfig(_Strict):
+    cloud: CloudSection = CloudSection()
+    zenoh: ZenohSection = ZenohSection()
+    tuning: TuningSection = TuningSection()
+    monitor: MonitorSection = MonitorSection()
+    machines: dict[str, MachineEntry] = {}
+    base_dir: str = Field(".", exclude=True)
+
+    def path(self, p: str) -> Path:
+        q = Path(p).expanduser()
+        return q if q.is_absolute() else Path(self.base_dir) / q
+
+    def machine_spec(self, machine_id: str) -> str | None:
+        """The machine file for an id: configured, else a built-in of that name, else None."""
+        if machine_id in self.machines:
+            f = self.machines[machine_id].file
+            return f if f in BUILTIN else str(self.path(f))
+        return machine_id if machine_id in BUILTIN else None
+
+
+def parse(data: dict, source: str = "<cloud.toml>", base_dir: str = ".") -> CloudConfig:
+    if "base_dir" in data:
+        raise ConfigError(f"{source}: base_dir: unknown key (a typo?)")
+    try:
+        return CloudConfig.model_validate({**data, "base_dir": base_dir})
+    except ValidationError as exc:
+        raise ConfigError(describe(exc, source),
+                          hint="fix the named key; see deploy/cloud.toml for every key") from None
+
+
+def load(path: str | Path) -> CloudConfig:
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"cloud config {str(path)!r} not found",
+                          hint="give a TOML file, e.g. deploy/cloud.toml")
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}",
+                          hint="check quoting and brackets at the position given") from None
+    return parse(data, str(p), str(p.parent))
+
+
+def default() -> CloudConfig:
+    return CloudConfig()

@@ -1,0 +1,181 @@
+"""The cloud's work between ingest and recommendation: identify fresh axes, tune complete groups.
+
+Runs in the daemon's worker pool (never on a Zenoh callback thread). Every step reads its inputs
+from the history and writes its result there first, so a crash repeats at most the step it
+interrupted (``jobs`` table), and a step whose inputs have not changed is skipped.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import logging
+import math
+import uuid
+from pathlib import Path
+
+from machdr.shared import capturefile
+from machdr.shared import machine as machines
+from machdr.shared.errors import MachdrError
+from machdr.shared.machine import Gains, Machine
+from machdr.shared.recommendation import (AxisModel, AxisRecommendation, GroupBandwidth,
+                                          LoopPrediction, Recommendation)
+
+from . import engine
+from .config import CloudConfig
+from .store import Store
+
+log = logging.getLogger("machdr.cloud.pipeline")
+
+
+class Pipeline:
+    """Identification and tuning over the history; pure functions of what is stored."""
+
+    def __init__(self, cfg: CloudConfig, store: Store, data_dir: Path):
+        self.cfg, self.store, self.data_dir = cfg, store, Path(data_dir)
+        self._machines: dict[str, Machine] = {}
+
+    def machine(self, machine_id: str) -> Machine | None:
+        """The machine description for an id (cached); None if the cloud does not know it."""
+        if machine_id not in self._machines:
+            spec = self.cfg.machine_spec(machine_id)
+            if spec is None:
+                return None
+            m = machines.load(spec)
+            if m.id != machine_id:
+                raise MachdrError(f"machine file {spec} has id {m.id!r}, expected {machine_id!r}")
+            self._machines[machine_id] = m
+        return self._machines[machine_id]
+
+    # --- identification -------------------------------------------------------------------
+    def fresh_inputs(self, machine_id: str, axis: str) -> list[dict] | None:
+        """The newest complete capture of each loop, if both loops exist and are not yet modelled."""
+        last: dict[str, dict] = {}
+        for c in self.store.captures(machine_id, axis):
+            if not c["aborted"]:
+                for loop in c["loops"]:
+                    last[loop] = c
+        if not {"velocity", "position"} <= set(last):
+            return None
+        chosen = sorted({c["capture_id"]: c for c in last.values()}.values(),
+                        key=lambda c: c["received_at"])
+        prev = self.store.latest_models(machine_id).get(axis)
+        if prev and set(prev["capture_ids"]) == {c["capture_id"] for c in chosen}:
+            return None
+        return chosen
+
+    def identify(self, machine_id: str, axis: str) -> dict | None:
+        """Identify ``axis`` from its freshest captures and store the model; None if nothing new."""
+        m = self.machine(machine_id)
+        inputs = self.fresh_inputs(machine_id, axis) if m else None
+        if not inputs:
+            return None
+        caps = [capturefile.read(self.data_dir / c["path"]) for c in inputs]
+        masses = self.cfg.machines[machine_id].mass_kg if machine_id in self.cfg.machines else {}
+        refused: list = []
+        models = engine.identify_captures(m, caps, known_mt=masses, refused=refused)
+        if refused:
+            a, exc = refused[0]
+            log.warning("%s/%s: identification refused: %s", machine_id, a, exc)
+            return {"refused": str(exc)}
+        doc = models[0].as_dict()
+        prev = self.store.latest_models(machine_id).get(axis)
+        drift = self.drift(prev["model"] if prev else None, doc)
+        mid = self.store.add_model(machine_id, axis, [c["capture_id"] for c in inputs], doc, drift)
+        if drift.get("flag"):
+            log.warning("%s/%s: drift: %s", machine_id, axis, drift["message"])
+        return {"model_id": mid, "model": doc, "drift": drift}
+
+    def drift(self, old: dict | None, new: dict) -> dict:
+        """Relative change of the identifiable groups since the last model (paper: 'stiffness
+        has changed'); flagged beyond ``tuning.drift_threshold``."""
+        if not old:
+            return {}
+        changes = {}
+        for key in ("jm", "bm"):
+            a, b = old["params"].get(key), new["params"].get(key)
+            if a and b is not None:
+                changes[key] = b / a - 1
+        for key in ("natural_hz", "wn_rad_s", "k_over_mt"):
+            a, b = (old.get("groups") or {}).get(key), (new.get("groups") or {}).get(key)
+            if a and b is not None:
+                changes[key] = b / a - 1
+        if not changes:
+            return {}
+        worst = max(changes, key=lambda k: abs(changes[k]))
+        flag = abs(changes[worst]) > self.cfg.tuning.drift_threshold
+        word = "down" if changes[worst] < 0 else "up"
+        return {"flag": flag, "changes": changes,
+                "message": f"{worst} {word} {abs(changes[worst]) * 100:.1f} % since the last model"}
+
+    # --- tuning ---------------------------------------------------------------------------
+    def group_of(self, machine: Machine, axis: str) -> list[str]:
+        return next(g for g in machine.groups() if axis in g)
+
+    def tune(self, machine_id: str, axis: str) -> Recommendation | None:
+        """Tune the sync group of ``axis`` if every member has a model newer than the last
+        recommendation; store and return the recommendation (None if nothing to do)."""
+        m = self.machine(machine_id)
+        if m is None:
+            return None
+        group = self.group_of(m, axis)
+        latest = self.store.latest_models(machine_id)
+        if any(a not in latest for a in group):
+            return None
+        ids = sorted(latest[a]["model_id"] for a in group)
+        done = [r for r in self.store.recommendations(machine_id) if r["payload"].get("_group") == group]
+        if done and done[-1]["payload"].get("_model_ids") == ids:
+            return None   # nothing new since the last recommendation of this group
+        sub = _subset(m, group)
+        doc = engine.tune_machine(sub, models=[latest[a]["model"] for a in group],
+                                  method=self.cfg.tuning.method, verify=True, circle=True)
+        reason = "; ".join(f"{a}: {latest[a]['drift']['message']}" for a in group
+                           if latest[a]["drift"].get("flag")) or "new identification"
+        rec = self.recommendation(sub, doc, reason)
+        payload = {**rec.model_dump(mode="json"), "_group": group, "_model_ids": ids, "_doc": doc}
+        bw = doc["groups"][0]["bw_hz"] if doc.get("groups") else None
+        self.store.add_recommendation(rec.rec_id, machine_id, bw, payload)
+        return rec
+
+    def recommendation(self, m: Machine, doc: dict, reason: str) -> Recommendation:
+        """Turn the tuner's document into the wire message (with the model it used)."""
+        seq = len(self.store.recommendations(m.id)) + 1
+        axes = []
+        for a in doc["axes"]:
+            md = a["model"]
+            model = AxisModel(axis=a["axis"], kind=md["kind"], jm=md["jm"], bm=md["bm"],
+                              mt=md.get("mt"), ct=md.get("ct"), k=md.get("k"), kt=md["kt"],
+                              r_m_rad=md["r"], current_loop_hz=md["current_loop_hz"],
+                              delay_s=md["delay_s"],
+                              source="identified" if md.get("source") == "identified" else "machine-file")
+            axes.append(AxisRecommendation(
+                axis=a["axis"], before=Gains(**a["before"]), after=Gains(**a["after"]), model=model,
+                predicted={lp: LoopPrediction(**_finite(a["predicted"][lp]))
+                           for lp in ("velocity", "position")},
+                binding=[str(b) for b in a.get("binding", [])],
+                infeasible=[_constraint_text(x) for x in a.get("infeasible", [])]))
+        groups = [GroupBandwidth(axes=g["axes"], bw_hz=g.get("bw_hz")) for g in doc.get("groups", [])]
+        return Recommendation(rec_id=uuid.uuid4().hex, machine_id=m.id, seq=seq,
+                              created_utc=dt.datetime.now(dt.timezone.utc).isoformat(),
+                              reason=reason, method=doc.get("method", ""), groups=groups, axes=axes)
+
+
+def _finite(d: dict) -> dict:
+    out = {}
+    for k in ("gm_db", "pm_deg", "peak_db", "bw_hz"):
+        v = d.get(k)
+        out[k] = v if isinstance(v, (int, float)) and math.isfinite(v) else None
+    out["stable"] = bool(d.get("stable", True))
+    return out
+
+
+def _constraint_text(x) -> str:
+    if isinstance(x, dict):
+        return f"{x.get('constraint')}: {x.get('reason', '')}".strip()
+    return str(x)
+
+
+def _subset(m: Machine, axes: list[str]) -> Machine:
+    """The machine with only ``axes`` (one sync group), so tuning sees just that group."""
+    groups = [g for g in m.machine.sync_groups if set(g) <= set(axes)]
+    info = m.machine.model_copy(update={"sync_groups": groups})
+    return m.model_copy(update={"machine": info, "axes": {a: m.axes[a] for a in axes}})

@@ -1,0 +1,108 @@
+"""CLI contract of `machdr-cloud identify` and `tune`, on captures from the simulated TNC640."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from machdr.shared import machine
+
+M = machine.load("mcu5x")
+KEYS = {"axis", "kind", "params", "stderr", "fit_error", "coherence_mean", "resonance_hz",
+        "damping_ratio", "bw_hz", "warnings"}
+
+
+def cli(*args) -> subprocess.CompletedProcess:
+    code = "from machdr.cloud.cli import main; main()"
+    return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True,
+                          timeout=120)
+
+
+@pytest.fixture(scope="module")
+def captures(tmp_path_factory):
+    """Velocity+position capture of X in one file, and of Z in two files (one loop each)."""
+    from machdr.agent.capture import plan_capture, run
+    from machdr.agent.config import AgentConfig
+    from machdr.simulator.tnc640 import SimulatedTNC640
+    out = tmp_path_factory.mktemp("caps")
+    cfg, files = AgentConfig(), []
+    with SimulatedTNC640(M, realism=True, seed=3) as sim:
+        for axis, loops in (("X", [["velocity", "position"]]), ("Z", [["velocity"], ["position"]])):
+            for lp in loops:
+                plan = plan_capture(M, axis, lp, cfg, sim.read_gains(axis),
+                                    sim.read_state(axis).position, duration_s=6.0)
+                files.append(str(run(sim, plan, out).path))
+    return files
+
+
+@pytest.fixture(scope="module")
+def models(captures, tmp_path_factory):
+    r = cli("identify", *captures, "--machine", "mcu5x", "--json")
+    assert r.returncode == 0, r.stderr
+    path = tmp_path_factory.mktemp("models") / "models.json"
+    path.write_text(r.stdout)
+    return json.loads(r.stdout), path
+
+
+def test_identify_json_contract(models):
+    docs, _ = models
+    assert [d["axis"] for d in docs] == ["X", "Z"]
+    for d in docs:
+        assert KEYS <= set(d)
+        assert set(d["params"]) == {"jm", "bm", "mt", "ct", "k"}
+        assert d["kind"] == "linear" and d["fit_error"] < 0.05
+        p, r2 = M.axes[d["axis"]].plant, M.axes[d["axis"]].r_m_rad ** 2
+        assert d["effective"]["jm"] == pytest.approx(p.jm + p.mt * r2, rel=0.02)
+        assert d["resonance_hz"] > 50
+
+
+def test_identify_with_mass_gives_absolute_table(captures):
+    r = cli("identify", captures[0], "--mass-kg", "X=250.8211", "--json")
+    assert r.returncode == 0, r.stderr
+    (d,) = json.loads(r.stdout)
+    assert d["params"]["mt"] == pytest.approx(250.8211)
+    assert d["params"]["k"] == pytest.approx(M.axes["X"].plant.k, rel=0.03)
+
+
+def test_tune_json_contract(models):
+    _, path = models
+    r = cli("tune", "--machine", "mcu5x", "--models", str(path), "--method", "auto", "--json")
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    assert doc["machine"] == "mcu5x"
+    assert doc["groups"][0]["axes"] == ["X", "Z"] and doc["groups"][0]["bw_hz"] > 0
+    for a in doc["axes"]:
+        assert {"axis", "before", "after", "predicted", "binding", "infeasible"} <= set(a)
+        assert set(a["after"]) == {"kpp", "kvp", "kvi"}
+        for loop in ("velocity", "position"):
+            assert {"gm_db", "pm_deg", "peak_db", "bw_hz"} <= set(a["predicted"][loop])
+
+
+def test_tune_machine_plant_tables_and_methods():
+    r = cli("tune", "--machine", "mcu5x", "--method", "two-step", "--no-verify")
+    assert r.returncode == 0, r.stderr
+    assert "common position bandwidth" in r.stdout and "infeasible vel_peak_db" in r.stdout
+
+
+@pytest.mark.parametrize("args,msg", [
+    (["identify", "/nonexistent.mcap"], "no such capture file"),
+    (["tune", "--models", "/nonexistent.json"], "not found"),
+    (["identify", "/etc/hostname"], "capture"),
+    (["tune", "--machine", "nosuch"], "not found"),
+    (["identify", "x.mcap", "--mass-kg", "X=heavy"], "AXIS=KG"),
+])
+def test_bad_input_is_one_line_with_a_hint(args, msg):
+    r = cli(*args)
+    assert r.returncode == 1
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and msg in lines[0] and "hint:" in lines[0], r.stderr
+
+
+def test_models_file_that_is_not_models(tmp_path):
+    p = tmp_path / "m.json"
+    p.write_text(json.dumps({"axis": "X"}))
+    r = cli("tune", "--models", str(p))
+    assert r.returncode == 1 and "not a list of axis models" in r.stderr

@@ -1,0 +1,130 @@
+"""Tuning: reference systems, infeasibility with relaxation, independent python-control check,
+properties (tightening never raises the bandwidth; gains always within bounds)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from machdr.cloud import engine, tune
+from machdr.shared import machine, margins, model
+from machdr.shared.model import Drive, Gains
+
+M = machine.load("mcu5x")
+
+
+def setup(name, **lim):
+    ax = M.axis(name)
+    t = M.tuning_for(name)
+    return (Drive.from_axis(ax), tune.Box.of(ax, t, ax.gains),
+            tune.Limits.from_tuning(t).relaxed(**lim))
+
+
+def test_rigid_axis_without_damping_cannot_reach_a_0db_velocity_peak():
+    d, box, lim = setup("C")
+    at = tune.tune_axis(d, box, lim)
+    assert [r["constraint"] for r in at.relaxed] == ["vel_peak_db"]
+    need = at.relaxed[0]["needed"]
+    assert 0 < need < 1.0
+    assert "Bm" in at.relaxed[0]["reason"]
+    best = at.best()
+    assert best.velocity["peak_db"] > 0 and best.velocity["peak_db"] <= need + 1e-3
+    # the report names it; nothing else is broken
+    assert {i["constraint"] for i in best.infeasible} == {"vel_peak_db"}
+
+
+def test_the_relaxation_is_the_smallest_one():
+    """Slightly below the reported value the axis is still infeasible, at it feasible."""
+    d, box, lim = setup("C")
+    need = tune.tune_axis(d, box, lim).relaxed[0]["needed"]
+    assert tune.joint(d, box, lim.relaxed(vel_peak_db=need))[0] is not None
+    assert tune.joint(d, box, lim.relaxed(vel_peak_db=0.8 * need))[0] is None
+
+
+def limits_hold(lim, ctl) -> dict:
+    v, p = ctl["velocity"], ctl["position"]
+    inf = lambda x: math.inf if x is None else x  # noqa: E731
+    return {"vel_peak_db": v["peak_db"] <= lim["vel_peak_db"] + 0.01,
+            "vel_gm_db": inf(v["gm_db"]) >= lim["vel_gm_db"] - 0.05,
+            "vel_pm_deg": inf(v["pm_deg"]) >= lim["vel_pm_deg"] - 0.2,
+            "pos_peak_db": p["peak_db"] <= lim["pos_peak_db"] + 0.01,
+            "pos_gm_db": inf(p["gm_db"]) >= lim["pos_gm_db"] - 0.05,
+            "pos_pm_deg": inf(p["pm_deg"]) >= lim["pos_pm_deg"] - 0.2,
+            "bw_ratio": inf(v["bw_hz"]) / p["bw_hz"] >= lim["bw_ratio"] * (1 - 2e-3),
+            "stable": v["stable"] and p["stable"]}
+
+
+@pytest.fixture(scope="module")
+def plant_doc():
+    return engine.tune_machine(M, None, verify=True, circle=True)
+
+
+def test_recommendation_meets_every_constraint_it_does_not_report(plant_doc):
+    """Checked independently: python-control's margins of the recommended gains."""
+    for a in plant_doc["axes"]:
+        d = engine.drives(M)[a["axis"]][0]
+        ctl = engine.check_with_control(d, Gains(**a["after"]))
+        reported = {i["constraint"] for i in a["infeasible"]}
+        base = tune.Limits.from_tuning(M.tuning_for(a["axis"])).__dict__
+        for c, ok in limits_hold(base, ctl).items():
+            assert ok or c in reported, (a["axis"], c, ctl)
+        assert ctl["velocity"]["stable"] and ctl["position"]["stable"]
+        assert a["verified"]["agree"], a["verified"]["diff"]
+
+
+def test_group_is_synchronised_at_the_slowest_axis(plant_doc):
+    g = plant_doc["groups"][0]
+    assert g["axes"] == ["X", "Y", "Z", "A", "C"]
+    for a in plant_doc["axes"]:
+        assert a["predicted"]["position"]["bw_hz"] == pytest.approx(g["bw_hz"], rel=2e-3)
+    assert plant_doc["circle"] and plant_doc["circle"][0]["plane"] == "XY"
+
+
+def test_joint_beats_two_step_on_the_linear_axes(plant_doc):
+    for a in plant_doc["axes"][:3]:
+        m = a["methods"]
+        assert m["joint"]["bw_hz"] > 1.5 * m["two-step"]["bw_hz"]
+
+
+def test_gm_limit_binds_exactly():
+    """Lp is linear in Kpp: at the recommended Kpp the GM is at its limit (within tolerance)."""
+    d, box, lim = setup("X")
+    best = tune.tune_axis(d, box, lim).best()
+    assert "pos_gm_db" in best.binding
+    assert best.position["gm_db"] == pytest.approx(lim.pos_gm_db, abs=0.1)
+
+
+def test_closed_form_kpp_limits_match_the_metrics():
+    d, box, lim = setup("Y")
+    w = 2 * math.pi * tune.FREQ_FINE_HZ
+    L1 = model.position_open(d, Gains(1.0, 10.0, 1000.0), w)
+    for kfun, name, val in ((tune.k_gm, "gm_db", 15.0), (tune.k_pm, "pm_deg", 80.0),
+                            (tune.k_peak, "peak_db", 0.5)):
+        k = float(kfun(L1, val))
+        got = getattr(margins.loop_metrics(d, Gains(k, 10.0, 1000.0), "position"), name)
+        assert float(got) == pytest.approx(val, abs=0.05 if name != "pm_deg" else 0.3), name
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(gm=st.floats(10.0, 25.0), extra=st.floats(0.5, 6.0))
+def test_tightening_a_constraint_never_raises_the_bandwidth(gm, extra):
+    d, box, lim = setup("A", vel_peak_db=0.5)
+    loose = tune.tune_axis(d, box, lim.relaxed(pos_gm_db=gm), methods=("joint",)).best()
+    tight = tune.tune_axis(d, box, lim.relaxed(pos_gm_db=gm + extra), methods=("joint",)).best()
+    assert tight.bw_hz <= loose.bw_hz * (1 + 2e-3)
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(lo=st.floats(0.3, 0.9), hi=st.floats(1.1, 4.0), name=st.sampled_from(["X", "C"]))
+def test_gains_always_within_bounds(lo, hi, name):
+    ax = M.axis(name)
+    t = M.tuning_for(name).model_copy(update={"gain_range": (lo, hi)})
+    box = tune.Box.of(ax, t, ax.gains)
+    at = tune.tune_axis(Drive.from_axis(ax), box, tune.Limits.from_tuning(t))
+    for des in at.designs.values():
+        if des.gains:
+            assert box.contains(Gains(**des.gains), rel=1e-9), des.gains
