@@ -167,6 +167,12 @@ def test_role_files_resolve_and_refuse_mistakes(pki, tmp_path):
     wide.write_text(wide.read_text().replace('id: "anyone"', 'id: "anyone", cert_common_names: []'))
     with pytest.raises(zsecurity.SecurityConfigError, match="Given collection was empty"):
         zsecurity.load_role(wide, {})  # Zenoh itself refuses an empty list
+    # add_access_control takes the same section as a dict; Zenoh refuses unknown message kinds.
+    c = zsecurity.add_access_control(zconf.config("router"), acl)
+    assert json.loads(c.get_json("access_control")) == acl
+    typo = {**acl, "rules": [{**acl["rules"][0], "messages": ["publish"]}]}
+    with pytest.raises(zsecurity.SecurityConfigError, match="access_control: .*publish"):
+        zsecurity.add_access_control(zconf.config("router"), typo)
     # What may be logged or put in MCAP metadata about a session names files, not contents.
     s = json.dumps(zsecurity.summary(cfg))
     assert "connect_private_key" in s and str(pki) not in s and "BEGIN" not in s
