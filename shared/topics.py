@@ -8,6 +8,8 @@ Layout (``<m>`` machine id, ``<a>`` axis, ``<cid>`` capture id)::
     machdr/<m>/recommendation/<group>          tuning recommendation for a sync group
     machdr/<m>/monitor/<a>                     monitoring samples of one axis
     machdr/<m>/status                          agent status
+    machdr/<m>/audit/<change_id>               AuditReport from the agent
+    machdr/<m>/ack/audit/<change_id>           the cloud's ack of an audit report
     machdr/alive/<m>                           liveliness token of a running agent
     machdr/svc/<m>/<what>                      cloud queryables (gains, model, history, ...)
 """
@@ -80,6 +82,22 @@ def status(machine: str = "*") -> str:
 
 def alive(machine: str = "*") -> str:
     return f"{ROOT}/alive/{_sel(machine, 'machine id')}"
+
+
+def audit(machine: str, change_id: str) -> str:
+    return f"{ROOT}/{_seg(machine, 'machine id')}/audit/{_seg(change_id, 'change id')}"
+
+
+def audits(machine: str = "*") -> str:
+    return f"{ROOT}/{_sel(machine, 'machine id')}/audit/*"
+
+
+def audit_ack(machine: str, change_id: str = "*") -> str:
+    return f"{ROOT}/{_seg(machine, 'machine id')}/ack/audit/{_sel(change_id, 'change id')}"
+
+
+def recommendations(machine: str = "*") -> str:
+    return f"{ROOT}/{_sel(machine, 'machine id')}/recommendation/*"
 
 
 def service(machine: str, what: str) -> str:

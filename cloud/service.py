@@ -1,0 +1,317 @@
+"""`machdr-cloud run`: the cloud daemon's components on one event loop.
+
+zenoh (in-process router or a client of a router mesh) → ingest (verify, store, ack) → pipeline
+(identify, tune; worker pool) → recommendations published back; agents watched (liveliness,
+status, audit reports, monitoring summaries); queryables answer remote clients.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import zenoh
+import zenoh.ext as zx
+
+from machdr.shared import topics
+from machdr.shared.daemon import Daemon, ZenohComponent
+from machdr.shared.messages import CaptureManifest, MessageError
+from machdr.shared.recommendation import AgentStatus, AuditReport, MonitorBlock, Recommendation
+
+from .config import CloudConfig
+from .ingest import Ingest, StoredCapture
+from .pipeline import Pipeline
+from .store import Store
+
+log = logging.getLogger("machdr.cloud")
+JSON = zenoh.Encoding.APPLICATION_JSON
+
+
+class SqlCaptureStore:
+    """Ingest's capture store over the SQLite history: files under data_dir/captures."""
+
+    def __init__(self, store: Store, data_dir: Path, on_new):
+        self.store, self.data_dir, self.on_new = store, Path(data_dir), on_new
+
+    @staticmethod
+    def _row(c: dict) -> StoredCapture:
+        return StoredCapture(capture_id=c["capture_id"], sha256=c["sha256"], machine_id=c["machine_id"],
+                             axis=c["axis"], path=c["path"], size_bytes=c["bytes"],
+                             aborted=c["aborted"], loops=c["loops"],
+                             stored_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(c["received_at"])))
+
+    def lookup(self, capture_id: str) -> StoredCapture | None:
+        c = self.store.has_capture(capture_id)
+        return self._row(c) if c else None
+
+    def list(self) -> list[StoredCapture]:
+        return [self._row(c) for m in self.store.machines() for c in self.store.captures(m["machine_id"])]
+
+    def put(self, manifest: CaptureManifest, data: bytes) -> StoredCapture:
+        import os
+        rel = Path("captures") / manifest.machine_id / manifest.axis / f"{manifest.capture_id}.mcap"
+        dst = self.data_dir / rel
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        tmp = dst.with_name(dst.name + ".tmp")
+        with open(tmp, "wb") as f:   # file first, then the row: a crash leaves no row without file
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, dst)
+        self.store.seen(manifest.machine_id, alive=True)
+        self.store.add_capture(manifest.capture_id, manifest.machine_id, manifest.axis,
+                               list(manifest.loops), manifest.sha256, str(rel), len(data),
+                               manifest.aborted, manifest.meta.model_dump(mode="json"))
+        row = self.lookup(manifest.capture_id)
+        self.on_new(row)
+        return row
+
+
+class IngestComponent:
+    name = "ingest"
+
+    def __init__(self, z: ZenohComponent, store: Store, data_dir: Path, work: "Work"):
+        self.z, self.store, self.data_dir, self.work = z, store, data_dir, work
+        self.ingest: Ingest | None = None
+
+    async def start(self, daemon: Daemon) -> None:
+        cs = SqlCaptureStore(self.store, self.data_dir,
+                             lambda row: daemon.post(self.work.capture_stored, row))
+        self.ingest = Ingest(self.z.session, cs).start()
+
+    async def close(self) -> None:
+        if self.ingest:
+            self.ingest.close()
+
+
+class Work:
+    """Schedules identification and tuning in the worker pool; publishes recommendations."""
+
+    name = "pipeline"
+
+    def __init__(self, z: ZenohComponent, store: Store, pipeline: Pipeline, cfg: CloudConfig):
+        self.z, self.store, self.pipeline, self.cfg = z, store, pipeline, cfg
+        self.daemon: Daemon | None = None
+        self._pubs: dict[str, object] = {}
+        self.published: list[str] = []
+
+    async def start(self, daemon: Daemon) -> None:
+        self.daemon = daemon
+        for job in self.store.open_jobs():   # interrupted by a crash: run again
+            log.info("resuming %s job %s", job["kind"], job["job_id"])
+            daemon.spawn(self._run(job["machine_id"], job["detail"]["axis"], job["job_id"]), job["job_id"])
+
+    def capture_stored(self, row: StoredCapture) -> None:
+        if row is None or row.aborted:
+            return
+        jid = f"axis:{row.machine_id}:{row.axis}:{row.capture_id}"
+        self.store.job(jid, "identify+tune", row.machine_id, "queued", {"axis": row.axis})
+        self.daemon.spawn(self._run(row.machine_id, row.axis, jid), jid)
+
+    async def _run(self, machine_id: str, axis: str, jid: str) -> None:
+        self.store.job(jid, "identify+tune", machine_id, "running", {"axis": axis})
+        try:
+            res = await self.daemon.offload(self.pipeline.identify, machine_id, axis)
+            if res and "model_id" in res:
+                log.info("%s/%s: model %s stored", machine_id, axis, res["model_id"])
+            if self.cfg.tuning.auto_tune:
+                rec = await self.daemon.offload(self.pipeline.tune, machine_id, axis)
+                if rec is not None:
+                    self.publish(rec)
+            self.store.job(jid, "identify+tune", machine_id, "done", {"axis": axis})
+        except Exception as exc:
+            msg = getattr(exc, "oneline", lambda: f"{type(exc).__name__}: {exc}")()
+            log.error("%s/%s: %s", machine_id, axis, msg)
+            self.store.job(jid, "identify+tune", machine_id, "failed", {"axis": axis, "error": msg})
+
+    def publish(self, rec: Recommendation) -> None:
+        """Publish with a cache, so an agent that was offline gets the latest on reconnect."""
+        group = "".join(rec.axes[i].axis for i in range(len(rec.axes)))
+        key = topics.recommendation(rec.machine_id, group)
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = zx.declare_advanced_publisher(
+                self.z.session, key, encoding=JSON, cache=zx.CacheConfig(max_samples=1),
+                sample_miss_detection=zx.MissDetectionConfig(heartbeat=1.0, sporadic_heartbeat=None),
+                publisher_detection=True)
+            self._pubs[key] = pub
+        pub.put(rec.to_bytes())
+        self.published.append(rec.rec_id)
+        log.info("%s: recommendation %s published on %s", rec.machine_id, rec.rec_id, key)
+
+    async def close(self) -> None:
+        for p in self._pubs.values():
+            try:
+                p.undeclare()
+            except Exception:
+                pass
+        self._pubs.clear()
+
+
+class AgentWatch:
+    """What the agents say: liveliness, status, audit reports (acked), monitoring summaries."""
+
+    name = "agents"
+
+    def __init__(self, z: ZenohComponent, store: Store, cfg: CloudConfig):
+        self.z, self.store, self.cfg = z, store, cfg
+        self.status: dict[str, dict] = {}
+        self.alive: dict[str, bool] = {}
+        self._subs: list = []
+        self._mon: dict[tuple[str, str], list] = defaultdict(list)
+        self._mon_lock = threading.Lock()
+
+    async def start(self, daemon: Daemon) -> None:
+        s = self.z.session
+        self._subs = [
+            s.liveliness().declare_subscriber(topics.alive("*"), self._on_alive, history=True),
+            s.declare_subscriber(topics.status("*"), self._on_status),
+            s.declare_subscriber(topics.audits("*"), self._on_audit),
+            s.declare_subscriber(topics.monitor("*", "*"), self._on_monitor),
+        ]
+        daemon.every(self.cfg.monitor.summary_s, self._summarise, "monitor-summary")
+
+    def _on_alive(self, smp: zenoh.Sample) -> None:
+        mid = str(smp.key_expr).rsplit("/", 1)[-1]
+        up = smp.kind == zenoh.SampleKind.PUT
+        if self.alive.get(mid) != up:
+            log.info("agent %s %s", mid, "alive" if up else "gone")
+        self.alive[mid] = up
+        self._guard(self.store.seen, mid, alive=up)
+
+    def _on_status(self, smp: zenoh.Sample) -> None:
+        try:
+            st = AgentStatus.from_bytes(smp.payload.to_bytes(), str(smp.key_expr))
+        except MessageError as exc:
+            log.warning("%s", exc.oneline())
+            return
+        self.status[st.machine_id] = st.model_dump(mode="json")
+        self._guard(self.store.seen, st.machine_id, alive=True, name=st.machine_name,
+                    info=self.status[st.machine_id])
+
+    def _on_audit(self, smp: zenoh.Sample) -> None:
+        try:
+            rep = AuditReport.from_bytes(smp.payload.to_bytes(), str(smp.key_expr))
+        except MessageError as exc:
+            log.warning("%s", exc.oneline())
+            return
+        if self._guard(self.store.add_change, rep.model_dump(mode="json")) is not None:
+            self.z.session.put(topics.audit_ack(rep.machine_id, rep.change_id), b"ok")
+
+    def _on_monitor(self, smp: zenoh.Sample) -> None:
+        try:
+            blk = MonitorBlock.from_bytes(smp.payload.to_bytes(), str(smp.key_expr))
+        except MessageError:
+            return
+        with self._mon_lock:
+            self._mon[(blk.machine_id, blk.axis)].append(blk)
+
+    def _summarise(self) -> None:
+        with self._mon_lock:
+            batches, self._mon = self._mon, defaultdict(list)
+        for (mid, axis), blocks in batches.items():
+            fe = np.concatenate([np.asarray(b.following_error, float) for b in blocks])
+            cur = np.concatenate([np.asarray(b.current_a, float) for b in blocks])
+            if fe.size:
+                t1 = blocks[-1].t0_s + len(blocks[-1].following_error) / blocks[-1].rate_hz
+                self._guard(self.store.add_monitoring, mid, axis, blocks[0].t0_s, t1, int(fe.size),
+                            float(np.sqrt(np.mean(fe**2))), float(np.max(np.abs(fe))),
+                            float(np.sqrt(np.mean(cur**2))))
+
+    @staticmethod
+    def _guard(fn, *a, **kw):
+        try:
+            return fn(*a, **kw)
+        except Exception as exc:  # a store error must not kill the subscriber
+            log.error("history write failed: %s", getattr(exc, "oneline", lambda: exc)())
+            return None
+
+    async def close(self) -> None:
+        for s in self._subs:
+            try:
+                s.undeclare()
+            except Exception:
+                pass
+        self._subs = []
+
+
+class Queries:
+    """Queryables for remote clients: machdr/svc/<machine>/<what>."""
+
+    name = "queries"
+    WHAT = ("machines", "gains", "models", "recommendation", "history", "captures", "status")
+
+    def __init__(self, z: ZenohComponent, store: Store, watch: AgentWatch):
+        self.z, self.store, self.watch = z, store, watch
+        self._qs: list = []
+
+    async def start(self, daemon: Daemon) -> None:
+        self._qs = [self.z.session.declare_queryable(topics.service("*", w), self._on_query)
+                    for w in self.WHAT]
+
+    def answer(self, machine_id: str, what: str):
+        s = self.store
+        if what == "machines":
+            return [dict(m, alive=self.watch.alive.get(m["machine_id"], False)) for m in s.machines()]
+        if what == "status":
+            return self.watch.status.get(machine_id)
+        if what == "gains":
+            st = self.watch.status.get(machine_id)
+            return st["gains"] if st else None
+        if what == "models":
+            return {a: m for a, m in s.latest_models(machine_id).items()}
+        if what == "recommendation":
+            recs = s.recommendations(machine_id)
+            return recs[-1] if recs else None
+        if what == "history":
+            return s.history(machine_id)
+        if what == "captures":
+            return [{k: c[k] for k in ("capture_id", "axis", "loops", "bytes", "aborted", "received_at")}
+                    for c in s.captures(machine_id)]
+        return None
+
+    def _on_query(self, q: zenoh.Query) -> None:
+        parts = str(q.key_expr).split("/")
+        try:
+            doc = self.answer(parts[2], parts[3])
+            q.reply(q.key_expr, json.dumps(doc, default=str).encode(), encoding=JSON)
+        except Exception as exc:
+            q.reply_err(f"{type(exc).__name__}: {exc}".encode())
+
+    async def close(self) -> None:
+        for q in self._qs:
+            try:
+                q.undeclare()
+            except Exception:
+                pass
+        self._qs = []
+
+
+def build(cfg: CloudConfig) -> tuple[Daemon, dict]:
+    """The daemon and its components (returned for tests and the CLI)."""
+    data = cfg.path(cfg.cloud.data_dir)
+    store = Store(data / "history.db")
+    z = ZenohComponent(connect=cfg.zenoh.connect, router_listen=cfg.zenoh.listen,
+                       lease_ms=cfg.zenoh.lease_ms)
+    pipeline = Pipeline(cfg, store, data)
+    work = Work(z, store, pipeline, cfg)
+    watch = AgentWatch(z, store, cfg)
+    parts = {"zenoh": z, "ingest": IngestComponent(z, store, data, work), "pipeline": work,
+             "agents": watch, "queries": Queries(z, store, watch), "store": store}
+
+    class StoreComponent:
+        name = "history"
+
+        async def start(self, daemon):
+            log.info("history at %s", store.path)
+
+        async def close(self):
+            store.close()
+
+    comps = [StoreComponent(), z, work, watch, parts["queries"], parts["ingest"]]
+    return Daemon("machdr-cloud", comps, workers=cfg.cloud.workers), parts
