@@ -108,6 +108,27 @@ class ReplaySection(_Strict):
     file: str | None = None
 
 
+class DaemonSection(_Strict):
+    """[daemon]: the long-running agent (``machdr-agent run``)."""
+
+    state_dir: str = Field("state", description="audit log, pending recommendations, socket")
+    policy: Literal["manual", "auto"] = Field("manual", description="manual: keep recommendations "
+                                              "pending until `machdr-agent apply`; auto: apply "
+                                              "when every check passes")
+    max_step_ratio: Annotated[float, Field(gt=1, le=10)] = 2.0
+    monitor_rate_hz: Annotated[float, Field(gt=0, le=10_000)] = 100.0
+    monitor_block_s: Annotated[float, Field(gt=0, le=10)] = 0.1
+    status_period_s: Pos = 2.0
+    resend_period_s: Pos = 5.0
+    lease_ms: int = Field(2000, gt=0, description="liveliness: a frozen agent is seen gone after this")
+    verify: bool = Field(True, description="after applying, re-capture and compare with the prediction")
+    verify_tolerance_db: Pos = Field(3.0, description="max |measured - predicted| of the closed "
+                                     "position loop below its bandwidth before rolling back")
+    verify_duration_s: Pos = 4.0
+    capture_every_s: Annotated[float, Field(ge=0)] = Field(0.0, description="scheduled captures "
+                                                           "of every axis (0: off)")
+
+
 class AgentConfig(_Strict):
     """A whole agent.toml."""
 
@@ -118,6 +139,7 @@ class AgentConfig(_Strict):
     limits: Limits = Limits()
     sim: SimSection = SimSection()
     replay: ReplaySection = ReplaySection()
+    daemon: DaemonSection = DaemonSection()
     base_dir: str = Field(".", exclude=True, description="folder relative paths start from")
 
     def path(self, p: str | None) -> Path | None:
