@@ -58,7 +58,9 @@ def test_dry_run_moves_nothing(capsys, tmp_path):
     doc = json.loads(out)
     assert rc == 0 and doc["safe"] and set(doc["loops"]) == {"velocity", "position"}
     v = doc["loops"]["velocity"]
-    assert 0 < v["peak_current_a"] < 40 and v["duration_s"] == 10 and doc["duration_s"] == 20
+    limit = doc["current_limit_a"]  # auto amplitude: at most 25 % of the limit predicted
+    assert 0 < v["peak_current_a"] <= 0.251 * limit
+    assert v["duration_s"] == 10 and doc["duration_s"] == 20
     assert v["excitation"]["amplitude_source"] == "auto" and v["excitation"]["f1_hz"] == 2000
     assert list(tmp_path.iterdir()) == []
     rc, out, _ = run(capsys, "capture", "-a", "X", "--dry-run")
