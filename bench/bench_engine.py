@@ -59,7 +59,6 @@ def errors_pct(model_doc: dict, ax) -> dict:
 
 def brute_force(d: Drive, box, lim, n_vel: int = 50, n_kpp: int = 60) -> float:
     """Best position bandwidth on a dense (Kvp, Kvi, Kpp) grid with shared.margins metrics."""
-    from machdr.cloud import tune
     w = 2 * math.pi * np.geomspace(0.2, 4000.0, 600)
     kvp, kvi = (a.ravel() for a in np.meshgrid(np.geomspace(*box.kvp, n_vel),
                                                  np.geomspace(*box.kvi, n_vel), indexing="ij"))
@@ -80,7 +79,6 @@ def brute_force(d: Drive, box, lim, n_vel: int = 50, n_kpp: int = 60) -> float:
               & (pos.pm_deg >= lim.pos_pm_deg - 0.05) & (bwv / pos.bw_hz >= lim.bw_ratio - 1e-3))
         if np.any(ok):
             best = max(best, float(np.nanmax(pos.bw_hz[ok])))
-    _ = tune
     return best
 
 
