@@ -103,6 +103,8 @@ def capture(
     m.axis(name)
     machine_id = cfg.agent.machine_id or m.id
     loops = cap.loop_names(loop.value)
+    if not dry_run and _via_daemon(cfg, name, loop.value, duration_s, no_publish, json_):
+        return
     drv_name = (driver.value if driver else cfg.agent.driver)
     if replay and drv_name != "replay":
         drv_name = "replay"
@@ -156,6 +158,25 @@ def capture(
         # SystemExit, not typer.Exit: main_of runs click with standalone_mode=False, which turns
         # typer.Exit into a return value that the entry point drops
         raise SystemExit(130 if result.interrupted else 1)
+
+
+def _via_daemon(cfg, axis: str, loop: str, duration_s, no_publish: bool, json_: bool) -> bool:
+    """If an agent daemon owns the driver, ask it to capture; False when there is none."""
+    from . import control
+    state = cfg.path(cfg.daemon.state_dir)
+    if not control.daemon_running(state):
+        return False
+    out = control.request(state, "capture", axis=axis, loop=loop, duration_s=duration_s,
+                          publish=not no_publish)
+    if json_:
+        emit_json({k: out[k] for k in ("capture_id", "files", "published", "aborted", "reason", "upload")})
+    else:
+        typer.echo(f"capture {out['capture_id']} (by the running agent): {out['files'][0]}")
+        typer.echo(f"  {out['upload']}")
+    if out["aborted"]:
+        typer.echo(f"machdr-agent: capture aborted: {out['reason']}", err=True)
+        raise SystemExit(1)
+    return True
 
 
 def _run_with_progress(cap, drv, plan, out_dir: Path, drv_name: str, show: bool):
@@ -269,4 +290,7 @@ def version() -> None:
     typer.echo(v("machdr"))
 
 
+from .cli_daemon import register  # noqa: E402  (daemon commands: run, log, pending, apply, rollback)
+
+register(app)
 main = main_of(app, "machdr-agent")

@@ -95,7 +95,7 @@ class Pipeline:
             a, b = old["params"].get(key), new["params"].get(key)
             if a and b is not None:
                 changes[key] = b / a - 1
-        for key in ("natural_hz", "wn_rad_s", "k_over_mt"):
+        for key in ("k_mt", "ct_mt"):   # the identifiable table groups K/Mt, Ct/Mt
             a, b = (old.get("groups") or {}).get(key), (new.get("groups") or {}).get(key)
             if a and b is not None:
                 changes[key] = b / a - 1

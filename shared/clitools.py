@@ -41,7 +41,9 @@ def main_of(app: typer.Typer, prog: str):
 
     def main(argv: list[str] | None = None) -> None:
         try:
-            app(args=argv, prog_name=prog, standalone_mode=False)
+            rc = app(args=argv, prog_name=prog, standalone_mode=False)
+            if isinstance(rc, int) and rc:   # typer.Exit(code) comes back as a return value
+                raise SystemExit(rc)
         except MachdrError as exc:
             if _debug["on"]:
                 raise

@@ -1,0 +1,67 @@
+"""After-apply verification: re-capture the closed position loop, compare with the prediction.
+
+The recommendation carries the model its gains were computed from; the measured closed-loop FRF
+at the new gains must match that model's prediction (|Δ| in dB, where coherence is high, up to
+twice the predicted bandwidth). A mismatch means the model was wrong for this machine, so the
+caller rolls the gains back.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from machdr.shared import capturefile, frf, model
+from machdr.shared.model import Gains as ModelGains
+from machdr.shared.recommendation import Recommendation
+
+from . import capture as cap
+
+
+def compare(rec_axis, recording, start: float, tol_db: float, min_coherence: float = 0.9) -> dict:
+    """Max |measured − predicted| (dB) of x/x_ref over the trusted band of one axis."""
+    g = rec_axis.after
+    gp = ModelGains(kpp=g.kpp, kvp=g.kvp, kvi=g.kvi)
+    pred_bw = model_bw(rec_axis)
+    fs = recording.sample_rate_hz
+    f = np.geomspace(1.0, max(2.0, min(2 * pred_bw, 0.2 * fs)), 60)
+    est = frf.h1(recording.command, np.asarray(recording.position) - start, fs, f)
+    ok = est.coherence >= min_coherence
+    if ok.sum() < 5:
+        return {"axis": rec_axis.axis, "ok": False, "max_error_db": None,
+                "reason": f"only {int(ok.sum())} points with coherence >= {min_coherence}"}
+    h = model.position_closed(rec_axis.model.drive(), gp, 2 * math.pi * est.freq_hz[ok])
+    err = np.abs(20 * np.log10(np.abs(est.h[ok]) / np.abs(h)))
+    worst = float(np.max(err))
+    return {"axis": rec_axis.axis, "ok": worst <= tol_db, "max_error_db": worst,
+            "points": int(ok.sum()), "band_hz": [float(est.freq_hz[ok][0]), float(est.freq_hz[ok][-1])]}
+
+
+def model_bw(rec_axis) -> float:
+    bw = rec_axis.predicted["position"].bw_hz if "position" in rec_axis.predicted else None
+    return float(bw) if bw else 10.0
+
+
+def verify_applied(driver, machine, cfg, rec: Recommendation, out_dir, machine_id: str) -> dict:
+    """Capture each applied axis's position loop and compare; runs on the driver's thread."""
+    d = cfg.daemon
+    results, files = [], []
+    for ra in rec.axes:
+        state = driver.read_state(ra.axis)
+        plan = cap.plan_capture(machine, ra.axis, ["position"], cfg, driver.read_gains(ra.axis),
+                                state.position, duration_s=d.verify_duration_s, machine_id=machine_id)
+        plan.check()
+        res = cap.run(driver, plan, out_dir, driver_name=getattr(driver, "name", "driver"))
+        files.append(str(res.path))
+        if res.aborted:
+            results.append({"axis": ra.axis, "ok": False, "reason": f"capture aborted: {res.reason}"})
+            continue
+        c = capturefile.read(res.path)
+        results.append(compare(ra, c.recordings["position"], c.meta.start_position,
+                               d.verify_tolerance_db))
+    ok = all(r["ok"] for r in results)
+    summary = "; ".join(f"{r['axis']}: " + (f"max {r['max_error_db']:.2f} dB" if r.get("max_error_db")
+                                             is not None else r.get("reason", "")) for r in results)
+    return {"ok": ok, "axes": results, "files": files,
+            "summary": ("measured matches prediction: " if ok else "MISMATCH: ") + summary}
