@@ -51,12 +51,16 @@ class ControlServer:
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         try:
             line = await reader.readline()
+            if not line.strip():   # a liveness probe (daemon_running) connects and hangs up
+                return
             reply = await self._handle(line)
         except Exception as exc:  # never let a bad client take the daemon down
             reply = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
         try:
             writer.write(json.dumps(reply, default=str).encode() + b"\n")
             await writer.drain()
+        except ConnectionError:   # the client gave up waiting; the work is done and logged
+            pass
         finally:
             writer.close()
 

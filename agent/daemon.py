@@ -288,6 +288,7 @@ class Recommendations:
         self.a, self.presence = agent, presence
         self._sub = None
         self._seen_path = agent.state_dir / "last_seq.json"
+        self._one = asyncio.Lock()   # one recommendation at a time, in arrival order
 
     async def start(self, daemon: Daemon) -> None:
         self.daemon = daemon
@@ -313,6 +314,10 @@ class Recommendations:
         tmp.replace(self._seen_path)
 
     async def handle(self, data: bytes, key: str) -> dict:
+        async with self._one:
+            return await self._handle(data, key)
+
+    async def _handle(self, data: bytes, key: str) -> dict:
         a = self.a
         try:
             rec = Recommendation.from_bytes(data, key)

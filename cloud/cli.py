@@ -157,4 +157,7 @@ def tune(machine: MachineOpt = "mcu5x",
     typer.echo("nothing was written to the machine; apply with the agent after review")
 
 
+from .cli_service import register  # noqa: E402  (daemon and remote views: run, monitor, history)
+
+register(app)
 main = main_of(app, "machdr-cloud")

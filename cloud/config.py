@@ -52,6 +52,9 @@ class TuningSection(_Strict):
 
     method: Literal["auto", "two-step", "joint"] = "auto"
     auto_tune: bool = Field(True, description="tune a group as soon as all its axes have models")
+    max_step_ratio: Annotated[float, Field(gt=1)] | None = Field(
+        2.0, description="largest factor one recommendation may change a gain by (agents refuse "
+        "more by default); None: jump straight to the optimum")
     drift_threshold: Annotated[float, Field(gt=0, lt=1)] = Field(
         0.05, description="relative change of an identified group that flags drift")
 

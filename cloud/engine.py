@@ -159,7 +159,8 @@ def _before(machine: Machine, name: str, info: dict) -> Gains:
 
 
 def tune_machine(machine: Machine, models: list[dict] | None = None, method: str = "auto",
-                 verify: bool = True, circle: bool = True) -> dict:
+                 verify: bool = True, circle: bool = True,
+                 max_step_ratio: float | None = None) -> dict:
     """The recommendation document of ``machdr-cloud tune --json`` (see docs/tuning.md)."""
     if method not in ("auto",) + METHODS:
         raise ModelError(f"unknown method {method!r}", hint="use auto, two-step or joint")
@@ -171,6 +172,8 @@ def tune_machine(machine: Machine, models: list[dict] | None = None, method: str
         t = machine.tuning_for(name)
         before = _before(machine, name, info)
         box = tune.Box.of(machine.axes[name], t, before)
+        if max_step_ratio:
+            box = box.within_step(before, max_step_ratio)
         return d, box, tune.tune_axis(d, box, tune.Limits.from_tuning(t)), before, info
 
     results = dict(zip(plants, _map(one, plants)))

@@ -91,9 +91,10 @@ class Pipeline:
         if not old:
             return {}
         changes = {}
-        for key in ("jm", "bm"):
+        for key in ("jm", "bm"):   # skip a parameter that is zero within its uncertainty (C's Bm)
             a, b = old["params"].get(key), new["params"].get(key)
-            if a and b is not None:
+            sa, sb = (old.get("stderr") or {}).get(key) or 0.0, (new.get("stderr") or {}).get(key) or 0.0
+            if a and b and a > 3 * sa and b > 3 * sb:
                 changes[key] = b / a - 1
         for key in ("k_mt", "ct_mt"):   # the identifiable table groups K/Mt, Ct/Mt
             a, b = (old.get("groups") or {}).get(key), (new.get("groups") or {}).get(key)
@@ -127,7 +128,8 @@ class Pipeline:
             return None   # nothing new since the last recommendation of this group
         sub = _subset(m, group)
         doc = engine.tune_machine(sub, models=[latest[a]["model"] for a in group],
-                                  method=self.cfg.tuning.method, verify=True, circle=True)
+                                  method=self.cfg.tuning.method, verify=True, circle=True,
+                                  max_step_ratio=self.cfg.tuning.max_step_ratio)
         reason = "; ".join(f"{a}: {latest[a]['drift']['message']}" for a in group
                            if latest[a]["drift"].get("flag")) or "new identification"
         rec = self.recommendation(sub, doc, reason)

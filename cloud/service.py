@@ -107,7 +107,10 @@ class Work:
             daemon.spawn(self._run(job["machine_id"], job["detail"]["axis"], job["job_id"]), job["job_id"])
 
     def capture_stored(self, row: StoredCapture) -> None:
-        if row is None or row.aborted:
+        # Only a full capture (both loops) starts identification and tuning: a position-only
+        # capture (e.g. the agent's after-apply verification) is history, not a new model,
+        # which would otherwise retune after every verification.
+        if row is None or row.aborted or not {"velocity", "position"} <= set(row.loops):
             return
         jid = f"axis:{row.machine_id}:{row.axis}:{row.capture_id}"
         self.store.job(jid, "identify+tune", row.machine_id, "queued", {"axis": row.axis})

@@ -86,6 +86,18 @@ class Box:
             out["kvi"] = (max(out["kvi"][1] * 1e-4, 1e-9), out["kvi"][1])
         return cls(**out)
 
+    def within_step(self, current, ratio: float) -> "Box":
+        """Intersect with [current/ratio, current·ratio]: the most one recommendation may move
+        a gain (the agent refuses larger steps; a big retune takes several verified steps)."""
+        out = {}
+        for name in ("kpp", "kvp", "kvi"):
+            c = float(getattr(current, name))
+            lo, hi = getattr(self, name)
+            if c > 0:
+                lo, hi = max(lo, c / ratio), min(hi, c * ratio)
+            out[name] = (lo, hi) if lo <= hi else (c, c)
+        return Box(**out)
+
     def contains(self, g: Gains, rel: float = 1e-9) -> bool:
         return all(lo * (1 - rel) <= float(getattr(g, n)) <= hi * (1 + rel)
                    for n, (lo, hi) in (("kpp", self.kpp), ("kvp", self.kvp), ("kvi", self.kvi)))

@@ -33,7 +33,7 @@ class Component(Protocol):
 def setup_logging(level: str = "INFO") -> None:
     """One line per event on stderr (journald adds the time stamp when run under systemd)."""
     logging.basicConfig(level=getattr(logging, level.upper(), logging.INFO),
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s", force=True)
 
 
 class Daemon:

@@ -1,0 +1,116 @@
+"""`machdr-cloud run | monitor | history`: the cloud daemon and the remote views of it."""
+
+from __future__ import annotations
+
+import datetime as dt
+import time
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from machdr.shared.clitools import emit_json
+from machdr.shared.errors import ConfigError, MachdrError
+
+ConfigOpt = Annotated[Optional[Path], typer.Option("--config", "-c", help="cloud.toml.")]
+ConnectOpt = Annotated[list[str], typer.Option("--connect", help="Router endpoint (repeatable).")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON document.")]
+DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+
+
+def _cfg(path: Path | None):
+    from . import config
+    return config.load(path) if path else config.default()
+
+
+def run(config_: ConfigOpt = None,
+        listen: Annotated[Optional[list[str]], typer.Option("--listen", help="Host the router on this endpoint (repeatable).")] = None,
+        connect: Annotated[Optional[list[str]], typer.Option("--connect", help="Join an existing router instead.")] = None,
+        data_dir: Annotated[Optional[Path], typer.Option("--data-dir", help="Overrides [cloud] data_dir.")] = None,
+        log_level: Annotated[Optional[str], typer.Option("--log-level")] = None) -> None:
+    """Run the cloud daemon until SIGTERM: ingest, identify, tune, recommend, keep history."""
+    from machdr.shared.daemon import setup_logging
+    from . import service
+    cfg = _cfg(config_)
+    z = {}
+    if listen is not None or connect is not None:
+        z = {"listen": list(listen or []), "connect": list(connect or [])}
+    c = {"data_dir": str(data_dir.resolve())} if data_dir else {}
+    if log_level:
+        c["log_level"] = log_level.upper()
+    cfg = cfg.model_copy(update={"zenoh": cfg.zenoh.model_copy(update=z) if z else cfg.zenoh,
+                                 "cloud": cfg.cloud.model_copy(update=c) if c else cfg.cloud})
+    if not cfg.zenoh.listen and not cfg.zenoh.connect:
+        raise ConfigError("give --listen or --connect")
+    setup_logging(cfg.cloud.log_level)
+    d, _ = service.build(cfg)
+    raise SystemExit(d.run())
+
+
+def _session(connect: list[str]):
+    from machdr.shared import zconf
+    return zconf.session("client", connect=connect or [DEFAULT_ROUTER], connect_timeout_ms=5000)
+
+
+def monitor(machine: Annotated[Optional[str], typer.Option("--machine", help="Only this machine id.")] = None,
+            connect: ConnectOpt = [],
+            duration_s: Annotated[Optional[float], typer.Option("--duration-s", min=0.1, help="Stop after this long (default: until Ctrl-C).")] = None,
+            json_: Annotated[bool, typer.Option("--json", help="Print one JSON snapshot at the end (implies --duration-s 3 if not given).")] = False) -> None:
+    """Live view of every machine seen: alive, following error, current, gains, captures, tuning."""
+    from .monitor import Fleet, render
+    if json_ and duration_s is None:
+        duration_s = 3.0
+    with _session(connect) as s:
+        fleet = Fleet(machine or "*").start(s)
+        try:
+            if json_:
+                time.sleep(duration_s)
+                emit_json(fleet.snapshot())
+                return
+            from rich.live import Live
+            end = time.monotonic() + (duration_s or float("inf"))
+            with Live(render(fleet.snapshot()), refresh_per_second=4, screen=False) as live:
+                while time.monotonic() < end:
+                    time.sleep(0.25)
+                    live.update(render(fleet.snapshot()))
+        except KeyboardInterrupt:
+            pass
+        finally:
+            fleet.close()
+
+
+def history(machine_id: Annotated[str, typer.Argument(help="Machine id, e.g. mcu5x.")],
+            connect: ConnectOpt = [],
+            data_dir: Annotated[Optional[Path], typer.Option("--data-dir", help="Read the history database here instead of asking the cloud.")] = None,
+            json_: JsonOpt = False) -> None:
+    """Tuning history of one machine: captures, models, recommendations, applied changes."""
+    if data_dir is not None:
+        from .store import Store
+        p = data_dir / "history.db"
+        if not p.exists():
+            raise ConfigError(f"no history database at {p}", hint="give the cloud's --data-dir")
+        st = Store(p)
+        events = st.history(machine_id)
+        st.close()
+    else:
+        from .monitor import query
+        with _session(connect) as s:
+            try:
+                events = query(s, machine_id, "history")
+            except LookupError as exc:
+                raise MachdrError(f"the cloud did not answer: {exc}",
+                                  hint="is `machdr-cloud run` up? or pass --data-dir") from None
+    if json_:
+        emit_json(events)
+        return
+    for e in events:
+        t = dt.datetime.fromtimestamp(e["at"] or 0, dt.timezone.utc).strftime("%Y-%m-%d %H:%M:%S")
+        det = e.get("detail") or {}
+        extra = det.get("reason") or det.get("status") or ""
+        typer.echo(f"{t}  {e['kind']:14} {e.get('axis') or '-':2} {str(e['id'])[:28]:28} {extra}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("run")(run)
+    app.command("monitor")(monitor)
+    app.command("history")(history)

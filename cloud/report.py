@@ -1,0 +1,621 @@
+"""A machine's tuning report: one self-contained HTML page and its plots as PNG files.
+
+    path = write_report(store, data_dir, "mcu5x", "out/")      # -> out/report.html (+ *.png)
+
+Per axis: the measured FRF of each loop with coherence against the identified model (paper
+Fig. 7), the closed position loop before vs after tuning (Fig. 8), the identified parameters with
+their 1σ uncertainties and warnings, the gains before/after with predicted bandwidths and margins;
+per plane of two linear axes the circular test before vs after (Fig. 13); and the machine's
+history (Fig. 11b). Everything is read from the cloud's history and its capture files; the page
+embeds every image as a base64 PNG data URI, so it opens offline and can be mailed as one file.
+"""
+
+from __future__ import annotations
+
+import base64
+import datetime as dt
+import html
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Literal, Optional
+
+import numpy as np
+import typer
+
+from machdr.shared import capturefile, model
+from machdr.shared import machine as machines
+from machdr.shared.errors import MachdrError
+from machdr.shared.machine import Machine
+from machdr.shared.model import Drive, Gains
+
+from . import engine
+from . import identify as idf
+from . import plots
+from .store import Store
+
+CircleSource = Literal["model", "simulator"]
+HTML_NAME = "report.html"
+MODEL_POINTS = 300
+
+
+class ReportError(MachdrError, RuntimeError):
+    """The report cannot be made (unknown machine, no history, output not writable)."""
+
+    hint = "check the machine id and --data-dir; `machdr-cloud report --help`"
+
+
+@dataclass
+class Figure:
+    """One plot: its PNG file name, caption and bytes."""
+
+    name: str
+    caption: str
+    data: bytes
+
+
+@dataclass
+class AxisPart:
+    axis: str
+    kind: str
+    model: dict | None = None            # the latest model row of the history
+    tuned: dict | None = None            # this axis in the latest recommendation's document
+    rec: dict | None = None              # that recommendation row
+    figures: list[Figure] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+
+# --- data ------------------------------------------------------------------------------------
+
+def _machine(machine_id: str, machine: Machine | str | None) -> Machine:
+    if isinstance(machine, Machine):
+        return machine
+    from .config import default
+    spec = machine or default().machine_spec(machine_id)
+    if spec is None:
+        raise ReportError(f"no machine file known for {machine_id!r}",
+                          hint="pass --machine FILE (the machine's TOML) or --config cloud.toml")
+    return machines.load(spec)
+
+
+def _latest_rec(store: Store, machine_id: str, axis: str) -> tuple[dict | None, dict | None]:
+    """(recommendation row, its document's entry for ``axis``) of the newest that tuned it."""
+    for r in reversed(store.recommendations(machine_id)):
+        for a in (r["payload"].get("_doc") or {}).get("axes", []):
+            if a.get("axis") == axis:
+                return r, a
+    return None, None
+
+
+def _pi_as_run(g: Gains, fs_hz: float) -> Gains:
+    """The gains as the drive's backward-Euler PI acts on the FRF (what identification fits):
+    Kvp + Kvi·Ts/2 in place of Kvp (``identify.identify_axis``, ``integrator_ts_s``)."""
+    if not engine.DISCRETE_PI:
+        return g
+    return Gains(g.kpp, float(g.kvp) + float(g.kvi) / (2 * fs_hz), g.kvi)
+
+
+def _tuned_drive(doc_model: dict) -> Drive:
+    keys = ("jm", "bm", "mt", "ct", "k", "kt", "r", "current_loop_hz", "delay_s")
+    return Drive(kind=doc_model["kind"], **{k: doc_model[k] for k in keys if k in doc_model})
+
+
+def _gains(d: dict) -> Gains:
+    return Gains(float(d["kpp"]), float(d["kvp"]), float(d["kvi"]))
+
+
+def _same_gains(a: dict, b: dict) -> bool:
+    return all(math.isclose(float(a[k]), float(b[k]), rel_tol=1e-6) for k in ("kpp", "kvp", "kvi"))
+
+
+def _measured(store: Store, data_dir: Path, m: Machine, part: AxisPart, capture_ids: list[str]
+              ) -> dict[str, tuple[idf.FRF, Gains, float, dict]]:
+    """{loop: (FRF, gains as run, fs, capture row)} of the given captures; problems as notes."""
+    ax = m.axis(part.axis)
+    rows = {c["capture_id"]: c for c in store.captures(m.id, part.axis)}
+    out = {}
+    for cid in capture_ids:
+        row = rows.get(cid)
+        if row is None:
+            part.notes.append(f"capture {cid} is not in the history")
+            continue
+        try:
+            cap = capturefile.read(Path(data_dir) / row["path"])
+        except (MachdrError, OSError) as exc:
+            part.notes.append(f"capture {cid} cannot be read: {exc}")
+            continue
+        for loop, ld in engine.loops_of([cap]).get(part.axis, {}).items():
+            try:
+                frf = idf.frf_of(ld.recording, ld.f0_hz, ld.f1_hz,
+                                 current_limit_a=ax.current_limit_a, periods=ld.periods)
+            except MachdrError as exc:
+                part.notes.append(f"{loop} loop of {cid}: {exc}")
+                continue
+            out[loop] = (frf, ld.gains, ld.recording.sample_rate_hz, row)
+    return out
+
+
+def _grid(frf: idf.FRF) -> np.ndarray:
+    return np.geomspace(float(frf.freq_hz.min()), float(frf.freq_hz.max()), MODEL_POINTS)
+
+
+def _bode_figure(m: Machine, part: AxisPart, meas: dict) -> Figure | None:
+    d = idf.drive_of(part.model["model"], idf.Known.from_axis(m.axis(part.axis)))
+    loops = {}
+    for loop, (frf, g, fs, _) in meas.items():
+        f = _grid(frf)
+        h = model.response(d, _pi_as_run(g, fs), loop, True, 2 * math.pi * f)
+        loops[loop] = [plots.Curve("measured (H1)", frf.freq_hz, frf.h, frf.coherence),
+                       plots.Curve("identified model", f, h, style="model")]
+    if not loops:
+        return None
+    return Figure(f"bode_{part.axis}.png",
+                  f"{part.axis}: measured closed-loop FRFs (solid) with coherence against the "
+                  "identified model (dashed), at the gains of the capture (paper Fig. 7).",
+                  plots.bode(part.axis, loops))
+
+
+def _after_captures(store: Store, m: Machine, part: AxisPart) -> dict | None:
+    """The newest position-loop capture run at the recommended gains (a verification)."""
+    after = part.tuned["after"]
+    for c in reversed(store.captures(m.id, part.axis)):
+        g = (c["meta"] or {}).get("gains")
+        if "position" in c["loops"] and not c["aborted"] and g and _same_gains(g, after):
+            return c
+    return None
+
+
+def _position_figure(store: Store, data_dir: Path, m: Machine, part: AxisPart,
+                     meas: dict) -> Figure:
+    t = part.tuned
+    d = _tuned_drive(t["model"])
+    frf0 = meas.get("position", (None,))[0]
+    f = _grid(frf0) if frf0 is not None else np.geomspace(0.5, 500.0, MODEL_POINTS)
+    w = 2 * math.pi * f
+    curves = []
+    if frf0 is not None:
+        curves.append(plots.Curve("measured, before", frf0.freq_hz, frf0.h, color=plots.BEFORE))
+    row = _after_captures(store, m, part)
+    if row is not None:
+        got = _measured(store, data_dir, m, part, [row["capture_id"]]).get("position")
+        if got is not None:
+            curves.append(plots.Curve("measured, after (verification)", got[0].freq_hz, got[0].h,
+                                      color=plots.AFTER))
+    for label, key, col in (("model, before", "before", plots.BEFORE),
+                            ("model, after (predicted)", "after", plots.AFTER)):
+        h = model.response(d, _gains(t[key]), "position", True, w)
+        curves.append(plots.Curve(label, f, h, style="model", color=col))
+    bw = {"before": (t.get("predicted_before") or {}).get("position", {}).get("bw_hz"),
+          "after": (t.get("predicted") or {}).get("position", {}).get("bw_hz")}
+    caption = (f"{part.axis}: closed position loop x/x_ref at the gains before and after tuning "
+               "(paper Fig. 8): the tuner's model (dashed) and measurements (solid)"
+               + ("" if row is not None else "; no verification capture at the new gains yet")
+               + ".")
+    return Figure(f"position_loop_{part.axis}.png", caption,
+                  plots.closed_position(part.axis, curves, bw))
+
+
+def axis_part(store: Store, data_dir: Path, m: Machine, axis: str) -> AxisPart:
+    """Everything the report shows for one axis (figures drawn)."""
+    part = AxisPart(axis=axis, kind=m.axes[axis].kind)
+    part.model = store.latest_models(m.id).get(axis)
+    part.rec, part.tuned = _latest_rec(store, m.id, axis)
+    if part.model is None:
+        part.notes.append("not identified yet: no model in the history")
+        return part
+    meas = _measured(store, data_dir, m, part, part.model["capture_ids"])
+    fig = _bode_figure(m, part, meas)
+    if fig:
+        part.figures.append(fig)
+    if part.tuned is not None:
+        part.figures.append(_position_figure(store, data_dir, m, part, meas))
+    else:
+        part.notes.append("not tuned yet: no recommendation covers this axis")
+    return part
+
+
+# --- circular test -----------------------------------------------------------------------------
+
+def _circle_model(doc: dict, a: str, b: str, which: str, radius_m: float, freq_hz: float
+                  ) -> np.ndarray:
+    """Steady-state path (n, 2) about the centre, from the tuner's models (as engine.circle_error)."""
+    axes = {x["axis"]: x for x in doc["axes"]}
+    w = np.array([2 * math.pi * freq_hz])
+    g1 = model.position_closed(_tuned_drive(axes[a]["model"]), _gains(axes[a][which]), w)[0]
+    g2 = model.position_closed(_tuned_drive(axes[b]["model"]), _gains(axes[b][which]), w)[0]
+    t = np.linspace(0, 2 * math.pi, 721)
+    return radius_m * np.column_stack([np.real(g1 * np.exp(1j * t)),
+                                       np.real(-1j * g2 * np.exp(1j * t))])
+
+
+def _circle_sim(m: Machine, doc: dict, a: str, b: str, which: str, radius_m: float,
+                freq_hz: float) -> np.ndarray:
+    """One period after settling on the simulated TNC640 (machine-file plant, realism on)."""
+    from machdr.shared.machine import Gains as MGains
+    from machdr.simulator import trajectory
+    from machdr.simulator.tnc640 import SimulatedTNC640
+    axes = {x["axis"]: x for x in doc["axes"]}
+    gains = {k: MGains(**{g: float(axes[k][which][g]) for g in ("kpp", "kvp", "kvi")})
+             for k in (a, b)}
+    fs = float(m.machine.sample_rate_hz)
+    settle = max(trajectory.settle_time_s(m.axes[k], gains[k]) for k in (a, b))
+    n, n_eval = trajectory.samples(settle, freq_hz, 1, fs)
+    ref = trajectory.circle(radius_m, freq_hz, n, fs)
+    with SimulatedTNC640(m, realism=True, seed=0) as sim:
+        for k in (a, b):
+            sim.write_gains(k, gains[k])
+        act = np.column_stack([sim.follow(k, ref[:, i]) for i, k in enumerate((a, b))])
+    return act[-n_eval:] + np.array([radius_m, 0.0])   # centre (-R, 0) moved to the origin
+
+
+def circle_figures(m: Machine, rec: dict | None, source: CircleSource = "model"
+                   ) -> tuple[list[Figure], list[dict]]:
+    """Fig. 13 per plane of the recommendation's circle test, and a row per plane for the table."""
+    doc = (rec or {}).get("payload", {}).get("_doc") or {}
+    figs, rows = [], []
+    for c in doc.get("circle", []):
+        plane = c["plane"]
+        a, b = plane[0], plane[1]
+        radius_m, freq_hz = c["radius_mm"] * 1e-3, c["freq_hz"]
+        run = _circle_sim if source == "simulator" else None
+        paths = {w: (run(m, doc, a, b, w, radius_m, freq_hz) if run else
+                     _circle_model(doc, a, b, w, radius_m, freq_hz)) for w in ("before", "after")}
+        radii = {w: np.hypot(*p.T) for w, p in paths.items()}
+        err = {w: float(np.max(np.abs(r - radius_m))) for w, r in radii.items()}
+        # roundness (ISO 230-4 style, max − min radius): what synchronisation improves
+        roundness = {w: 1e6 * float(np.ptp(r)) for w, r in radii.items()}
+        mag = plots.magnification(radius_m, max(err.values()))
+        label = ("simulated TNC640, machine-file plant" if run else
+                 "identified models, steady state")
+        figs.append(Figure(f"circle_{plane}.png",
+                           f"Circular test in {plane}, R = {c['radius_mm']:g} mm at {freq_hz:g} Hz "
+                           f"({label}), before vs after tuning; radial error magnified ×{mag:g} "
+                           "(paper Fig. 13).",
+                           plots.circles(plane, radius_m, freq_hz, paths,
+                                         {w: 1e6 * e for w, e in err.items()}, mag, label)))
+        rows.append({"plane": plane, "radius_mm": c["radius_mm"], "freq_hz": freq_hz,
+                     "magnification": mag, "source": label,
+                     "max_um": {w: 1e6 * e for w, e in err.items()}, "roundness_um": roundness,
+                     "doc": {w: c.get(w) or {} for w in ("before", "after")}})
+    return figs, rows
+
+
+# --- writing ---------------------------------------------------------------------------------
+
+def write_report(store: Store, data_dir: str | Path, machine_id: str, out_dir: str | Path,
+                 machine: Machine | str | None = None, circle: CircleSource = "model") -> Path:
+    """Write ``out_dir/report.html`` and its plots as PNG files beside it; returns the HTML path.
+
+    Parameters
+    ----------
+    store : the cloud's history.
+    data_dir : the folder capture paths in the history are relative to.
+    machine : the machine (or its file / built-in name); default: what the cloud config knows
+        for ``machine_id``.
+    circle : "model" draws the circular test from the tuner's identified models (steady state,
+        the numbers of the recommendation); "simulator" runs it on the simulated TNC640 with the
+        machine file's plant (time domain, friction and quantisation included).
+    """
+    t0 = time.monotonic()
+    m = _machine(machine_id, machine)
+    if m.id != machine_id:
+        raise ReportError(f"machine file is of {m.id!r}, not {machine_id!r}",
+                          hint="pass the matching --machine file")
+    if not store.captures(machine_id) and not store.models(machine_id):
+        known = ", ".join(x["machine_id"] for x in store.machines()) or "none"
+        raise ReportError(f"the history has no captures of machine {machine_id!r} "
+                          f"(machines known: {known})")
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ReportError(f"cannot create {out}: {exc}", hint="choose a writable --out folder") from None
+    parts = [axis_part(store, Path(data_dir), m, a) for a in m.axes]
+    rec = next((r for r in reversed(store.recommendations(machine_id))
+                if (r["payload"].get("_doc") or {}).get("circle")), None)
+    cfigs, crows = circle_figures(m, rec, circle)
+    figs = [f for p in parts for f in p.figures] + cfigs
+    for f in figs:
+        (out / f.name).write_bytes(f.data)
+    page = _page(m, parts, cfigs, crows, store.history(machine_id),
+                            store.captures(machine_id), store.models(machine_id),
+                            store.recommendations(machine_id),
+                            generated_utc=_utc(time.time()), seconds=time.monotonic() - t0)
+    path = out / HTML_NAME
+    path.write_text(page, encoding="utf-8")
+    return path
+
+
+def data_uri(png: bytes) -> str:
+    return "data:image/png;base64," + base64.b64encode(png).decode("ascii")
+
+
+def _utc(t: float | None) -> str:
+    if t is None:
+        return "-"
+    return dt.datetime.fromtimestamp(t, dt.timezone.utc).strftime("%Y-%m-%d %H:%M:%SZ")
+
+
+def esc(x) -> str:
+    return html.escape(str(x), quote=True)
+
+
+# --- the page ----------------------------------------------------------------------------------
+
+UNITS = {"jm": "kg·m²", "bm": "N·m·s/rad", "mt": "kg", "ct": "N·s/m", "k": "N/m",
+         "k_mt": "N/(m·kg)", "ct_mt": "N·s/(m·kg)", "mass_ratio": "–"}
+NAMES = {"jm": "Jm, motor inertia", "bm": "Bm, motor viscous damping", "mt": "Mt, table mass",
+         "ct": "Ct, table damping", "k": "K, transmission stiffness",
+         "k_mt": "K/Mt", "ct_mt": "Ct/Mt", "mass_ratio": "Mt·R²/Je"}
+CSS = """
+body{font-family:system-ui,-apple-system,'Segoe UI',sans-serif;margin:0 auto;max-width:1180px;
+padding:0 18px 40px;color:#1b1b1b;line-height:1.4}
+h1{margin:18px 0 4px}h2{border-bottom:2px solid #1f4e9c;padding-bottom:3px;margin-top:34px}
+h3{margin:18px 0 6px;font-size:1.02em}
+table{border-collapse:collapse;margin:6px 0 12px;font-size:13px}
+th,td{border:1px solid #c9c9c9;padding:3px 7px;text-align:right;vertical-align:top}
+th{background:#eef2f9}td.l,th.l{text-align:left}
+tr.after td{background:#f1f8f1}
+figure{margin:10px 0 18px}figure img{max-width:100%;height:auto;border:1px solid #ddd}
+figcaption{font-size:13px;color:#444}
+.warn{background:#fff4e0;border-left:4px solid #e69500;padding:4px 10px;margin:4px 0;
+font-size:13px}.note{color:#555;font-size:13px}.meta{color:#555;font-size:13px}
+nav a{margin-right:12px}code{font-size:12px}
+"""
+
+
+def _n(v, fmt: str = ".4g", unit: str = "") -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "–"
+    return f"{format(v, fmt)}{' ' + unit if unit else ''}"
+
+
+def _table(head: list[str], rows: list[list], cls: list[str] | None = None,
+           left: int = 1) -> str:
+    th = "".join(f'<th class="l">{esc(h)}</th>' if i < left else f"<th>{esc(h)}</th>"
+                 for i, h in enumerate(head))
+    body = []
+    for k, r in enumerate(rows):
+        tds = "".join(f'<td class="l">{c}</td>' if i < left else f"<td>{c}</td>"
+                      for i, c in enumerate(r))
+        attr = f' class="{cls[k]}"' if cls and cls[k] else ""
+        body.append(f"<tr{attr}>{tds}</tr>")
+    return f"<table><thead><tr>{th}</tr></thead><tbody>{''.join(body)}</tbody></table>"
+
+
+def _figure(f: Figure) -> str:
+    return (f'<figure><img src="{data_uri(f.data)}" alt="{esc(f.caption)}">'
+            f'<figcaption>{esc(f.caption)} File: <code>{esc(f.name)}</code></figcaption></figure>')
+
+
+def _params_table(md: dict) -> str:
+    rows = []
+    p, se = md.get("params") or {}, md.get("stderr") or {}
+    for k in ("jm", "bm", "mt", "ct", "k"):
+        if k in p:
+            v, s = p[k], se.get(k)
+            rel = f"{100 * s / abs(v):.2g} %" if v and s is not None else "–"
+            rows.append([esc(NAMES[k]), _n(v), _n(s, ".2g"), rel, esc(UNITS[k])])
+    eff = md.get("effective") or {}
+    if md.get("kind") == "linear" and eff:
+        for k, name in (("jm", "Je = Jm + Mt·R², effective inertia"),
+                        ("bm", "Be = Bm + Ct·R², effective damping")):
+            v, s = eff.get(k), eff.get(f"{k}_stderr")
+            rel = f"{100 * s / abs(v):.2g} %" if v and s is not None else "–"
+            rows.append([esc(name), _n(v), _n(s, ".2g"), rel, esc(UNITS[k])])
+    g = md.get("groups") or {}
+    for k in ("k_mt", "ct_mt", "mass_ratio"):
+        if g.get(k) is not None:
+            v, s = g[k], g.get(f"{k}_stderr")
+            rel = f"{100 * s / abs(v):.2g} %" if v and s is not None else "–"
+            rows.append([esc(NAMES[k]), _n(v), _n(s, ".2g"), rel, esc(UNITS[k])])
+    if md.get("resonance_hz") is not None:
+        rows.append(["table resonance", _n(md["resonance_hz"], ".2f"), "", "", "Hz"])
+        rows.append(["table damping ratio ζ", _n(md.get("damping_ratio"), ".3f"), "", "", "–"])
+    fr = md.get("friction")
+    if fr:
+        v, s = fr.get("coulomb"), fr.get("stderr")
+        rows.append(["Coulomb friction", _n(v), _n(s, ".2g"),
+                     f"{100 * s / abs(v):.2g} %" if v and s is not None else "–",
+                     esc(fr.get("unit", ""))])
+    rows.append(["fit error (weighted RMS, complex log)", _n(md.get("fit_error"), ".4f"), "", "", "–"])
+    rows.append(["mean coherence γ² over the fitted band", _n(md.get("coherence_mean"), ".3f"),
+                 "", "", "–"])
+    return _table(["parameter", "value", "±1σ", "±1σ rel.", "unit"], rows)
+
+
+def _pred(pr: dict, loop: str, key: str, fmt: str) -> str:
+    return _n(((pr or {}).get(loop) or {}).get(key), fmt)
+
+
+def _tuning_table(t: dict) -> str:
+    rows = []
+    for label, g, pr in (("before", t["before"], t.get("predicted_before")),
+                         ("after", t["after"], t.get("predicted"))):
+        rows.append([label, _n(g["kpp"], ".5g"), _n(g["kvp"], ".5g"), _n(g["kvi"], ".5g"),
+                     _pred(pr, "position", "bw_hz", ".2f"), _pred(pr, "velocity", "bw_hz", ".1f"),
+                     _pred(pr, "velocity", "gm_db", ".1f"), _pred(pr, "velocity", "pm_deg", ".1f"),
+                     _pred(pr, "position", "gm_db", ".1f"), _pred(pr, "position", "pm_deg", ".1f"),
+                     _pred(pr, "position", "peak_db", ".2f")])
+    head = ["gains", "Kpp [1/s]", "Kvp [A·s/rad]", "Kvi [A/rad]", "BW pos [Hz]", "BW vel [Hz]",
+            "GM vel [dB]", "PM vel [°]", "GM pos [dB]", "PM pos [°]", "peak pos [dB]"]
+    return _table(head, rows, ["", "after"])
+
+
+def _axis_html(part: AxisPart) -> str:
+    out = [f'<h2 id="axis-{esc(part.axis)}">Axis {esc(part.axis)} ({esc(part.kind)})</h2>']
+    for n in part.notes:
+        out.append(f'<p class="note">{esc(n)}</p>')
+    if part.model:
+        md = part.model["model"]
+        out.append(f'<p class="meta">model #{esc(part.model["model_id"])} of '
+                   f'{esc(_utc(part.model["created_at"]))} from captures '
+                   f'{esc(", ".join(part.model["capture_ids"]))}; solver {esc(md.get("solver"))}, '
+                   f'table mass {esc(md.get("mt_source") or "n/a")}.</p>')
+        for w in md.get("warnings") or []:
+            out.append(f'<div class="warn">⚠ {esc(w)}</div>')
+        drift = part.model.get("drift") or {}
+        if drift.get("message"):
+            flag = "⚠ drift" if drift.get("flag") else "change"
+            out.append(f'<div class="{"warn" if drift.get("flag") else "note"}">{flag} since the '
+                       f'previous model: {esc(drift["message"])}</div>')
+        out.append("<h3>Identified parameters</h3>" + _params_table(md))
+    if part.tuned:
+        t, r = part.tuned, part.rec
+        out.append(f"<h3>Gains before and after tuning</h3><p class=\"meta\">recommendation "
+                   f"<code>{esc(r['rec_id'])}</code> of {esc(_utc(r['created_at']))}, status "
+                   f"<b>{esc(r['status'])}</b>, method {esc(t.get('method'))}; binding: "
+                   f"{esc(', '.join(map(str, t.get('binding') or [])) or 'none')}.</p>")
+        out.append(_tuning_table(t))
+        for x in t.get("infeasible") or []:
+            text = x.get("reason", x) if isinstance(x, dict) else x
+            out.append(f'<div class="warn">⚠ infeasible {esc(x.get("constraint", "") if isinstance(x, dict) else "")}: '
+                       f"{esc(text)}</div>")
+        v = t.get("verified") or {}
+        if v and not v.get("agree", True):
+            out.append('<div class="warn">⚠ python-control disagrees with the engine\'s '
+                       "metrics for this design</div>")
+    out += [_figure(f) for f in part.figures]
+    return "\n".join(out)
+
+
+def _summary(parts: list[AxisPart]) -> str:
+    rows = []
+    for p in parts:
+        md = (p.model or {}).get("model") or {}
+        t = p.tuned or {}
+        bw0 = _pred(t.get("predicted_before"), "position", "bw_hz", ".2f") if t else "–"
+        bw1 = _pred(t.get("predicted"), "position", "bw_hz", ".2f") if t else "–"
+        gain = lambda k: (f"{_n(t['before'][k], '.5g')} → {_n(t['after'][k], '.5g')}"  # noqa: E731
+                          if t else "–")
+        rows.append([f'<a href="#axis-{esc(p.axis)}">{esc(p.axis)}</a>', esc(p.kind),
+                     "identified" if p.model else "no model",
+                     _n(md.get("fit_error"), ".4f"), _n(md.get("coherence_mean"), ".3f"),
+                     _n(md.get("resonance_hz"), ".1f"), gain("kpp"), gain("kvp"), gain("kvi"),
+                     f"{bw0} → {bw1}", str(len(md.get("warnings") or []))])
+    head = ["axis", "kind", "state", "fit error", "γ² mean", "f_res [Hz]", "Kpp [1/s]",
+            "Kvp [A·s/rad]", "Kvi [A/rad]", "BW pos [Hz]", "warnings"]
+    return _table(head, rows, left=3)
+
+
+def _circle_html(figs: list[Figure], rows: list[dict]) -> str:
+    out = ['<h2 id="circle">Circular test (paper Fig. 13, Table 8)</h2>']
+    if not rows:
+        return out[0] + '<p class="note">no recommendation with a circular test yet.</p>'
+    body = []
+    for r in rows:
+        d = r["doc"]
+        body.append([esc(r["plane"]), _n(r["radius_mm"], "g"), _n(r["freq_hz"], "g"),
+                     _n(d["before"].get("radial_error_um_max_abs"), ".2f"),
+                     _n(d["after"].get("radial_error_um_max_abs"), ".2f"),
+                     _n(d["before"].get("radial_error_um_mean"), ".2f"),
+                     _n(d["after"].get("radial_error_um_mean"), ".2f"),
+                     _n(r["max_um"]["before"], ".2f"), _n(r["max_um"]["after"], ".2f"),
+                     _n(r["roundness_um"]["before"], ".2f"), _n(r["roundness_um"]["after"], ".2f"),
+                     f"×{r['magnification']:g}"])
+    out.append('<p class="meta">Predicted by the recommendation (analytic steady state) and '
+               f"as drawn ({esc(rows[0]['source'])}). Radial errors e = r − R and roundness (max r − min r) in µm.</p>")
+    out.append(_table(["plane", "R [mm]", "f [Hz]", "max |e| before", "max |e| after",
+                       "mean e before", "mean e after", "drawn: max before", "drawn: max after",
+                       "roundness before", "roundness after", "magnification"], body))
+    out += [_figure(f) for f in figs]
+    return "\n".join(out)
+
+
+def _gains_text(g) -> str:
+    if not isinstance(g, dict) or not g:
+        return "–"
+    return " ".join(f"{k}={_n(g.get(k), '.4g')}" for k in ("kpp", "kvp", "kvi") if k in g)
+
+
+def _history_html(events: list[dict], captures: list[dict], models: list[dict],
+                  recs: list[dict]) -> str:
+    caps = {c["capture_id"]: c for c in captures}
+    mods = {str(m["model_id"]): m for m in models}
+    rs = {r["rec_id"]: r for r in recs}
+    rows = []
+    for e in events:
+        kind, d = e["kind"], e["detail"] or {}
+        if kind == "capture":
+            c = caps.get(e["id"], {})
+            text = (f"loops {', '.join(d.get('loops') or [])}; gains "
+                    f"{_gains_text((c.get('meta') or {}).get('gains'))}"
+                    + ("; ABORTED" if d.get("aborted") else ""))
+        elif kind == "model":
+            md = (mods.get(e["id"]) or {}).get("model") or {}
+            text = (f"fit error {_n(md.get('fit_error'), '.4f')}, γ² {_n(md.get('coherence_mean'), '.3f')}"
+                    f", {len(md.get('warnings') or [])} warning(s)"
+                    + (f"; {d['drift']['message']}" if (d.get("drift") or {}).get("message") else ""))
+        elif kind == "recommendation":
+            p = (rs.get(e["id"]) or {}).get("payload") or {}
+            text = (f"status {d.get('status')}, group bandwidth {_n(d.get('bw_hz'), '.2f', 'Hz')}; "
+                    f"reason: {p.get('reason', '–')}")
+        else:   # changes reported by the agent: applied, refused, rolled_back, ...
+            text = (f"{_gains_text(d.get('before'))} → {_gains_text(d.get('after'))}; "
+                    f"reason: {d.get('reason') or '–'}"
+                    + (f"; rec {str(d['rec_id'])[:12]}" if d.get("rec_id") else ""))
+        rows.append([esc(_utc(e["at"])), esc(kind), esc(e["axis"] or "all"),
+                     f"<code>{esc(str(e['id'])[:24])}</code>", esc(text)])
+    return ('<h2 id="history">Tuning history (paper Fig. 11b)</h2>'
+            + _table(["time (UTC)", "event", "axis", "id", "detail"], rows, left=5))
+
+
+def _page(m: Machine, parts: list[AxisPart], cfigs: list[Figure], crows: list[dict],
+          events: list[dict], captures: list[dict], models: list[dict], recs: list[dict],
+          generated_utc: str, seconds: float) -> str:
+    nav = " ".join([f'<a href="#axis-{esc(p.axis)}">{esc(p.axis)}</a>' for p in parts]
+                   + ['<a href="#circle">circle test</a>', '<a href="#history">history</a>'])
+    body = [f"<h1>Machine Dr. report: {esc(m.machine.name)} (<code>{esc(m.id)}</code>)</h1>",
+            f'<p class="meta">generated {esc(generated_utc)}; {len(captures)} captures, '
+            f"{len(models)} models, {len(recs)} recommendations in the history.</p>",
+            f"<nav>{nav}</nav>", "<h2>Summary</h2>", _summary(parts)]
+    body += [_axis_html(p) for p in parts]
+    body.append(_circle_html(cfigs, crows))
+    body.append(_history_html(events, captures, models, recs))
+    body.append(f'<p class="meta">made by <code>machdr-cloud report</code> in {seconds:.1f} s; '
+                "plots are also in the PNG files beside this page.</p>")
+    return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+            f"<title>Machine Dr. report {esc(m.id)}</title><style>{CSS}</style></head>"
+            "<body>\n" + "\n".join(body) + "\n</body></html>\n")
+
+
+# --- command line ----------------------------------------------------------------------------
+
+def report(machine_id: Annotated[str, typer.Argument(help="Machine id, e.g. mcu5x.")],
+           out: Annotated[Path, typer.Option(
+               "--out", help="Folder for report.html and its PNG files (created).")],
+           data_dir: Annotated[Optional[Path], typer.Option(
+               "--data-dir", help="The cloud's data folder (history.db and captures/); "
+                                  "default: the config's [cloud] data_dir.")] = None,
+           config: Annotated[Optional[Path], typer.Option(
+               "--config", help="cloud.toml (machine files, data_dir).")] = None,
+           machine: Annotated[Optional[str], typer.Option(
+               "--machine", "-m", help="Machine TOML file or built-in name; default: from "
+                                       "the config, or the built-in of that id.")] = None,
+           circle: Annotated[str, typer.Option(
+               help="Circular test from the identified 'model' or the 'simulator'.")] = "model",
+           ) -> None:
+    """Write an HTML report (Bode plots, before/after, circle test, history) of a machine."""
+    from . import config as cconf
+    if circle not in ("model", "simulator"):
+        raise ReportError(f"--circle {circle!r}: use model or simulator")
+    cfg = cconf.load(config) if config else cconf.default()
+    data = Path(data_dir) if data_dir else cfg.path(cfg.cloud.data_dir)
+    db = data / "history.db"
+    if not db.is_file():
+        raise ReportError(f"no history database at {db}",
+                          hint="give the cloud's --data-dir (the folder with history.db)")
+    if machine is None and machine_id in cfg.machines:
+        machine = cfg.machine_spec(machine_id)
+    store = Store(db)
+    try:
+        path = write_report(store, data, machine_id, out, machine, circle)  # type: ignore[arg-type]
+    finally:
+        store.close()
+    typer.echo(str(path))
+
+
+def register(app) -> None:
+    """Add ``report MACHINE_ID --out DIR [--data-dir DIR]`` to a typer app (machdr-cloud)."""
+    app.command("report")(report)
