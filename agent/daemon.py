@@ -128,9 +128,12 @@ class AuditComponent:
 
     async def start(self, daemon: Daemon) -> None:
         a = self.a
-        self._sub = a.z.session.declare_subscriber(
-            topics.audit_ack(a.machine_id, "*"),
-            lambda smp: daemon.post(a.audit.mark_published, str(smp.key_expr).rsplit("/", 1)[-1]))
+
+        def declare() -> None:
+            self._sub = a.z.session.declare_subscriber(
+                topics.audit_ack(a.machine_id, "*"),
+                lambda smp: daemon.post(a.audit.mark_published, str(smp.key_expr).rsplit("/", 1)[-1]))
+        a.z.on_ready(declare)
         daemon.every(a.cfg.daemon.resend_period_s, self._resend, "audit-resend")
 
     def _resend(self) -> None:
@@ -155,9 +158,11 @@ class Presence:
         self._pub = None
 
     async def start(self, daemon: Daemon) -> None:
-        s = self.a.z.session
-        self._tok = s.liveliness().declare_token(topics.alive(self.a.machine_id))
-        self._pub = s.declare_publisher(topics.status(self.a.machine_id), encoding=JSON)
+        def declare() -> None:
+            s = self.a.z.session
+            self._tok = s.liveliness().declare_token(topics.alive(self.a.machine_id))
+            self._pub = s.declare_publisher(topics.status(self.a.machine_id), encoding=JSON)
+        self.a.z.on_ready(declare)
         daemon.every(self.a.cfg.daemon.status_period_s, self.publish, "status")
 
     def status(self) -> AgentStatus:
@@ -192,13 +197,16 @@ class Monitor:
         self.seq = 0
 
     async def start(self, daemon: Daemon) -> None:
-        s = self.a.z.session
-        for ax in self.a.machine.axes:
-            self._pubs[ax] = zx.declare_advanced_publisher(
-                s, topics.monitor(self.a.machine_id, ax), encoding=JSON,
-                cache=zx.CacheConfig(max_samples=50),
-                sample_miss_detection=zx.MissDetectionConfig(heartbeat=0.5, sporadic_heartbeat=None),
-                publisher_detection=True)
+        def declare() -> None:
+            pubs = {}
+            for ax in self.a.machine.axes:
+                pubs[ax] = zx.declare_advanced_publisher(
+                    self.a.z.session, topics.monitor(self.a.machine_id, ax), encoding=JSON,
+                    cache=zx.CacheConfig(max_samples=50),
+                    sample_miss_detection=zx.MissDetectionConfig(heartbeat=0.5, sporadic_heartbeat=None),
+                    publisher_detection=True)
+            self._pubs = pubs
+        self.a.z.on_ready(declare)
         self._thread = threading.Thread(target=self._run, name="monitor", daemon=True)
         self._thread.start()
 
@@ -227,7 +235,7 @@ class Monitor:
                     gains[ax], state[ax] = st.gains, st.state
                 time.sleep(max(0.0, t0 + (i + 1) * period - time.time()))
             for ax in axes:
-                if ax in gains and buf[ax]["position"]:
+                if ax in gains and buf[ax]["position"] and ax in self._pubs:
                     blk = MonitorBlock(machine_id=self.a.machine_id, axis=ax, seq=self.seq, t0_s=t0,
                                        rate_hz=d.monitor_rate_hz, gains=gains[ax], state=state[ax],
                                        **buf[ax])
@@ -247,7 +255,10 @@ class Monitor:
         if self._thread is not None:
             self._thread.join(timeout=5)
         for p in self._pubs.values():
-            p.undeclare()
+            try:
+                p.undeclare()
+            except Exception:
+                pass
 
 
 class Uploads:
@@ -292,12 +303,15 @@ class Recommendations:
 
     async def start(self, daemon: Daemon) -> None:
         self.daemon = daemon
-        self._sub = zx.declare_advanced_subscriber(
-            self.a.z.session, topics.recommendations(self.a.machine_id),
-            lambda smp: daemon.post(self._spawn, smp.payload.to_bytes(), str(smp.key_expr)),
-            history=zx.HistoryConfig(detect_late_publishers=True, max_samples=1),
-            recovery=zx.RecoveryConfig(heartbeat=True, periodic_queries=None),
-            subscriber_detection=True)
+
+        def declare() -> None:
+            self._sub = zx.declare_advanced_subscriber(
+                self.a.z.session, topics.recommendations(self.a.machine_id),
+                lambda smp: daemon.post(self._spawn, smp.payload.to_bytes(), str(smp.key_expr)),
+                history=zx.HistoryConfig(detect_late_publishers=True, max_samples=1),
+                recovery=zx.RecoveryConfig(heartbeat=True, periodic_queries=None),
+                subscriber_detection=True)
+        self.a.z.on_ready(declare)
 
     def _spawn(self, data: bytes, key: str) -> None:
         self.daemon.spawn(self.handle(data, key), f"rec:{key}")

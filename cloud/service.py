@@ -82,7 +82,7 @@ class IngestComponent:
     async def start(self, daemon: Daemon) -> None:
         cs = SqlCaptureStore(self.store, self.data_dir,
                              lambda row: daemon.post(self.work.capture_stored, row))
-        self.ingest = Ingest(self.z.session, cs).start()
+        self.z.on_ready(lambda: setattr(self, "ingest", Ingest(self.z.session, cs).start()))
 
     async def close(self) -> None:
         if self.ingest:
@@ -170,13 +170,15 @@ class AgentWatch:
         self._mon_lock = threading.Lock()
 
     async def start(self, daemon: Daemon) -> None:
-        s = self.z.session
-        self._subs = [
-            s.liveliness().declare_subscriber(topics.alive("*"), self._on_alive, history=True),
-            s.declare_subscriber(topics.status("*"), self._on_status),
-            s.declare_subscriber(topics.audits("*"), self._on_audit),
-            s.declare_subscriber(topics.monitor("*", "*"), self._on_monitor),
-        ]
+        def declare() -> None:
+            s = self.z.session
+            self._subs = [
+                s.liveliness().declare_subscriber(topics.alive("*"), self._on_alive, history=True),
+                s.declare_subscriber(topics.status("*"), self._on_status),
+                s.declare_subscriber(topics.audits("*"), self._on_audit),
+                s.declare_subscriber(topics.monitor("*", "*"), self._on_monitor),
+            ]
+        self.z.on_ready(declare)
         daemon.every(self.cfg.monitor.summary_s, self._summarise, "monitor-summary")
 
     def _on_alive(self, smp: zenoh.Sample) -> None:
@@ -254,8 +256,9 @@ class Queries:
         self._qs: list = []
 
     async def start(self, daemon: Daemon) -> None:
-        self._qs = [self.z.session.declare_queryable(topics.service("*", w), self._on_query)
-                    for w in self.WHAT]
+        self.z.on_ready(lambda: setattr(self, "_qs", [
+            self.z.session.declare_queryable(topics.service("*", w), self._on_query)
+            for w in self.WHAT]))
 
     def answer(self, machine_id: str, what: str):
         s = self.store

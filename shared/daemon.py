@@ -132,45 +132,90 @@ class Daemon:
 class ZenohComponent:
     """The daemon's Zenoh session, with link state logged once per change.
 
-    Daemons open a *peer* with explicit endpoints and gossip off: unlike a client it opens while
-    the router is down and reconnects by itself after a router restart; with ``listen=[]`` and no
-    scouting it talks only to the router it is given. Set ``router_listen`` to host the router
-    in-process instead (the cloud's default).
+    A daemon that hosts the router (``router_listen``) opens at once. Otherwise it is a *client*
+    of the router (peers do not reach each other through a router without gossip and listening
+    endpoints, which we do not want on a machine PC): the session is opened in the background,
+    retried until the router answers, so the daemon runs (and captures, spooling them) while the
+    router is down. Components declare their subscriptions in :meth:`on_ready` callbacks; after
+    a router restart the client reconnects and re-declares by itself.
     """
 
     name = "zenoh"
 
     def __init__(self, connect: Sequence[str] = (), router_listen: Sequence[str] = (),
-                 lease_ms: int | None = 2000, watch_s: float = 0.5):
+                 lease_ms: int | None = 2000, watch_s: float = 0.5, retry_s: float = 1.0,
+                 config: zenoh.Config | None = None):
         self.connect, self.router_listen = list(connect), list(router_listen)
-        self.lease_ms, self.watch_s = lease_ms, watch_s
+        self.lease_ms, self.watch_s, self.retry_s = lease_ms, watch_s, retry_s
+        self.custom = config
         self.session: zenoh.Session | None = None
         self.connected: bool | None = None
         self.on_link: list[Callable[[bool], None]] = []
+        self._ready: list[Callable[[], None]] = []
+        self._closing = False
+        self._daemon: Daemon | None = None
+
+    def _config(self) -> zenoh.Config:
+        if self.custom is not None:
+            return self.custom
+        if self.router_listen:
+            return zconfig("router", listen=self.router_listen, connect=self.connect,
+                           lease_ms=self.lease_ms)
+        return zconfig("client", connect=self.connect, connect_timeout_ms=2000, lease_ms=self.lease_ms)
 
     async def start(self, daemon: Daemon) -> None:
         from .zconf import ZenohError
+        self._daemon = daemon
         if self.router_listen:
-            c = zconfig("router", listen=self.router_listen, connect=self.connect, lease_ms=self.lease_ms)
-        else:
-            c = zconfig("peer", connect=self.connect, lease_ms=self.lease_ms)
-            c.insert_json5("scouting/gossip/enabled", "false")
-        try:
-            self.session = await daemon.offload(zenoh.open, c)
-        except zenoh.ZError as exc:
-            where = ", ".join(self.router_listen or self.connect) or "(no endpoint)"
-            raise ZenohError(f"cannot open Zenoh on {where}: {exc}") from None
-        if not self.router_listen:
+            try:
+                self.session = await daemon.offload(zenoh.open, self._config())
+            except zenoh.ZError as exc:
+                raise ZenohError(f"cannot host a Zenoh router on {', '.join(self.router_listen)}: "
+                                 f"{exc}") from None
+            self.connected = True
+            return
+        daemon.spawn(self._open_loop(daemon), "zenoh-open")
+
+    async def _open_loop(self, daemon: Daemon) -> None:
+        warned = False
+        while not self._closing and self.session is None:
+            try:
+                s = await daemon.offload(zenoh.open, self._config())
+            except zenoh.ZError:
+                if not warned:
+                    log.warning("zenoh: router %s not reachable yet; retrying in the background",
+                                ", ".join(self.connect))
+                    warned = True
+                await asyncio.sleep(self.retry_s)
+                continue
+            if self._closing:
+                s.close()
+                return
+            self.session = s
+            self.connected = True
+            log.info("zenoh: connected to router (%s)", ", ".join(self.connect))
+            for fn in self._ready:
+                self._run_ready(fn)
             daemon.every(self.watch_s, self._watch, "zenoh-link")
+
+    def _run_ready(self, fn: Callable[[], None]) -> None:
+        try:
+            fn()
+        except Exception:
+            log.exception("zenoh: declaring %s failed", getattr(fn, "__qualname__", fn))
+
+    def on_ready(self, fn: Callable[[], None]) -> None:
+        """Call ``fn()`` (on the loop) once the session is open: now, or when it opens."""
+        if self.session is not None:
+            self._run_ready(fn)
+        else:
+            self._ready.append(fn)
 
     def _watch(self) -> None:
         up = bool(list(self.session.info.routers_zid())) if self.session else False
         if up != self.connected:
             if up:
-                log.info("zenoh: connected to router (%s)", ", ".join(self.connect))
-            elif self.connected is None:
-                log.warning("zenoh: router %s not reachable yet; retrying in the background",
-                            ", ".join(self.connect))
+                log.info("zenoh: reconnected to router (%s)", ", ".join(self.connect))
             else:
                 log.warning("zenoh: lost the router; reconnecting in the background")
             self.connected = up
@@ -178,6 +223,7 @@ class ZenohComponent:
                 cb(up)
 
     async def close(self) -> None:
+        self._closing = True
         if self.session is not None:
             self.session.close()
             self.session = None

@@ -1,0 +1,211 @@
+"""The closed loop with real processes: an in-process router, `machdr-cloud run` and
+`machdr-agent run` on the simulated mcu5x, all on 127.0.0.1.
+
+capture every axis → stored recommendation → auto-policy agent applies it → the simulator's gains
+change → the change is in the agent's log and the cloud's history → the monitor sees it. Then the
+cloud is killed and restarted (nothing lost, nothing twice), and an unsafe recommendation is
+refused with its reason and changes nothing.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from machdr.agent import control
+from machdr.agent.audit import AuditLog
+from machdr.shared import machine, topics, zconf
+from machdr.shared.machine import Gains
+from machdr.shared.recommendation import AxisModel, AxisRecommendation, LoopPrediction, Recommendation
+
+BIN = Path(sys.executable).parent
+MCU = machine.load("mcu5x")
+AXES = list(MCU.axes)
+
+
+def wait_for(pred, timeout_s: float, what: str, every_s: float = 0.2):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        v = pred()
+        if v:
+            return v
+        time.sleep(every_s)
+    pytest.fail(f"timed out after {timeout_s:g} s waiting for {what}")
+
+
+def cli(*args, timeout=120, check=True) -> subprocess.CompletedProcess:
+    r = subprocess.run([str(BIN / args[0]), *args[1:]], capture_output=True, text=True, timeout=timeout)
+    if check and r.returncode != 0:
+        pytest.fail(f"{' '.join(args)} exited {r.returncode}: {r.stderr.strip()[-800:]}")
+    return r
+
+
+class System:
+    def __init__(self, root: Path, endpoint: str):
+        self.root, self.endpoint = root, endpoint
+        self.agent_toml, self.cloud_toml = root / "agent.toml", root / "cloud.toml"
+        self.state = root / "state"
+        self.agent_toml.write_text(f"""
+[agent]
+machine = "mcu5x"
+out_dir = "captures"
+spool_dir = "spool"
+[zenoh]
+connect = ["{endpoint}"]
+connect_timeout_ms = 3000
+[upload]
+ack_timeout_s = 3.0
+[daemon]
+state_dir = "state"
+policy = "auto"
+monitor_rate_hz = 200.0
+status_period_s = 0.5
+resend_period_s = 1.0
+verify_duration_s = 2.0
+[excitation.velocity]
+duration_s = 3.0
+[excitation.position]
+duration_s = 3.0
+""")
+        self.cloud_toml.write_text(f"""
+[cloud]
+data_dir = "cloud-data"
+[zenoh]
+listen = []
+connect = ["{endpoint}"]
+[monitor]
+summary_s = 1.0
+""")
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def start(self, name: str) -> None:
+        args = {"cloud": ["machdr-cloud", "run", "-c", str(self.cloud_toml)],
+                "agent": ["machdr-agent", "run", "-c", str(self.agent_toml)]}[name]
+        log = open(self.root / f"{name}.log", "ab")
+        self.procs[name] = subprocess.Popen([str(BIN / args[0]), *args[1:]], stdout=log,
+                                            stderr=subprocess.STDOUT, cwd=self.root)
+
+    def stop(self, name: str, sig=signal.SIGTERM) -> int:
+        p = self.procs.pop(name)
+        p.send_signal(sig)
+        return p.wait(timeout=30)
+
+    def log(self, name: str) -> str:
+        return (self.root / f"{name}.log").read_text(errors="replace")
+
+    def audit(self) -> list:
+        a = AuditLog(self.state / "audit.db", "mcu5x")
+        try:
+            return a.entries()
+        finally:
+            a.close()
+
+    def history(self) -> list:
+        r = cli("machdr-cloud", "history", "mcu5x", "--connect", self.endpoint, "--json", check=False)
+        return json.loads(r.stdout) if r.returncode == 0 else []
+
+    def gains(self) -> dict:
+        return control.request(self.state, "status")["gains"]
+
+
+@pytest.fixture(scope="module")
+def system(tmp_path_factory):
+    from tests.conftest import free_port
+    root = tmp_path_factory.mktemp("e2e")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with zconf.router([endpoint]):
+        s = System(root, endpoint)
+        s.start("cloud")
+        s.start("agent")
+        try:
+            wait_for(lambda: control.daemon_running(s.state), 30, "the agent's control socket")
+            yield s
+        finally:
+            for name in list(s.procs):
+                try:
+                    s.stop(name)
+                except Exception:
+                    s.procs.get(name) and s.procs[name].kill()
+
+
+def test_capture_every_axis_leads_to_an_applied_recommendation(system):
+    before = system.gains()
+    for ax in AXES:
+        out = json.loads(cli("machdr-agent", "capture", "-c", str(system.agent_toml), "--axis", ax,
+                             "--json").stdout)
+        assert not out["aborted"] and out["files"]
+    applied = wait_for(lambda: [e for e in system.audit() if e.action == "applied"], 60,
+                       "the agent to apply a recommendation")
+    rec_id = applied[0].rec_id
+    assert {e.axis for e in applied} == set(AXES)
+    # The simulator's gains are now the recommendation's, and differ from before.
+    after = system.gains()
+    for e in applied:
+        assert after[e.axis] == pytest.approx(e.after)
+    assert any(after[a] != pytest.approx(before[a]) for a in AXES)
+    # The cloud stored the recommendation and the agent's report of the change.
+    hist = wait_for(lambda: [e for e in system.history() if e["kind"] == "applied"], 30,
+                    "the applied change in the cloud's history")
+    assert {e["detail"]["rec_id"] for e in hist} == {rec_id}
+    assert any(e["kind"] == "recommendation" and e["id"] == rec_id for e in system.history())
+    # The agent's log command shows it too.
+    log = json.loads(cli("machdr-agent", "log", "-c", str(system.agent_toml), "--json").stdout)
+    assert sum(1 for e in log if e["action"] == "applied" and e["rec_id"] == rec_id) == len(AXES)
+    # And a remote monitor sees the machine alive with the new gains and the applied change.
+    snap = json.loads(cli("machdr-cloud", "monitor", "--connect", system.endpoint, "--json",
+                          "--duration-s", "2").stdout)
+    m = snap["machines"]["mcu5x"]
+    assert m["alive"] and m["last_applied"] == rec_id
+    assert m["gains"]["X"] == pytest.approx(after["X"])
+    assert set(m["axes"]) == set(AXES)   # monitoring blocks of every axis arrived
+
+
+def test_cloud_killed_mid_run_loses_nothing(system):
+    system.stop("cloud", signal.SIGKILL)
+    out = json.loads(cli("machdr-agent", "capture", "-c", str(system.agent_toml), "--axis", "Y",
+                         "--loop", "velocity", "--json").stdout)
+    assert not out["published"]
+    cid = out["capture_id"]
+    system.start("cloud")
+    def arrived():
+        return [e for e in system.history() if e["kind"] == "capture" and e["id"] == cid]
+    hits = wait_for(arrived, 40, "the spooled capture to reach the restarted cloud")
+    time.sleep(2.5)   # more re-send periods: still exactly once
+    assert len(arrived()) == 1 == len(hits)
+
+
+def _unsafe(system) -> Recommendation:
+    cur = system.gains()
+    axes = [AxisRecommendation(axis="X", before=Gains(**cur["X"]),
+                               after=Gains(kpp=cur["X"]["kpp"] * 10, kvp=cur["X"]["kvp"],
+                                           kvi=cur["X"]["kvi"]),
+                               model=AxisModel.from_axis("X", MCU.axes["X"]),
+                               predicted={"velocity": LoopPrediction(), "position": LoopPrediction()})]
+    return Recommendation(rec_id="forged0001", machine_id="mcu5x", seq=10_000,
+                          created_utc=dt.datetime.now(dt.timezone.utc).isoformat(), axes=axes)
+
+
+def test_unsafe_recommendation_is_refused_logged_and_changes_nothing(system):
+    before = system.gains()
+    with zconf.session("client", connect=[system.endpoint], connect_timeout_ms=5000) as s:
+        s.put(topics.recommendation("mcu5x", "XYZAC"), _unsafe(system).to_bytes())
+        refused = wait_for(lambda: [e for e in system.audit() if e.action == "refused"
+                                    and e.rec_id == "forged0001"], 20, "the refusal")
+    assert "outside the allowed" in refused[0].reason or "more than" in refused[0].reason
+    assert system.gains() == before
+
+
+def test_sigterm_stops_both_daemons_cleanly(system):
+    assert system.stop("agent") == 0
+    assert not control.daemon_running(system.state)
+    assert system.stop("cloud") == 0
+    assert "stopped" in system.log("agent") and "stopped" in system.log("cloud")
