@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.ticker import LogLocator, NullFormatter
 
 DPI = 100
 MEASURED = "#1f4e9c"     # measured data: solid blue (the paper's solid line)
@@ -63,7 +64,11 @@ def _draw(ax_mag, ax_ph, c: Curve) -> None:
 
 
 def _decorate(ax, ylabel: str) -> None:
-    ax.grid(True, which="both", lw=0.4, alpha=0.5)
+    # minor ticks at 2 and 5 per decade only: tick objects are most of the drawing time
+    ax.xaxis.set_minor_locator(LogLocator(base=10, subs=(2.0, 5.0)))
+    ax.xaxis.set_minor_formatter(NullFormatter())
+    ax.grid(True, which="major", lw=0.5, alpha=0.6)
+    ax.grid(True, which="minor", axis="x", lw=0.3, alpha=0.35)
     ax.set_ylabel(ylabel)
 
 

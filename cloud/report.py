@@ -348,6 +348,8 @@ UNITS = {"jm": "kg·m²", "bm": "N·m·s/rad", "mt": "kg", "ct": "N·s/m", "k": 
 NAMES = {"jm": "Jm, motor inertia", "bm": "Bm, motor viscous damping", "mt": "Mt, table mass",
          "ct": "Ct, table damping", "k": "K, transmission stiffness",
          "k_mt": "K/Mt", "ct_mt": "Ct/Mt", "mass_ratio": "Mt·R²/Je"}
+# Nothing may be fetched: images are data URIs, the style is inline, there is no script.
+CSP = "default-src 'none'; img-src data:; style-src 'unsafe-inline'"
 CSS = """
 body{font-family:system-ui,-apple-system,'Segoe UI',sans-serif;margin:0 auto;max-width:1180px;
 padding:0 18px 40px;color:#1b1b1b;line-height:1.4}
@@ -355,7 +357,7 @@ h1{margin:18px 0 4px}h2{border-bottom:2px solid #1f4e9c;padding-bottom:3px;margi
 h3{margin:18px 0 6px;font-size:1.02em}
 table{border-collapse:collapse;margin:6px 0 12px;font-size:13px}
 th,td{border:1px solid #c9c9c9;padding:3px 7px;text-align:right;vertical-align:top}
-th{background:#eef2f9}td.l,th.l{text-align:left}
+th{background:#eef2f9}td:first-child{white-space:nowrap}td.l,th.l{text-align:left}
 tr.after td{background:#f1f8f1}
 figure{margin:10px 0 18px}figure img{max-width:100%;height:auto;border:1px solid #ddd}
 figcaption{font-size:13px;color:#444}
@@ -368,7 +370,10 @@ nav a{margin-right:12px}code{font-size:12px}
 def _n(v, fmt: str = ".4g", unit: str = "") -> str:
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "–"
-    return f"{format(v, fmt)}{' ' + unit if unit else ''}"
+    text = format(v, fmt)
+    if text.startswith("-") and float(text) == 0:   # no "-0.00" for a value that rounds to 0
+        text = text[1:]
+    return f"{text}{' ' + unit if unit else ''}"
 
 
 def _table(head: list[str], rows: list[list], cls: list[str] | None = None,
@@ -526,7 +531,12 @@ def _circle_html(figs: list[Figure], rows: list[dict]) -> str:
 def _gains_text(g) -> str:
     if not isinstance(g, dict) or not g:
         return "–"
-    return " ".join(f"{k}={_n(g.get(k), '.4g')}" for k in ("kpp", "kvp", "kvi") if k in g)
+    return " ".join(f"{k}={_n(g.get(k), '.5g')}" for k in ("kpp", "kvp", "kvi") if k in g)
+
+
+def _short_id(kind: str, ident: str) -> str:
+    """Capture ids and model numbers in full; uuids of recommendations and changes to 12."""
+    return ident if kind in ("capture", "model") else ident[:12]
 
 
 def _history_html(events: list[dict], captures: list[dict], models: list[dict],
@@ -556,7 +566,7 @@ def _history_html(events: list[dict], captures: list[dict], models: list[dict],
                     f"reason: {d.get('reason') or '–'}"
                     + (f"; rec {str(d['rec_id'])[:12]}" if d.get("rec_id") else ""))
         rows.append([esc(_utc(e["at"])), esc(kind), esc(e["axis"] or "all"),
-                     f"<code>{esc(str(e['id'])[:24])}</code>", esc(text)])
+                     f"<code>{esc(_short_id(kind, str(e['id'])))}</code>", esc(text)])
     return ('<h2 id="history">Tuning history (paper Fig. 11b)</h2>'
             + _table(["time (UTC)", "event", "axis", "id", "detail"], rows, left=5))
 
@@ -576,6 +586,8 @@ def _page(m: Machine, parts: list[AxisPart], cfigs: list[Figure], crows: list[di
     body.append(f'<p class="meta">made by <code>machdr-cloud report</code> in {seconds:.1f} s; '
                 "plots are also in the PNG files beside this page.</p>")
     return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+            f'<meta http-equiv="Content-Security-Policy" content="{CSP}">'
+            '<meta name="viewport" content="width=device-width, initial-scale=1">'
             f"<title>Machine Dr. report {esc(m.id)}</title><style>{CSS}</style></head>"
             "<body>\n" + "\n".join(body) + "\n</body></html>\n")
 
