@@ -32,6 +32,13 @@ MCU = machine.load("mcu5x")
 AXES = list(MCU.axes)
 
 
+def free_port() -> int:
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def wait_for(pred, timeout_s: float, what: str, every_s: float = 0.2):
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
@@ -119,7 +126,6 @@ summary_s = 1.0
 
 @pytest.fixture(scope="module")
 def system(tmp_path_factory):
-    from tests.conftest import free_port
     root = tmp_path_factory.mktemp("e2e")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with zconf.router([endpoint]):

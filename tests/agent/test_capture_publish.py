@@ -18,6 +18,13 @@ from caphelp import recording, write
 FAST = config.UploadSection(match_timeout_s=1.0, ack_timeout_s=3.0, attempts=2)
 
 
+def free_port() -> int:
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def run_cli(*argv) -> int:
     try:
         main(list(argv))
@@ -81,7 +88,6 @@ def test_capture_published_directly_when_cloud_is_up(zenoh_router, zenoh_client,
 
 
 def test_router_down_means_pending_not_failure(dirs, capsys, monkeypatch, tmp_path):
-    from conftest import free_port
     monkeypatch.chdir(dirs["out"])
     cfg = tmp_path / "agent.toml"
     cfg.write_text(f'[agent]\nspool_dir = "{dirs["spool"]}"\n[zenoh]\n'
