@@ -22,7 +22,8 @@ DPI = 100
 MEASURED = "#1f4e9c"     # measured data: solid blue (the paper's solid line)
 MODEL = "#d62728"        # identified model: dashed red (the paper's dotted line)
 BEFORE, AFTER = "#7f7f7f", "#1a9641"
-LOOP_TITLE = {"velocity": "velocity loop θ'/ω_cmd", "position": "position loop x/x_ref"}
+LOOP_TITLE = {"velocity": "velocity loop θ'/ω_cmd", "position": "position loop x/x_ref",
+              "position-rotary": "position loop θ/θ_ref"}
 
 
 @dataclass(frozen=True)
@@ -72,7 +73,7 @@ def _decorate(ax, ylabel: str) -> None:
     ax.set_ylabel(ylabel)
 
 
-def bode(axis: str, loops: dict[str, list[Curve]]) -> bytes:
+def bode(axis: str, loops: dict[str, list[Curve]], kind: str = "linear") -> bytes:
     """Fig. 7: per loop (columns) magnitude, phase and coherence of measured vs model curves."""
     names = [lp for lp in ("velocity", "position") if lp in loops]
     fig = Figure(figsize=(5.2 * max(len(names), 1), 6.0))
@@ -85,7 +86,8 @@ def bode(axis: str, loops: dict[str, list[Curve]]) -> bytes:
             _draw(mag, ph, c)
             if c.coherence is not None:
                 coh.semilogx(c.freq_hz, c.coherence, color=c.color or MEASURED, lw=1.0)
-        mag.set_title(f"{axis}: {LOOP_TITLE[loop]}", fontsize=10)
+        key = "position-rotary" if loop == "position" and kind == "rotary" else loop
+        mag.set_title(f"{axis}: {LOOP_TITLE[key]}", fontsize=10)
         _decorate(mag, "magnitude [dB]")
         _decorate(ph, "phase [°]")
         _decorate(coh, "coherence γ²")

@@ -18,6 +18,7 @@ import html
 import math
 import time
 from dataclasses import dataclass, field
+from enum import Enum
 from pathlib import Path
 from typing import Annotated, Literal, Optional
 
@@ -36,6 +37,13 @@ from . import plots
 from .store import Store
 
 CircleSource = Literal["model", "simulator"]
+
+
+class Circle(str, Enum):
+    model = "model"
+    simulator = "simulator"
+
+
 HTML_NAME = "report.html"
 MODEL_POINTS = 300
 
@@ -153,7 +161,7 @@ def _bode_figure(m: Machine, part: AxisPart, meas: dict) -> Figure | None:
     return Figure(f"bode_{part.axis}.png",
                   f"{part.axis}: measured closed-loop FRFs (solid) with coherence against the "
                   "identified model (dashed), at the gains of the capture (paper Fig. 7).",
-                  plots.bode(part.axis, loops))
+                  plots.bode(part.axis, loops, part.kind))
 
 
 def _after_captures(store: Store, m: Machine, part: AxisPart) -> dict | None:
@@ -188,7 +196,8 @@ def _position_figure(store: Store, data_dir: Path, m: Machine, part: AxisPart,
         curves.append(plots.Curve(label, f, h, style="model", color=col))
     bw = {"before": (t.get("predicted_before") or {}).get("position", {}).get("bw_hz"),
           "after": (t.get("predicted") or {}).get("position", {}).get("bw_hz")}
-    caption = (f"{part.axis}: closed position loop x/x_ref at the gains before and after tuning "
+    ratio = "θ/θ_ref" if part.kind == "rotary" else "x/x_ref"
+    caption = (f"{part.axis}: closed position loop {ratio} at the gains before and after tuning "
                "(paper Fig. 8): the tuner's model (dashed) and measurements (solid)"
                + ("" if row is not None else "; no verification capture at the new gains yet")
                + ".")
@@ -599,19 +608,18 @@ def report(machine_id: Annotated[str, typer.Argument(help="Machine id, e.g. mcu5
                "--out", help="Folder for report.html and its PNG files (created).")],
            data_dir: Annotated[Optional[Path], typer.Option(
                "--data-dir", help="The cloud's data folder (history.db and captures/); "
-                                  "default: the config's [cloud] data_dir.")] = None,
+                                  "default: the config's cloud.data_dir.")] = None,
            config: Annotated[Optional[Path], typer.Option(
                "--config", help="cloud.toml (machine files, data_dir).")] = None,
            machine: Annotated[Optional[str], typer.Option(
                "--machine", "-m", help="Machine TOML file or built-in name; default: from "
                                        "the config, or the built-in of that id.")] = None,
-           circle: Annotated[str, typer.Option(
-               help="Circular test from the identified 'model' or the 'simulator'.")] = "model",
+           circle: Annotated[Circle, typer.Option(
+               help="Circular test from the identified models or on the simulator.")] = "model",
            ) -> None:
     """Write an HTML report (Bode plots, before/after, circle test, history) of a machine."""
     from . import config as cconf
-    if circle not in ("model", "simulator"):
-        raise ReportError(f"--circle {circle!r}: use model or simulator")
+    circle = Circle(circle).value
     cfg = cconf.load(config) if config else cconf.default()
     data = Path(data_dir) if data_dir else cfg.path(cfg.cloud.data_dir)
     db = data / "history.db"

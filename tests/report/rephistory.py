@@ -66,11 +66,11 @@ class _ByAxis:
         return self.sims[axis.upper()].write_gains(axis, gains)
 
 
-def build(root: Path, axes: list[str] | None = None, duration_s: float = 3.0,
+def build(root: Path, duration_s: float = 2.5,
           verify_axes: tuple[str, ...] = ("X", "C")) -> dict:
     """Fill ``root``/data with a tuned history; returns {store, data_dir, machine, rec}."""
     m = machines.load(MACHINE)
-    axes = axes or list(m.axes)
+    axes = list(m.axes)          # the sync group is all five: tuning needs every one modelled
     data_dir, spool = root / "data", root / "spool"
     data_dir.mkdir(parents=True, exist_ok=True)
     spool.mkdir(parents=True, exist_ok=True)

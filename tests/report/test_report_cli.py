@@ -45,4 +45,5 @@ def test_report_command_refuses_an_unknown_circle_source(cli, tuned, tmp_path, c
     with pytest.raises(SystemExit) as exc:
         cli(["report", "mcu5x", "--out", str(tmp_path), "--data-dir", str(tuned["data_dir"]),
              "--circle", "guess"])
-    assert exc.value.code == 1 and "--circle 'guess'" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and "guess" in err and "hint:" in err   # a usage error
