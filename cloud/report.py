@@ -22,19 +22,21 @@ from enum import Enum
 from pathlib import Path
 from typing import Annotated, Literal, Optional
 
-import numpy as np
+from typing import TYPE_CHECKING
+
 import typer
 
-from machdr.shared import capturefile, model
-from machdr.shared import machine as machines
 from machdr.shared.errors import MachdrError
-from machdr.shared.machine import Machine
-from machdr.shared.model import Drive, Gains
 
-from . import engine
-from . import identify as idf
-from . import plots
-from .store import Store
+if TYPE_CHECKING:
+    from machdr.shared.machine import Machine
+    from machdr.shared.model import Drive, Gains
+
+    from .store import Store
+
+# numpy, the model, engine/identify (scipy, python-control), plots (matplotlib), capturefile
+# (mcap) and the store are imported where they are used: registering the command on machdr-cloud
+# must not slow down the start of every other command.
 
 CircleSource = Literal["model", "simulator"]
 
@@ -77,8 +79,9 @@ class AxisPart:
 # --- data ------------------------------------------------------------------------------------
 
 def _machine(machine_id: str, machine: Machine | str | None) -> Machine:
-    if isinstance(machine, Machine):
-        return machine
+    from machdr.shared import machine as machines
+    if machine is not None and not isinstance(machine, (str, Path)):
+        return machine   # a Machine already
     from .config import default
     spec = machine or default().machine_spec(machine_id)
     if spec is None:
@@ -99,17 +102,21 @@ def _latest_rec(store: Store, machine_id: str, axis: str) -> tuple[dict | None, 
 def _pi_as_run(g: Gains, fs_hz: float) -> Gains:
     """The gains as the drive's backward-Euler PI acts on the FRF (what identification fits):
     Kvp + Kvi·Ts/2 in place of Kvp (``identify.identify_axis``, ``integrator_ts_s``)."""
+    from machdr.shared.model import Gains
+    from . import engine
     if not engine.DISCRETE_PI:
         return g
     return Gains(g.kpp, float(g.kvp) + float(g.kvi) / (2 * fs_hz), g.kvi)
 
 
 def _tuned_drive(doc_model: dict) -> Drive:
+    from machdr.shared.model import Drive
     keys = ("jm", "bm", "mt", "ct", "k", "kt", "r", "current_loop_hz", "delay_s")
     return Drive(kind=doc_model["kind"], **{k: doc_model[k] for k in keys if k in doc_model})
 
 
 def _gains(d: dict) -> Gains:
+    from machdr.shared.model import Gains
     return Gains(float(d["kpp"]), float(d["kvp"]), float(d["kvi"]))
 
 
@@ -120,6 +127,9 @@ def _same_gains(a: dict, b: dict) -> bool:
 def _measured(store: Store, data_dir: Path, m: Machine, part: AxisPart, capture_ids: list[str]
               ) -> dict[str, tuple[idf.FRF, Gains, float, dict]]:
     """{loop: (FRF, gains as run, fs, capture row)} of the given captures; problems as notes."""
+    from machdr.shared import capturefile
+    from . import engine
+    from . import identify as idf
     ax = m.axis(part.axis)
     rows = {c["capture_id"]: c for c in store.captures(m.id, part.axis)}
     out = {}
@@ -145,10 +155,14 @@ def _measured(store: Store, data_dir: Path, m: Machine, part: AxisPart, capture_
 
 
 def _grid(frf: idf.FRF) -> np.ndarray:
+    import numpy as np
     return np.geomspace(float(frf.freq_hz.min()), float(frf.freq_hz.max()), MODEL_POINTS)
 
 
 def _bode_figure(m: Machine, part: AxisPart, meas: dict) -> Figure | None:
+    from machdr.shared import model
+    from . import identify as idf
+    from . import plots
     d = idf.drive_of(part.model["model"], idf.Known.from_axis(m.axis(part.axis)))
     loops = {}
     for loop, (frf, g, fs, _) in meas.items():
@@ -176,6 +190,10 @@ def _after_captures(store: Store, m: Machine, part: AxisPart) -> dict | None:
 
 def _position_figure(store: Store, data_dir: Path, m: Machine, part: AxisPart,
                      meas: dict) -> Figure:
+    import numpy as np
+    
+    from machdr.shared import model
+    from . import plots
     t = part.tuned
     d = _tuned_drive(t["model"])
     frf0 = meas.get("position", (None,))[0]
@@ -229,6 +247,9 @@ def axis_part(store: Store, data_dir: Path, m: Machine, axis: str) -> AxisPart:
 def _circle_model(doc: dict, a: str, b: str, which: str, radius_m: float, freq_hz: float
                   ) -> np.ndarray:
     """Steady-state path (n, 2) about the centre, from the tuner's models (as engine.circle_error)."""
+    import numpy as np
+    
+    from machdr.shared import model
     axes = {x["axis"]: x for x in doc["axes"]}
     w = np.array([2 * math.pi * freq_hz])
     g1 = model.position_closed(_tuned_drive(axes[a]["model"]), _gains(axes[a][which]), w)[0]
@@ -241,6 +262,8 @@ def _circle_model(doc: dict, a: str, b: str, which: str, radius_m: float, freq_h
 def _circle_sim(m: Machine, doc: dict, a: str, b: str, which: str, radius_m: float,
                 freq_hz: float) -> np.ndarray:
     """One period after settling on the simulated TNC640 (machine-file plant, realism on)."""
+    import numpy as np
+    
     from machdr.shared.machine import Gains as MGains
     from machdr.simulator import trajectory
     from machdr.simulator.tnc640 import SimulatedTNC640
@@ -261,6 +284,9 @@ def _circle_sim(m: Machine, doc: dict, a: str, b: str, which: str, radius_m: flo
 def circle_figures(m: Machine, rec: dict | None, source: CircleSource = "model"
                    ) -> tuple[list[Figure], list[dict]]:
     """Fig. 13 per plane of the recommendation's circle test, and a row per plane for the table."""
+    import numpy as np
+    
+    from . import plots
     doc = (rec or {}).get("payload", {}).get("_doc") or {}
     figs, rows = [], []
     for c in doc.get("circle", []):
@@ -628,6 +654,7 @@ def report(machine_id: Annotated[str, typer.Argument(help="Machine id, e.g. mcu5
                           hint="give the cloud's --data-dir (the folder with history.db)")
     if machine is None and machine_id in cfg.machines:
         machine = cfg.machine_spec(machine_id)
+    from .store import Store
     store = Store(db)
     try:
         path = write_report(store, data, machine_id, out, machine, circle)  # type: ignore[arg-type]
