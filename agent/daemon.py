@@ -514,6 +514,60 @@ class Control:
         return self.presence.status().model_dump(mode="json")
 
 
+class RemoteRequests:
+    """The control handlers offered over Zenoh to the cloud (dashboard approvals, captures).
+
+    The same handlers as the local socket, so a remote approval passes exactly the checks of
+    ``machdr-agent apply``; who asked is recorded in the audit log. Who may ask is decided by the
+    router's access control (only the cloud role may query ``machdr/<m>/agent/**``).
+    """
+
+    name = "remote"
+    OPS = ("apply", "capture", "pending", "status")
+
+    def __init__(self, agent: Agent, handlers: dict):
+        self.a, self.handlers = agent, handlers
+        self._qs: list = []
+
+    async def start(self, daemon: Daemon) -> None:
+        self.daemon = daemon
+
+        def declare() -> None:
+            self._qs = [self.a.z.session.declare_queryable(
+                topics.agent_request(self.a.machine_id, op), self._on_query(op)) for op in self.OPS]
+        self.a.z.on_ready(declare)
+
+    def _on_query(self, op: str):
+        def cb(q: zenoh.Query) -> None:
+            try:
+                req = json.loads(q.payload.to_bytes()) if q.payload is not None else {}
+                if not isinstance(req, dict):
+                    raise ValueError("request must be a JSON object")
+            except ValueError as exc:
+                q.reply_err(f"malformed request: {exc}".encode())
+                return
+            fut = asyncio.run_coroutine_threadsafe(self._answer(op, req), self.daemon.loop)
+            try:
+                reply = fut.result(timeout=600)
+                q.reply(q.key_expr, json.dumps(reply, default=str).encode(), encoding=JSON)
+            except Exception as exc:
+                q.reply_err(f"{type(exc).__name__}: {exc}".encode())
+        return cb
+
+    async def _answer(self, op: str, req: dict) -> dict:
+        try:
+            return {"ok": True, **(await self.handlers[op](req))}
+        except MachdrError as exc:
+            return {"ok": False, "error": exc.oneline()}
+
+    async def close(self) -> None:
+        for q in self._qs:
+            try:
+                q.undeclare()
+            except Exception:
+                pass
+
+
 def build(cfg: AgentConfig, machine_spec: str | None = None, driver: str | None = None):
     """The daemon and its agent state (returned for tests)."""
     m = machines.load(machine_spec or cfg.machine_spec())
@@ -524,8 +578,10 @@ def build(cfg: AgentConfig, machine_spec: str | None = None, driver: str | None 
     presence = Presence(agent)
     uploads = Uploads(agent)
     recs = Recommendations(agent, presence)
-    control = ControlServer(socket_path(agent.state_dir), Control(agent, recs, uploads, presence).handlers())
-    comps = [agent.z, agent.drv, AuditComponent(agent), presence, Monitor(agent), uploads, recs, control]
+    handlers = Control(agent, recs, uploads, presence).handlers()
+    control = ControlServer(socket_path(agent.state_dir), handlers)
+    comps = [agent.z, agent.drv, AuditComponent(agent), presence, Monitor(agent), uploads, recs,
+             control, RemoteRequests(agent, handlers)]
     if cfg.daemon.capture_every_s > 0:
         comps.append(Schedule(agent, control))
     return Daemon("machdr-agent", comps), agent

@@ -72,8 +72,20 @@ class MonitorSection(_Strict):
     summary_s: Pos = 10.0
 
 
+class HttpSection(_Strict):
+    """[http]: the web dashboard served by ``machdr-cloud run`` (read-only without the token)."""
+
+    enabled: bool = False
+    host: str = "127.0.0.1"
+    port: Annotated[int, Field(ge=1, le=65535)] = 8787
+    token: str | None = Field(None, min_length=16, description="bearer token for actions that "
+                              "change a machine (approve, capture); none: actions disabled")
+    max_request_bytes: Annotated[int, Field(ge=1024, le=10 << 20)] = 65536
+
+
 class CloudConfig(_Strict):
     cloud: CloudSection = CloudSection()
+    http: HttpSection = HttpSection()
     zenoh: ZenohSection = ZenohSection()
     tuning: TuningSection = TuningSection()
     monitor: MonitorSection = MonitorSection()

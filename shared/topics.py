@@ -12,6 +12,7 @@ Layout (``<m>`` machine id, ``<a>`` axis, ``<cid>`` capture id)::
     machdr/<m>/ack/audit/<change_id>           the cloud's ack of an audit report
     machdr/alive/<m>                           liveliness token of a running agent
     machdr/svc/<m>/<what>                      cloud queryables (gains, model, history, ...)
+    machdr/<m>/agent/<what>                    agent queryables (apply, capture, pending, status)
 """
 
 from __future__ import annotations
@@ -98,6 +99,12 @@ def audit_ack(machine: str, change_id: str = "*") -> str:
 
 def recommendations(machine: str = "*") -> str:
     return f"{ROOT}/{_sel(machine, 'machine id')}/recommendation/*"
+
+
+def agent_request(machine: str, what: str) -> str:
+    """Queryable of a running agent: ``apply`` (approve a pending recommendation), ``capture``,
+    ``pending``, ``status``. Payload and reply are JSON; the agent runs its own checks."""
+    return f"{ROOT}/{_seg(machine, 'machine id')}/agent/{_seg(what, 'request')}"
 
 
 def service(machine: str, what: str) -> str:

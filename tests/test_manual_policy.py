@@ -1,0 +1,122 @@
+"""Manual policy with a real agent process: a recommendation waits as pending, is approved (over
+Zenoh as the dashboard does, or by the CLI), applied with read-back, and rolled back by the CLI."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from machdr.agent import control
+from machdr.agent.audit import AuditLog
+from machdr.shared import machine, topics, zconf
+from machdr.shared.machine import Gains
+from machdr.shared.recommendation import AxisModel, AxisRecommendation, LoopPrediction, Recommendation
+
+BIN = Path(sys.executable).parent
+MCU = machine.load("mcu5x")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(pred, timeout_s, what):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.2)
+    pytest.fail(f"timed out waiting for {what}")
+
+
+def rec(seq: int, factor: float) -> Recommendation:
+    axes = []
+    for a in ("X", "Z"):   # Y peaks +1.1 dB at its file gains: the agent would refuse it
+        g = MCU.axes[a].gains
+        axes.append(AxisRecommendation(
+            axis=a, before=g, after=Gains(kpp=g.kpp * factor, kvp=g.kvp, kvi=g.kvi),
+            model=AxisModel.from_axis(a, MCU.axes[a]),
+            predicted={"velocity": LoopPrediction(), "position": LoopPrediction()}))
+    return Recommendation(rec_id=f"r{seq:04d}", machine_id="mcu5x", seq=seq,
+                          created_utc=dt.datetime.now(dt.timezone.utc).isoformat(), axes=axes)
+
+
+@pytest.fixture
+def agent(tmp_path):
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    toml = tmp_path / "agent.toml"
+    toml.write_text(f'[zenoh]\nconnect = ["{ep}"]\n[daemon]\nstate_dir = "state"\npolicy = "manual"\n'
+                    f'status_period_s = 0.5\nverify = false\n')
+    with zconf.router([ep]):
+        p = subprocess.Popen([str(BIN / "machdr-agent"), "run", "-c", str(toml)], cwd=tmp_path,
+                             stdout=open(tmp_path / "agent.log", "wb"), stderr=subprocess.STDOUT)
+        try:
+            wait_for(lambda: control.daemon_running(tmp_path / "state"), 30, "the agent")
+            with zconf.session("client", connect=[ep], connect_timeout_ms=5000) as s:
+                time.sleep(0.5)   # let the agent's subscriber match
+                yield {"session": s, "state": tmp_path / "state", "toml": toml}
+        finally:
+            p.terminate()
+            assert p.wait(30) == 0
+
+
+def audit(state):
+    a = AuditLog(state / "audit.db", "mcu5x")
+    try:
+        return a.entries()
+    finally:
+        a.close()
+
+
+def ask(session, what, **req):
+    for r in session.get(topics.agent_request("mcu5x", what), payload=json.dumps(req).encode(),
+                         timeout=30):
+        assert r.ok is not None, r.err.payload.to_string()
+        return json.loads(r.ok.payload.to_bytes())
+    pytest.fail("the agent did not answer")
+
+
+def test_pending_then_remote_approval_then_cli_rollback(agent):
+    s, state = agent["session"], agent["state"]
+    s.put(topics.recommendation("mcu5x", "XY"), rec(1, 1.2).to_bytes())
+    wait_for(lambda: any(e.action == "pending" for e in audit(state)), 20, "pending")
+    assert control.request(state, "status")["gains"]["X"]["kpp"] == pytest.approx(48.0)  # unchanged
+    pend = json.loads(subprocess.run([str(BIN / "machdr-agent"), "pending", "-c", str(agent["toml"]),
+                                      "--json"], capture_output=True, text=True, check=True).stdout)
+    assert [r["rec_id"] for r in pend] == ["r0001"]
+    out = ask(s, "apply", rec_id="r0001", who="dashboard:alice")
+    assert out["ok"] and out["status"] == "applied"
+    assert control.request(state, "status")["gains"]["X"]["kpp"] == pytest.approx(48.0 * 1.2)
+    applied = [e for e in audit(state) if e.action == "applied"]
+    assert {e.axis for e in applied} == {"X", "Z"} and "dashboard:alice" in applied[0].reason
+    # an unknown id is refused with a reason, nothing changes
+    bad = ask(s, "apply", rec_id="nope")
+    assert not bad["ok"] and "no pending recommendation" in bad["error"]
+    # the CLI rolls the whole recommendation back
+    r = subprocess.run([str(BIN / "machdr-agent"), "rollback", "-c", str(agent["toml"]), "--json"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    g = control.request(state, "status")["gains"]
+    assert g["X"]["kpp"] == pytest.approx(48.0) and g["Z"]["kpp"] == pytest.approx(55.0)
+    assert [e.axis for e in audit(state) if e.action == "rolled_back"] == ["X", "Z"]
+
+
+def test_replayed_recommendation_is_ignored(agent):
+    s, state = agent["session"], agent["state"]
+    s.put(topics.recommendation("mcu5x", "XY"), rec(5, 1.1).to_bytes())
+    wait_for(lambda: any(e.action == "pending" for e in audit(state)), 20, "pending")
+    n = len(audit(state))
+    s.put(topics.recommendation("mcu5x", "XY"), rec(5, 1.1).to_bytes())    # same seq again
+    s.put(topics.recommendation("mcu5x", "XY"), rec(3, 1.1).to_bytes())    # an older one
+    time.sleep(1.5)
+    assert len(audit(state)) == n
