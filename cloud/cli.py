@@ -160,4 +160,7 @@ def tune(machine: MachineOpt = "mcu5x",
 from .cli_service import register  # noqa: E402  (daemon and remote views: run, monitor, history)
 
 register(app)
+from .report import register as _register_report  # noqa: E402
+
+_register_report(app)
 main = main_of(app, "machdr-cloud")
