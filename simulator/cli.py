@@ -183,6 +183,24 @@ def _contour_doc(e, limited: dict, **meta) -> dict:
             "current_limited_fraction": limited, **meta}
 
 
+def virtual_circle(m: machines.Machine, plane: str, gains: dict[str, machines.Gains] | None = None,
+                   radius_mm: float = 1.0, freq_hz: float = 8.0, periods: int = 2,
+                   realism: bool = True, seed: Optional[int] = None) -> dict:
+    """The circular test (paper Table 8) on the simulator with the given gains (None: the file's)."""
+    from machdr.simulator import trajectory
+    from machdr.simulator.tnc640 import SimulatedTNC640
+
+    trajectory.linear_axes(m, plane, 2)
+    sim = SimulatedTNC640(m, realism=realism, seed=seed)
+    for name, g in (gains or {}).items():
+        sim.write_gains(name, g)
+    limited: dict = {}
+    e = trajectory.evaluate_circle(_tracker(sim, limited), m, plane, radius_mm * 1e-3, freq_hz,
+                                   periods, gains or {})
+    return _contour_doc(e, limited, plane=plane.upper(), radius_mm=radius_mm, freq_hz=freq_hz,
+                        periods=periods, realism=realism)
+
+
 def _print_errors(title: str, doc: dict, unit: str) -> None:
     typer.echo(title)
     rmse, mx = doc[f"tracking_rmse_{unit}"], doc[f"tracking_max_{unit}"]
@@ -209,16 +227,9 @@ def circle(machine: MachineOpt = "mcu5x",
            gains: GainsOpt = None, periods: PeriodsOpt = 2, realism: RealismOpt = True,
            seed: SeedOpt = None, json_: JsonOpt = False) -> None:
     """Circular test (paper Table 8): tracking error per axis and radial contour error."""
-    from machdr.simulator import trajectory
-
     m = machines.load(machine)
-    trajectory.linear_axes(m, plane, 2)
-    sim, chosen = _simulator(m, gains, realism, seed)
-    limited: dict = {}
-    e = trajectory.evaluate_circle(_tracker(sim, limited), m, plane, radius_mm * 1e-3, freq_hz,
-                                   periods, chosen)
-    doc = _contour_doc(e, limited, plane=plane.upper(), radius_mm=radius_mm, freq_hz=freq_hz,
-                       periods=periods, realism=realism)
+    chosen = load_gains(gains, m) if gains else None
+    doc = virtual_circle(m, plane, chosen, radius_mm, freq_hz, periods, realism, seed)
     if json_:
         emit_json(doc)
         return
