@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: .venv
-	$(BIN)/machdr-sim margins --machine mcu5x
+	$(BIN)/machdr-cloud demo
 
 test: .venv
 	$(BIN)/python -m pytest -q

@@ -114,3 +114,18 @@ def register(app: typer.Typer) -> None:
     app.command("run")(run)
     app.command("monitor")(monitor)
     app.command("history")(history)
+    app.command("demo")(demo)
+
+
+def demo(out: Annotated[Optional[Path], typer.Option("--out", help="Output folder (default: out/demo-<time>).")] = None,
+         duration_s: Annotated[float, typer.Option("--duration-s", min=1.0, max=60.0, help="Chirp per loop.")] = 10.0,
+         json_: JsonOpt = False) -> None:
+    """Run the whole system on the simulated MCU-5X: capture, identify, tune, apply, verify, report."""
+    from . import demo as d
+    folder = (out or Path("out") / time.strftime("demo-%Y%m%d-%H%M%S")).resolve()
+    summary = d.run(folder, duration_s, say=(lambda *_: None) if json_ else typer.echo)
+    if json_:
+        emit_json(summary)
+    else:
+        typer.echo("")
+        typer.echo(d.tables(summary))
