@@ -100,6 +100,14 @@ class SimSection(_Strict):
 
     realism: bool = True
     seed: int | None = None
+    memory_file: str | None = Field(None, description="the simulated control's parameter memory; "
+                                    "default <state_dir>/sim-nc-memory.json")
+    write_delay_s: Annotated[float, Field(ge=0, le=5)] = Field(
+        0.0, description="time per gain write, as a real control's parameter interface takes")
+
+    def memory(self, cfg: "AgentConfig") -> Path:
+        return cfg.path(self.memory_file) if self.memory_file else (
+            cfg.path(cfg.daemon.state_dir) / "sim-nc-memory.json")
 
 
 class ReplaySection(_Strict):
@@ -129,6 +137,20 @@ class DaemonSection(_Strict):
                                                            "of every axis (0: off)")
 
 
+class SecuritySection(_Strict):
+    """[security]: which cloud keys may sign recommendations."""
+
+    public_keys: list[str] = Field([], description="PEM files of the cloud's Ed25519 public keys")
+    require_signature: bool = Field(False, description="refuse unsigned recommendations "
+                                    "(true in production; see docs/security.md)")
+
+    @model_validator(mode="after")
+    def _keys(self) -> "SecuritySection":
+        if self.require_signature and not self.public_keys:
+            raise ValueError("require_signature needs at least one public key in public_keys")
+        return self
+
+
 class AgentConfig(_Strict):
     """A whole agent.toml."""
 
@@ -140,6 +162,7 @@ class AgentConfig(_Strict):
     sim: SimSection = SimSection()
     replay: ReplaySection = ReplaySection()
     daemon: DaemonSection = DaemonSection()
+    security: SecuritySection = SecuritySection()
     base_dir: str = Field(".", exclude=True, description="folder relative paths start from")
 
     def path(self, p: str | None) -> Path | None:

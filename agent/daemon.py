@@ -117,6 +117,54 @@ class Agent:
         return out
 
 
+class Recovery:
+    """At start, finish what a crash interrupted: a half-done apply is rolled back to the old
+    gains on every axis it touched (never a mix), and partial capture files are set aside."""
+
+    name = "recovery"
+
+    def __init__(self, agent: Agent):
+        self.a = agent
+
+    async def start(self, daemon: Daemon) -> None:
+        for rec_id, before in self.interrupted().items():
+            ids = await self.a.drv.call(ap.restore, self.a.drv.driver, self.a.audit, before,
+                                        rec_id=rec_id, reason=f"recovered an interrupted apply of "
+                                        f"{rec_id}: previous gains restored on every axis")
+            log.warning("recovered interrupted apply %s (%d entries)", rec_id, len(ids))
+        self.partial_captures()
+
+    def interrupted(self) -> dict[str, dict[str, Gains]]:
+        """rec_id → {axis: gains before} for applies with 'applying' but no outcome entry."""
+        started: dict[str, dict[str, Gains]] = {}
+        for e in self.a.audit.entries():
+            key = e.rec_id or ""
+            if e.action == "applying" and e.before:
+                started.setdefault(key, {})[e.axis] = Gains(**e.before)
+            elif e.action in ("applied", "rolled_back", "refused") and key in started:
+                started[key].pop(e.axis, None)
+                if not started[key]:
+                    started.pop(key)
+        return started
+
+    def partial_captures(self) -> None:
+        from machdr.shared import capturefile
+        for part in sorted(self.a.out_dir.glob("*.part")):
+            try:
+                n = sum(len(r) for r in capturefile.read(part, recover=True).recordings.values())
+                note = f"{n} samples recoverable"
+            except MachdrError as exc:
+                note = f"not recoverable: {exc.oneline()}"
+            dest = self.a.out_dir / "partial"
+            dest.mkdir(exist_ok=True)
+            part.replace(dest / part.name)
+            self.a.record("aborted", reason=f"partial capture {part.name} left by a crash, moved "
+                          f"to {dest}: {note} (machdr-agent inspect --recover)")
+
+    async def close(self) -> None:
+        pass
+
+
 class AuditComponent:
     """Re-sends unacknowledged audit entries; an ack from the cloud clears the outbox."""
 
@@ -300,6 +348,37 @@ class Recommendations:
         self._sub = None
         self._seen_path = agent.state_dir / "last_seq.json"
         self._one = asyncio.Lock()   # one recommendation at a time, in arrival order
+        self.verifier = self._verifier()
+
+    def _verifier(self):
+        sec = self.a.cfg.security
+        if not sec.public_keys:
+            return None
+        from machdr.shared import signing
+        keys = {}
+        for p in sec.public_keys:
+            k = signing.load_public_key(self.a.cfg.path(p))
+            keys[signing.key_id(k)] = k
+        return signing.Verifier(keys, state_path=self.a.state_dir / "signing-state.json")
+
+    def _unwrap(self, data: bytes) -> bytes:
+        """The recommendation bytes, the signature verified first (before anything parses the
+        payload). Unsigned bytes pass only when no key is configured and none is required."""
+        from machdr.shared import signing
+        try:
+            doc = json.loads(data)
+        except ValueError:
+            doc = None
+        signed = isinstance(doc, dict) and "signature_b64" in doc
+        if signed and self.verifier is None:
+            raise signing.SignatureError("unknown_key", "signed recommendation, but no cloud "
+                                         "public key is configured", hint="set [security] public_keys")
+        if signed:
+            return self.verifier.verify(data, self.a.machine_id)
+        if self.verifier is not None or self.a.cfg.security.require_signature:
+            raise signing.SignatureError("malformed", "unsigned recommendation refused",
+                                         hint="the cloud needs [signing] private_key")
+        return data
 
     async def start(self, daemon: Daemon) -> None:
         self.daemon = daemon
@@ -333,6 +412,11 @@ class Recommendations:
 
     async def _handle(self, data: bytes, key: str) -> dict:
         a = self.a
+        try:
+            data = self._unwrap(data)
+        except MachdrError as exc:
+            a.record("refused", reason=f"signature check failed on {key}: {exc.oneline()}")
+            return {"status": "refused", "reason": exc.oneline()}
         try:
             rec = Recommendation.from_bytes(data, key)
         except MessageError as exc:
@@ -580,8 +664,8 @@ def build(cfg: AgentConfig, machine_spec: str | None = None, driver: str | None 
     recs = Recommendations(agent, presence)
     handlers = Control(agent, recs, uploads, presence).handlers()
     control = ControlServer(socket_path(agent.state_dir), handlers)
-    comps = [agent.z, agent.drv, AuditComponent(agent), presence, Monitor(agent), uploads, recs,
-             control, RemoteRequests(agent, handlers)]
+    comps = [agent.z, agent.drv, Recovery(agent), AuditComponent(agent), presence, Monitor(agent),
+             uploads, recs, control, RemoteRequests(agent, handlers)]
     if cfg.daemon.capture_every_s > 0:
         comps.append(Schedule(agent, control))
     return Daemon("machdr-agent", comps), agent

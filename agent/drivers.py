@@ -22,7 +22,9 @@ from .config import AgentConfig
 def _sim(machine: Machine, cfg: AgentConfig, **opts) -> Driver:
     from machdr.simulator.tnc640 import SimulatedTNC640
     return SimulatedTNC640(machine, realism=opts.get("realism", cfg.sim.realism),
-                           seed=opts.get("seed", cfg.sim.seed))
+                           seed=opts.get("seed", cfg.sim.seed),
+                           memory_file=opts.get("memory_file", cfg.sim.memory(cfg)),
+                           write_delay_s=cfg.sim.write_delay_s)
 
 
 def _replay(machine: Machine, cfg: AgentConfig, **opts) -> Driver:

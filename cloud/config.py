@@ -83,8 +83,16 @@ class HttpSection(_Strict):
     max_request_bytes: Annotated[int, Field(ge=1024, le=10 << 20)] = 65536
 
 
+class SigningSection(_Strict):
+    """[signing]: the cloud's Ed25519 key; recommendations are signed when it is set."""
+
+    private_key: str | None = Field(None, description="PEM file (mode 0600)")
+    ttl_s: Pos = Field(3600.0, description="a recommendation expires this long after signing")
+
+
 class CloudConfig(_Strict):
     cloud: CloudSection = CloudSection()
+    signing: SigningSection = SigningSection()
     http: HttpSection = HttpSection()
     zenoh: ZenohSection = ZenohSection()
     tuning: TuningSection = TuningSection()

@@ -97,11 +97,20 @@ class Work:
     def __init__(self, z: ZenohComponent, store: Store, pipeline: Pipeline, cfg: CloudConfig):
         self.z, self.store, self.pipeline, self.cfg = z, store, pipeline, cfg
         self.daemon: Daemon | None = None
+        self._key = None
         self._pubs: dict[str, object] = {}
         self.published: list[str] = []
 
     async def start(self, daemon: Daemon) -> None:
         self.daemon = daemon
+        if self.cfg.signing.private_key:
+            from machdr.shared import signing
+            key = signing.load_private_key(self.cfg.path(self.cfg.signing.private_key))
+            self._key = (key, signing.key_id(key.public_key()))
+            log.info("recommendations are signed with key %s", self._key[1])
+        else:
+            log.warning("no [signing] private_key: recommendations are sent unsigned; agents "
+                        "that require signatures will refuse them")
         for job in self.store.open_jobs():   # interrupted by a crash: run again
             log.info("resuming %s job %s", job["kind"], job["job_id"])
             daemon.spawn(self._run(job["machine_id"], job["detail"]["axis"], job["job_id"]), job["job_id"])
@@ -143,7 +152,11 @@ class Work:
                 sample_miss_detection=zx.MissDetectionConfig(heartbeat=1.0, sporadic_heartbeat=None),
                 publisher_detection=True)
             self._pubs[key] = pub
-        pub.put(rec.to_bytes())
+        data = rec.to_bytes()
+        if self._key is not None:
+            from machdr.shared import signing
+            data = signing.sign(data, self._key[0], self._key[1], self.cfg.signing.ttl_s)
+        pub.put(data)
         self.published.append(rec.rec_id)
         log.info("%s: recommendation %s published on %s", rec.machine_id, rec.rec_id, key)
 

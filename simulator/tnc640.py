@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import math
+import os
+import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -76,17 +80,49 @@ class SimulatedTNC640:
     realism : False switches quantisation, noise and friction off on every axis.
     seed : noise seed for all axes (each axis gets its own stream); None uses each axis's
         ``realism.seed``.
+    memory_file : the control's parameter memory (JSON). A real control keeps its gains when the
+        PC beside it crashes; with a file the simulated one does too: gains are loaded from it at
+        start and every write is saved atomically before it takes effect.
     """
 
     name = "sim-tnc640"
 
-    def __init__(self, machine: Machine, realism: bool = True, seed: int | None = None):
+    def __init__(self, machine: Machine, realism: bool = True, seed: int | None = None,
+                 memory_file: str | Path | None = None, write_delay_s: float = 0.0):
         self.machine = machine
+        self.write_delay_s = write_delay_s   # a real control takes tens of ms per parameter write
+        self.memory_file = Path(memory_file) if memory_file else None
         self.sample_rate_hz = float(machine.machine.sample_rate_hz)
         self._ts_s = 1.0 / self.sample_rate_hz
         self._closed = False
         self._axes = {n: self._make_axis(i, n, a, realism, seed)
                       for i, (n, a) in enumerate(machine.axes.items())}
+        for name, g in self._load_memory().items():
+            self._axes[name].gains = check_gains(self._axes[name].axis, g)
+
+    def _load_memory(self) -> dict[str, Gains]:
+        if not self.memory_file or not self.memory_file.exists():
+            return {}
+        try:
+            doc = json.loads(self.memory_file.read_text())
+            return {a: Gains(**g) for a, g in doc["gains"].items() if a in self._axes}
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise DriverError(f"parameter memory {self.memory_file} is unreadable: {exc}",
+                              hint="restore it from a backup or delete it to use the machine "
+                              "file's gains") from None
+
+    def _save_memory(self, override: dict[str, Gains]) -> None:
+        if not self.memory_file:
+            return
+        gains = {n: a.gains.model_dump() for n, a in self._axes.items()}
+        gains.update({n: g.model_dump() for n, g in override.items()})
+        self.memory_file.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.memory_file.with_name(self.memory_file.name + ".tmp")
+        with open(tmp, "w") as f:
+            json.dump({"machine": self.machine.id, "gains": gains}, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.memory_file)
 
     def _make_axis(self, index: int, name: str, axis: Axis, realism: bool,
                    seed: int | None) -> _AxisSim:
@@ -121,7 +157,11 @@ class SimulatedTNC640:
         if ax.status == "exciting":
             raise DriverError(f"axis {ax.name} is exciting; gains cannot change now",
                               hint="wait for the excitation to end or stop the axis")
-        ax.gains = check_gains(ax.axis, gains)
+        checked = check_gains(ax.axis, gains)
+        if self.write_delay_s:
+            time.sleep(self.write_delay_s)
+        self._save_memory({ax.name: checked})
+        ax.gains = checked
 
     def read_state(self, axis: str) -> AxisState:
         """Last measured position, following error, speed and current of the axis."""

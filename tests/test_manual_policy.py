@@ -52,11 +52,22 @@ def rec(seq: int, factor: float) -> Recommendation:
 
 
 @pytest.fixture
-def agent(tmp_path):
+def keys(tmp_path):
+    from machdr.shared import signing
+    cloud, other = signing.generate_key(), signing.generate_key()
+    signing.save_public_key(cloud, tmp_path / "cloud.pub")
+    return {"cloud": (cloud, signing.key_id(cloud.public_key())),
+            "other": (other, signing.key_id(other.public_key()))}
+
+
+@pytest.fixture(params=[False], ids=["unsigned"])
+def agent(request, tmp_path, keys):
     ep = f"tcp/127.0.0.1:{free_port()}"
     toml = tmp_path / "agent.toml"
+    sec = ('[security]\npublic_keys = ["cloud.pub"]\nrequire_signature = true\n'
+           if request.param else "")
     toml.write_text(f'[zenoh]\nconnect = ["{ep}"]\n[daemon]\nstate_dir = "state"\npolicy = "manual"\n'
-                    f'status_period_s = 0.5\nverify = false\n')
+                    f'status_period_s = 0.5\nverify = false\n{sec}')
     with zconf.router([ep]):
         p = subprocess.Popen([str(BIN / "machdr-agent"), "run", "-c", str(toml)], cwd=tmp_path,
                              stdout=open(tmp_path / "agent.log", "wb"), stderr=subprocess.STDOUT)
@@ -120,3 +131,22 @@ def test_replayed_recommendation_is_ignored(agent):
     s.put(topics.recommendation("mcu5x", "XY"), rec(3, 1.1).to_bytes())    # an older one
     time.sleep(1.5)
     assert len(audit(state)) == n
+
+
+@pytest.mark.parametrize("agent", [True], ids=["signed"], indirect=True)
+def test_signatures_are_checked_before_anything_else(agent, keys):
+    from machdr.shared import signing
+    s, state = agent["session"], agent["state"]
+    key = topics.recommendation("mcu5x", "XY")
+    s.put(key, rec(1, 1.1).to_bytes())                                          # unsigned
+    s.put(key, signing.sign(rec(2, 1.1).to_bytes(), *keys["other"], ttl_s=60))  # forged
+    good = signing.sign(rec(3, 1.1).to_bytes(), *keys["cloud"], ttl_s=60)
+    s.put(key, good)
+    wait_for(lambda: any(e.action == "pending" for e in audit(state)), 20, "the signed one pending")
+    s.put(key, good)                                                            # replayed
+    time.sleep(1.0)
+    refused = [e.reason for e in audit(state) if e.action == "refused"]
+    assert any("unsigned" in r for r in refused)
+    assert any("unknown_key" in r for r in refused)
+    assert any("replayed_nonce" in r or "stale_seq" in r for r in refused)
+    assert [e.rec_id for e in audit(state) if e.action == "pending"] == ["r0003"]

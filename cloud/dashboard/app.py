@@ -1,0 +1,346 @@
+"""The dashboard's web application: pages, the JSON API they use, live events.
+
+    app = create_app(Context(store, data_dir, http_section, machine_of, ...))
+
+Read-only without credentials. Approving a pending recommendation and requesting a capture need
+``Authorization: Bearer <[http] token>`` and are forwarded to the machine's agent, which runs its
+own checks (see :mod:`.actions`). Every request body is limited to ``[http] max_request_bytes``
+(413 past it). The OpenAPI document is at ``/api/openapi.json`` and rendered, offline, at ``/api``.
+"""
+
+from __future__ import annotations
+
+import hmac
+import logging
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Callable, Literal, Optional
+
+from fastapi import Depends, FastAPI, HTTPException, Path as PathParam, Query, Request
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response, StreamingResponse
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel, ConfigDict, Field
+
+from . import views
+from .actions import AgentUnreachable, RequestLog, ask_agent
+from .figures import Figures
+from .live import Hub
+
+log = logging.getLogger("machdr.cloud.dashboard")
+STATIC = Path(__file__).with_name("static")
+ID = r"^[A-Za-z0-9_-]{1,64}$"
+WHO = r"^[A-Za-z0-9_.@ -]{1,64}$"
+CSP = ("default-src 'self'; img-src 'self' data:; style-src 'self'; script-src 'self'; "
+       "connect-src 'self'; frame-ancestors 'none'; base-uri 'none'; form-action 'none'")
+
+MachineId = Annotated[str, PathParam(pattern=ID, description="Machine id, e.g. mcu5x.")]
+
+
+@dataclass
+class Context:
+    """What the application serves from; built by the daemon component or the CLI."""
+
+    store: object                                   # machdr.cloud.store.Store
+    data_dir: Path
+    http: object                                    # machdr.cloud.config.HttpSection
+    machine_of: Callable[[str], object | None]      # machine id -> Machine (or None)
+    requests: RequestLog
+    session: Callable[[], object | None] = lambda: None   # the Zenoh session, once open
+    fleet: object | None = None                     # live.LiveFleet, once subscribed
+    hub: Hub = field(default_factory=Hub)
+
+    def snapshot(self) -> dict | None:
+        return self.fleet.snapshot() if self.fleet is not None else None
+
+
+# --- request bodies ------------------------------------------------------------------------------
+
+class _Body(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ApproveRequest(_Body):
+    rec_id: str = Field(pattern=ID, description="A pending recommendation's id.")
+    who: Optional[str] = Field(None, pattern=WHO, description="Who approves (recorded as "
+                               "``dashboard:<who>`` in the agent's audit log).")
+
+
+class CaptureRequest(_Body):
+    axis: str = Field(pattern=r"^[A-Za-z]{1,4}$", description="Axis to excite, e.g. X.")
+    loop: Literal["both", "velocity", "position"] = "both"
+    duration_s: Optional[float] = Field(None, gt=0, le=120, description="Sweep length per loop.")
+    who: Optional[str] = Field(None, pattern=WHO)
+
+
+# --- limits and headers --------------------------------------------------------------------------
+
+class LimitBody:
+    """ASGI middleware: 413 for a body over ``max_bytes`` (declared or streamed)."""
+
+    def __init__(self, app, max_bytes: int):
+        self.app, self.max_bytes = app, max_bytes
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        headers = dict(scope.get("headers") or [])
+        cl = headers.get(b"content-length")
+        if cl is not None and (not cl.isdigit() or int(cl) > self.max_bytes):
+            resp = JSONResponse({"detail": f"request body over {self.max_bytes} bytes "
+                                 "([http] max_request_bytes)"}, status_code=413)
+            return await resp(scope, receive, send)
+        seen = 0
+
+        async def limited():
+            nonlocal seen
+            msg = await receive()
+            if msg["type"] == "http.request":
+                seen += len(msg.get("body", b""))
+                if seen > self.max_bytes:
+                    raise HTTPException(413, f"request body over {self.max_bytes} bytes "
+                                             "([http] max_request_bytes)")
+            return msg
+
+        return await self.app(scope, limited, send)
+
+
+def _headers(resp: Response, path: str) -> None:
+    resp.headers.setdefault("Content-Security-Policy", CSP)
+    resp.headers.setdefault("X-Content-Type-Options", "nosniff")
+    resp.headers.setdefault("Referrer-Policy", "no-referrer")
+    if path.startswith("/api/") and "/figures/" not in path:
+        resp.headers.setdefault("Cache-Control", "no-store")
+
+
+def only(*names: str):
+    """A dependency refusing query parameters other than ``names`` (a typo is an error)."""
+    def check(request: Request) -> None:
+        bad = sorted(set(request.query_params) - set(names))
+        if bad:
+            raise HTTPException(422, f"unknown query parameter(s) {', '.join(bad)}; allowed: "
+                                     f"{', '.join(names) or 'none'}")
+    return Depends(check)
+
+
+# --- the application -------------------------------------------------------------------------------
+
+def create_app(ctx: Context) -> FastAPI:
+    app = FastAPI(title="Machine Dr. dashboard", version="1",
+                  description="Fleet, tuning, monitoring and history of the machines the cloud "
+                              "knows. Read-only without credentials; actions need "
+                              "`Authorization: Bearer <token>` ([http] token in cloud.toml).",
+                  docs_url=None, redoc_url=None, openapi_url="/api/openapi.json")
+    app.add_middleware(LimitBody, max_bytes=ctx.http.max_request_bytes)
+    app.state.ctx = ctx
+    figures = Figures(ctx.store, ctx.data_dir, ctx.machine_of)
+    bearer = HTTPBearer(auto_error=False, description="[http] token of cloud.toml")
+
+    @app.middleware("http")
+    async def security_headers(request: Request, call_next):
+        resp = await call_next(request)
+        _headers(resp, request.url.path)
+        return resp
+
+    def machine(mid: str) -> str:
+        if not views.known(ctx.store, ctx.snapshot(), mid):
+            raise HTTPException(404, f"unknown machine {mid!r}; GET /api/machines lists them")
+        return mid
+
+    def authorised(request: Request,
+                   cred: Annotated[Optional[HTTPAuthorizationCredentials], Depends(bearer)]) -> str:
+        token = ctx.http.token
+        if token is None:
+            raise HTTPException(403, "actions are disabled: no [http] token in cloud.toml")
+        if cred is None:
+            raise HTTPException(401, "this action needs Authorization: Bearer <token>",
+                                headers={"WWW-Authenticate": "Bearer"})
+        if not hmac.compare_digest(cred.credentials.encode(), token.encode()):
+            log.warning("dashboard: wrong token from %s", request.client.host if request.client else "?")
+            raise HTTPException(403, "wrong token")
+        return request.client.host if request.client else ""
+
+    # --- pages --------------------------------------------------------------------------------
+    page = lambda name: FileResponse(STATIC / name, media_type="text/html")  # noqa: E731
+
+    @app.get("/", include_in_schema=False)
+    def index():
+        return page("index.html")
+
+    @app.get("/machines/{mid}", include_in_schema=False)
+    def machine_page(mid: str):
+        if not re.match(ID, mid) or not views.known(ctx.store, ctx.snapshot(), mid):
+            return HTMLResponse("<!DOCTYPE html><title>unknown machine</title><p>Unknown machine. "
+                                '<a href="/">Fleet</a></p>', status_code=404)
+        return page("machine.html")
+
+    @app.get("/api", include_in_schema=False)
+    def api_page():
+        return page("api.html")
+
+    app.mount("/static", StaticFiles(directory=STATIC), name="static")
+
+    # --- read-only API ------------------------------------------------------------------------
+    @app.get("/api/health", tags=["read"], summary="Is the dashboard up, live, able to act")
+    def health():
+        return {"ok": True, "zenoh": ctx.session() is not None, "live": ctx.fleet is not None,
+                "actions": ctx.http.token is not None, "sse_clients": ctx.hub.clients}
+
+    @app.get("/api/machines", tags=["read"], summary="Every machine seen (the fleet page)",
+             dependencies=[only()])
+    def machines():
+        """Alive (liveliness when live, else the history's last word), last capture, last
+        recommendation and whether it was applied, drift flags, live monitoring summaries."""
+        return views.fleet(ctx.store, ctx.snapshot())
+
+    @app.get("/api/machines/{mid}", tags=["read"], summary="One machine", dependencies=[only()])
+    def machine_one(mid: MachineId):
+        machine(mid)
+        return next(r for r in views.fleet(ctx.store, ctx.snapshot()) if r["machine_id"] == mid)
+
+    def status_of(mid: str) -> dict:
+        snap = (ctx.snapshot() or {}).get("machines", {}).get(mid) or {}
+        if snap.get("gains"):
+            return {"gains": snap["gains"], "pending": snap.get("pending") or []}
+        row = next((r for r in ctx.store.machines() if r["machine_id"] == mid), {})
+        return row.get("info") or {}
+
+    @app.get("/api/machines/{mid}/tuning", tags=["read"], dependencies=[only()],
+             summary="Tuning view: models, gains, predictions, constraints, figures")
+    def tuning(mid: MachineId):
+        """Per axis the identified parameters with 1σ, the current (agent) and recommended
+        Kpp/Kvp/Kvi, predicted bandwidths and margins before/after, binding and infeasible
+        constraints, and the URLs of its figures; per plane the circular test."""
+        machine(mid)
+        return views.tuning(ctx.store, ctx.machine_of(mid), mid, status_of(mid))
+
+    @app.get("/api/machines/{mid}/figures/{name}", tags=["read"],
+             summary="A figure of the report as PNG",
+             responses={200: {"content": {"image/png": {}}}, 404: {}})
+    def figure(mid: MachineId, name: Annotated[str, PathParam(
+            pattern=r"^[A-Za-z0-9_]{1,40}\.png$",
+            description="bode_<axis>.png, position_loop_<axis>.png or circle_<plane>.png")],
+               v: Annotated[Optional[str], Query(max_length=80, description="cache key")] = None):
+        machine(mid)
+        data = figures.get(mid, name)
+        if data is None:
+            raise HTTPException(404, f"no figure {name} for {mid} (not identified or tuned yet?)")
+        return Response(data, media_type="image/png",
+                        headers={"Cache-Control": "private, max-age=3600"})
+
+    @app.get("/api/machines/{mid}/history", tags=["read"], dependencies=[only("axis", "kind", "limit")],
+             summary="Captures, models, recommendations, changes and requests in time order")
+    def history(mid: MachineId,
+                axis: Annotated[Optional[str], Query(pattern=r"^[A-Za-z]{1,4}$")] = None,
+                kind: Annotated[Optional[list[Literal[views.KINDS]]], Query()] = None,
+                limit: Annotated[Optional[int], Query(ge=1, le=100_000)] = None):
+        """Refusals carry the agent's reason in ``detail.reason``; each capture has a
+        ``download`` URL of its MCAP file; ``request`` events are this dashboard's actions."""
+        machine(mid)
+        return views.history(ctx.store, mid, ctx.requests.entries(mid), axis, kind, limit)
+
+    @app.get("/api/machines/{mid}/captures", tags=["read"], dependencies=[only("axis")],
+             summary="Stored captures")
+    def captures(mid: MachineId,
+                 axis: Annotated[Optional[str], Query(pattern=r"^[A-Za-z]{1,4}$")] = None):
+        machine(mid)
+        return views.captures(ctx.store, mid, axis)
+
+    @app.get("/api/machines/{mid}/captures/{capture_id}.mcap", tags=["read"],
+             summary="Download a capture as its MCAP file",
+             responses={200: {"content": {"application/octet-stream": {}}}, 404: {}})
+    def capture_file(mid: MachineId, capture_id: Annotated[str, PathParam(pattern=ID)]):
+        machine(mid)
+        c = ctx.store.has_capture(capture_id)
+        if c is None or c["machine_id"] != mid:
+            raise HTTPException(404, f"no capture {capture_id!r} of {mid}")
+        root = Path(ctx.data_dir).resolve()
+        p = (root / c["path"]).resolve()
+        if root not in p.parents or not p.is_file():
+            raise HTTPException(404, f"the file of capture {capture_id} is missing")
+        return FileResponse(p, media_type="application/octet-stream",
+                            filename=f"{capture_id}.mcap")
+
+    @app.get("/api/machines/{mid}/requests", tags=["read"], dependencies=[only()],
+             summary="The dashboard's actions on this machine (who, what, outcome)")
+    def requests_(mid: MachineId):
+        machine(mid)
+        return views.clean(ctx.requests.entries(mid))
+
+    @app.get("/api/machines/{mid}/pending", tags=["read"], dependencies=[only()],
+             summary="Pending recommendations, as the running agent has them")
+    def pending(mid: MachineId):
+        machine(mid)
+        s = ctx.session()
+        if s is None:
+            raise HTTPException(503, "no Zenoh connection: start the dashboard with --connect")
+        try:
+            out = ask_agent(s, mid, "pending", {})
+        except AgentUnreachable as exc:
+            raise HTTPException(504, str(exc)) from None
+        return views.clean(out)
+
+    @app.get("/api/events", tags=["read"], dependencies=[only("machine", "monitor")],
+             summary="Server-sent events bridged from Zenoh",
+             response_class=StreamingResponse,
+             responses={200: {"content": {"text/event-stream": {}}}})
+    async def events(machine_: Annotated[Optional[str], Query(alias="machine", pattern=ID)] = None,
+                     monitor: bool = False):
+        """Events ``hello``, ``alive``, ``status``, ``recommendation``, ``audit`` and, with
+        ``monitor=true``, ``monitor`` (following error [m] and current [A] of one block, at most
+        100 samples per signal). Optionally of one ``machine`` only."""
+        hello = {"live": ctx.fleet is not None, "machine": machine_, "monitor": monitor}
+        return StreamingResponse(ctx.hub.stream(machine_, monitor, hello),
+                                 media_type="text/event-stream",
+                                 headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"})
+
+    # --- actions ------------------------------------------------------------------------------
+    def act(mid: str, what: str, action: str, req: dict, client: str) -> JSONResponse:
+        who = f"dashboard:{req.pop('who', None) or 'anonymous'}"
+        s = ctx.session()
+        if s is None:
+            rec = ctx.requests.add(mid, action, who, client, req, "unreachable", "no Zenoh connection")
+            return JSONResponse(views.clean({"ok": False, "outcome": "unreachable", "request": rec,
+                                             "detail": "no Zenoh connection: start the dashboard "
+                                                       "with --connect"}), status_code=503)
+        try:
+            reply = ask_agent(s, mid, what, {**req, "who": who})
+        except AgentUnreachable as exc:
+            rec = ctx.requests.add(mid, action, who, client, req, "unreachable", str(exc))
+            return JSONResponse(views.clean({"ok": False, "outcome": "unreachable", "request": rec,
+                                             "detail": str(exc)}), status_code=504)
+        ok = bool(reply.get("ok"))
+        detail = "" if ok else str(reply.get("error", "refused"))
+        rec = ctx.requests.add(mid, action, who, client, req, "done" if ok else "refused", detail,
+                               reply)
+        log.info("dashboard: %s %s of %s by %s: %s", action, req, mid, who,
+                 "done" if ok else f"refused: {detail}")
+        return JSONResponse(views.clean({"ok": ok, "outcome": rec["outcome"], "agent": reply,
+                                         "request": rec, "detail": detail}),
+                            status_code=200 if ok else 409)
+
+    @app.post("/api/machines/{mid}/approve", tags=["actions"],
+              summary="Approve a pending recommendation (the agent checks it again, then applies)",
+              responses={401: {}, 403: {}, 404: {}, 409: {"description": "the agent refused"},
+                         413: {}, 503: {}, 504: {"description": "no agent answered"}})
+    def approve(mid: MachineId, body: ApproveRequest,
+                client: Annotated[str, Depends(authorised)]):
+        machine(mid)
+        return act(mid, "apply", "approve", body.model_dump(), client)
+
+    @app.post("/api/machines/{mid}/capture", tags=["actions"],
+              summary="Ask the agent for a capture of one axis (excites the machine)",
+              responses={401: {}, 403: {}, 404: {}, 409: {"description": "the agent refused"},
+                         413: {}, 503: {}, 504: {"description": "no agent answered"}})
+    def capture(mid: MachineId, body: CaptureRequest,
+                client: Annotated[str, Depends(authorised)]):
+        machine(mid)
+        m = ctx.machine_of(mid)
+        req = body.model_dump(exclude_none=True)
+        req["axis"] = req["axis"].upper()
+        if m is not None and req["axis"] not in m.axes:
+            raise HTTPException(422, f"{mid} has no axis {req['axis']}; axes: {', '.join(m.axes)}")
+        return act(mid, "capture", "capture", req, client)
+
+    return app

@@ -1,0 +1,43 @@
+// Machine page: tabs (tuning, monitoring, history), the alive flag, live events.
+"use strict";
+const MID = decodeURIComponent(location.pathname.split("/").filter(Boolean)[1] || "");
+const base = "/api/machines/" + encodeURIComponent(MID);
+const views = { tuning: Tuning, monitoring: Monitoring, history: History };
+
+function show() {
+  const name = (location.hash || "#tuning").slice(1);
+  const v = views[name] ? name : "tuning";
+  for (const k of Object.keys(views)) {
+    document.getElementById("view-" + k).hidden = k !== v;
+    document.querySelector('nav.tabs a[data-view="' + k + '"]').className = k === v ? "active" : "";
+  }
+  window.__machdr.view = v;
+  views[v].shown();
+}
+
+async function header() {
+  try {
+    const m = await api(base);
+    document.getElementById("alive").className = "dot " + (m.alive ? "on" : "off");
+    document.getElementById("alive-text").textContent = m.alive ? "alive" : "gone";
+    document.title = "Machine Dr. — " + MID;
+    return m;
+  } catch (e) { message(e.message, false); return null; }
+}
+
+document.addEventListener("DOMContentLoaded", () => {
+  document.getElementById("mid").textContent = MID;
+  document.getElementById("auth").append(authPanel(() => Tuning.refresh()));
+  for (const v of Object.values(views)) v.init(document.getElementById("view-" + v.id));
+  window.addEventListener("hashchange", show);
+  header();
+  show();
+  const changed = debounce(() => { header(); Tuning.refresh(); History.refresh(); }, 300);
+  live({ machine: MID, monitor: "true" }, {
+    alive: (d) => { document.getElementById("alive").className = "dot " + (d.alive ? "on" : "off");
+                    document.getElementById("alive-text").textContent = d.alive ? "alive" : "gone"; },
+    status: (d) => { Tuning.status(d.status); },
+    recommendation: changed, audit: changed,
+    monitor: (d) => Monitoring.block(d),
+  });
+});
