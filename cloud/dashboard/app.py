@@ -8,7 +8,6 @@ own checks (see :mod:`.actions`). Every request body is limited to ``[http] max_
 (413 past it). The OpenAPI document is at ``/api/openapi.json`` and rendered, offline, at ``/api``.
 """
 
-from __future__ import annotations
 
 import hmac
 import logging

@@ -1,0 +1,47 @@
+"""One running system for the folder (session scope): router, cloud with dashboard, manual-policy
+agent, every axis captured and a recommendation pending. Screenshots go to one folder, named at
+the end of the run."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+SHOTS: dict[str, Path] = {}
+
+
+@pytest.fixture(scope="session")
+def dash(tmp_path_factory):
+    import dashsys   # beside this file
+    from machdr.shared import zconf
+    root = tmp_path_factory.mktemp("dashboard")
+    endpoint = f"tcp/127.0.0.1:{dashsys.free_port()}"
+    with zconf.router([endpoint]):
+        s = None
+        try:
+            s = dashsys.bring_up(root, endpoint)
+            yield s
+        finally:
+            if s is not None:
+                codes = {}
+                for name in list(s.procs):
+                    try:
+                        codes[name] = s.stop(name)
+                    except Exception:
+                        s.procs.get(name) and s.procs[name].kill()
+                        codes[name] = "killed"
+                assert all(c == 0 for c in codes.values()), (codes, s.log("cloud")[-3000:])
+
+
+@pytest.fixture(scope="session")
+def shots(tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("dashboard-screenshots")
+    SHOTS["dir"] = d
+    return d
+
+
+def pytest_terminal_summary(terminalreporter):
+    if "dir" in SHOTS:
+        files = sorted(p.name for p in SHOTS["dir"].glob("*.png"))
+        terminalreporter.write_line(f"dashboard screenshots in {SHOTS['dir']}: {', '.join(files)}")

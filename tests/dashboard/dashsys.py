@@ -1,0 +1,199 @@
+"""The dashboard's test system with real processes on 127.0.0.1: an in-process Zenoh router, the
+cloud daemon serving its dashboard, and `machdr-agent run` on the simulated mcu5x with the manual
+policy (so a recommendation waits as pending until someone approves it).
+
+The cloud is `machdr-cloud run` with `[http] enabled = true` once cloud/service.py registers the
+DashboardComponent; until then `run_cloud.py` beside this file builds the same daemon and adds
+the component (exactly what the registration does).
+"""
+
+from __future__ import annotations
+
+import http.client
+import json
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from machdr.agent import control
+from machdr.agent.audit import AuditLog
+
+BIN = Path(sys.executable).parent
+HERE = Path(__file__).parent
+TOKEN = "dashboard-test-token-0123456789"
+MAX_BODY = 4096
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(pred, timeout_s: float, what: str, every_s: float = 0.2):
+    end = time.monotonic() + timeout_s
+    last = None
+    while time.monotonic() < end:
+        try:
+            last = pred()
+        except (OSError, ValueError, http.client.HTTPException) as exc:
+            last = exc
+        if last and not isinstance(last, Exception):
+            return last
+        time.sleep(every_s)
+    pytest.fail(f"timed out after {timeout_s:g} s waiting for {what} (last: {last!r})")
+
+
+def registered() -> bool:
+    """Does `machdr-cloud run` itself add the dashboard (cloud/service.py registers it)?"""
+    from machdr.cloud import service
+    return "DashboardComponent" in Path(service.__file__).read_text(encoding="utf-8")
+
+
+class Response:
+    def __init__(self, status: int, headers: dict, body: bytes):
+        self.status, self.headers, self.body = status, headers, body
+
+    def json(self):
+        return json.loads(self.body)
+
+    def __repr__(self):
+        return f"<{self.status} {self.body[:300]!r}>"
+
+
+class System:
+    def __init__(self, root: Path, endpoint: str):
+        self.root, self.endpoint = root, endpoint
+        self.port = free_port()
+        self.base = f"http://127.0.0.1:{self.port}"
+        self.state = root / "state"
+        self.data = root / "cloud-data"
+        self.cloud_toml, self.agent_toml = root / "cloud.toml", root / "agent.toml"
+        self.cloud_toml.write_text(f"""
+[cloud]
+data_dir = "cloud-data"
+[zenoh]
+listen = []
+connect = ["{endpoint}"]
+[monitor]
+summary_s = 1.0
+[http]
+enabled = true
+host = "127.0.0.1"
+port = {self.port}
+token = "{TOKEN}"
+max_request_bytes = {MAX_BODY}
+""")
+        self.agent_toml.write_text(f"""
+[agent]
+machine = "mcu5x"
+out_dir = "captures"
+spool_dir = "spool"
+[zenoh]
+connect = ["{endpoint}"]
+connect_timeout_ms = 3000
+[upload]
+ack_timeout_s = 3.0
+[daemon]
+state_dir = "state"
+policy = "manual"
+monitor_rate_hz = 200.0
+monitor_block_s = 0.05
+status_period_s = 0.5
+resend_period_s = 1.0
+verify = false
+[excitation.velocity]
+duration_s = 3.0
+[excitation.position]
+duration_s = 3.0
+""")
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.cloud_cmd = ([str(BIN / "machdr-cloud"), "run", "-c", str(self.cloud_toml)]
+                          if registered() else
+                          [sys.executable, str(HERE / "run_cloud.py"), str(self.cloud_toml)])
+
+    def start(self, name: str) -> None:
+        args = {"cloud": self.cloud_cmd,
+                "agent": [str(BIN / "machdr-agent"), "run", "-c", str(self.agent_toml)]}[name]
+        log = open(self.root / f"{name}.log", "ab")
+        self.procs[name] = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, cwd=self.root)
+
+    def stop(self, name: str) -> int:
+        p = self.procs.pop(name)
+        p.send_signal(signal.SIGTERM)
+        return p.wait(timeout=30)
+
+    def log(self, name: str) -> str:
+        return (self.root / f"{name}.log").read_text(errors="replace")
+
+    # --- HTTP -----------------------------------------------------------------------------------
+    def request(self, method: str, path: str, body=None, headers: dict | None = None,
+                token: str | None = None, timeout_s: float = 120.0, chunked: bool = False) -> Response:
+        h = dict(headers or {})
+        if token is not None:
+            h["Authorization"] = f"Bearer {token}"
+        if isinstance(body, (dict, list)):
+            body = json.dumps(body).encode()
+            h.setdefault("Content-Type", "application/json")
+        conn = http.client.HTTPConnection("127.0.0.1", self.port, timeout=timeout_s)
+        try:
+            if chunked:
+                data = body
+                h["Transfer-Encoding"] = "chunked"
+                conn.request(method, path, body=(data[i:i + 1024] for i in range(0, len(data), 1024)),
+                             headers=h, encode_chunked=True)
+            else:
+                conn.request(method, path, body=body, headers=h)
+            r = conn.getresponse()
+            return Response(r.status, {k.lower(): v for k, v in r.getheaders()}, r.read())
+        finally:
+            conn.close()
+
+    def get(self, path: str, **kw) -> Response:
+        return self.request("GET", path, **kw)
+
+    def post(self, path: str, body=None, **kw) -> Response:
+        return self.request("POST", path, body, **kw)
+
+    def api(self, path: str):
+        r = self.get(path)
+        assert r.status == 200, (path, r)
+        return r.json()
+
+    # --- the agent's side -------------------------------------------------------------------------
+    def audit(self) -> list:
+        a = AuditLog(self.state / "audit.db", "mcu5x")
+        try:
+            return a.entries()
+        finally:
+            a.close()
+
+    def gains(self) -> dict:
+        return control.request(self.state, "status")["gains"]
+
+    def pending(self) -> list[str]:
+        return control.request(self.state, "status").get("pending") or []
+
+
+def bring_up(root: Path, endpoint: str) -> System:
+    """Start both daemons, capture every axis through the dashboard's API, and wait until the
+    resulting recommendation is pending on the agent."""
+    s = System(root, endpoint)
+    s.start("cloud")
+    s.start("agent")
+    wait_for(lambda: s.get("/api/health").status == 200, 30, "the dashboard to answer")
+    wait_for(lambda: control.daemon_running(s.state), 30, "the agent's control socket")
+    wait_for(lambda: any(m["machine_id"] == "mcu5x" and m["alive"] and m["alive_source"] == "live"
+                         for m in s.api("/api/machines")), 30, "mcu5x alive on the fleet page")
+    for axis in ("X", "Y", "Z", "A", "C"):
+        r = s.post("/api/machines/mcu5x/capture", {"axis": axis, "who": "setup"}, token=TOKEN)
+        assert r.status == 200, r
+        assert r.json()["agent"]["published"], r.json()
+    wait_for(lambda: s.pending(), 90, "a pending recommendation on the agent")
+    wait_for(lambda: s.api("/api/machines/mcu5x")["pending"], 30, "the pending id on the dashboard")
+    return s
