@@ -97,7 +97,7 @@ class Browser:
     def page(self, width: int = 1400, height: int = 1000) -> "Page":
         tid = self.send("Target.createTarget", {"url": "about:blank"})["targetId"]
         sid = self.send("Target.attachToTarget", {"targetId": tid, "flatten": True})["sessionId"]
-        p = Page(self, sid)
+        p = Page(self, sid, tid)
         p.send("Page.enable")
         p.send("Runtime.enable")
         p.send("Emulation.setDeviceMetricsOverride",
@@ -121,8 +121,11 @@ class Browser:
 
 
 class Page:
-    def __init__(self, browser: Browser, session: str):
-        self.b, self.session = browser, session
+    def __init__(self, browser: Browser, session: str, target: str):
+        self.b, self.session, self.target = browser, session, target
+
+    def close(self) -> None:
+        self.b.send("Target.closeTarget", {"targetId": self.target})
 
     def send(self, method: str, params: dict | None = None, timeout_s: float = 30.0) -> dict:
         return self.b.send(method, params, self.session, timeout_s)
