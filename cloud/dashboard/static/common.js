@@ -24,7 +24,11 @@ function num(v, digits = 4, unit = "") {
   return unit ? t + " " + unit : t;
 }
 
-function fixed(v, d = 2) { return v === null || v === undefined ? "–" : Number(v).toFixed(d); }
+function fixed(v, d = 2) {
+  if (v === null || v === undefined) return "–";
+  const t = Number(v).toFixed(d);
+  return Number(t) === 0 ? t.replace("-", "") : t;   // no "-0.00"
+}
 
 function when(t) {
   if (!t) return "–";

@@ -10,7 +10,7 @@ const History = {
       ["capture", "model", "recommendation", "pending", "applied", "refused", "rolled_back", "verified", "request"]
         .map((k) => el("option", { value: k }, k)));
     this.table = el("table", { id: "history-table" });
-    root.append(el("h2", {}, "Operation history"), el("div", { class: "panel" }, el("label", {}, "axis ", this.axis),
+    root.append(el("h2", {}, "Operation history"), el("p", { class: "muted" }, "newest first; refusals carry the agent's reason; captures download as MCAP"), el("div", { class: "panel" }, el("label", {}, "axis ", this.axis),
       el("label", {}, "event ", this.kind)), this.table);
   },
   shown() { if (!this.loaded) this.refresh(); },
@@ -23,7 +23,7 @@ const History = {
       case "recommendation": return "status " + d.status + ", BW " + num(d.bw_hz, 4, "Hz") + "; reason: " + (d.reason || "–");
       case "request": return d.action + " by " + d.who + ": " + d.outcome + (d.reason ? " — " + d.reason : "") +
                              (d.rec_id ? " (rec " + d.rec_id.slice(0, 12) + ")" : "");
-      default: return g(d.before) + " → " + g(d.after) + "; reason: " + (d.reason || "–") +
+      default: return (d.before || d.after ? g(d.before) + " → " + g(d.after) + "; " : "") + "reason: " + (d.reason || "–") +
                       (d.rec_id ? " (rec " + String(d.rec_id).slice(0, 12) + ")" : "");
     }
   },
