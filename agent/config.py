@@ -42,6 +42,19 @@ class ZenohSection(_Strict):
     listen: list[str] = []
     connect_timeout_ms: int = Field(5000, ge=-1, description="-1 waits for the router forever")
     lease_ms: int | None = Field(None, gt=0)
+    role_file: str | None = Field(None, description="a Zenoh role config (TLS with mutual "
+                                  "authentication, access control), e.g. deploy/zenoh/agent.json5; "
+                                  "replaces the endpoints above")
+    role_values: dict[str, str] = Field({}, description="${NAME} placeholders of the role file")
+    role_each: dict[str, list[str]] = Field({}, description="@each lists of a router role file")
+
+    def role_config(self, base):
+        """The zenoh.Config of the role file, placeholders filled (None without a role file)."""
+        if not self.role_file:
+            return None
+        from machdr.shared import zsecurity
+        p = base(self.role_file) if self.role_file not in zsecurity.ROLES else self.role_file
+        return zsecurity.load_role(p, self.role_values, self.role_each or None)
 
     @model_validator(mode="after")
     def _endpoints(self) -> "ZenohSection":

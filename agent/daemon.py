@@ -78,7 +78,8 @@ class Agent:
         self.state_dir = cfg.path(d.state_dir)
         self.state_dir.mkdir(parents=True, exist_ok=True)
         self.policy = Policy(mode=d.policy, max_step_ratio=d.max_step_ratio)
-        self.z = ZenohComponent(connect=cfg.zenoh.connect, lease_ms=d.lease_ms)
+        self.z = ZenohComponent(connect=cfg.zenoh.connect, lease_ms=d.lease_ms,
+                                config=cfg.zenoh.role_config(cfg.path), hosts_router=False)
         self.drv = DriverComponent(machine, cfg, drv_name)
         self.audit = AuditLog(self.state_dir / "audit.db", self.machine_id)
         self.spool = Spool(cfg.path(cfg.agent.spool_dir), cfg.upload.chunk_size_bytes)
@@ -516,11 +517,17 @@ class Control:
         axis = str(req.get("axis", "")).upper()
         a.machine.axis(axis)
         loops = cap.loop_names(req.get("loop", "both"))
+        parts = set(a.out_dir.glob("*.part"))
+        failed = None
         a.drv.busy = True
         try:
             result = await a.drv.call(self._capture, axis, loops, req.get("duration_s"))
+        except OSError as exc:   # out_dir full or read-only
+            failed = exc.strerror or str(exc)
         finally:
             a.drv.busy = False
+        if failed is not None:   # outside the except block: the exception is released
+            raise await self._write_failed(axis, failed, parts)
         a.last["capture"] = result.capture_id
         a.record("capture" if not result.aborted else "aborted", axis=axis,
                  reason=f"{result.capture_id} {','.join(loops)}" + (f": {result.reason}" if result.aborted else ""))
@@ -532,6 +539,28 @@ class Control:
         return {"capture_id": result.capture_id, "files": [str(result.path.resolve())],
                 "published": published, "aborted": result.aborted, "reason": result.reason,
                 "upload": "published and acknowledged" if published else "upload pending (spooled)"}
+
+    async def _write_failed(self, axis: str, error: str, parts: set) -> MachdrError:
+        """A capture that could not be written (disk full, read-only out_dir): before this the
+        daemon logged nothing, wrote no audit entry and left the half-written ``.part`` in
+        out_dir (holding the space of a full disk). Remove that file, log and audit one line."""
+        import gc
+        # The failed writer's open file sits in a reference cycle (frame -> exception ->
+        # traceback -> frame) and would hold the disk space (and keep a remount busy) until
+        # some later collection: collect now, on the driver thread (after the failed work item
+        # has let go of the exception) and after this task has yielded (asyncio's step holds
+        # the exception while it runs).
+        await self.a.drv.call(gc.collect)
+        for p in set(self.a.out_dir.glob("*.part")) - parts:
+            p.unlink(missing_ok=True)
+        why = f"cannot write the capture file in {self.a.out_dir}: {error}"
+        log.error("capture of %s failed: %s; partial file removed", axis, why)
+        try:
+            self.a.record("aborted", axis=axis, reason=f"capture failed: {why}; partial file removed")
+        except MachdrError as err:   # the audit log may sit on the same full disk
+            log.error("%s", err.oneline())
+        return MachdrError(f"capture of {axis} failed: {why}",
+                           hint=f"free space in or make {self.a.out_dir} writable, then capture again")
 
     def _capture(self, axis, loops, duration_s):
         d = self.a.drv.driver
@@ -655,7 +684,7 @@ class RemoteRequests:
 def build(cfg: AgentConfig, machine_spec: str | None = None, driver: str | None = None):
     """The daemon and its agent state (returned for tests)."""
     m = machines.load(machine_spec or cfg.machine_spec())
-    if not cfg.zenoh.connect:
+    if not cfg.zenoh.connect and not cfg.zenoh.role_file:
         raise ConfigError("the agent daemon needs a Zenoh endpoint",
                           hint="set [zenoh] connect in agent.toml or pass --connect")
     agent = Agent(cfg, m, driver or cfg.agent.driver)

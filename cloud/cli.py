@@ -163,4 +163,7 @@ register(app)
 from .report import register as _register_report  # noqa: E402
 
 _register_report(app)
+from .dashboard.cli import register as _register_dashboard  # noqa: E402
+
+_register_dashboard(app)
 main = main_of(app, "machdr-cloud")

@@ -40,8 +40,8 @@ def run(config_: ConfigOpt = None,
         c["log_level"] = log_level.upper()
     cfg = cfg.model_copy(update={"zenoh": cfg.zenoh.model_copy(update=z) if z else cfg.zenoh,
                                  "cloud": cfg.cloud.model_copy(update=c) if c else cfg.cloud})
-    if not cfg.zenoh.listen and not cfg.zenoh.connect:
-        raise ConfigError("give --listen or --connect")
+    if not cfg.zenoh.listen and not cfg.zenoh.connect and not cfg.zenoh.role_file:
+        raise ConfigError("no Zenoh endpoint", hint="give --listen, --connect or [zenoh] role_file")
     setup_logging(cfg.cloud.log_level)
     d, _ = service.build(cfg)
     raise SystemExit(d.run())

@@ -36,11 +36,24 @@ class ZenohSection(_Strict):
     listen: list[str] = ["tcp/127.0.0.1:7447"]
     connect: list[str] = []
     lease_ms: int | None = Field(2000, gt=0)
+    role_file: str | None = Field(None, description="a Zenoh role config (TLS with mutual "
+                                  "authentication, access control), e.g. deploy/zenoh/agent.json5; "
+                                  "replaces the endpoints above")
+    role_values: dict[str, str] = Field({}, description="${NAME} placeholders of the role file")
+    role_each: dict[str, list[str]] = Field({}, description="@each lists of a router role file")
+
+    def role_config(self, base):
+        """The zenoh.Config of the role file, placeholders filled (None without a role file)."""
+        if not self.role_file:
+            return None
+        from machdr.shared import zsecurity
+        p = base(self.role_file) if self.role_file not in zsecurity.ROLES else self.role_file
+        return zsecurity.load_role(p, self.role_values, self.role_each or None)
 
     @model_validator(mode="after")
     def _endpoints(self) -> "ZenohSection":
-        if not self.listen and not self.connect:
-            raise ValueError("give listen (in-process router) or connect (existing router)")
+        if not self.listen and not self.connect and not self.role_file:
+            raise ValueError("give listen (in-process router), connect (existing router) or role_file")
         for e in self.listen + self.connect:
             if "/" not in e or e.split("/", 1)[0] not in ("tcp", "udp", "tls", "quic", "unixsock-stream"):
                 raise ValueError(f"endpoint {e!r} must look like tcp/127.0.0.1:7447")

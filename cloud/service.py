@@ -24,9 +24,10 @@ from machdr.shared.messages import CaptureManifest, MessageError
 from machdr.shared.recommendation import AgentStatus, AuditReport, MonitorBlock, Recommendation
 
 from .config import CloudConfig
+from .dashboard.component import DashboardComponent
 from .ingest import Ingest, StoredCapture
 from .pipeline import Pipeline
-from .store import Store
+from .store import Store, StoreError
 
 log = logging.getLogger("machdr.cloud")
 JSON = zenoh.Encoding.APPLICATION_JSON
@@ -58,11 +59,18 @@ class SqlCaptureStore:
         dst = self.data_dir / rel
         dst.parent.mkdir(parents=True, exist_ok=True)
         tmp = dst.with_name(dst.name + ".tmp")
-        with open(tmp, "wb") as f:   # file first, then the row: a crash leaves no row without file
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, dst)
+        try:
+            with open(tmp, "wb") as f:   # file first, then the row: a crash leaves no row without file
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, dst)
+        except OSError as exc:
+            # A full or read-only data dir: leave no half-written .tmp behind (it would also keep
+            # the space), and say so in one line; ingest does not ack, so the agent re-sends.
+            tmp.unlink(missing_ok=True)
+            raise StoreError(f"cannot store capture {manifest.capture_id} under {self.data_dir}: "
+                             f"{exc.strerror or exc}") from None
         self.store.seen(manifest.machine_id, alive=True)
         self.store.add_capture(manifest.capture_id, manifest.machine_id, manifest.axis,
                                list(manifest.loops), manifest.sha256, str(rel), len(data),
@@ -181,6 +189,7 @@ class AgentWatch:
         self._subs: list = []
         self._mon: dict[tuple[str, str], list] = defaultdict(list)
         self._mon_lock = threading.Lock()
+        self._failed_writes = 0   # history writes failed since the last one that worked
 
     async def start(self, daemon: Daemon) -> None:
         def declare() -> None:
@@ -241,13 +250,22 @@ class AgentWatch:
                             float(np.sqrt(np.mean(fe**2))), float(np.max(np.abs(fe))),
                             float(np.sqrt(np.mean(cur**2))))
 
-    @staticmethod
-    def _guard(fn, *a, **kw):
+    def _guard(self, fn, *a, **kw):
+        # A store error must not kill the subscriber. Logged once per state change (failing /
+        # working again): with a full disk every status, audit and summary write fails, which
+        # was a dozen identical ERROR lines a second.
         try:
-            return fn(*a, **kw)
-        except Exception as exc:  # a store error must not kill the subscriber
-            log.error("history write failed: %s", getattr(exc, "oneline", lambda: exc)())
+            out = fn(*a, **kw)
+        except Exception as exc:
+            self._failed_writes += 1
+            if self._failed_writes == 1:
+                log.error("history write failed: %s (further failures are counted, not logged)",
+                          getattr(exc, "oneline", lambda: exc)())
             return None
+        if self._failed_writes:
+            log.warning("history writes work again (%d failed meanwhile)", self._failed_writes)
+            self._failed_writes = 0
+        return out
 
     async def close(self) -> None:
         for s in self._subs:
@@ -315,8 +333,11 @@ def build(cfg: CloudConfig) -> tuple[Daemon, dict]:
     """The daemon and its components (returned for tests and the CLI)."""
     data = cfg.path(cfg.cloud.data_dir)
     store = Store(data / "history.db")
+    role = cfg.zenoh.role_config(cfg.path)
     z = ZenohComponent(connect=cfg.zenoh.connect, router_listen=cfg.zenoh.listen,
-                       lease_ms=cfg.zenoh.lease_ms)
+                       lease_ms=cfg.zenoh.lease_ms, config=role,
+                       hosts_router=None if role is None else
+                       json.loads(role.get_json("mode")) == "router")
     pipeline = Pipeline(cfg, store, data)
     work = Work(z, store, pipeline, cfg)
     watch = AgentWatch(z, store, cfg)
@@ -332,5 +353,6 @@ def build(cfg: CloudConfig) -> tuple[Daemon, dict]:
         async def close(self):
             store.close()
 
-    comps = [StoreComponent(), z, work, watch, parts["queries"], parts["ingest"]]
+    parts["dashboard"] = DashboardComponent(cfg, store, z)   # idle unless [http] enabled
+    comps = [StoreComponent(), z, work, watch, parts["queries"], parts["ingest"], parts["dashboard"]]
     return Daemon("machdr-cloud", comps, workers=cfg.cloud.workers), parts

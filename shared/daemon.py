@@ -144,8 +144,10 @@ class ZenohComponent:
 
     def __init__(self, connect: Sequence[str] = (), router_listen: Sequence[str] = (),
                  lease_ms: int | None = 2000, watch_s: float = 0.5, retry_s: float = 1.0,
-                 config: zenoh.Config | None = None):
+                 config: zenoh.Config | None = None, hosts_router: bool | None = None):
         self.connect, self.router_listen = list(connect), list(router_listen)
+        # a custom config (a TLS/ACL role file) says itself whether this process is the router
+        self.hosts_router = bool(router_listen) if hosts_router is None else hosts_router
         self.lease_ms, self.watch_s, self.retry_s = lease_ms, watch_s, retry_s
         self.custom = config
         self.session: zenoh.Session | None = None
@@ -166,7 +168,7 @@ class ZenohComponent:
     async def start(self, daemon: Daemon) -> None:
         from .zconf import ZenohError
         self._daemon = daemon
-        if self.router_listen:
+        if self.hosts_router:
             try:
                 self.session = await daemon.offload(zenoh.open, self._config())
             except zenoh.ZError as exc:
@@ -192,8 +194,8 @@ class ZenohComponent:
                 s.close()
                 return
             self.session = s
-            self.connected = True
-            log.info("zenoh: connected to router (%s)", ", ".join(self.connect))
+            self.connected = bool(list(s.info.routers_zid()))
+            log.info("zenoh: session open (%s)", ", ".join(self.connect) or "role file")
             for fn in self._ready:
                 self._run_ready(fn)
             daemon.every(self.watch_s, self._watch, "zenoh-link")
@@ -215,7 +217,7 @@ class ZenohComponent:
         up = bool(list(self.session.info.routers_zid())) if self.session else False
         if up != self.connected:
             if up:
-                log.info("zenoh: reconnected to router (%s)", ", ".join(self.connect))
+                log.info("zenoh: connected to router (%s)", ", ".join(self.connect) or "role file")
             else:
                 log.warning("zenoh: lost the router; reconnecting in the background")
             self.connected = up
