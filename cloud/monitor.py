@@ -81,8 +81,16 @@ class Fleet:
             del self.changes[r.machine_id][:-50]
 
     def _on_rec(self, smp) -> None:
+        data = smp.payload.to_bytes()
+        try:   # a signed envelope: show its payload (a monitor displays; the agent verifies)
+            doc = json.loads(data)
+            if isinstance(doc, dict) and "payload_b64" in doc:
+                import base64
+                data = base64.b64decode(doc["payload_b64"], validate=True)
+        except (ValueError, TypeError):
+            return
         try:
-            r = Recommendation.from_bytes(smp.payload.to_bytes())
+            r = Recommendation.from_bytes(data)
         except MessageError:
             return
         with self._lock:
