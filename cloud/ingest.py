@@ -30,7 +30,7 @@ from typing import Protocol
 import zenoh
 
 from machdr.shared import capturefile, topics
-from machdr.shared.errors import CaptureFileError
+from machdr.shared.errors import CaptureFileError, MachdrError
 from machdr.shared.messages import CaptureAck, CaptureChunk, CaptureManifest, MessageError
 
 log = logging.getLogger("machdr.cloud.ingest")
@@ -264,7 +264,14 @@ class Ingest:
         problem = self._check_file(asm, man, data)
         if problem:
             return self._ack(asm, "rejected", problem)
-        row = self.store.put(man, data)
+        try:
+            row = self.store.put(man, data)
+        except (MachdrError, OSError) as exc:
+            # The store cannot write now (disk full, read-only): one line, no ack, so the agent
+            # keeps the capture spooled and sends it again; a traceback per re-send says nothing.
+            log.error("capture %s not stored, not acknowledged (the agent re-sends it): %s",
+                      man.capture_id, getattr(exc, "oneline", lambda: str(exc))())
+            return
         self._ack(asm, "stored", "", row.path)
 
     @staticmethod
