@@ -57,6 +57,14 @@ def count(text: str, pattern: str) -> int:
     return len(re.findall(pattern, text))
 
 
+def link_changes(text: str) -> list[str]:
+    """The Zenoh link changes a daemon logged after its first loss: "down" / "up" in order
+    (the wording of the first connect and of a reconnect may differ)."""
+    ev = ["down" if "lost the router" in m else "up"
+          for m in re.findall(r"zenoh: (?:lost the router|(?:re)?connected to router)", text)]
+    return ev[ev.index("down"):] if "down" in ev else []
+
+
 class Rig:
     """A router (child process), a cloud and an agent in one folder, all on 127.0.0.1.
 
@@ -273,13 +281,14 @@ def test_router_restart_during_monitoring_and_upload(rig):
             before = seq()
             time.sleep(2.5)
             r.router_start()
-            r.wait(lambda: count(r.log("agent"), "zenoh: reconnected to router") == 1, 20,
+            r.wait(lambda: link_changes(r.log("agent")) == ["down", "up"], 20,
                      "the agent to log its reconnection")
             r.wait(lambda: (seq() or 0) > before + 10, 20, "monitoring to flow again")
             gaps = r.wait(lambda: fleet.snapshot()["monitoring_gaps"], 10,
                             "the sample-miss listener to report the gap")
-            assert 0 < gaps < 2.5 * 50 * 5 + 50   # at most the blocks of the outage, 5 axes
-            print(f"outage 1: {gaps} monitoring blocks reported missing")
+            # at most the blocks published meanwhile (one seq = one block per axis, 5 axes)
+            assert 0 < gaps <= (seq() - before) * 5
+            print(f"outage 1: {gaps} of {(seq() - before) * 5} monitoring blocks reported missing")
 
             # Outage 2: the router dies as soon as the capture is spooled (the upload starts).
             p = r.capture("X", loop="velocity", background=True)
@@ -305,9 +314,7 @@ def test_router_restart_during_monitoring_and_upload(rig):
             fleet.close()
     # Once per state change: two outages, two losses and two reconnections, in both daemons.
     for name in ("agent", "cloud"):
-        text = r.log(name)
-        assert count(text, "zenoh: lost the router") == 2, name
-        assert count(text, "zenoh: reconnected to router") == 2, name
+        assert link_changes(r.log(name)) == ["down", "up", "down", "up"], name
 
 
 # --- 2. cloud SIGKILL ----------------------------------------------------------------------
@@ -460,3 +467,108 @@ def test_agent_sigkill_during_capture_and_apply(rig):
     assert {e.axis for e in back} == {"X", "Z"}
     assert all("recovered an interrupted apply" in e.reason for e in back)
     assert count(r.log("agent"), f"recovered interrupted apply {rec.rec_id}") == 1
+
+
+# --- 4. disk full, read-only ---------------------------------------------------------------
+
+def _mount_tmpfs(path: Path, size: str = "16m", ro: bool = False) -> None:
+    """A tiny file system of its own: root ignores permission bits, not ENOSPC or EROFS."""
+    path.mkdir(parents=True, exist_ok=True)
+    opts = f"size={size}" + (",ro" if ro else "")
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", opts, "tmpfs", str(path)],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here ({r.stderr.strip()}): needs root/CAP_SYS_ADMIN")
+
+
+def _remount(path: Path, mode: str) -> None:
+    subprocess.run(["mount", "-o", f"remount,{mode}", str(path)], check=True, capture_output=True)
+
+
+def _fill(path: Path, leave_bytes: int) -> Path:
+    st = os.statvfs(path)
+    f = path / "filler"
+    with open(f, "wb") as fh:
+        fh.write(b"\0" * max(0, st.f_bavail * st.f_frsize - leave_bytes))
+    return f
+
+
+def _litter(path: Path) -> list[str]:
+    """Half-written files anywhere below ``path``."""
+    return sorted(str(p) for p in path.rglob("*") if p.suffix in (".tmp", ".part"))
+
+
+def test_disk_full_and_read_only(rig, tmp_path):
+    """The cloud's data dir fills up, then the agent's capture dir fills up and goes read-only;
+    a cloud started on a read-only data dir. Each time: one clear line, the daemons keep serving
+    (queries, status, monitoring), no half-written file is left, and once space is back the
+    spooled capture is stored exactly once."""
+    cloud_fs, agent_fs = tmp_path / "cloud-data", tmp_path / "agent-data"
+    _mount_tmpfs(cloud_fs)
+    _mount_tmpfs(agent_fs)
+    r = rig(data_dir="cloud-data", out_dir="agent-data/captures", spool_dir="agent-data/spool")
+    try:
+        r.router_start()
+        r.start("cloud")
+        r.start("agent")
+        r.wait_agent()
+        r.wait(lambda: r.sql("select count(*) from machines") == [(1,)], 20, "the cloud to see the agent")
+
+        # A. The cloud's disk is full: the capture is refused in one line, nothing half-written
+        # stays, the agent keeps it spooled, the cloud still answers queries.
+        filler = _fill(cloud_fs, 200_000)
+        out = r.capture("X", loop="velocity")
+        cid = out["capture_id"]
+        assert not out["published"] and out["upload"] == "upload pending (spooled)"
+        r.wait(lambda: f"capture {cid} not stored" in r.log("cloud"), 20, "the cloud's error line")
+        assert "No space left on device" in r.log("cloud")
+        assert "Traceback" not in r.log("cloud")
+        assert not _litter(cloud_fs)
+        assert r.sql("select count(*) from captures") == [(0,)]
+        assert [f.name for f in pending_files(r)] == [f"{cid}.json", f"{cid}.mcap"]
+        hist = subprocess.run([str(BIN / "machdr-cloud"), "history", "mcu5x", "--connect",
+                               r.endpoint, "--json"], capture_output=True, text=True, timeout=30)
+        assert hist.returncode == 0, hist.stderr       # still serving
+        time.sleep(1.0)                                # a few more failing re-sends and summaries
+        assert count(r.log("cloud"), "history write failed") <= 1
+        filler.unlink()
+        r.wait(lambda: not pending_files(r), 30, "the re-sent capture to be stored")
+        assert r.sql("select capture_id from captures") == [(cid,)]
+        assert r.integrity() == "ok" and not _litter(cloud_fs)
+
+        # B. The agent's capture dir is full, then read-only: the capture fails with a clear
+        # error, its partial file is removed (not left to hold the space), the agent serves on.
+        filler = _fill(agent_fs, 150_000)
+        for fault, text in (("full", "No space left on device"), ("read-only", "Read-only file system")):
+            if fault == "read-only":
+                filler.unlink()
+                _remount(agent_fs, "ro")
+            p = r.capture("X", loop="velocity", background=True)
+            _, err = p.communicate(timeout=60)
+            assert p.returncode == 1 and text in err and str(r.out) in err, err
+            assert len(err.strip().splitlines()) == 1, err
+            assert not _litter(agent_fs) and not pending_files(r)
+            assert r.status()["machine_id"] == "mcu5x"      # the control socket still answers
+            assert any(e.action == "aborted" and text in e.reason for e in r.audit())
+        _remount(agent_fs, "rw")
+        out = r.capture("X", loop="velocity")
+        assert out["published"], out
+        assert r.sql("select count(*) from captures") == [(2,)]
+
+        # C. A cloud started on a read-only data dir refuses to start, in one line.
+        ro = tmp_path / "ro-data"
+        _mount_tmpfs(ro, size="1m", ro=True)
+        try:
+            (tmp_path / "ro.toml").write_text(r.cloud_toml.read_text().replace(
+                'data_dir = "cloud-data"', 'data_dir = "ro-data"'))
+            c = subprocess.run([str(BIN / "machdr-cloud"), "run", "-c", str(tmp_path / "ro.toml")],
+                               capture_output=True, text=True, timeout=60, cwd=tmp_path)
+            assert c.returncode == 1 and "cannot open history database" in c.stderr, c.stderr
+            assert "Traceback" not in c.stderr and not list(ro.iterdir())
+        finally:
+            subprocess.run(["umount", str(ro)], capture_output=True)
+    finally:
+        r.stop_all()
+        for fs in (cloud_fs, agent_fs):
+            if subprocess.run(["umount", str(fs)], capture_output=True).returncode != 0:
+                subprocess.run(["umount", "-l", str(fs)], capture_output=True)
