@@ -284,35 +284,38 @@ class Blocks:
                             gains=self.gains, state="running", **self.sig[ax]).to_bytes()
 
 
-def _stream(machines: list[Machine], t0: float, ph: dict, index: int, lag: list) -> None:
-    """One monitoring phase: block k of every axis is due at its end, t0 + start + (k+1)·block_s;
-    blocks that are late go out at once (catch-up), none after the phase's end + grace."""
+def _stream(machines: list[Machine], t0: float, ph: dict, index: int, lag: list,
+            offsets: dict[str, float]) -> None:
+    """One monitoring phase. Machine m's block k is due at its end,
+    t0 + start + (k + 1 + offset_m)·block_s (``offset_m`` in [0, 1): independent machines are not
+    in phase; 0 for all is the worst case, every machine at once). Late blocks go out at once
+    (catch-up), none after the phase's end + grace."""
     n, rate = int(ph["block_n"]), float(ph["rate_hz"])
     block_s = n / rate
     k_total = int(round(ph["duration_s"] * rate / n))
     start = t0 + ph["start_s"]
     hard_end = start + ph["duration_s"] + ph.get("grace_s", 2.0)
+    if ph.get("machines") is not None:   # a step with only some of the machines
+        machines = [m for m in machines if m.mid in set(ph["machines"])]
     gens = {m.mid: Blocks(m.mid, m.gains, rate, n, ph.get("mode", "model")) for m in machines}
+    order = sorted(machines, key=lambda m: offsets.get(m.mid, 0.0))
     for m in machines:
         m.sent[index] = {ax: 0 for ax in AXES}
-    k = 0
-    while k < k_total:
-        due = start + (k + 1) * block_s
-        now = time.time()
-        if now < due:
-            time.sleep(due - now)
-        elif now > hard_end:
-            break
-        t_blk = start + k * block_s
+    for k in range(k_total):
         seq = index * PHASE_SEQ + k
-        for m in machines:
-            g = gens[m.mid]
+        for m in order:
+            off = offsets.get(m.mid, 0.0)
+            due = start + (k + 1 + off) * block_s
+            now = time.time()
+            if now < due:
+                time.sleep(due - now)
+            elif now > hard_end:
+                return
+            g, t_blk = gens[m.mid], start + (k + off) * block_s
             for ax in AXES:
-                data = g.payload(ax, seq, t_blk)
-                m.pubs[ax].put(data, attachment=repr(time.time()).encode())
+                m.pubs[ax].put(g.payload(ax, seq, t_blk), attachment=repr(time.time()).encode())
                 m.sent[index][ax] += 1
-        lag.append(time.time() - due)
-        k += 1
+            lag.append(time.time() - due)
 
 
 def _upload_once(m: Machine, spool, settings, resend_s: float, deadline: float) -> dict:
@@ -356,7 +359,7 @@ def machines_main(spec: dict) -> None:
 
         def stream_all():
             for i, ph in enumerate(spec["phases"]):
-                _stream(ms, t0, ph, i, lag[i])
+                _stream(ms, t0, ph, i, lag[i], spec.get("offsets", {}))
 
         threads.append(threading.Thread(target=status_loop, daemon=True))
         threads.append(threading.Thread(target=stream_all, daemon=True))
@@ -399,6 +402,9 @@ def _prepare_captures(ms: list[Machine], spec: dict, workdir: Path) -> dict:
     from machdr.shared import machine as machines
     c = spec["captures"]
     cfg, out = default(), {}
+    if "plot_rate_hz" in c:   # the 1 kHz plot channel is half the recording time; 0 turns it off
+        cfg = cfg.model_copy(update={"excitation": cfg.excitation.model_copy(
+            update={"plot_rate_hz": c["plot_rate_hz"]})})
     for i, m in enumerate(ms):
         mach = machines.load(workdir / "machines" / f"{m.mid}.toml")
         ax = c["axis"][m.mid]
@@ -501,6 +507,9 @@ def cloud_main(spec: dict) -> int:
     setup_logging(cfg.cloud.log_level)
     d, parts = service.build(cfg)
     meter = Meter(parts) if spec.get("meter", True) else None
+    if spec.get("gc_disable"):   # diagnosis only: are the stalls the cyclic collector's?
+        import gc
+        gc.disable()
 
     class Ready:   # last component: its on_ready runs after every other declaration
         name = "bench-ready"
