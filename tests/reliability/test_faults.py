@@ -267,6 +267,8 @@ def test_router_restart_during_monitoring_and_upload(rig):
     r.start("cloud")
     r.start("agent")
     r.wait_agent()
+    # the cloud connected and hearing the agent, before the first outage
+    r.wait(lambda: r.sql("select count(*) from machines") == [(1,)], 30, "the cloud to see the agent")
     with zconf.session("client", connect=[r.endpoint], connect_timeout_ms=5000) as s:
         fleet = Fleet("mcu5x").start(s)
         try:
@@ -530,7 +532,9 @@ def test_disk_full_and_read_only(rig, tmp_path):
                                r.endpoint, "--json"], capture_output=True, text=True, timeout=30)
         assert hist.returncode == 0, hist.stderr       # still serving
         time.sleep(1.0)                                # a few more failing re-sends and summaries
-        assert count(r.log("cloud"), "history write failed") <= 1
+        # logged once per state change (failing / working again), not once per failed write
+        text = r.log("cloud")
+        assert count(text, "history write failed") <= count(text, "history writes work again") + 1
         filler.unlink()
         r.wait(lambda: not pending_files(r), 30, "the re-sent capture to be stored")
         assert r.sql("select capture_id from captures") == [(cid,)]
