@@ -180,10 +180,17 @@ class AuditComponent:
 
         def declare() -> None:
             self._sub = a.z.session.declare_subscriber(
-                topics.audit_ack(a.machine_id, "*"),
-                lambda smp: daemon.post(a.audit.mark_published, str(smp.key_expr).rsplit("/", 1)[-1]))
+                topics.audit_ack(a.machine_id, "*"), lambda smp: daemon.post(self._ack, smp))
         a.z.on_ready(declare)
         daemon.every(a.cfg.daemon.resend_period_s, self._resend, "audit-resend")
+
+    def _ack(self, smp) -> None:
+        """Only the cloud's ack (payload ``ok`` on the entry's own key) clears the outbox."""
+        cid = str(smp.key_expr).rsplit("/", 1)[-1]
+        if smp.payload.to_bytes() != b"ok" or self.a.audit.get(cid) is None:
+            log.warning("ignoring a malformed audit ack on %s", smp.key_expr)
+            return
+        self.a.audit.mark_published(cid)
 
     def _resend(self) -> None:
         if self.a.z.connected:
@@ -368,7 +375,7 @@ class Recommendations:
         from machdr.shared import signing
         try:
             doc = json.loads(data)
-        except ValueError:
+        except (ValueError, RecursionError):   # deeply nested JSON: the model parse refuses it
             doc = None
         signed = isinstance(doc, dict) and "signature_b64" in doc
         if signed and self.verifier is None:
@@ -436,8 +443,9 @@ class Recommendations:
         problems = check(a.machine, rec, current, a.policy)
         if problems:
             why = "; ".join(r for rs in problems.values() for r in rs)
-            for ax in (problems if "*" not in problems else [None]):
-                a.record("refused", axis=ax, rec_id=rec.rec_id, reason="; ".join(problems[ax or "*"]))
+            for ax, reasons in problems.items():
+                a.record("refused", axis=None if ax == "*" else ax, rec_id=rec.rec_id,
+                         reason="; ".join(reasons))
             log.warning("recommendation %s refused: %s", rec.rec_id, why)
             return {"status": "refused", "reason": why}
         if a.policy.mode == "manual":

@@ -130,9 +130,15 @@ class Ingest:
     """The receiver component: ``start()`` subscribes, ``close()`` undeclares and stops the worker."""
 
     def __init__(self, session: zenoh.Session, store: CaptureStore, *, machine: str = "*",
-                 stale_s: float = 120.0):
+                 stale_s: float = 120.0, max_uploads_per_machine: int = 4,
+                 max_inflight_bytes: int = 512 << 20):
         self.session, self.store, self.machine = session, store, machine
         self.stale_s = stale_s
+        # Bounded memory: an agent uploads one capture at a time, so a few in flight per machine
+        # is plenty; anything beyond is refused (logged) and re-sent later by a well-behaved agent.
+        self.max_uploads_per_machine = max_uploads_per_machine
+        self.max_inflight_bytes = max_inflight_bytes
+        self._inflight_bytes = 0
         self.stats = IngestStats()
         self._asm: dict[tuple[str, str], _Assembly] = {}
         self._ignore: dict[tuple[str, str], float] = {}  # known uploads: drop their chunks
@@ -201,21 +207,33 @@ class Ingest:
             self._purge()
             if key.part == "chunk" and ident in self._ignore:
                 return
-            asm = self._asm.setdefault(ident, _Assembly(key.machine, key.axis, *ident))
+            asm = self._asm.get(ident)
+            if asm is None:
+                n = sum(1 for a in self._asm.values() if a.machine == key.machine)
+                if n >= self.max_uploads_per_machine:
+                    raise MessageError(f"machine {key.machine} already has {n} uploads in flight; "
+                                       f"{ident[0]} refused (it is re-sent later)")
+                asm = self._asm[ident] = _Assembly(key.machine, key.axis, *ident)
             asm.touched = time.monotonic()
             if key.part == "manifest":
                 asm.manifest = man
                 if self._known(man):
-                    self._asm.pop(ident)
+                    self._release(self._asm.pop(ident))
                     self._ignore[ident] = time.monotonic()
                     self._jobs.put(("duplicate", asm))
                     return
             else:
                 if hashlib.sha256(payload).hexdigest() != head.chunk_sha256:
                     raise MessageError(f"chunk {head.index} of {head.capture_id} fails its hash")
+                if self._inflight_bytes + len(payload) > self.max_inflight_bytes:
+                    raise MessageError(f"{self._inflight_bytes >> 20} MiB of uploads in flight; "
+                                       f"chunk {head.index} of {head.capture_id} refused")
+                if head.index not in asm.chunks:
+                    self._inflight_bytes += len(payload)
                 asm.chunks[head.index] = payload
             if asm.complete():
                 done = self._asm.pop(ident)
+                self._release(done)
         if done is not None:
             self._jobs.put(("verify", done))
 
@@ -223,11 +241,14 @@ class Ingest:
         row = self.store.lookup(man.capture_id)
         return row is not None and row.sha256 == man.sha256
 
+    def _release(self, asm: _Assembly) -> None:
+        self._inflight_bytes -= sum(len(c) for c in asm.chunks.values())
+
     def _purge(self) -> None:
         now = time.monotonic()
         for k in [k for k, a in self._asm.items() if now - a.touched > self.stale_s]:
             log.info("dropping incomplete upload %s", k[0])
-            self._asm.pop(k)
+            self._release(self._asm.pop(k))
         for k in [k for k, t in self._ignore.items() if now - t > self.stale_s]:
             self._ignore.pop(k)
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import threading
 import time
 from collections import defaultdict
@@ -30,6 +31,7 @@ from .pipeline import Pipeline
 from .store import Store, StoreError
 
 log = logging.getLogger("machdr.cloud")
+MACHINE_ID = re.compile(r"^[a-z0-9_-]{1,64}$")   # as [machine] id in a machine file
 JSON = zenoh.Encoding.APPLICATION_JSON
 
 
@@ -211,29 +213,57 @@ class AgentWatch:
         self.alive[mid] = up
         self._guard(self.store.seen, mid, alive=up)
 
+    @staticmethod
+    def _mismatch(key: str, machine_id: str, leaf: str | None = None) -> str:
+        """Why a payload does not belong on its key ("" if it does): an agent may publish only
+        under its own machine's keys, so the payload must name that machine (and the key's last
+        segment: change id or axis)."""
+        parts = key.split("/")
+        if parts[1] != machine_id:
+            return f"{key}: payload names machine {machine_id!r}, the key {parts[1]!r}; refused"
+        if leaf is not None and parts[-1] != leaf:
+            return f"{key}: payload says {leaf!r}, the key {parts[-1]!r}; refused"
+        return ""
+
     def _on_status(self, smp: zenoh.Sample) -> None:
+        key = str(smp.key_expr)
         try:
-            st = AgentStatus.from_bytes(smp.payload.to_bytes(), str(smp.key_expr))
+            st = AgentStatus.from_bytes(smp.payload.to_bytes(), key)
         except MessageError as exc:
             log.warning("%s", exc.oneline())
+            return
+        why = self._mismatch(key, st.machine_id)
+        if why:
+            log.warning("%s", why)
             return
         self.status[st.machine_id] = st.model_dump(mode="json")
         self._guard(self.store.seen, st.machine_id, alive=True, name=st.machine_name,
                     info=self.status[st.machine_id])
 
     def _on_audit(self, smp: zenoh.Sample) -> None:
+        key = str(smp.key_expr)
         try:
-            rep = AuditReport.from_bytes(smp.payload.to_bytes(), str(smp.key_expr))
+            rep = AuditReport.from_bytes(smp.payload.to_bytes(), key)
         except MessageError as exc:
             log.warning("%s", exc.oneline())
+            return
+        why = self._mismatch(key, rep.machine_id, rep.change_id)
+        if why:
+            log.warning("%s", why)
             return
         if self._guard(self.store.add_change, rep.model_dump(mode="json")) is not None:
             self.z.session.put(topics.audit_ack(rep.machine_id, rep.change_id), b"ok")
 
     def _on_monitor(self, smp: zenoh.Sample) -> None:
+        key = str(smp.key_expr)
         try:
-            blk = MonitorBlock.from_bytes(smp.payload.to_bytes(), str(smp.key_expr))
-        except MessageError:
+            blk = MonitorBlock.from_bytes(smp.payload.to_bytes(), key)
+        except MessageError as exc:
+            log.warning("%s", exc.oneline())
+            return
+        why = self._mismatch(key, blk.machine_id, blk.axis)
+        if why:
+            log.warning("%s", why)
             return
         with self._mon_lock:
             self._mon[(blk.machine_id, blk.axis)].append(blk)
@@ -314,6 +344,12 @@ class Queries:
 
     def _on_query(self, q: zenoh.Query) -> None:
         parts = str(q.key_expr).split("/")
+        if len(parts) != 4 or not MACHINE_ID.match(parts[2]) or parts[3] not in self.WHAT:
+            why = (f"{q.key_expr}: not a Machine Dr. query (machine ids are [a-z0-9_-]{{1,64}}, "
+                   f"services {', '.join(self.WHAT)})")
+            log.warning("%s", why)
+            q.reply_err(why.encode())
+            return
         try:
             doc = self.answer(parts[2], parts[3])
             q.reply(q.key_expr, json.dumps(doc, default=str).encode(), encoding=JSON)

@@ -22,7 +22,7 @@ class AxisModel(Message):
     """Identified (or file) parameters of one axis, SI; table fields None on rotary axes."""
 
     NAME: ClassVar[str] = "machdr.AxisModel"
-    axis: str
+    axis: str = Field(pattern=r"^[XYZUVWABC]$")
     kind: Literal["linear", "rotary"]
     jm: float = Field(gt=0, allow_inf_nan=False)
     bm: float = Field(ge=0, allow_inf_nan=False)
@@ -64,7 +64,7 @@ class AxisRecommendation(Message):
     """Recommended gains of one axis with the model and what the tuner predicts of them."""
 
     NAME: ClassVar[str] = "machdr.AxisRecommendation"
-    axis: str
+    axis: str = Field(pattern=r"^[XYZUVWABC]$")
     before: Gains
     after: Gains
     model: AxisModel
@@ -99,7 +99,7 @@ class AuditReport(Message):
     NAME: ClassVar[str] = "machdr.AuditReport"
     change_id: Ident
     machine_id: Ident
-    at: float
+    at: float = Field(allow_inf_nan=False, description="unix time, s")
     axis: str | None = None
     action: Action
     rec_id: str | None = None
@@ -115,7 +115,7 @@ class MonitorBlock(Message):
     machine_id: Ident
     axis: str
     seq: int = Field(ge=0)
-    t0_s: float
+    t0_s: float = Field(allow_inf_nan=False)
     rate_hz: float = Field(gt=0)
     position: list[float] = Field(max_length=100_000)
     following_error: list[float] = Field(max_length=100_000)
@@ -133,7 +133,7 @@ class AgentStatus(Message):
     machine_name: str = ""
     driver: str
     policy: Literal["manual", "auto"]
-    at: float
+    at: float = Field(allow_inf_nan=False)
     gains: dict[str, Gains]
     pending: list[str] = []
     spooled: int = 0
