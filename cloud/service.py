@@ -12,7 +12,7 @@ import logging
 import re
 import threading
 import time
-from collections import defaultdict
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -189,9 +189,22 @@ class AgentWatch:
         self.status: dict[str, dict] = {}
         self.alive: dict[str, bool] = {}
         self._subs: list = []
-        self._mon: dict[tuple[str, str], list] = defaultdict(list)
+        # running sums per (machine, axis): O(1) memory whatever the monitoring rate
+        self._mon: dict[tuple[str, str], dict] = {}
         self._mon_lock = threading.Lock()
         self._failed_writes = 0   # history writes failed since the last one that worked
+        # History writes leave the Zenoh receive threads (a busy database must not stall every
+        # subscription, which made the router drop monitoring blocks): one writer thread, in order.
+        self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="history-writer")
+
+    def _write(self, fn, *a, then=None, **kw) -> None:
+        def job():
+            if self._guard(fn, *a, **kw) is not None and then is not None:
+                then()
+        try:
+            self._writer.submit(job)
+        except RuntimeError:   # closing
+            pass
 
     async def start(self, daemon: Daemon) -> None:
         def declare() -> None:
@@ -211,7 +224,7 @@ class AgentWatch:
         if self.alive.get(mid) != up:
             log.info("agent %s %s", mid, "alive" if up else "gone")
         self.alive[mid] = up
-        self._guard(self.store.seen, mid, alive=up)
+        self._write(self.store.seen, mid, alive=up)
 
     @staticmethod
     def _mismatch(key: str, machine_id: str, leaf: str | None = None) -> str:
@@ -237,7 +250,7 @@ class AgentWatch:
             log.warning("%s", why)
             return
         self.status[st.machine_id] = st.model_dump(mode="json")
-        self._guard(self.store.seen, st.machine_id, alive=True, name=st.machine_name,
+        self._write(self.store.seen, st.machine_id, alive=True, name=st.machine_name,
                     info=self.status[st.machine_id])
 
     def _on_audit(self, smp: zenoh.Sample) -> None:
@@ -251,8 +264,9 @@ class AgentWatch:
         if why:
             log.warning("%s", why)
             return
-        if self._guard(self.store.add_change, rep.model_dump(mode="json")) is not None:
-            self.z.session.put(topics.audit_ack(rep.machine_id, rep.change_id), b"ok")
+        ack = topics.audit_ack(rep.machine_id, rep.change_id)
+        self._write(self.store.add_change, rep.model_dump(mode="json"),
+                    then=lambda: self.z.session.put(ack, b"ok"))   # acked once stored
 
     def _on_monitor(self, smp: zenoh.Sample) -> None:
         key = str(smp.key_expr)
@@ -265,20 +279,27 @@ class AgentWatch:
         if why:
             log.warning("%s", why)
             return
+        fe, cur = np.asarray(blk.following_error, float), np.asarray(blk.current_a, float)
+        if not fe.size:
+            return
+        t1 = blk.t0_s + fe.size / blk.rate_hz
         with self._mon_lock:
-            self._mon[(blk.machine_id, blk.axis)].append(blk)
+            acc = self._mon.setdefault((blk.machine_id, blk.axis), {
+                "t0": blk.t0_s, "t1": t1, "n": 0, "fe2": 0.0, "fe_max": 0.0, "cur2": 0.0})
+            acc["t1"] = max(acc["t1"], t1)
+            acc["n"] += int(fe.size)
+            acc["fe2"] += float(np.sum(fe**2))
+            acc["fe_max"] = max(acc["fe_max"], float(np.max(np.abs(fe))))
+            acc["cur2"] += float(np.sum(cur**2)) if cur.size == fe.size else 0.0
 
     def _summarise(self) -> None:
+        """Store one summary row per (machine, axis), all in one transaction, off the loop."""
         with self._mon_lock:
-            batches, self._mon = self._mon, defaultdict(list)
-        for (mid, axis), blocks in batches.items():
-            fe = np.concatenate([np.asarray(b.following_error, float) for b in blocks])
-            cur = np.concatenate([np.asarray(b.current_a, float) for b in blocks])
-            if fe.size:
-                t1 = blocks[-1].t0_s + len(blocks[-1].following_error) / blocks[-1].rate_hz
-                self._guard(self.store.add_monitoring, mid, axis, blocks[0].t0_s, t1, int(fe.size),
-                            float(np.sqrt(np.mean(fe**2))), float(np.max(np.abs(fe))),
-                            float(np.sqrt(np.mean(cur**2))))
+            batch, self._mon = self._mon, {}
+        rows = [(mid, axis, a["t0"], a["t1"], a["n"], (a["fe2"] / a["n"]) ** 0.5, a["fe_max"],
+                 (a["cur2"] / a["n"]) ** 0.5) for (mid, axis), a in batch.items() if a["n"]]
+        if rows:
+            self._write(self.store.add_monitoring_many, rows)
 
     def _guard(self, fn, *a, **kw):
         # A store error must not kill the subscriber. Logged once per state change (failing /
@@ -304,6 +325,8 @@ class AgentWatch:
             except Exception:
                 pass
         self._subs = []
+        self._summarise()
+        self._writer.shutdown(wait=True)
 
 
 class Queries:

@@ -231,6 +231,14 @@ class Store:
                                      "n": n, "fe_rms": fe_rms, "fe_max": fe_max,
                                      "current_rms": current_rms})
 
+    def add_monitoring_many(self, rows: list[tuple]) -> int:
+        """Many summaries (machine, axis, t0, t1, n, fe_rms, fe_max, current_rms) in one transaction."""
+        with self.tx() as db:
+            for r in rows:
+                db.execute("INSERT OR REPLACE INTO monitoring (machine_id, axis, t0, t1, n, fe_rms,"
+                           " fe_max, current_rms) VALUES (?, ?, ?, ?, ?, ?, ?, ?)", list(r))
+        return len(rows)
+
     # --- jobs (crash-safe work queue) -------------------------------------------------------
     def job(self, job_id: str, kind: str, machine_id: str, state: str, detail: dict | None = None) -> None:
         now = time.time()
