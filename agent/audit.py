@@ -18,6 +18,7 @@ from pathlib import Path
 from sqlite_utils import Database, Migrations
 
 from machdr.shared.errors import MachdrError
+from machdr.shared.sqlitedb import open_db
 
 migrations = Migrations("machdr.agent.audit")
 ACTIONS = ("capture", "received", "pending", "applying", "applied", "refused", "rolled_back", "restored",
@@ -68,15 +69,7 @@ class AuditLog:
     def __init__(self, path: str | Path, machine_id: str):
         self.path, self.machine_id = Path(path), machine_id
         self._lock = threading.Lock()
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            conn = sqlite3.connect(str(self.path), check_same_thread=False, timeout=10.0,
-                                   isolation_level=None)
-            self.db = Database(conn)
-            self.db.enable_wal()
-            migrations.apply(self.db)
-        except (sqlite3.Error, OSError) as exc:
-            raise AuditError(f"cannot open audit log {self.path}: {exc}") from None
+        self.db = open_db(self.path, migrations, AuditError, "audit log")
 
     def close(self) -> None:
         with self._lock:

@@ -6,14 +6,13 @@ Without a file, :func:`default` gives the simulated built-in ``mcu5x`` and no Ze
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from machdr.shared.errors import ConfigError
-from machdr.shared.machine import describe
+from machdr.shared import tomlconfig
+from machdr.shared.zsecurity import RoleFile
 
 Pos = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 Frac = Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)]
@@ -34,7 +33,7 @@ class AgentSection(_Strict):
     spool_dir: str = "spool"
 
 
-class ZenohSection(_Strict):
+class ZenohSection(RoleFile, _Strict):
     """[zenoh]: explicit endpoints only (multicast scouting is always off)."""
 
     mode: Literal["client", "peer"] = "client"
@@ -42,19 +41,6 @@ class ZenohSection(_Strict):
     listen: list[str] = []
     connect_timeout_ms: int = Field(5000, ge=-1, description="-1 waits for the router forever")
     lease_ms: int | None = Field(None, gt=0)
-    role_file: str | None = Field(None, description="a Zenoh role config (TLS with mutual "
-                                  "authentication, access control), e.g. deploy/zenoh/agent.json5; "
-                                  "replaces the endpoints above")
-    role_values: dict[str, str] = Field({}, description="${NAME} placeholders of the role file")
-    role_each: dict[str, list[str]] = Field({}, description="@each lists of a router role file")
-
-    def role_config(self, base):
-        """The zenoh.Config of the role file, placeholders filled (None without a role file)."""
-        if not self.role_file:
-            return None
-        from machdr.shared import zsecurity
-        p = base(self.role_file) if self.role_file not in zsecurity.ROLES else self.role_file
-        return zsecurity.load_role(p, self.role_values, self.role_each or None)
 
     @model_validator(mode="after")
     def _endpoints(self) -> "ZenohSection":
@@ -193,27 +179,12 @@ class AgentConfig(_Strict):
 
 
 def parse(data: dict, source: str = "<agent.toml>", base_dir: str = ".") -> AgentConfig:
-    if "base_dir" in data:
-        raise ConfigError(f"{source}: base_dir = {data['base_dir']!r}: extra inputs are not permitted")
-    try:
-        return AgentConfig.model_validate({**data, "base_dir": base_dir})
-    except ValidationError as exc:
-        raise ConfigError(describe(exc, source),
-                          hint="fix the named key; see deploy/agent.toml for every key") from None
+    return tomlconfig.parse(AgentConfig, data, source, base_dir, "deploy/agent.toml")
 
 
 def load(path: str | Path) -> AgentConfig:
-    """Read and validate agent.toml; a one-line ConfigError names file, key and value."""
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"agent config {str(path)!r} not found",
-                          hint="give a TOML file, e.g. deploy/agent.toml")
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML: {exc}",
-                          hint="check quoting and brackets at the position given") from None
-    return parse(data, str(p), str(p.parent))
+    """Read and validate the file; a one-line ConfigError names file, key and value."""
+    return tomlconfig.load(AgentConfig, path, "agent config", "deploy/agent.toml")
 
 
 def default() -> AgentConfig:

@@ -6,14 +6,14 @@ router on tcp/127.0.0.1:7447, keeps its data under ./machdr-data and knows the b
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from machdr.shared.errors import ConfigError
-from machdr.shared.machine import BUILTIN, describe
+from machdr.shared import tomlconfig
+from machdr.shared.zsecurity import RoleFile
+from machdr.shared.machine import BUILTIN
 
 Pos = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 
@@ -30,25 +30,12 @@ class CloudSection(_Strict):
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
 
 
-class ZenohSection(_Strict):
+class ZenohSection(RoleFile, _Strict):
     """[zenoh]: host a router in-process (``listen``) or join an existing one (``connect``)."""
 
     listen: list[str] = ["tcp/127.0.0.1:7447"]
     connect: list[str] = []
     lease_ms: int | None = Field(2000, gt=0)
-    role_file: str | None = Field(None, description="a Zenoh role config (TLS with mutual "
-                                  "authentication, access control), e.g. deploy/zenoh/agent.json5; "
-                                  "replaces the endpoints above")
-    role_values: dict[str, str] = Field({}, description="${NAME} placeholders of the role file")
-    role_each: dict[str, list[str]] = Field({}, description="@each lists of a router role file")
-
-    def role_config(self, base):
-        """The zenoh.Config of the role file, placeholders filled (None without a role file)."""
-        if not self.role_file:
-            return None
-        from machdr.shared import zsecurity
-        p = base(self.role_file) if self.role_file not in zsecurity.ROLES else self.role_file
-        return zsecurity.load_role(p, self.role_values, self.role_each or None)
 
     @model_validator(mode="after")
     def _endpoints(self) -> "ZenohSection":
@@ -126,26 +113,12 @@ class CloudConfig(_Strict):
 
 
 def parse(data: dict, source: str = "<cloud.toml>", base_dir: str = ".") -> CloudConfig:
-    if "base_dir" in data:
-        raise ConfigError(f"{source}: base_dir: unknown key (a typo?)")
-    try:
-        return CloudConfig.model_validate({**data, "base_dir": base_dir})
-    except ValidationError as exc:
-        raise ConfigError(describe(exc, source),
-                          hint="fix the named key; see deploy/cloud.toml for every key") from None
+    return tomlconfig.parse(CloudConfig, data, source, base_dir, "deploy/cloud.toml")
 
 
 def load(path: str | Path) -> CloudConfig:
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"cloud config {str(path)!r} not found",
-                          hint="give a TOML file, e.g. deploy/cloud.toml")
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML: {exc}",
-                          hint="check quoting and brackets at the position given") from None
-    return parse(data, str(p), str(p.parent))
+    """Read and validate the file; a one-line ConfigError names file, key and value."""
+    return tomlconfig.load(CloudConfig, path, "cloud config", "deploy/cloud.toml")
 
 
 def default() -> CloudConfig:

@@ -18,6 +18,7 @@ from typing import Any, Iterator
 from sqlite_utils import Database, Migrations
 
 from machdr.shared.errors import MachdrError
+from machdr.shared.sqlitedb import open_db
 
 migrations = Migrations("machdr.cloud")
 
@@ -76,15 +77,7 @@ class Store:
     def __init__(self, path: str | Path):
         self.path = Path(path)
         self._lock = threading.RLock()
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            conn = sqlite3.connect(str(self.path), check_same_thread=False, timeout=10.0,
-                                   isolation_level=None)
-            self.db = Database(conn)
-            self.db.enable_wal()
-            migrations.apply(self.db)
-        except (sqlite3.Error, OSError) as exc:
-            raise StoreError(f"cannot open history database {self.path}: {exc}") from None
+        self.db = open_db(self.path, migrations, StoreError, "history database")
 
     def close(self) -> None:
         with self._lock:

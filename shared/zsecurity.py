@@ -26,6 +26,7 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 import zenoh
+from pydantic import BaseModel, Field
 
 from .errors import ConfigError
 from .topics import _seg
@@ -229,3 +230,21 @@ if __name__ == "__main__":  # render a role for zenohd or review: python -m mach
     except (SecurityConfigError, ValueError) as exc:
         print(getattr(exc, "oneline", lambda: str(exc))(), file=sys.stderr)
         sys.exit(1)
+
+
+class RoleFile(BaseModel):
+    """Config fields (agent.toml and cloud.toml ``[zenoh]``) naming a role file and its values."""
+
+    role_file: str | None = Field(None, description="a Zenoh role config (TLS with mutual "
+                                  "authentication, access control), e.g. deploy/zenoh/agent.json5; "
+                                  "replaces the plain endpoints")
+    role_values: dict[str, str] = Field({}, description="${NAME} placeholders of the role file")
+    role_each: dict[str, list[str]] = Field({}, description="@each lists of a router role file")
+
+    def role_config(self, resolve) -> zenoh.Config | None:
+        """The role file's zenoh.Config with placeholders filled (None without a role file);
+        ``resolve`` turns a relative path into one relative to the config file."""
+        if not self.role_file:
+            return None
+        p = self.role_file if self.role_file in ROLES else resolve(self.role_file)
+        return load_role(p, self.role_values, self.role_each or None)
