@@ -320,7 +320,7 @@ def test_cloud_subscriber_refuses_every_malformed_payload(name, cloud, sender, r
 
 def test_cloud_monitor_subscriber_survives_malformed_payloads(cloud, sender, refusals):
     """Monitoring blocks: nothing kept, the periodic summary still runs, memory flat. (That each
-    refusal is *logged* is the xfail below.)"""
+    refusal is logged is the next test.)"""
     refusals.claim()
     key = topics.monitor("m1", "Y")
     warm, batch = split(fp.corpus("machdr.MonitorBlock", WARMUP + N, seed=11))
@@ -342,9 +342,9 @@ def test_cloud_monitor_subscriber_survives_malformed_payloads(cloud, sender, ref
     assert_bounded(m)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: cloud/service.py AgentWatch._on_monitor drops a "
-                   "malformed MonitorBlock without logging or counting it (`except MessageError: "
-                   "return`), so a broken agent's monitoring silently disappears")
+# Was a bug (fixed in b66343e): cloud/service.py AgentWatch._on_monitor drops a malformed
+#  MonitorBlock without logging or counting it (`except MessageError: return`), so a broken agent's
+#  monitoring silently disappears
 def test_cloud_monitor_refusals_are_logged(cloud, sender, refusals):
     refusals.claim()
     batch = [p for _, p in fp.corpus("machdr.MonitorBlock", 200, seed=12)]
@@ -470,10 +470,9 @@ def test_queryables_answer_every_bad_query_once(cloud, sender, refusals):
     assert_bounded(m)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: cloud/service.py Queries._on_query answers a query "
-                   "for a machine id that is not a Machine Dr. id (e.g. 129 characters, spaces, "
-                   "quotes) with a normal reply (`null`/`[]`) instead of refusing it with "
-                   "reply_err and a reason; nothing is logged")
+# Was a bug (fixed in b66343e): cloud/service.py Queries._on_query answers a query for a machine id
+#  that is not a Machine Dr. id (e.g. 129 characters, spaces, quotes) with a normal reply
+#  (`null`/`[]`) instead of refusing it with reply_err and a reason; nothing is logged
 def test_queries_with_invalid_machine_ids_are_refused_with_a_reason(cloud, sender):
     for mid in ("m" * 129, "a b", "a;DROP"):
         r = list(sender.get(f"machdr/svc/{mid}/status", timeout=5.0))
@@ -482,11 +481,10 @@ def test_queries_with_invalid_machine_ids_are_refused_with_a_reason(cloud, sende
 
 # --- schema-valid nonsense the handlers must refuse -------------------------------------------------
 
-@pytest.mark.xfail(strict=True, reason="BUG: cloud/service.py AgentWatch._on_status/_on_audit/"
-                   "_on_monitor never compare the payload's machine_id with the key's machine: an "
-                   "agent allowed to publish only under machdr/m1/** (ACL) can overwrite m2's "
-                   "status and gains, write audit entries (and recommendation states) for m2, and "
-                   "get them acked on m2's ack key")
+# Was a bug (fixed in b66343e): cloud/service.py AgentWatch._on_status/_on_audit/_on_monitor never
+#  compare the payload's machine_id with the key's machine: an agent allowed to publish only under
+#  machdr/m1/** (ACL) can overwrite m2's status and gains, write audit entries (and recommendation
+#  states) for m2, and get them acked on m2's ack key
 @pytest.mark.parametrize("name", ["status", "audit"])
 def test_payload_for_another_machine_is_refused(name, cloud, sender, refusals):
     refusals.claim()
@@ -497,10 +495,10 @@ def test_payload_for_another_machine_is_refused(name, cloud, sender, refusals):
     assert "m2" not in cloud["agents"].status and store.changes("m2") == []
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: shared/recommendation.py AuditReport.at and "
-                   "AgentStatus.at are plain floats (NaN/inf accepted) and cloud/service.py stores "
-                   "them: a NaN time lands in the history (changes.at, machines.info), which sorts "
-                   "history() arbitrarily; use Field(allow_inf_nan=False) on time stamps")
+# Was a bug (fixed in b66343e): shared/recommendation.py AuditReport.at and AgentStatus.at are
+#  plain floats (NaN/inf accepted) and cloud/service.py stores them: a NaN time lands in the
+#  history (changes.at, machines.info), which sorts history() arbitrarily; use
+#  Field(allow_inf_nan=False) on time stamps
 @pytest.mark.parametrize("name", ["status", "audit"])
 def test_nan_time_stamps_are_refused(name, cloud, sender, refusals):
     refusals.claim()
@@ -510,11 +508,11 @@ def test_nan_time_stamps_are_refused(name, cloud, sender, refusals):
     assert cloud["agents"].status == {} and cloud["store"].changes("m1") == []
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: cloud/ingest.py Ingest._collect keeps every partial "
-                   "upload (manifest or chunks, any count, any size) for stale_s=120 s with no cap "
-                   "on the number of assemblies or their bytes: chunks with valid self-consistent "
-                   "headers for 10,000 capture ids are all held in memory; cap in-flight uploads "
-                   "per machine (e.g. 4) and their total bytes, refusing the rest with a log line")
+# Was a bug (fixed in b66343e): cloud/ingest.py Ingest._collect keeps every partial upload
+#  (manifest or chunks, any count, any size) for stale_s=120 s with no cap on the number of
+#  assemblies or their bytes: chunks with valid self-consistent headers for 10,000 capture ids are
+#  all held in memory; cap in-flight uploads per machine (e.g. 4) and their total bytes, refusing
+#  the rest with a log line
 def test_ingest_memory_is_bounded_under_a_flood_of_partial_uploads(cloud, sender, refusals):
     refusals.claim()
     body = b"z" * 1024
@@ -668,7 +666,7 @@ def test_recommendation_handler_refuses_every_malformed_payload(agent_rig, refus
     """10,000 payloads on the recommendation handler of an agent that requires signatures: 60 %
     unsigned garbage (the corpus), 40 % damaged or hostile signed envelopes. Each is refused with
     one audit entry giving the reason; nothing reaches the driver; memory stays flat. (Deeply
-    nested JSON is the xfail below.)"""
+    nested JSON is the next test.)"""
     refusals.claim()
     rig = agent_rig
     n_plain = int(0.6 * N)
@@ -712,12 +710,11 @@ def test_recommendation_handler_refuses_every_malformed_payload(agent_rig, refus
     assert_bounded(m, TRACED)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: agent/daemon.py Recommendations._unwrap calls "
-                   "json.loads(data) catching only ValueError: a payload of >= ~1000 nested "
-                   "brackets raises RecursionError out of handle(), so the recommendation task "
-                   "crashes ('task rec:... crashed') with no 'refused' audit entry; catch "
-                   "RecursionError too (or parse with SignedEnvelope.model_validate_json, which "
-                   "refuses depth > 200 with a ValidationError)")
+# Was a bug (fixed in b66343e): agent/daemon.py Recommendations._unwrap calls json.loads(data)
+#  catching only ValueError: a payload of >= ~1000 nested brackets raises RecursionError out of
+#  handle(), so the recommendation task crashes ('task rec:... crashed') with no 'refused' audit
+#  entry; catch RecursionError too (or parse with SignedEnvelope.model_validate_json, which refuses
+#  depth > 200 with a ValidationError)
 @pytest.mark.parametrize("depth", [1000, 100_000])
 def test_deeply_nested_recommendation_is_refused_in_the_audit_log(agent_rig, depth):
     res = agent_rig.handle(b"[" * depth + b"]" * depth)
@@ -809,11 +806,10 @@ def test_the_same_rig_applies_a_safe_signed_recommendation(agent_rig):
     assert rig.gains()["X"].kpp == pytest.approx(rig.gains0["X"].kpp * 1.05)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: agent/daemon.py Recommendations._handle: for an axis "
-                   "named '' check() returns {'': [...]} and `problems[ax or '*']` looks up '*' -> "
-                   "KeyError; the task crashes after the 'received' entry, with no 'refused' entry "
-                   "(nothing is written). Use `problems[ax if ax is not None else '*']`, and "
-                   "constrain AxisRecommendation.axis to the machine axis names")
+# Was a bug (fixed in b66343e): agent/daemon.py Recommendations._handle: for an axis named ''
+#  check() returns {'': [...]} and `problems[ax or '*']` looks up '*' -> KeyError; the task crashes
+#  after the 'received' entry, with no 'refused' entry (nothing is written). Use `problems[ax if ax
+#  is not None else '*']`, and constrain AxisRecommendation.axis to the machine axis names
 def test_recommendation_for_an_empty_axis_name_is_refused(agent_rig):
     doc = _perturb(fp.recommendation_doc(seq=agent_rig.next_seq()), "axis", "")
     res = agent_rig.handle(agent_rig.signed(json.dumps(doc).encode()))
@@ -903,9 +899,12 @@ async def ask_ok(path: str, req: dict) -> dict:
     return reply
 
 
-def test_audit_ack_subscriber_ignores_garbage_acks(agent_rig, zenoh_client):
+def test_audit_ack_subscriber_ignores_garbage_acks(agent_rig, zenoh_client, refusals):
     """10,000 acks with garbage change ids and payloads on the agent's audit-ack key: the outbox
-    of entries the cloud has not confirmed is untouched, nothing crashes."""
+    of entries the cloud has not confirmed is untouched, each is logged as ignored, nothing
+    crashes."""
+    refusals.claim()
+    tag = "machdr.agent:WARNING"
     rig = agent_rig
     a = rig.agent
     for i in range(5):          # entries waiting for the cloud's ack
@@ -921,21 +920,21 @@ def test_audit_ack_subscriber_ignores_garbage_acks(agent_rig, zenoh_client):
         for i in range(lo, hi):
             s.put(f"machdr/mcu5x/ack/audit/{ids[i]}", bodies[i],
                   congestion_control=zenoh.CongestionControl.BLOCK)
-        # the acks are posted to the agent's loop: a final no-op there marks the drain
-        time.sleep(0.2)
-        rig.loop.run(asyncio.sleep(0))
+        wait_until(lambda: refusals.matching(tag) >= hi, 60, "ignored acks")
     send(0, WARMUP)
     m = measure(lambda: send(WARMUP, WARMUP + N))
     report("audit acks", N, m)
     assert {e.change_id for e in a.audit.unpublished()} == outbox0
+    assert refusals.matching(tag) == WARMUP + N
+    assert all("ignoring a malformed audit ack" in x for x in refusals.samples[tag])
     assert_bounded(m)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: agent/daemon.py AuditComponent takes any sample on "
-                   "machdr/<m>/ack/audit/<change_id> as the cloud's ack, whatever its payload "
-                   "(the cloud sends b'ok'): a malformed or empty ack clears an entry from the "
-                   "outbox, so an audit entry the cloud never stored is never re-sent; check the "
-                   "payload (or make the ack a typed message) and log refused acks")
+# Was a bug (fixed in b66343e): agent/daemon.py AuditComponent takes any sample on
+#  machdr/<m>/ack/audit/<change_id> as the cloud's ack, whatever its payload (the cloud sends
+#  b'ok'): a malformed or empty ack clears an entry from the outbox, so an audit entry the cloud
+#  never stored is never re-sent; check the payload (or make the ack a typed message) and log
+#  refused acks
 def test_a_malformed_ack_does_not_clear_the_outbox(agent_rig, zenoh_client):
     rig = agent_rig
     e = rig.agent.audit.append("refused", reason="waiting for the cloud")
@@ -945,3 +944,58 @@ def test_a_malformed_ack_does_not_clear_the_outbox(agent_rig, zenoh_client):
     time.sleep(0.5)
     rig.loop.run(asyncio.sleep(0))
     assert e.change_id in {x.change_id for x in rig.agent.audit.unpublished()}
+
+
+def test_agent_queryables_answer_every_malformed_request_once(agent_rig, zenoh_client):
+    """The agent's remote requests (``machdr/<m>/agent/<op>``, the control handlers over Zenoh):
+    >= 10,000 malformed request payloads (the control-socket corpus without its deep nesting) spread over its ops, 250 in flight; each gets exactly one
+    reply (an error, or ``ok: false`` with a reason, or a read-only answer for pending/status),
+    nothing is captured, audited or written."""
+    rig = agent_rig
+    s = zenoh_client()
+    time.sleep(0.3)
+    ops = ["apply", "capture", "pending", "status"]
+    lines = [ln.rstrip(b"\n") for ln in _control_lines(N + 1500, seed=61)]
+    lines = [ln for ln in lines if len(ln) < (1 << 20) and b"[[[[" not in ln] + [b"", b"{}"]
+    rng = random.Random(62)
+    got: Counter = Counter()
+
+    def ask(batch):
+        pending = [(op, s.get(topics.agent_request("mcu5x", op), payload=p, timeout=30.0))
+                   for op, p in batch]
+        for op, h in pending:
+            replies = list(h)
+            assert len(replies) == 1, (op, replies)
+            r = replies[0]
+            if r.err is not None:
+                msg = r.err.payload.to_string()
+                assert msg and msg != "Timeout", (op, msg)
+                got["error reply"] += 1
+            else:
+                doc = json.loads(r.ok.payload.to_bytes())
+                assert doc["ok"] is False or op in ("pending", "status"), (op, doc)
+                got[f"ok={doc['ok']}"] += 1
+
+    reqs = [(rng.choice(ops), p) for p in lines]
+    t0 = time.perf_counter()
+    for lo in range(0, len(reqs), 250):
+        ask(reqs[lo:lo + 250])
+    print(f"\nagent queryables: {len(reqs)} requests in {time.perf_counter() - t0:.1f} s", dict(got))
+    assert sum(got.values()) == len(reqs) >= N     # deeply nested ones: the next test
+    assert rig.writes == [] and rig.gains() == rig.gains0
+    assert rig.agent.audit.entries() == []
+
+
+@pytest.mark.xfail(strict=True, reason="BUG: agent/daemon.py RemoteRequests._on_query: "
+                   "json.loads(q.payload) catches only ValueError; a request nested >= ~1000 deep "
+                   "raises RecursionError out of the Zenoh query callback, no reply is sent and "
+                   "the caller waits for its timeout ('Timeout'), nothing is logged. Catch "
+                   "RecursionError too (or parse with pydantic_core.from_json, depth-limited)")
+@pytest.mark.parametrize("depth", [1000, 100_000])
+def test_agent_queryable_refuses_a_deeply_nested_request(agent_rig, zenoh_client, depth):
+    s = zenoh_client()
+    time.sleep(0.3)
+    r = list(s.get(topics.agent_request("mcu5x", "status"), payload=b"[" * depth + b"]" * depth,
+                   timeout=3.0))
+    assert len(r) == 1 and r[0].err is not None
+    assert r[0].err.payload.to_string() != "Timeout"
