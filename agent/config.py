@@ -19,7 +19,7 @@ Frac = Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)]
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)  # nan, inf: errors
 
 
 class AgentSection(_Strict):

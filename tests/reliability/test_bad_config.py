@@ -231,34 +231,18 @@ def nonfinite_misses(schema: str) -> list[str]:
     return miss
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: agent/config.py: fade_s ([excitation.velocity|position]), "
-                   "[limits] min_fade_s, travel_margin_mm/_deg and [daemon] capture_every_s are "
-                   "Field(ge=0) floats, which accept inf (`fade_s = inf` makes every chirp fade "
-                   "forever; `capture_every_s = inf` is an invisible 'off'); add "
-                   "allow_inf_nan=False (NaN is refused)")
 def test_agent_nonfinite_numbers_are_refused_naming_the_key():
     miss = nonfinite_misses("agent")
     print("\n".join(miss))
     assert miss == []
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: shared/machine.py: Tuning's limits (vel_gm_db, "
-                   "vel_pm_deg, vel_peak_db, pos_*; machine-wide and per axis) are plain floats, so "
-                   "`vel_gm_db = nan` in a machine file is accepted and agent/policy.py _margins "
-                   "then compares with NaN, which is always False: that margin check passes every "
-                   "recommendation (checked: kt x10 model, GM 6.9 dB, no longer refused); and "
-                   "travel_mm/travel_deg accept [-inf, inf] (nan is refused, but as 'axes.X' by "
-                   "the model validator, not naming travel_mm). Give them allow_inf_nan=False")
 def test_machine_nonfinite_numbers_are_refused_naming_the_key():
     miss = nonfinite_misses("machine")
     print("\n".join(miss))
     assert miss == []
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: cloud/config.py TuningSection.max_step_ratio "
-                   "(Field(gt=1)) accepts inf (and MonitorSection is fine): a cloud.toml with "
-                   "max_step_ratio = inf silently means 'no step limit'; add le= or "
-                   "allow_inf_nan=False")
 def test_cloud_nonfinite_numbers_are_refused_naming_the_key():
     miss = nonfinite_misses("cloud")
     print("\n".join(miss))
