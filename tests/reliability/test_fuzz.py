@@ -330,14 +330,18 @@ def test_cloud_monitor_subscriber_survives_malformed_payloads(cloud, sender, ref
     def sent_and_drained(payloads):
         put_all(sender, key, payloads + [probe])   # in order: the probe arrives last
         wait_until(lambda: watch._mon, 60, "the valid probe block")
-        assert [len(v) for v in watch._mon.values()] == [1]
+        assert list(watch._mon) == [("m1", "Y")]     # only the probe is being summarised
         watch._summarise()
 
     sent_and_drained(warm)
     m = measure(lambda: sent_and_drained(batch))
     report("monitor", N, m)
-    rows = cloud["store"].db.execute("select count(*) from monitoring").fetchone()[0]
-    assert rows >= 1 and cloud["store"].integrity_ok()
+    db = cloud["store"].db
+    wait_until(lambda: db.execute("select count(*) from monitoring").fetchone()[0] >= 1, 10,
+               "the summary row")
+    ns = [r[0] for r in db.execute("select n from monitoring").fetchall()]
+    assert ns and set(ns) == {len(fp.monitor_doc()["position"])}, ns   # the probe's samples only
+    assert cloud["store"].integrity_ok()
     assert not refusals.count["machdr:ERROR"] and not refusals.count["machdr.cloud:ERROR"]
     assert_bounded(m)
 
