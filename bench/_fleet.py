@@ -447,18 +447,13 @@ class Meter:
             key = str(smp.key_expr)
             p = key.split("/")
             mid, ax = p[1], p[3]
-            lst = w._mon.get((mid, ax)) if hasattr(w, "_mon") else None
-            blk = lst[-1] if lst else None
-            if blk is None or id(blk) == self._last.get(key):
-                # the batch was just summarised (or the cloud refused it): parse it ourselves
-                from machdr.shared.recommendation import MonitorBlock
-                try:
-                    blk = MonitorBlock.from_bytes(smp.payload.to_bytes())
-                except Exception:
-                    self.unparsed += 1
-                    return
-            else:
-                self._last[key] = id(blk)
+            # the watch keeps running sums only: parse the block here for seq and times
+            from machdr.shared.recommendation import MonitorBlock
+            try:
+                blk = MonitorBlock.from_bytes(smp.payload.to_bytes())
+            except Exception:
+                self.unparsed += 1
+                return
             att = smp.attachment
             t_pub = float(att.to_bytes()) if att is not None else math.nan
             k = self.keys.setdefault(f"{mid}/{ax}", len(self.keys))
