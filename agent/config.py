@@ -88,7 +88,7 @@ class Limits(_Strict):
     current_fraction: Frac = Field(0.9, description="abort when |current| exceeds this x limit")
     following_error_fraction: Frac = 0.8
     predicted_current_fraction: Frac = Field(0.6, description="refuse a plan predicting more")
-    auto_current_fraction: Frac = Field(0.25, description="auto amplitude: target peak current")
+    auto_current_fraction: Frac = Field(0.4, description="auto amplitude: target peak current")
     auto_excursion_mm: Pos = Field(2.0, description="auto amplitude: max excursion, linear axes")
     auto_excursion_deg: Pos = Field(2.0, description="auto amplitude: max excursion, rotary axes")
     min_fade_s: Annotated[float, Field(ge=0)] = 0.02

@@ -664,7 +664,9 @@ class RemoteRequests:
                 req = json.loads(q.payload.to_bytes()) if q.payload is not None else {}
                 if not isinstance(req, dict):
                     raise ValueError("request must be a JSON object")
-            except ValueError as exc:
+            except (ValueError, RecursionError) as exc:   # deeply nested JSON too
+                log.warning("agent request on %s refused: malformed (%s)", q.key_expr,
+                            type(exc).__name__)
                 q.reply_err(f"malformed request: {exc}".encode())
                 return
             fut = asyncio.run_coroutine_threadsafe(self._answer(op, req), self.daemon.loop)

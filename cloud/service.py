@@ -220,6 +220,9 @@ class AgentWatch:
 
     def _on_alive(self, smp: zenoh.Sample) -> None:
         mid = str(smp.key_expr).rsplit("/", 1)[-1]
+        if not MACHINE_ID.match(mid):
+            log.warning("liveliness token %s: not a machine id; ignored", smp.key_expr)
+            return
         up = smp.kind == zenoh.SampleKind.PUT
         if self.alive.get(mid) != up:
             log.info("agent %s %s", mid, "alive" if up else "gone")

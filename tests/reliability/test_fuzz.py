@@ -990,11 +990,6 @@ def test_agent_queryables_answer_every_malformed_request_once(agent_rig, zenoh_c
     assert rig.agent.audit.entries() == []
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: agent/daemon.py RemoteRequests._on_query: "
-                   "json.loads(q.payload) catches only ValueError; a request nested >= ~1000 deep "
-                   "raises RecursionError out of the Zenoh query callback, no reply is sent and "
-                   "the caller waits for its timeout ('Timeout'), nothing is logged. Catch "
-                   "RecursionError too (or parse with pydantic_core.from_json, depth-limited)")
 @pytest.mark.parametrize("depth", [1000, 100_000])
 def test_agent_queryable_refuses_a_deeply_nested_request(agent_rig, zenoh_client, depth):
     s = zenoh_client()
