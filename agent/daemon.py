@@ -2,18 +2,17 @@
 
 zenoh link · driver (one owner, one thread) · audit (append-only, re-sent until acked) · presence
 (liveliness + status) · monitoring · spool (captures re-sent until acked) · recommendations
-(verify → check → policy → apply) · control socket for the CLI.
+(verify → check → policy → apply, in ``recommendations.py``) · control socket and remote
+queryables (``handlers.py``) for the CLI and the dashboard.
 """
 
 from __future__ import annotations
 
 import asyncio
-import json
 import logging
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
 import zenoh
 import zenoh.ext as zx
@@ -27,14 +26,14 @@ from machdr.shared.messages import MessageError
 from machdr.shared.recommendation import AgentStatus, AuditReport, MonitorBlock, Recommendation
 
 from . import apply as ap
-from . import capture as cap
 from .audit import AuditLog
 from .config import AgentConfig
 from .control import ControlServer, socket_path
 from .drivers import open_driver
-from .policy import Policy, check
+from .handlers import Control, RemoteRequests
+from .policy import Policy
+from .recommendations import Recommendations
 from .spool import Spool
-from .verify import verify_applied
 
 log = logging.getLogger("machdr.agent")
 JSON = zenoh.Encoding.APPLICATION_JSON
@@ -344,351 +343,6 @@ class Uploads:
 
     async def close(self) -> None:
         pass
-
-
-class Recommendations:
-    """Receives recommendations, checks them, applies them as the policy allows."""
-
-    name = "recommendations"
-
-    def __init__(self, agent: Agent, presence: Presence):
-        self.a, self.presence = agent, presence
-        self._sub = None
-        self._seen_path = agent.state_dir / "last_seq.json"
-        self._one = asyncio.Lock()   # one recommendation at a time, in arrival order
-        self.verifier = self._verifier()
-
-    def _verifier(self):
-        sec = self.a.cfg.security
-        if not sec.public_keys:
-            return None
-        from machdr.shared import signing
-        keys = {}
-        for p in sec.public_keys:
-            k = signing.load_public_key(self.a.cfg.path(p))
-            keys[signing.key_id(k)] = k
-        return signing.Verifier(keys, state_path=self.a.state_dir / "signing-state.json")
-
-    def _unwrap(self, data: bytes) -> bytes:
-        """The recommendation bytes, the signature verified first (before anything parses the
-        payload). Unsigned bytes pass only when no key is configured and none is required."""
-        from machdr.shared import signing
-        try:
-            doc = json.loads(data)
-        except (ValueError, RecursionError):   # deeply nested JSON: the model parse refuses it
-            doc = None
-        signed = isinstance(doc, dict) and "signature_b64" in doc
-        if signed and self.verifier is None:
-            raise signing.SignatureError("unknown_key", "signed recommendation, but no cloud "
-                                         "public key is configured", hint="set [security] public_keys")
-        if signed:
-            return self.verifier.verify(data, self.a.machine_id)
-        if self.verifier is not None or self.a.cfg.security.require_signature:
-            raise signing.SignatureError("malformed", "unsigned recommendation refused",
-                                         hint="the cloud needs [signing] private_key")
-        return data
-
-    async def start(self, daemon: Daemon) -> None:
-        self.daemon = daemon
-
-        def declare() -> None:
-            self._sub = zx.declare_advanced_subscriber(
-                self.a.z.session, topics.recommendations(self.a.machine_id),
-                lambda smp: daemon.post(self._spawn, smp.payload.to_bytes(), str(smp.key_expr)),
-                history=zx.HistoryConfig(detect_late_publishers=True, max_samples=1),
-                recovery=zx.RecoveryConfig(heartbeat=True, periodic_queries=None),
-                subscriber_detection=True)
-        self.a.z.on_ready(declare)
-
-    def _spawn(self, data: bytes, key: str) -> None:
-        self.daemon.spawn(self.handle(data, key), f"rec:{key}")
-
-    def _last_seq(self) -> int:
-        try:
-            return int(json.loads(self._seen_path.read_text())["seq"])
-        except (OSError, ValueError, KeyError):
-            return 0
-
-    def _remember(self, seq: int) -> None:
-        tmp = self._seen_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"seq": seq}))
-        tmp.replace(self._seen_path)
-
-    async def handle(self, data: bytes, key: str) -> dict:
-        async with self._one:
-            return await self._handle(data, key)
-
-    async def _handle(self, data: bytes, key: str) -> dict:
-        a = self.a
-        try:
-            data = self._unwrap(data)
-        except MachdrError as exc:
-            a.record("refused", reason=f"signature check failed on {key}: {exc.oneline()}")
-            return {"status": "refused", "reason": exc.oneline()}
-        try:
-            rec = Recommendation.from_bytes(data, key)
-        except MessageError as exc:
-            a.record("refused", reason=f"malformed recommendation on {key}: {exc.oneline()}")
-            return {"status": "refused"}
-        if rec.machine_id != a.machine_id:
-            a.record("refused", rec_id=rec.rec_id, reason=f"for machine {rec.machine_id}")
-            return {"status": "refused"}
-        if rec.seq <= self._last_seq():
-            log.info("recommendation %s (seq %d) already handled", rec.rec_id, rec.seq)
-            return {"status": "duplicate"}
-        self._remember(rec.seq)
-        a.last["recommendation"] = rec.rec_id
-        a.record("received", rec_id=rec.rec_id, reason=f"seq {rec.seq}: {rec.reason}")
-        current = await a.drv.call(a.drv.gains)
-        problems = check(a.machine, rec, current, a.policy)
-        if problems:
-            why = "; ".join(r for rs in problems.values() for r in rs)
-            for ax, reasons in problems.items():
-                a.record("refused", axis=None if ax == "*" else ax, rec_id=rec.rec_id,
-                         reason="; ".join(reasons))
-            log.warning("recommendation %s refused: %s", rec.rec_id, why)
-            return {"status": "refused", "reason": why}
-        if a.policy.mode == "manual":
-            (a.pending_dir / f"{rec.rec_id}.json").write_bytes(rec.to_bytes())
-            a.record("pending", rec_id=rec.rec_id, reason="manual policy: `machdr-agent apply "
-                     f"{rec.rec_id}` to apply")
-            self.presence.publish()
-            return {"status": "pending"}
-        return await self.apply(rec, reason="auto policy: every check passed")
-
-    async def apply(self, rec: Recommendation, reason: str) -> dict:
-        a = self.a
-        targets = {x.axis: x.after for x in rec.axes}
-        a.drv.busy = True
-        try:
-            res = await a.drv.call(ap.apply, a.drv.driver, a.audit, targets, rec_id=rec.rec_id,
-                                   reason=reason)
-        finally:
-            a.drv.busy = False
-        for cid in res.change_ids:
-            e = a.audit.get(cid)
-            if e:
-                a.publish_audit(e)
-        (a.pending_dir / f"{rec.rec_id}.json").unlink(missing_ok=True)
-        if not res.applied:
-            return {"status": "failed", "reason": res.reason}
-        a.last["applied"] = rec.rec_id
-        out = {"status": "applied", "axes": list(targets)}
-        if a.cfg.daemon.verify:
-            out["verification"] = await self.verify(rec, res)
-        self.presence.publish()
-        return out
-
-    async def verify(self, rec: Recommendation, res) -> dict:
-        """Re-capture the position loop of each applied axis; roll back on a mismatch."""
-        a = self.a
-        a.drv.busy = True
-        try:
-            report = await a.drv.call(verify_applied, a.drv.driver, a.machine, a.cfg, rec,
-                                      a.out_dir, a.machine_id)
-        finally:
-            a.drv.busy = False
-        for path in report.get("files", []):
-            a.spool.add(path)
-        if report["ok"]:
-            a.record("verified", rec_id=rec.rec_id, reason=report["summary"])
-            return report
-        a.drv.busy = True
-        try:
-            ids = await a.drv.call(ap.restore, a.drv.driver, a.audit, res.before, rec_id=rec.rec_id,
-                                   reason=f"verification failed: {report['summary']}")
-        finally:
-            a.drv.busy = False
-        for cid in ids:
-            e = a.audit.get(cid)
-            if e:
-                a.publish_audit(e)
-        return report
-
-    async def close(self) -> None:
-        if self._sub is not None:
-            self._sub.undeclare()
-
-
-class Control:
-    """The control socket's handlers (capture, pending, apply, rollback, status)."""
-
-    def __init__(self, agent: Agent, recs: Recommendations, uploads: Uploads, presence: Presence):
-        self.a, self.recs, self.uploads, self.presence = agent, recs, uploads, presence
-
-    def handlers(self) -> dict:
-        return {"capture": self.capture, "pending": self.pending, "apply": self.apply,
-                "rollback": self.rollback, "status": self.status}
-
-    async def capture(self, req: dict) -> dict:
-        a = self.a
-        axis = str(req.get("axis", "")).upper()
-        a.machine.axis(axis)
-        loops = cap.loop_names(req.get("loop", "both"))
-        parts = set(a.out_dir.glob("*.part"))
-        failed = None
-        a.drv.busy = True
-        try:
-            result = await a.drv.call(self._capture, axis, loops, req.get("duration_s"))
-        except OSError as exc:   # out_dir full or read-only
-            failed = exc.strerror or str(exc)
-        finally:
-            a.drv.busy = False
-        if failed is not None:   # outside the except block: the exception is released
-            raise await self._write_failed(axis, failed, parts)
-        a.last["capture"] = result.capture_id
-        a.record("capture" if not result.aborted else "aborted", axis=axis,
-                 reason=f"{result.capture_id} {','.join(loops)}" + (f": {result.reason}" if result.aborted else ""))
-        published = False
-        if req.get("publish", True):
-            a.spool.add(result.path)
-            res = await self.uploads.flush()
-            published = any(r.capture_id == result.capture_id and r.delivered for r in res)
-        return {"capture_id": result.capture_id, "files": [str(result.path.resolve())],
-                "published": published, "aborted": result.aborted, "reason": result.reason,
-                "upload": "published and acknowledged" if published else "upload pending (spooled)"}
-
-    async def _write_failed(self, axis: str, error: str, parts: set) -> MachdrError:
-        """A capture that could not be written (disk full, read-only out_dir): before this the
-        daemon logged nothing, wrote no audit entry and left the half-written ``.part`` in
-        out_dir (holding the space of a full disk). Remove that file, log and audit one line."""
-        import gc
-        # The failed writer's open file sits in a reference cycle (frame -> exception ->
-        # traceback -> frame) and would hold the disk space (and keep a remount busy) until
-        # some later collection: collect now, on the driver thread (after the failed work item
-        # has let go of the exception) and after this task has yielded (asyncio's step holds
-        # the exception while it runs).
-        await self.a.drv.call(gc.collect)
-        for p in set(self.a.out_dir.glob("*.part")) - parts:
-            p.unlink(missing_ok=True)
-        why = f"cannot write the capture file in {self.a.out_dir}: {error}"
-        log.error("capture of %s failed: %s; partial file removed", axis, why)
-        try:
-            self.a.record("aborted", axis=axis, reason=f"capture failed: {why}; partial file removed")
-        except MachdrError as err:   # the audit log may sit on the same full disk
-            log.error("%s", err.oneline())
-        return MachdrError(f"capture of {axis} failed: {why}",
-                           hint=f"free space in or make {self.a.out_dir} writable, then capture again")
-
-    def _capture(self, axis, loops, duration_s):
-        d = self.a.drv.driver
-        plan = cap.plan_capture(self.a.machine, axis, loops, self.a.cfg, d.read_gains(axis),
-                                d.read_state(axis).position, duration_s=duration_s,
-                                machine_id=self.a.machine_id)
-        plan.check()
-        return cap.run(d, plan, self.a.out_dir, driver_name=self.a.drv.drv_name)
-
-    async def pending(self, req: dict) -> dict:
-        return {"pending": [r.model_dump(mode="json") for r in self.a.pending()]}
-
-    async def apply(self, req: dict) -> dict:
-        rid = str(req.get("rec_id", ""))
-        recs = {r.rec_id: r for r in self.a.pending()}
-        if rid not in recs:
-            raise ConfigError(f"no pending recommendation {rid!r}",
-                              hint="`machdr-agent pending` lists them")
-        rec = recs[rid]
-        current = await self.a.drv.call(self.a.drv.gains)
-        problems = check(self.a.machine, rec, current, self.a.policy)
-        if problems:   # the machine may have changed since it was received
-            why = "; ".join(r for rs in problems.values() for r in rs)
-            self.a.record("refused", rec_id=rid, reason=f"at apply time: {why}")
-            raise MachdrError(f"recommendation {rid} no longer passes its checks: {why}")
-        who = req.get("who") or "operator"
-        return await self.recs.apply(rec, reason=f"approved by {who}")
-
-    async def rollback(self, req: dict) -> dict:
-        a = self.a
-        to = req.get("to")
-        applied = [e for e in a.audit.entries() if e.action in ("applied", "rolled_back")]
-        if not applied:
-            raise ConfigError("nothing to roll back: no gain change in the audit log")
-        if to:
-            e = a.audit.get(to)
-            if e is None or e.before is None:
-                raise ConfigError(f"change {to!r} is not a gain change in the audit log",
-                                  hint="`machdr-agent log` lists change ids")
-            targets = {e.axis: Gains(**e.before)}
-        else:   # undo the last recommendation applied: every axis it changed
-            last = [e for e in applied if e.action == "applied"]
-            if not last:
-                raise ConfigError("nothing to roll back: no applied recommendation")
-            rid = last[-1].rec_id
-            targets = {e.axis: Gains(**e.before) for e in last if e.rec_id == rid}
-        a.drv.busy = True
-        try:
-            res = await a.drv.call(ap.apply, a.drv.driver, a.audit, targets, rec_id=None,
-                                   reason=f"rollback requested by {req.get('who') or 'operator'}",
-                                   action="rolled_back")
-        finally:
-            a.drv.busy = False
-        for cid in res.change_ids:
-            e = a.audit.get(cid)
-            if e:
-                a.publish_audit(e)
-        if not res.applied:
-            raise MachdrError(f"rollback failed: {res.reason}")
-        self.presence.publish()
-        return {"rolled_back": {k: ap.as_dict(v) for k, v in targets.items()}}
-
-    async def status(self, req: dict) -> dict:
-        return self.presence.status().model_dump(mode="json")
-
-
-class RemoteRequests:
-    """The control handlers offered over Zenoh to the cloud (dashboard approvals, captures).
-
-    The same handlers as the local socket, so a remote approval passes exactly the checks of
-    ``machdr-agent apply``; who asked is recorded in the audit log. Who may ask is decided by the
-    router's access control (only the cloud role may query ``machdr/<m>/agent/**``).
-    """
-
-    name = "remote"
-    OPS = ("apply", "capture", "pending", "status")
-
-    def __init__(self, agent: Agent, handlers: dict):
-        self.a, self.handlers = agent, handlers
-        self._qs: list = []
-
-    async def start(self, daemon: Daemon) -> None:
-        self.daemon = daemon
-
-        def declare() -> None:
-            self._qs = [self.a.z.session.declare_queryable(
-                topics.agent_request(self.a.machine_id, op), self._on_query(op)) for op in self.OPS]
-        self.a.z.on_ready(declare)
-
-    def _on_query(self, op: str):
-        def cb(q: zenoh.Query) -> None:
-            try:
-                req = json.loads(q.payload.to_bytes()) if q.payload is not None else {}
-                if not isinstance(req, dict):
-                    raise ValueError("request must be a JSON object")
-            except (ValueError, RecursionError) as exc:   # deeply nested JSON too
-                log.warning("agent request on %s refused: malformed (%s)", q.key_expr,
-                            type(exc).__name__)
-                q.reply_err(f"malformed request: {exc}".encode())
-                return
-            fut = asyncio.run_coroutine_threadsafe(self._answer(op, req), self.daemon.loop)
-            try:
-                reply = fut.result(timeout=600)
-                q.reply(q.key_expr, json.dumps(reply, default=str).encode(), encoding=JSON)
-            except Exception as exc:
-                q.reply_err(f"{type(exc).__name__}: {exc}".encode())
-        return cb
-
-    async def _answer(self, op: str, req: dict) -> dict:
-        try:
-            return {"ok": True, **(await self.handlers[op](req))}
-        except MachdrError as exc:
-            return {"ok": False, "error": exc.oneline()}
-
-    async def close(self) -> None:
-        for q in self._qs:
-            try:
-                q.undeclare()
-            except Exception:
-                pass
 
 
 def build(cfg: AgentConfig, machine_spec: str | None = None, driver: str | None = None):

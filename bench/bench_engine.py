@@ -57,8 +57,13 @@ def errors_pct(model_doc: dict, ax) -> dict:
     return {k: 100 * (got[k] - t[k]) / t[k] for k in got if t.get(k)}
 
 
-def brute_force(d: Drive, box, lim, n_vel: int = 50, n_kpp: int = 60) -> float:
-    """Best position bandwidth on a dense (Kvp, Kvi, Kpp) grid with shared.margins metrics."""
+def brute_force(d: Drive, box, lim, n_vel: int = 60, iters: int = 24) -> float:
+    """Best position bandwidth over a dense (Kvp, Kvi) grid, each with its largest feasible Kpp
+    found by bisection (not the engine's closed form: the shared margins metrics at every step).
+
+    Assumes feasibility falls monotonically with Kpp (margins, peak and BWvel/BWpos all get worse
+    as Kpp grows), which holds on these plants; the bisection makes Kpp exact to ~1e-6.
+    """
     w = 2 * math.pi * np.geomspace(0.2, 4000.0, 600)
     kvp, kvi = (a.ravel() for a in np.meshgrid(np.geomspace(*box.kvp, n_vel),
                                                  np.geomspace(*box.kvi, n_vel), indexing="ij"))
@@ -68,18 +73,31 @@ def brute_force(d: Drive, box, lim, n_vel: int = 50, n_kpp: int = 60) -> float:
                                np.ones(kvp.shape, bool))
     ok_v = ((vel.peak_db <= lim.vel_peak_db + 2e-3) & (vel.gm_db >= lim.vel_gm_db - 0.01)
             & (vel.pm_deg >= lim.vel_pm_deg - 0.05))
-    best = 0.0
     kvp, kvi, bwv = kvp[ok_v], kvi[ok_v], vel.bw_hz[ok_v]
-    for k in np.geomspace(*box.kpp, n_kpp):
-        g = Gains(np.full(kvp.shape, k), kvp, kvi)
-        pos = margins.metrics_from(lambda x: model.response(d, g, "position", False, x),
-                                   lambda x: model.response(d, g, "position", True, x), w,
-                                   np.ones(kvp.shape, bool))
-        ok = ((pos.peak_db <= lim.pos_peak_db + 2e-3) & (pos.gm_db >= lim.pos_gm_db - 0.01)
-              & (pos.pm_deg >= lim.pos_pm_deg - 0.05) & (bwv / pos.bw_hz >= lim.bw_ratio - 1e-3))
-        if np.any(ok):
-            best = max(best, float(np.nanmax(pos.bw_hz[ok])))
-    return best
+    if not kvp.size:
+        return 0.0
+
+    def pos(k):
+        g = Gains(k, kvp, kvi)
+        m = margins.metrics_from(lambda x: model.response(d, g, "position", False, x),
+                                 lambda x: model.response(d, g, "position", True, x), w,
+                                 np.ones(kvp.shape, bool))
+        ok = ((m.peak_db <= lim.pos_peak_db + 2e-3) & (m.gm_db >= lim.pos_gm_db - 0.01)
+              & (m.pm_deg >= lim.pos_pm_deg - 0.05) & (bwv / m.bw_hz >= lim.bw_ratio - 1e-3))
+        return ok, m.bw_hz
+
+    lo = np.full(kvp.shape, math.log(box.kpp[0]))
+    hi = np.full(kvp.shape, math.log(box.kpp[1]))
+    ok_lo, _ = pos(np.exp(lo))
+    ok_hi, _ = pos(np.exp(hi))
+    lo = np.where(ok_hi, hi, lo)
+    for _ in range(iters):                      # largest feasible log Kpp per candidate
+        mid = 0.5 * (lo + hi)
+        ok, _ = pos(np.exp(mid))
+        lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
+    ok, bw = pos(np.exp(lo))
+    ok &= ok_lo
+    return float(np.nanmax(bw[ok])) if np.any(ok) else 0.0
 
 
 def control_per_candidate(d: Drive, n: int = 20) -> float:

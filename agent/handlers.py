@@ -1,0 +1,207 @@
+"""What the agent does on request: the control socket's and the remote queryables' handlers."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+from typing import TYPE_CHECKING
+
+import zenoh
+
+from machdr.shared import topics
+from machdr.shared.daemon import Daemon
+from machdr.shared.errors import ConfigError, MachdrError
+from machdr.shared.machine import Gains
+
+from . import apply as ap
+from . import capture as cap
+from .policy import check
+
+log = logging.getLogger("machdr.agent")
+JSON = zenoh.Encoding.APPLICATION_JSON
+
+if TYPE_CHECKING:
+    from .daemon import Agent, Presence, Uploads
+    from .recommendations import Recommendations
+
+
+class Control:
+    """The control socket's handlers (capture, pending, apply, rollback, status)."""
+
+    def __init__(self, agent: Agent, recs: Recommendations, uploads: Uploads, presence: Presence):
+        self.a, self.recs, self.uploads, self.presence = agent, recs, uploads, presence
+
+    def handlers(self) -> dict:
+        return {"capture": self.capture, "pending": self.pending, "apply": self.apply,
+                "rollback": self.rollback, "status": self.status}
+
+    async def capture(self, req: dict) -> dict:
+        a = self.a
+        axis = str(req.get("axis", "")).upper()
+        a.machine.axis(axis)
+        loops = cap.loop_names(req.get("loop", "both"))
+        parts = set(a.out_dir.glob("*.part"))
+        failed = None
+        a.drv.busy = True
+        try:
+            result = await a.drv.call(self._capture, axis, loops, req.get("duration_s"))
+        except OSError as exc:   # out_dir full or read-only
+            failed = exc.strerror or str(exc)
+        finally:
+            a.drv.busy = False
+        if failed is not None:   # outside the except block: the exception is released
+            raise await self._write_failed(axis, failed, parts)
+        a.last["capture"] = result.capture_id
+        a.record("capture" if not result.aborted else "aborted", axis=axis,
+                 reason=f"{result.capture_id} {','.join(loops)}" + (f": {result.reason}" if result.aborted else ""))
+        published = False
+        if req.get("publish", True):
+            a.spool.add(result.path)
+            res = await self.uploads.flush()
+            published = any(r.capture_id == result.capture_id and r.delivered for r in res)
+        return {"capture_id": result.capture_id, "files": [str(result.path.resolve())],
+                "published": published, "aborted": result.aborted, "reason": result.reason,
+                "upload": "published and acknowledged" if published else "upload pending (spooled)"}
+
+    async def _write_failed(self, axis: str, error: str, parts: set) -> MachdrError:
+        """A capture that could not be written (disk full, read-only out_dir): before this the
+        daemon logged nothing, wrote no audit entry and left the half-written ``.part`` in
+        out_dir (holding the space of a full disk). Remove that file, log and audit one line."""
+        import gc
+        # The failed writer's open file sits in a reference cycle (frame -> exception ->
+        # traceback -> frame) and would hold the disk space (and keep a remount busy) until
+        # some later collection: collect now, on the driver thread (after the failed work item
+        # has let go of the exception) and after this task has yielded (asyncio's step holds
+        # the exception while it runs).
+        await self.a.drv.call(gc.collect)
+        for p in set(self.a.out_dir.glob("*.part")) - parts:
+            p.unlink(missing_ok=True)
+        why = f"cannot write the capture file in {self.a.out_dir}: {error}"
+        log.error("capture of %s failed: %s; partial file removed", axis, why)
+        try:
+            self.a.record("aborted", axis=axis, reason=f"capture failed: {why}; partial file removed")
+        except MachdrError as err:   # the audit log may sit on the same full disk
+            log.error("%s", err.oneline())
+        return MachdrError(f"capture of {axis} failed: {why}",
+                           hint=f"free space in or make {self.a.out_dir} writable, then capture again")
+
+    def _capture(self, axis, loops, duration_s):
+        d = self.a.drv.driver
+        plan = cap.plan_capture(self.a.machine, axis, loops, self.a.cfg, d.read_gains(axis),
+                                d.read_state(axis).position, duration_s=duration_s,
+                                machine_id=self.a.machine_id)
+        plan.check()
+        return cap.run(d, plan, self.a.out_dir, driver_name=self.a.drv.drv_name)
+
+    async def pending(self, req: dict) -> dict:
+        return {"pending": [r.model_dump(mode="json") for r in self.a.pending()]}
+
+    async def apply(self, req: dict) -> dict:
+        rid = str(req.get("rec_id", ""))
+        recs = {r.rec_id: r for r in self.a.pending()}
+        if rid not in recs:
+            raise ConfigError(f"no pending recommendation {rid!r}",
+                              hint="`machdr-agent pending` lists them")
+        rec = recs[rid]
+        current = await self.a.drv.call(self.a.drv.gains)
+        problems = check(self.a.machine, rec, current, self.a.policy)
+        if problems:   # the machine may have changed since it was received
+            why = "; ".join(r for rs in problems.values() for r in rs)
+            self.a.record("refused", rec_id=rid, reason=f"at apply time: {why}")
+            raise MachdrError(f"recommendation {rid} no longer passes its checks: {why}")
+        who = req.get("who") or "operator"
+        return await self.recs.apply(rec, reason=f"approved by {who}")
+
+    async def rollback(self, req: dict) -> dict:
+        a = self.a
+        to = req.get("to")
+        applied = [e for e in a.audit.entries() if e.action in ("applied", "rolled_back")]
+        if not applied:
+            raise ConfigError("nothing to roll back: no gain change in the audit log")
+        if to:
+            e = a.audit.get(to)
+            if e is None or e.before is None:
+                raise ConfigError(f"change {to!r} is not a gain change in the audit log",
+                                  hint="`machdr-agent log` lists change ids")
+            targets = {e.axis: Gains(**e.before)}
+        else:   # undo the last recommendation applied: every axis it changed
+            last = [e for e in applied if e.action == "applied"]
+            if not last:
+                raise ConfigError("nothing to roll back: no applied recommendation")
+            rid = last[-1].rec_id
+            targets = {e.axis: Gains(**e.before) for e in last if e.rec_id == rid}
+        a.drv.busy = True
+        try:
+            res = await a.drv.call(ap.apply, a.drv.driver, a.audit, targets, rec_id=None,
+                                   reason=f"rollback requested by {req.get('who') or 'operator'}",
+                                   action="rolled_back")
+        finally:
+            a.drv.busy = False
+        for cid in res.change_ids:
+            e = a.audit.get(cid)
+            if e:
+                a.publish_audit(e)
+        if not res.applied:
+            raise MachdrError(f"rollback failed: {res.reason}")
+        self.presence.publish()
+        return {"rolled_back": {k: ap.as_dict(v) for k, v in targets.items()}}
+
+    async def status(self, req: dict) -> dict:
+        return self.presence.status().model_dump(mode="json")
+
+
+class RemoteRequests:
+    """The control handlers offered over Zenoh to the cloud (dashboard approvals, captures).
+
+    The same handlers as the local socket, so a remote approval passes exactly the checks of
+    ``machdr-agent apply``; who asked is recorded in the audit log. Who may ask is decided by the
+    router's access control (only the cloud role may query ``machdr/<m>/agent/**``).
+    """
+
+    name = "remote"
+    OPS = ("apply", "capture", "pending", "status")
+
+    def __init__(self, agent: Agent, handlers: dict):
+        self.a, self.handlers = agent, handlers
+        self._qs: list = []
+
+    async def start(self, daemon: Daemon) -> None:
+        self.daemon = daemon
+
+        def declare() -> None:
+            self._qs = [self.a.z.session.declare_queryable(
+                topics.agent_request(self.a.machine_id, op), self._on_query(op)) for op in self.OPS]
+        self.a.z.on_ready(declare)
+
+    def _on_query(self, op: str):
+        def cb(q: zenoh.Query) -> None:
+            try:
+                req = json.loads(q.payload.to_bytes()) if q.payload is not None else {}
+                if not isinstance(req, dict):
+                    raise ValueError("request must be a JSON object")
+            except (ValueError, RecursionError) as exc:   # deeply nested JSON too
+                log.warning("agent request on %s refused: malformed (%s)", q.key_expr,
+                            type(exc).__name__)
+                q.reply_err(f"malformed request: {exc}".encode())
+                return
+            fut = asyncio.run_coroutine_threadsafe(self._answer(op, req), self.daemon.loop)
+            try:
+                reply = fut.result(timeout=600)
+                q.reply(q.key_expr, json.dumps(reply, default=str).encode(), encoding=JSON)
+            except Exception as exc:
+                q.reply_err(f"{type(exc).__name__}: {exc}".encode())
+        return cb
+
+    async def _answer(self, op: str, req: dict) -> dict:
+        try:
+            return {"ok": True, **(await self.handlers[op](req))}
+        except MachdrError as exc:
+            return {"ok": False, "error": exc.oneline()}
+
+    async def close(self) -> None:
+        for q in self._qs:
+            try:
+                q.undeclare()
+            except Exception:
+                pass

@@ -1,0 +1,189 @@
+"""Recommendations on the agent: verify the signature, check, apply as the policy allows, verify."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+from typing import TYPE_CHECKING
+
+import zenoh.ext as zx
+
+from machdr.shared import topics
+from machdr.shared.daemon import Daemon
+from machdr.shared.errors import MachdrError
+from machdr.shared.messages import MessageError
+from machdr.shared.recommendation import Recommendation
+
+from . import apply as ap
+from .policy import check
+from .verify import verify_applied
+
+log = logging.getLogger("machdr.agent")
+
+if TYPE_CHECKING:
+    from .daemon import Agent, Presence
+
+
+class Recommendations:
+    """Receives recommendations, checks them, applies them as the policy allows."""
+
+    name = "recommendations"
+
+    def __init__(self, agent: Agent, presence: Presence):
+        self.a, self.presence = agent, presence
+        self._sub = None
+        self._seen_path = agent.state_dir / "last_seq.json"
+        self._one = asyncio.Lock()   # one recommendation at a time, in arrival order
+        self.verifier = self._verifier()
+
+    def _verifier(self):
+        sec = self.a.cfg.security
+        if not sec.public_keys:
+            return None
+        from machdr.shared import signing
+        keys = {}
+        for p in sec.public_keys:
+            k = signing.load_public_key(self.a.cfg.path(p))
+            keys[signing.key_id(k)] = k
+        return signing.Verifier(keys, state_path=self.a.state_dir / "signing-state.json")
+
+    def _unwrap(self, data: bytes) -> bytes:
+        """The recommendation bytes, the signature verified first (before anything parses the
+        payload). Unsigned bytes pass only when no key is configured and none is required."""
+        from machdr.shared import signing
+        try:
+            doc = json.loads(data)
+        except (ValueError, RecursionError):   # deeply nested JSON: the model parse refuses it
+            doc = None
+        signed = isinstance(doc, dict) and "signature_b64" in doc
+        if signed and self.verifier is None:
+            raise signing.SignatureError("unknown_key", "signed recommendation, but no cloud "
+                                         "public key is configured", hint="set [security] public_keys")
+        if signed:
+            return self.verifier.verify(data, self.a.machine_id)
+        if self.verifier is not None or self.a.cfg.security.require_signature:
+            raise signing.SignatureError("malformed", "unsigned recommendation refused",
+                                         hint="the cloud needs [signing] private_key")
+        return data
+
+    async def start(self, daemon: Daemon) -> None:
+        self.daemon = daemon
+
+        def declare() -> None:
+            self._sub = zx.declare_advanced_subscriber(
+                self.a.z.session, topics.recommendations(self.a.machine_id),
+                lambda smp: daemon.post(self._spawn, smp.payload.to_bytes(), str(smp.key_expr)),
+                history=zx.HistoryConfig(detect_late_publishers=True, max_samples=1),
+                recovery=zx.RecoveryConfig(heartbeat=True, periodic_queries=None),
+                subscriber_detection=True)
+        self.a.z.on_ready(declare)
+
+    def _spawn(self, data: bytes, key: str) -> None:
+        self.daemon.spawn(self.handle(data, key), f"rec:{key}")
+
+    def _last_seq(self) -> int:
+        try:
+            return int(json.loads(self._seen_path.read_text())["seq"])
+        except (OSError, ValueError, KeyError):
+            return 0
+
+    def _remember(self, seq: int) -> None:
+        tmp = self._seen_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"seq": seq}))
+        tmp.replace(self._seen_path)
+
+    async def handle(self, data: bytes, key: str) -> dict:
+        async with self._one:
+            return await self._handle(data, key)
+
+    async def _handle(self, data: bytes, key: str) -> dict:
+        a = self.a
+        try:
+            data = self._unwrap(data)
+        except MachdrError as exc:
+            a.record("refused", reason=f"signature check failed on {key}: {exc.oneline()}")
+            return {"status": "refused", "reason": exc.oneline()}
+        try:
+            rec = Recommendation.from_bytes(data, key)
+        except MessageError as exc:
+            a.record("refused", reason=f"malformed recommendation on {key}: {exc.oneline()}")
+            return {"status": "refused"}
+        if rec.machine_id != a.machine_id:
+            a.record("refused", rec_id=rec.rec_id, reason=f"for machine {rec.machine_id}")
+            return {"status": "refused"}
+        if rec.seq <= self._last_seq():
+            log.info("recommendation %s (seq %d) already handled", rec.rec_id, rec.seq)
+            return {"status": "duplicate"}
+        self._remember(rec.seq)
+        a.last["recommendation"] = rec.rec_id
+        a.record("received", rec_id=rec.rec_id, reason=f"seq {rec.seq}: {rec.reason}")
+        current = await a.drv.call(a.drv.gains)
+        problems = check(a.machine, rec, current, a.policy)
+        if problems:
+            why = "; ".join(r for rs in problems.values() for r in rs)
+            for ax, reasons in problems.items():
+                a.record("refused", axis=None if ax == "*" else ax, rec_id=rec.rec_id,
+                         reason="; ".join(reasons))
+            log.warning("recommendation %s refused: %s", rec.rec_id, why)
+            return {"status": "refused", "reason": why}
+        if a.policy.mode == "manual":
+            (a.pending_dir / f"{rec.rec_id}.json").write_bytes(rec.to_bytes())
+            a.record("pending", rec_id=rec.rec_id, reason="manual policy: `machdr-agent apply "
+                     f"{rec.rec_id}` to apply")
+            self.presence.publish()
+            return {"status": "pending"}
+        return await self.apply(rec, reason="auto policy: every check passed")
+
+    async def apply(self, rec: Recommendation, reason: str) -> dict:
+        a = self.a
+        targets = {x.axis: x.after for x in rec.axes}
+        a.drv.busy = True
+        try:
+            res = await a.drv.call(ap.apply, a.drv.driver, a.audit, targets, rec_id=rec.rec_id,
+                                   reason=reason)
+        finally:
+            a.drv.busy = False
+        for cid in res.change_ids:
+            e = a.audit.get(cid)
+            if e:
+                a.publish_audit(e)
+        (a.pending_dir / f"{rec.rec_id}.json").unlink(missing_ok=True)
+        if not res.applied:
+            return {"status": "failed", "reason": res.reason}
+        a.last["applied"] = rec.rec_id
+        out = {"status": "applied", "axes": list(targets)}
+        if a.cfg.daemon.verify:
+            out["verification"] = await self.verify(rec, res)
+        self.presence.publish()
+        return out
+
+    async def verify(self, rec: Recommendation, res) -> dict:
+        """Re-capture the position loop of each applied axis; roll back on a mismatch."""
+        a = self.a
+        a.drv.busy = True
+        try:
+            report = await a.drv.call(verify_applied, a.drv.driver, a.machine, a.cfg, rec,
+                                      a.out_dir, a.machine_id)
+        finally:
+            a.drv.busy = False
+        for path in report.get("files", []):
+            a.spool.add(path)
+        if report["ok"]:
+            a.record("verified", rec_id=rec.rec_id, reason=report["summary"])
+            return report
+        a.drv.busy = True
+        try:
+            ids = await a.drv.call(ap.restore, a.drv.driver, a.audit, res.before, rec_id=rec.rec_id,
+                                   reason=f"verification failed: {report['summary']}")
+        finally:
+            a.drv.busy = False
+        for cid in ids:
+            e = a.audit.get(cid)
+            if e:
+                a.publish_audit(e)
+        return report
+
+    async def close(self) -> None:
+        if self._sub is not None:
+            self._sub.undeclare()
