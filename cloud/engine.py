@@ -107,7 +107,7 @@ def identify_captures(machine: Machine, captures: Iterable[capturefile.Capture],
     return [x for x in _map(one, order) if x is not None]
 
 
-WORKERS = 1   # axes are independent; numpy releases the GIL in the larger array operations
+WORKERS = 2   # axes are independent; numpy releases the GIL in the larger array operations
 
 
 def _map(fn, items):
