@@ -230,57 +230,46 @@ class AgentWatch:
         self._write(self.store.seen, mid, alive=up)
 
     @staticmethod
-    def _mismatch(key: str, machine_id: str, leaf: str | None = None) -> str:
-        """Why a payload does not belong on its key ("" if it does): an agent may publish only
-        under its own machine's keys, so the payload must name that machine (and the key's last
-        segment: change id or axis)."""
-        parts = key.split("/")
-        if parts[1] != machine_id:
-            return f"{key}: payload names machine {machine_id!r}, the key {parts[1]!r}; refused"
-        if leaf is not None and parts[-1] != leaf:
-            return f"{key}: payload says {leaf!r}, the key {parts[-1]!r}; refused"
-        return ""
+    def _accept(model, smp: zenoh.Sample, leaf: str | None = None):
+        """The payload as ``model`` if it parses and belongs on its key, else None (logged).
 
-    def _on_status(self, smp: zenoh.Sample) -> None:
+        An agent may publish only under its own machine's keys, so the payload must name that
+        machine, and ``leaf`` (a field: change id, axis) must be the key's last segment.
+        """
         key = str(smp.key_expr)
         try:
-            st = AgentStatus.from_bytes(smp.payload.to_bytes(), key)
+            msg = model.from_bytes(smp.payload.to_bytes(), key)
         except MessageError as exc:
             log.warning("%s", exc.oneline())
-            return
-        why = self._mismatch(key, st.machine_id)
-        if why:
-            log.warning("%s", why)
+            return None
+        parts = key.split("/")
+        if parts[1] != msg.machine_id:
+            log.warning("%s: payload names machine %r, the key %r; refused", key, msg.machine_id, parts[1])
+            return None
+        if leaf is not None and parts[-1] != getattr(msg, leaf):
+            log.warning("%s: payload %s %r differs from the key; refused", key, leaf, getattr(msg, leaf))
+            return None
+        return msg
+
+    def _on_status(self, smp: zenoh.Sample) -> None:
+        st = self._accept(AgentStatus, smp)
+        if st is None:
             return
         self.status[st.machine_id] = st.model_dump(mode="json")
         self._write(self.store.seen, st.machine_id, alive=True, name=st.machine_name,
                     info=self.status[st.machine_id])
 
     def _on_audit(self, smp: zenoh.Sample) -> None:
-        key = str(smp.key_expr)
-        try:
-            rep = AuditReport.from_bytes(smp.payload.to_bytes(), key)
-        except MessageError as exc:
-            log.warning("%s", exc.oneline())
-            return
-        why = self._mismatch(key, rep.machine_id, rep.change_id)
-        if why:
-            log.warning("%s", why)
+        rep = self._accept(AuditReport, smp, "change_id")
+        if rep is None:
             return
         ack = topics.audit_ack(rep.machine_id, rep.change_id)
         self._write(self.store.add_change, rep.model_dump(mode="json"),
                     then=lambda: self.z.session.put(ack, b"ok"))   # acked once stored
 
     def _on_monitor(self, smp: zenoh.Sample) -> None:
-        key = str(smp.key_expr)
-        try:
-            blk = MonitorBlock.from_bytes(smp.payload.to_bytes(), key)
-        except MessageError as exc:
-            log.warning("%s", exc.oneline())
-            return
-        why = self._mismatch(key, blk.machine_id, blk.axis)
-        if why:
-            log.warning("%s", why)
+        blk = self._accept(MonitorBlock, smp, "axis")
+        if blk is None:
             return
         fe, cur = np.asarray(blk.following_error, float), np.asarray(blk.current_a, float)
         if not fe.size:
