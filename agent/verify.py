@@ -2,7 +2,7 @@
 
 The recommendation carries the model its gains were computed from; the measured closed-loop FRF
 at the new gains must match that model's prediction (|Δ| in dB, where coherence is high, up to
-twice the predicted bandwidth). A mismatch means the model was wrong for this machine, so the
+ten times the predicted bandwidth). A mismatch means the model was wrong for this machine, so the
 caller rolls the gains back.
 """
 
@@ -25,7 +25,9 @@ def compare(rec_axis, recording, start: float, tol_db: float, min_coherence: flo
     gp = ModelGains(kpp=g.kpp, kvp=g.kvp, kvi=g.kvi)
     pred_bw = model_bw(rec_axis)
     fs = recording.sample_rate_hz
-    f = np.geomspace(1.0, max(2.0, min(2 * pred_bw, 0.2 * fs)), 60)
+    # up to 10x the bandwidth: below it the closed loop is ~1 whatever the plant, above it the
+    # velocity loop and the table mode show, which is where a wrong model differs
+    f = np.geomspace(1.0, max(2.0, min(10 * pred_bw, 0.2 * fs)), 80)
     est = frf.h1(recording.command, np.asarray(recording.position) - start, fs, f)
     ok = est.coherence >= min_coherence
     if ok.sum() < 5:
