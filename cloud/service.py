@@ -121,9 +121,36 @@ class Work:
         else:
             log.warning("no [signing] private_key: recommendations are sent unsigned; agents "
                         "that require signatures will refuse them")
+        resumed = set()
         for job in self.store.open_jobs():   # interrupted by a crash: run again
             log.info("resuming %s job %s", job["kind"], job["job_id"])
+            resumed.add((job["machine_id"], job["detail"]["axis"]))
             daemon.spawn(self._run(job["machine_id"], job["detail"]["axis"], job["job_id"]), job["job_id"])
+        # A crash between a capture's row and its job's row leaves a full capture that no job
+        # names: any axis with captures newer than its model is identified again at start.
+        for mid, axis in self._unmodelled() - resumed:
+            jid = f"axis:{mid}:{axis}:start-{int(time.time())}"
+            log.info("%s/%s: captures without a model; identifying", mid, axis)
+            self.store.job(jid, "identify+tune", mid, "queued", {"axis": axis})
+            daemon.spawn(self._run(mid, axis, jid), jid)
+
+    def _unmodelled(self) -> set[tuple[str, str]]:
+        out = set()
+        for mid in self.store.machine_ids():
+            try:
+                machine = self.pipeline.machine(mid)
+            except Exception as exc:   # an unknown or broken machine file: say so, go on
+                log.warning("%s: %s", mid, getattr(exc, "oneline", lambda: exc)())
+                continue
+            models = self.store.latest_models(mid)
+            for axis in (machine.axes if machine else ()):
+                # the same rule as at run time: only a full capture (both loops) starts a model
+                full = [c for c in self.store.captures(mid, axis)
+                        if not c["aborted"] and {"velocity", "position"} <= set(c["loops"])]
+                model = models.get(axis)
+                if full and (model is None or full[-1]["received_at"] > model["created_at"]):
+                    out.add((mid, axis))
+        return out
 
     def capture_stored(self, row: StoredCapture) -> None:
         # Only a full capture (both loops) starts identification and tuning: a position-only

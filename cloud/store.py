@@ -115,6 +115,13 @@ class Store:
                                    "info": _j(info) if info is not None else (row[2] if row else "{}")},
                                   )
 
+    def machine_ids(self) -> list[str]:
+        """Every machine the history knows of: seen, or with captures."""
+        with self._lock:
+            rows = self.db.execute("SELECT machine_id FROM machines UNION "
+                                   "SELECT DISTINCT machine_id FROM captures").fetchall()
+        return sorted(r[0] for r in rows)
+
     def machines(self) -> list[dict]:
         with self._lock:
             return [dict(r, info=json.loads(r["info"] or "{}"))

@@ -76,3 +76,48 @@ def test_corrupt_database_file_is_a_store_error_and_is_left_alone(tmp_path):
     with pytest.raises(StoreError):
         Store(bad)
     assert bad.read_bytes() == b"this is not sqlite" * 100
+
+
+def test_cloud_start_identifies_captures_that_no_job_names(tmp_path):
+    """A crash between a capture's row and its job's row: at start the cloud finds the axis with
+    captures newer than its model and identifies it anyway."""
+    import asyncio
+
+    from machdr.agent import capture as cap
+    from machdr.agent import config as agent_config
+    from machdr.cloud import config as cloud_config
+    from machdr.cloud.service import build
+    from machdr.shared import capturefile, machine
+    from machdr.simulator.tnc640 import SimulatedTNC640
+
+    m = machine.load("mcu5x")
+    drv = SimulatedTNC640(m, realism=False)
+    acfg = agent_config.default()
+    plan = cap.plan_capture(m, "X", ["velocity", "position"], acfg, drv.read_gains("X"),
+                            drv.read_state("X").position, duration_s=2.0)
+    res = cap.run(drv, plan, tmp_path / "caps")
+    data = tmp_path / "data"
+    dest = data / "captures" / "mcu5x" / "X" / res.path.name
+    dest.parent.mkdir(parents=True)
+    dest.write_bytes(res.path.read_bytes())
+    store = Store(data / "history.db")   # the row is there, the job row is not
+    store.add_capture(res.capture_id, "mcu5x", "X", ["velocity", "position"],
+                      capturefile.sha256_file(dest), str(dest.relative_to(data)), dest.stat().st_size,
+                      False, res.meta.model_dump(mode="json"))
+    store.close()
+    cfg = cloud_config.parse({"cloud": {"data_dir": str(data)}, "zenoh": {"listen": [],
+                              "connect": ["tcp/127.0.0.1:9"]}, "tuning": {"auto_tune": False}})
+    daemon, parts = build(cfg)
+
+    async def go():
+        daemon.loop = asyncio.get_running_loop()
+        await parts["pipeline"].start(daemon)
+        for _ in range(100):
+            if parts["store"].latest_models("mcu5x"):
+                break
+            await asyncio.sleep(0.1)
+        for t in daemon._tasks:
+            t.cancel()
+    asyncio.run(go())
+    assert "X" in parts["store"].latest_models("mcu5x")
+    parts["store"].close()
