@@ -284,8 +284,12 @@ def run(driver: Driver, plan: Plan, out_dir: str | Path, *, capture_id: str | No
             restore_error = exc
             reason = (reason + "; " if reason else "") + f"gains not restored: {exc}"
             aborted = True
-        path = writer.finish(aborted, reason, gains_after=guard.after,
-                             gains_restored=guard.restored)
+        try:
+            path = writer.finish(aborted, reason, gains_after=guard.after,
+                                 gains_restored=guard.restored)
+        except BaseException:   # disk full, read-only...: release the file, keep the .part
+            writer.close_incomplete()
+            raise
     if restore_error is not None:
         raise restore_error
     if pending is not None:
