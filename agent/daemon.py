@@ -19,7 +19,7 @@ import zenoh.ext as zx
 
 from machdr.shared import machine as machines
 from machdr.shared import topics
-from machdr.shared.daemon import Daemon, ZenohComponent
+from machdr.shared.daemon import Daemon, ZenohComponent, undeclare
 from machdr.shared.errors import ConfigError, MachdrError
 from machdr.shared.machine import Gains, Machine
 from machdr.shared.messages import MessageError
@@ -197,8 +197,7 @@ class AuditComponent:
                 self.a.publish_audit(e)
 
     async def close(self) -> None:
-        if self._sub is not None:
-            self._sub.undeclare()
+        undeclare(self._sub)
         self.a.audit.close()
 
 
@@ -234,9 +233,7 @@ class Presence:
             self._pub.put(self.status().to_bytes())
 
     async def close(self) -> None:
-        for x in (self._pub, self._tok):
-            if x is not None:
-                x.undeclare()
+        undeclare(self._pub, self._tok)
 
 
 class Monitor:
@@ -309,11 +306,7 @@ class Monitor:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=5)
-        for p in self._pubs.values():
-            try:
-                p.undeclare()
-            except Exception:
-                pass
+        undeclare(*self._pubs.values())
 
 
 class Uploads:

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 import zenoh
 
 from machdr.shared import topics
-from machdr.shared.daemon import Daemon
+from machdr.shared.daemon import Daemon, undeclare
 from machdr.shared.errors import ConfigError, MachdrError
 from machdr.shared.machine import Gains
 
@@ -200,8 +200,4 @@ class RemoteRequests:
             return {"ok": False, "error": exc.oneline()}
 
     async def close(self) -> None:
-        for q in self._qs:
-            try:
-                q.undeclare()
-            except Exception:
-                pass
+        undeclare(*self._qs)

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 import zenoh.ext as zx
 
 from machdr.shared import topics
-from machdr.shared.daemon import Daemon
+from machdr.shared.daemon import Daemon, undeclare
 from machdr.shared.errors import MachdrError
 from machdr.shared.messages import MessageError
 from machdr.shared.recommendation import Recommendation
@@ -185,5 +185,4 @@ class Recommendations:
         return report
 
     async def close(self) -> None:
-        if self._sub is not None:
-            self._sub.undeclare()
+        undeclare(self._sub)

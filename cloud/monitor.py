@@ -16,6 +16,7 @@ import zenoh
 import zenoh.ext as zx
 
 from machdr.shared import topics
+from machdr.shared.daemon import undeclare
 from machdr.shared.messages import MessageError
 from machdr.shared.recommendation import AgentStatus, AuditReport, MonitorBlock, Recommendation
 
@@ -52,11 +53,7 @@ class Fleet:
         return self
 
     def close(self) -> None:
-        for x in self._subs:
-            try:
-                x.undeclare()
-            except Exception:
-                pass
+        undeclare(*self._subs)
         self._subs = []
 
     def _on_alive(self, smp) -> None:

@@ -20,7 +20,7 @@ import zenoh
 import zenoh.ext as zx
 
 from machdr.shared import topics
-from machdr.shared.daemon import Daemon, ZenohComponent
+from machdr.shared.daemon import Daemon, ZenohComponent, undeclare
 from machdr.shared.messages import CaptureManifest, MessageError
 from machdr.shared.recommendation import AgentStatus, AuditReport, MonitorBlock, Recommendation
 
@@ -198,11 +198,7 @@ class Work:
         log.info("%s: recommendation %s published on %s", rec.machine_id, rec.rec_id, key)
 
     async def close(self) -> None:
-        for p in self._pubs.values():
-            try:
-                p.undeclare()
-            except Exception:
-                pass
+        undeclare(*self._pubs.values())
         self._pubs.clear()
 
 
@@ -338,11 +334,7 @@ class AgentWatch:
         return out
 
     async def close(self) -> None:
-        for s in self._subs:
-            try:
-                s.undeclare()
-            except Exception:
-                pass
+        undeclare(*self._subs)
         self._subs = []
         self._summarise()
         self._writer.shutdown(wait=True)
@@ -399,11 +391,7 @@ class Queries:
             q.reply_err(f"{type(exc).__name__}: {exc}".encode())
 
     async def close(self) -> None:
-        for q in self._qs:
-            try:
-                q.undeclare()
-            except Exception:
-                pass
+        undeclare(*self._qs)
         self._qs = []
 
 

@@ -231,6 +231,18 @@ class ZenohComponent:
             self.session = None
 
 
+def undeclare(*entities) -> None:
+    """Undeclare Zenoh entities (None skipped), each guarded: at shutdown one that fails (its
+    session already closed) must not keep the others declared — a declared callback hangs exit."""
+    for e in entities:
+        if e is None:
+            continue
+        try:
+            e.undeclare()
+        except Exception:
+            pass
+
+
 def dumps(obj: Any) -> bytes:
     return json.dumps(obj, default=str).encode()
 
