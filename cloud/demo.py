@@ -10,7 +10,6 @@ is in one output folder; every process it started is stopped.
 from __future__ import annotations
 
 import json
-import shutil
 import signal
 import socket
 import subprocess

@@ -29,9 +29,12 @@ import typer
 from machdr.shared.errors import MachdrError
 
 if TYPE_CHECKING:
+    import numpy as np
+
     from machdr.shared.machine import Machine
     from machdr.shared.model import Drive, Gains
 
+    from . import identify as idf
     from .store import Store
 
 # numpy, the model, engine/identify (scipy, python-control), plots (matplotlib), capturefile
@@ -191,7 +194,7 @@ def _after_captures(store: Store, m: Machine, part: AxisPart) -> dict | None:
 def _position_figure(store: Store, data_dir: Path, m: Machine, part: AxisPart,
                      meas: dict) -> Figure:
     import numpy as np
-    
+
     from machdr.shared import model
     from . import plots
     t = part.tuned
@@ -248,7 +251,7 @@ def _circle_model(doc: dict, a: str, b: str, which: str, radius_m: float, freq_h
                   ) -> np.ndarray:
     """Steady-state path (n, 2) about the centre, from the tuner's models (as engine.circle_error)."""
     import numpy as np
-    
+
     from machdr.shared import model
     axes = {x["axis"]: x for x in doc["axes"]}
     w = np.array([2 * math.pi * freq_hz])
@@ -263,7 +266,7 @@ def _circle_sim(m: Machine, doc: dict, a: str, b: str, which: str, radius_m: flo
                 freq_hz: float) -> np.ndarray:
     """One period after settling on the simulated TNC640 (machine-file plant, realism on)."""
     import numpy as np
-    
+
     from machdr.shared.machine import Gains as MGains
     from machdr.simulator import trajectory
     from machdr.simulator.tnc640 import SimulatedTNC640
@@ -285,7 +288,7 @@ def circle_figures(m: Machine, rec: dict | None, source: CircleSource = "model"
                    ) -> tuple[list[Figure], list[dict]]:
     """Fig. 13 per plane of the recommendation's circle test, and a row per plane for the table."""
     import numpy as np
-    
+
     from . import plots
     doc = (rec or {}).get("payload", {}).get("_doc") or {}
     figs, rows = [], []

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import datetime as dt
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -19,41 +18,17 @@ import time
 from pathlib import Path
 
 import pytest
-import zenoh
 
 from machdr.agent import control
 from machdr.agent.audit import AuditLog
 from machdr.shared import machine, topics, zconf
 from machdr.shared.machine import Gains
 from machdr.shared.recommendation import AxisModel, AxisRecommendation, LoopPrediction, Recommendation
+from testkit import cli, free_port, spawn, wait_for
 
 BIN = Path(sys.executable).parent
 MCU = machine.load("mcu5x")
 AXES = list(MCU.axes)
-
-
-def free_port() -> int:
-    import socket
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(pred, timeout_s: float, what: str, every_s: float = 0.2):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        v = pred()
-        if v:
-            return v
-        time.sleep(every_s)
-    pytest.fail(f"timed out after {timeout_s:g} s waiting for {what}")
-
-
-def cli(*args, timeout=120, check=True) -> subprocess.CompletedProcess:
-    r = subprocess.run([str(BIN / args[0]), *args[1:]], capture_output=True, text=True, timeout=timeout)
-    if check and r.returncode != 0:
-        pytest.fail(f"{' '.join(args)} exited {r.returncode}: {r.stderr.strip()[-800:]}")
-    return r
 
 
 class System:
@@ -97,9 +72,7 @@ summary_s = 1.0
     def start(self, name: str) -> None:
         args = {"cloud": ["machdr-cloud", "run", "-c", str(self.cloud_toml)],
                 "agent": ["machdr-agent", "run", "-c", str(self.agent_toml)]}[name]
-        log = open(self.root / f"{name}.log", "ab")
-        self.procs[name] = subprocess.Popen([str(BIN / args[0]), *args[1:]], stdout=log,
-                                            stderr=subprocess.STDOUT, cwd=self.root)
+        self.procs[name] = spawn(self.root, name, *args)
 
     def stop(self, name: str, sig=signal.SIGTERM) -> int:
         p = self.procs.pop(name)

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import datetime as dt
 import json
-import socket
 import subprocess
 import sys
 import time
@@ -18,25 +17,10 @@ from machdr.agent.audit import AuditLog
 from machdr.shared import machine, topics, zconf
 from machdr.shared.machine import Gains
 from machdr.shared.recommendation import AxisModel, AxisRecommendation, LoopPrediction, Recommendation
+from testkit import free_port, wait_for
 
 BIN = Path(sys.executable).parent
 MCU = machine.load("mcu5x")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(pred, timeout_s, what):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.2)
-    pytest.fail(f"timed out waiting for {what}")
 
 
 def rec(seq: int, factor: float) -> Recommendation:

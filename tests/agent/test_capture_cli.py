@@ -144,12 +144,10 @@ def test_sigkill_mid_capture_leaves_a_recoverable_or_rejected_file(tmp_path):
     rec = cap.recordings["velocity"]
     assert cap.recovered and rec.aborted and 0 < len(rec) < 400_000
     # the recovered samples are exactly those of the same (seeded) capture run to the end
-    from machdr.agent import capture, drivers
+    from machdr.agent import drivers
     from machdr.shared import machine
     m = machine.load("mcu5x")
     with drivers.open_driver("sim", m, config.default(), seed=7) as d:
-        plan = capture.plan_capture(m, "Y", ["velocity"], config.default(), d.read_gains("Y"),
-                                    d.read_state("Y").position, duration_s=len(rec) / 1e4 + 0.0)
         ref = d.excite("Y", "velocity", _chirp_of(cap), block=1000)
     np.testing.assert_array_equal(rec.position, ref.position[:len(rec)])
 

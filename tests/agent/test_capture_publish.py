@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import time
 
-import pytest
 
 from machdr.agent import config, publish
 from machdr.agent.cli import main
@@ -14,15 +13,9 @@ from machdr.cloud.ingest import DirStore, Ingest
 from machdr.shared import capturefile
 
 from caphelp import recording, write
+from testkit import free_port
 
 FAST = config.UploadSection(match_timeout_s=1.0, ack_timeout_s=3.0, attempts=2)
-
-
-def free_port() -> int:
-    import socket
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def run_cli(*argv) -> int:

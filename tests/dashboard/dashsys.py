@@ -2,9 +2,7 @@
 cloud daemon serving its dashboard, and `machdr-agent run` on the simulated mcu5x with the manual
 policy (so a recommendation waits as pending until someone approves it).
 
-The cloud is `machdr-cloud run` with `[http] enabled = true` once cloud/service.py registers the
-DashboardComponent; until then `run_cloud.py` beside this file builds the same daemon and adds
-the component (exactly what the registration does).
+The cloud is `machdr-cloud run` with `[http] enabled = true`.
 """
 
 from __future__ import annotations
@@ -12,16 +10,14 @@ from __future__ import annotations
 import http.client
 import json
 import signal
-import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
-
-import pytest
 
 from machdr.agent import control
 from machdr.agent.audit import AuditLog
+import testkit
+from testkit import free_port
 
 BIN = Path(sys.executable).parent
 HERE = Path(__file__).parent
@@ -29,30 +25,10 @@ TOKEN = "dashboard-test-token-0123456789"
 MAX_BODY = 4096
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def wait_for(pred, timeout_s: float, what: str, every_s: float = 0.2):
-    end = time.monotonic() + timeout_s
-    last = None
-    while time.monotonic() < end:
-        try:
-            last = pred()
-        except (OSError, ValueError, http.client.HTTPException) as exc:
-            last = exc
-        if last and not isinstance(last, Exception):
-            return last
-        time.sleep(every_s)
-    pytest.fail(f"timed out after {timeout_s:g} s waiting for {what} (last: {last!r})")
-
-
-def registered() -> bool:
-    """Does `machdr-cloud run` itself add the dashboard (cloud/service.py registers it)?"""
-    from machdr.cloud import service
-    return "DashboardComponent" in Path(service.__file__).read_text(encoding="utf-8")
+    """:func:`testkit.wait_for`, with a dashboard that does not answer yet counting as "not yet"."""
+    return testkit.wait_for(pred, timeout_s, what, every_s,
+                            tolerate=(OSError, ValueError, http.client.HTTPException))
 
 
 class Response:
@@ -113,15 +89,11 @@ duration_s = 3.0
 duration_s = 3.0
 """)
         self.procs: dict[str, subprocess.Popen] = {}
-        self.cloud_cmd = ([str(BIN / "machdr-cloud"), "run", "-c", str(self.cloud_toml)]
-                          if registered() else
-                          [sys.executable, str(HERE / "run_cloud.py"), str(self.cloud_toml)])
 
     def start(self, name: str) -> None:
-        args = {"cloud": self.cloud_cmd,
-                "agent": [str(BIN / "machdr-agent"), "run", "-c", str(self.agent_toml)]}[name]
-        log = open(self.root / f"{name}.log", "ab")
-        self.procs[name] = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, cwd=self.root)
+        args = {"cloud": ["machdr-cloud", "run", "-c", str(self.cloud_toml)],
+                "agent": ["machdr-agent", "run", "-c", str(self.agent_toml)]}[name]
+        self.procs[name] = testkit.spawn(self.root, name, *args)
 
     def stop(self, name: str) -> int:
         p = self.procs.pop(name)

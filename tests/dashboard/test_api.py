@@ -28,7 +28,7 @@ def test_openapi_documents_every_endpoint(dash):
 
 
 def test_pages_fetch_nothing_from_elsewhere(dash):
-    for path in ("/", f"/machines/mcu5x", "/api"):
+    for path in ("/", "/machines/mcu5x", "/api"):
         r = dash.get(path)
         assert r.status == 200
         assert "default-src 'self'" in r.headers["content-security-policy"]

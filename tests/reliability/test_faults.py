@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import pytest
+from testkit import free_port, spawn, wait_for
 
 BIN = Path(sys.executable).parent
 MACHINES = Path(__file__).resolve().parents[2] / "shared" / "machines"
@@ -34,23 +35,6 @@ with zconf.router([sys.argv[1]]):
     print("router up", flush=True)
     signal.pause()
 """
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(pred, timeout_s: float, what: str, every_s: float = 0.1):
-    end = time.monotonic() + timeout_s
-    while True:
-        v = pred()
-        if v:
-            return v
-        if time.monotonic() > end:
-            pytest.fail(f"timed out after {timeout_s:g} s waiting for {what}")
-        time.sleep(every_s)
 
 
 def count(text: str, pattern: str) -> int:
@@ -144,9 +128,7 @@ file = "mcu5x-solo.toml"
     def start(self, name: str) -> None:
         args = {"cloud": ["machdr-cloud", "run", "-c", str(self.cloud_toml)],
                 "agent": ["machdr-agent", "run", "-c", str(self.agent_toml)]}[name]
-        log = open(self.root / f"{name}.log", "ab")
-        self.procs[name] = subprocess.Popen([str(BIN / args[0]), *args[1:]], stdout=log,
-                                            stderr=subprocess.STDOUT, cwd=self.root)
+        self.procs[name] = spawn(self.root, name, *args)
 
     def kill(self, name: str, sig: int = signal.SIGKILL) -> int:
         p = self.procs.pop(name)

@@ -24,7 +24,6 @@ import logging
 import os
 import random
 import re
-import socket
 import sys
 import tempfile
 import threading
@@ -45,6 +44,7 @@ from machdr.shared import topics, zconf  # noqa: E402
 from machdr.shared.messages import CaptureChunk, CaptureManifest, MessageError  # noqa: E402
 from machdr.shared.recommendation import (AgentStatus, AuditReport, MonitorBlock,  # noqa: E402
                                           Recommendation)
+from testkit import free_port
 
 N = 10_000
 WARMUP = 1_000
@@ -57,11 +57,6 @@ MODELS = {"machdr.AgentStatus": AgentStatus, "machdr.AuditReport": AuditReport,
 
 
 # --- helpers -------------------------------------------------------------------------------------
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def rss_bytes() -> int:

@@ -13,7 +13,6 @@ import datetime as dt
 import json
 import logging
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -26,15 +25,10 @@ from hypothesis import strategies as st
 
 from machdr.shared import signing, zconf, zsecurity
 from machdr.shared.errors import MachdrError
+from testkit import free_port
 
 ROUTE_S = 0.4  # time for declarations and data to cross the router
 FLEET = {"upstream": [], "machine": ["m1", "m2"], "monitor": ["ops"], "router": ["site1"]}
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 # --- certificates (the README's openssl recipe) --------------------------------------------------

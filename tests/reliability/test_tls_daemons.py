@@ -4,10 +4,8 @@ nothing. Certificates are made by the tests with openssl (deploy/zenoh/README.md
 
 from __future__ import annotations
 
-import json
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -19,16 +17,11 @@ from machdr.agent import control
 from machdr.agent.audit import AuditLog
 from machdr.cloud.store import Store
 from machdr.shared import zconf
+from testkit import free_port, wait_for
 
 BIN = Path(sys.executable).parent
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy" / "zenoh"
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _openssl(*args: str, cwd: Path) -> None:
@@ -46,16 +39,6 @@ def make_pki(d: Path, cns: list[str]) -> None:
                  "-keyout", f"{cn}.key", "-out", f"{cn}.csr", "-subj", f"/CN={cn}", cwd=d)
         _openssl("x509", "-req", "-in", f"{cn}.csr", "-CA", "ca.pem", "-CAkey", "ca.key",
                  "-CAcreateserial", "-out", f"{cn}.pem", "-days", "2", "-extfile", f"{cn}.ext", cwd=d)
-
-
-def wait_for(pred, timeout_s, what):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.2)
-    pytest.fail(f"timed out waiting for {what}")
 
 
 def test_closed_loop_over_mtls_and_acl(tmp_path):
