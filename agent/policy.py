@@ -76,13 +76,12 @@ def _margins(machine: Machine, rec: AxisRecommendation, policy: Policy) -> list[
     t = machine.tuning_for(rec.axis)
     d = rec.model.drive()
     g = ModelGains(kpp=rec.after.kpp, kvp=rec.after.kvp, kvi=rec.after.kvi)
-    grid = margins.grid_hz(0.1, machine.machine.sample_rate_hz / 2)
     out = []
     limits = {"velocity": (t.vel_gm_db, t.vel_pm_deg, t.vel_peak_db),
               "position": (t.pos_gm_db, t.pos_pm_deg, t.pos_peak_db)}
     infeasible = " ".join(rec.infeasible)
     for loop, (gm_min, pm_min, peak_max) in limits.items():
-        m = margins.loop_metrics(d, g, loop, grid)
+        m = margins.loop_metrics(d, g, loop)   # the same grid as the cloud's tuner
         if not bool(m.stable):
             out.append(f"{rec.axis} {loop} loop unstable on the recommendation's own model")
             continue

@@ -281,7 +281,7 @@ def check_with_control(d: Drive, g: Gains, design=None, pade_order: int = 3) -> 
     they agree with the engine's (GM 0.1 dB, PM 0.5°, peak 0.05 dB, bandwidth 1 %)."""
     import control as ct
     Lv, Lp = control_loops(d, g, pade_order)
-    w = 2 * math.pi * np.geomspace(0.05, 5000.0, 4000)
+    w = 2 * math.pi * margins.grid_for(d, g.kvp, fmin_hz=0.05, per_decade=800)
     out = {}
     for name, L in (("velocity", Lv), ("position", Lp)):
         T = ct.feedback(L, 1)

@@ -40,8 +40,8 @@ _TOL = {"vel_peak_db": 2e-3, "vel_gm_db": 0.01, "vel_pm_deg": 0.05, "pos_peak_db
 GRID = 12          # points per gain of the first grid
 ZOOM = 7           # points per gain of each zoom level
 LEVELS = 6
-FREQ_HZ = np.geomspace(0.2, 4000.0, 200)
-FREQ_FINE_HZ = np.geomspace(0.2, 4000.0, 3000)
+PER_DECADE = 46        # search grid density (points a decade from 0.2 Hz)
+FINE_PER_DECADE = 700  # density of the polish grid
 BW_LEVEL = 10 ** (-3 / 20)   # bandwidth at exactly -3 dB, as python-control and shared.margins
 
 
@@ -150,9 +150,7 @@ def _reduce(shape, rows, vals, fn, fill):
 
 def _phase_cross(L: np.ndarray):
     """Segments where L crosses the negative real axis, and |L| there (interpolated)."""
-    im, re = L.imag, L.real
-    cross = (np.signbit(im[..., :-1]) != np.signbit(im[..., 1:])) & (re[..., :-1] + re[..., 1:] < 0)
-    rows, c = _segments(cross)
+    rows, c = _segments(margins.phase_crossings(L))
     a, b = L[rows + (c,)], L[rows + (c + 1,)]
     t = a.imag / (a.imag - b.imag)
     return rows, np.abs((a + t * (b - a)).real)
@@ -287,11 +285,16 @@ def _violations(lim: Limits, vel, pos) -> dict:
     return {k: np.where(np.isnan(a), np.inf, a) - _TOL[k] for k, a in v.items()}
 
 
+def freq_hz(d: Drive, box: Box, per_decade: int = PER_DECADE) -> np.ndarray:
+    """The axis's search grid (Hz): up to where every crossing of the box's gains lies."""
+    return margins.grid_for(d, box.kvp[1], fmin_hz=0.2, per_decade=per_decade)
+
+
 def evaluate(d: Drive, box: Box, lim: Limits, kvp, kvi, bw_target_hz: float | None = None,
              w: np.ndarray | None = None) -> Population:
     """Evaluate (Kvp, Kvi) candidates; Kpp = the largest allowed (or the one giving the target
     bandwidth), clipped to its bounds."""
-    w = 2 * math.pi * FREQ_HZ if w is None else w
+    w = 2 * math.pi * freq_hz(d, box) if w is None else w
     kvp, kvi = np.asarray(kvp, float), np.asarray(kvi, float)
     s = 1j * w
     g1 = Gains(1.0, kvp, kvi)
@@ -423,7 +426,7 @@ def _why(c: str, d: Drive, box: Box) -> str:
 def _design(d: Drive, lim: Limits, box: Box, method: str, g: Gains, infeasible: list,
             w: np.ndarray | None = None) -> Design:
     """Exact metrics (with stability from the poles) of one gain set, and what binds."""
-    w = 2 * math.pi * FREQ_HZ if w is None else w
+    w = 2 * math.pi * margins.grid_for(d, g.kvp) if w is None else w
     vel = margins.loop_metrics(d, g, "velocity", w / (2 * math.pi)).as_dict()
     pos = margins.loop_metrics(d, g, "position", w / (2 * math.pi)).as_dict()
     slack = constraint_slack(lim, vel, pos)
@@ -463,8 +466,8 @@ def constraint_slack(lim: Limits, vel: dict, pos: dict) -> dict:
 
 
 def _fine(d: Drive, g: Gains) -> tuple[GridMetrics, GridMetrics]:
-    """Grid metrics of both loops on the dense grid FREQ_FINE_HZ (population of gains)."""
-    w = 2 * math.pi * FREQ_FINE_HZ
+    """Grid metrics of both loops on a dense grid (population of gains)."""
+    w = 2 * math.pi * margins.grid_for(d, g.kvp, fmin_hz=0.2, per_decade=FINE_PER_DECADE)
     Lv = model.velocity_open(d, g, w)
     Tv = Lv / (1 + Lv)
     _, _, tx = model.mechanics(d, 1j * w)
@@ -482,8 +485,9 @@ def _dc(d: Drive, g: Gains) -> np.ndarray:
 def polish(d: Drive, box: Box, lim: Limits, g: Gains) -> Gains:
     """The largest Kpp near g.kpp meeting the position constraints on the dense grid.
 
-    The search ranks candidates on a 200-point grid; here 57 Kpp values from 0.88× to 1.03× are
-    checked on 3000 points at once (the final design is then evaluated exactly).
+    The search ranks candidates on a coarse grid (46 points a decade); here 57 Kpp values from
+    0.88× to 1.03× are checked on a dense one (700 a decade) at once (the final design is then
+    evaluated exactly).
     """
     ks = np.clip(float(g.kpp) * np.geomspace(0.88, 1.03, 57), *box.kpp)
     vel, pos = _fine(d, Gains(ks, float(g.kvp), float(g.kvi)))

@@ -47,6 +47,33 @@ def grid_hz(fmin_hz: float = 0.1, fmax_hz: float = 5000.0, points: int = 1200) -
     return np.geomspace(fmin_hz, fmax_hz, points)
 
 
+def span_hz(d: Drive, kvp_max=None) -> float:
+    """Upper end (Hz) of a grid that holds every crossing and peak of the drive's loops.
+
+    The largest of 5 kHz, 5× the current loop, half the inverse dead time (the delay alone turns
+    the phase by 180° there), 5× the coupled screw resonance and 10× the velocity loop's
+    crossover kt·Kvp/J; over a population, the largest of each. Capped at 1 MHz.
+    """
+    p = {k: np.asarray(v, float)[..., 0] for k, v in d.arrays().items()}
+    jm = p["jm"]
+    cands = [5000.0, 5 * np.max(p["current_loop_hz"])]
+    if np.any(p["delay_s"] > 0):
+        cands.append(0.5 / np.min(p["delay_s"][p["delay_s"] > 0]))
+    if d.linear:
+        jm = jm + p["mt"] * p["r"] ** 2
+        w_res = np.sqrt(p["k"] * (1 / p["mt"] + p["r"] ** 2 / p["jm"]))
+        cands.append(5 * np.max(w_res) / (2 * math.pi))
+    if kvp_max is not None:
+        cands.append(10 * np.max(p["kt"] * np.asarray(kvp_max, float) / jm) / (2 * math.pi))
+    return float(min(max(float(c) for c in cands), 1e6))
+
+
+def grid_for(d: Drive, kvp_max=None, fmin_hz: float = 0.1, per_decade: int = 255) -> np.ndarray:
+    """Log-spaced grid (Hz) from ``fmin_hz`` to :func:`span_hz`, ``per_decade`` points a decade."""
+    fmax = span_hz(d, kvp_max)
+    return np.geomspace(fmin_hz, fmax, int(per_decade * math.log10(fmax / fmin_hz)) + 1)
+
+
 def _bisect(fn: Callable[[np.ndarray], np.ndarray], lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Root of a real fn in log-ω between lo and hi (fn(lo), fn(hi) of opposite sign), rows."""
     flo = fn(lo)
@@ -73,10 +100,21 @@ def _pick(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
     return np.take_along_axis(a, idx[..., None], axis=-1)[..., 0]
 
 
+def phase_crossings(L: np.ndarray) -> np.ndarray:
+    """Grid segments (..., F-1) where L crosses the negative real axis.
+
+    A segment where L jumps to the opposite side (more than 90° in one grid step) passes through
+    an undamped pole at infinity, not through -1's axis: it is not a crossing.
+    """
+    a, b = L[..., :-1], L[..., 1:]
+    with np.errstate(all="ignore"):
+        smooth = np.abs(np.angle(b / a)) < 0.5 * math.pi
+    return (np.signbit(a.imag) != np.signbit(b.imag)) & (a.real + b.real < 0) & smooth
+
+
 def gain_margin(fn: Fn, w: np.ndarray, L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """GM in dB and its frequency from the open loop L on grid w (rad/s)."""
-    im, re = L.imag, L.real
-    cross = (np.sign(im[..., :-1]) != np.sign(im[..., 1:])) & (re[..., :-1] + re[..., 1:] < 0)
+    cross = phase_crossings(L)
     gm_grid = -20 * np.log10(np.abs(0.5 * (L[..., :-1] + L[..., 1:])) + 1e-300)
     idx, anyc = _select(cross, np.abs(gm_grid))
     lo, hi = w[idx], w[idx + 1]
@@ -134,13 +172,14 @@ def metrics_from(open_fn: Fn, closed_fn: Fn, omega: np.ndarray, stable) -> LoopM
     dc = _rows(closed_fn, np.full(T.shape[:-1], 1e-4 * omega[0]))
     bw = bandwidth(closed_fn, omega, T, dc)
     pk = peak(closed_fn, omega, T)
+    pk = np.maximum(pk, np.abs(dc))   # a loop that only falls off peaks at DC
     return LoopMetrics(gm_db=gm, pm_deg=pm, peak_db=20 * np.log10(pk), bw_hz=bw / (2 * math.pi),
                        wpc_rad_s=wpc, wgc_rad_s=wgc, stable=np.asarray(stable))
 
 
 def loop_metrics(d: Drive, g: Gains, loop: str, freq_hz: np.ndarray | None = None) -> LoopMetrics:
     """Metrics of the velocity or position loop of the drive(s) at the gain(s)."""
-    w = 2 * math.pi * (grid_hz() if freq_hz is None else np.asarray(freq_hz, float))
+    w = 2 * math.pi * (grid_for(d, g.kvp) if freq_hz is None else np.asarray(freq_hz, float))
     return metrics_from(lambda x: model.response(d, g, loop, False, x),
                         lambda x: model.response(d, g, loop, True, x),
                         w, model.stable(d, g, loop))

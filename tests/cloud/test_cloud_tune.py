@@ -99,7 +99,7 @@ def test_gm_limit_binds_exactly():
 
 def test_closed_form_kpp_limits_match_the_metrics():
     d, box, lim = setup("Y")
-    w = 2 * math.pi * tune.FREQ_FINE_HZ
+    w = 2 * math.pi * margins.grid_for(d, 10.0, fmin_hz=0.2, per_decade=tune.FINE_PER_DECADE)
     L1 = model.position_open(d, Gains(1.0, 10.0, 1000.0), w)
     for kfun, name, val in ((tune.k_gm, "gm_db", 15.0), (tune.k_pm, "pm_deg", 80.0),
                             (tune.k_peak, "peak_db", 0.5)):
