@@ -68,5 +68,12 @@ def main_of(app: typer.Typer, prog: str):
     return main
 
 
+def finite(value: float | None) -> float | None:
+    """Typer callback: refuse inf and nan (click's ranges let them through)."""
+    if value is not None and not math.isfinite(value):
+        raise typer.BadParameter(f"{value} is not a finite number")
+    return value
+
+
 def debug_option() -> Any:
     return typer.Option("--debug", help="Show tracebacks instead of one-line errors.")

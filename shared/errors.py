@@ -25,6 +25,12 @@ class ConfigError(MachdrError, ValueError):
     hint = "fix the named key in the file; see docs/machine.md for the allowed values"
 
 
+class UsageError(MachdrError, ValueError):
+    """A command-line option is out of range or inconsistent with the machine."""
+
+    hint = "see the command's --help for the allowed values"
+
+
 class ModelError(MachdrError, ValueError):
     """The model cannot be evaluated for the given parameters (e.g. unknown loop or axis)."""
 

@@ -5,6 +5,7 @@ Display units live in the file (mm, deg, mm/min); everything a component gets fr
 
 from __future__ import annotations
 
+import json
 import math
 import tomllib
 from importlib import resources
@@ -224,15 +225,26 @@ def describe(exc: ValidationError, source: str) -> str:
         return f"{source}: {_loc(err)}: unknown key (a typo?){tail}"
     if err["type"] == "missing":
         return f"{source}: {_loc(err)}: required key is missing{tail}"
+    if err["type"] == "value_error":   # a cross-key rule of a table: its message names the keys
+        where = f"{_loc(err)}: " if err["loc"] else ""
+        return f"{source}: {where}{err['msg'].removeprefix('Value error, ')}{tail}"
     value = err.get("input")
     shown = repr(value) if not isinstance(value, dict) else "{...}"
     return f"{source}: {_loc(err)} = {shown}: {err['msg']}{tail}"
 
 
+def validate_strict(model: type[BaseModel], data: dict):
+    """Validate a decoded TOML table strictly: a quoted number (``kt = "0.5"``) is a mistake.
+
+    Through JSON so that arrays may fill tuple fields and strings path fields, as in a file.
+    """
+    return model.model_validate_json(json.dumps(data, default=str), strict=True)
+
+
 def parse(data: dict, source: str = "<machine>") -> Machine:
     """Validate a decoded machine table."""
     try:
-        return Machine.model_validate(data)
+        return validate_strict(Machine, data)
     except ValidationError as exc:
         raise ConfigError(describe(exc, source)) from None
 
@@ -256,4 +268,16 @@ def _read(spec: str | Path) -> tuple[str, str]:
     if not path.is_file():
         raise ConfigError(f"machine file {name!r} not found",
                           hint=f"give a TOML file path or a built-in name ({', '.join(BUILTIN)})")
-    return path.read_text(encoding="utf-8"), str(path)
+    return read_text(path, "machine file"), str(path)
+
+
+def read_text(path: Path, what: str) -> str:
+    """A UTF-8 text file's contents; unreadable or binary files are ConfigErrors."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise ConfigError(f"{what} {str(path)!r} is not UTF-8 text",
+                          hint="give the TOML file itself, saved as UTF-8") from None
+    except OSError as exc:
+        raise ConfigError(f"{what} {str(path)!r} cannot be read: {exc.strerror}",
+                          hint="check the path and its permissions") from None

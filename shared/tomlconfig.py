@@ -9,7 +9,7 @@ from typing import TypeVar
 from pydantic import BaseModel, ValidationError
 
 from .errors import ConfigError
-from .machine import describe
+from .machine import describe, read_text, validate_strict
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -19,7 +19,7 @@ def parse(model: type[M], data: dict, source: str, base_dir: str, example: str) 
     if "base_dir" in data:
         raise ConfigError(f"{source}: base_dir: unknown key (a typo?)", hint=f"see {example}")
     try:
-        return model.model_validate({**data, "base_dir": base_dir})
+        return validate_strict(model, {**data, "base_dir": base_dir})
     except ValidationError as exc:
         raise ConfigError(describe(exc, source),
                           hint=f"fix the named key; see {example} for every key") from None
@@ -31,7 +31,7 @@ def load(model: type[M], path: str | Path, what: str, example: str) -> M:
     if not p.is_file():
         raise ConfigError(f"{what} {str(path)!r} not found", hint=f"give a TOML file, e.g. {example}")
     try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
+        data = tomllib.loads(read_text(p, what))
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: not valid TOML: {exc}",
                           hint="check quoting and brackets at the position given") from None

@@ -11,11 +11,12 @@ from typing import Annotated, Optional
 
 import numpy as np
 import typer
+from pydantic import ValidationError
 
 from machdr.shared import machine as machines
 from machdr.shared import margins, model
-from machdr.shared.clitools import debug_option, emit_json, main_of, set_debug
-from machdr.shared.errors import ConfigError
+from machdr.shared.clitools import debug_option, emit_json, finite, main_of, set_debug
+from machdr.shared.errors import ConfigError, UsageError
 
 # tnc640/trajectory pull in numba; imported inside the commands that need them
 
@@ -49,15 +50,15 @@ def frf(machine: MachineOpt = "mcu5x",
         axis: Annotated[str, typer.Option("--axis", "-a", help="Axis name, e.g. X.")] = "X",
         loop: Annotated[LoopName, typer.Option(help="Which loop.")] = LoopName.position,
         open_: Annotated[bool, typer.Option("--open", help="Open loop instead of closed.")] = False,
-        fmin_hz: Annotated[float, typer.Option(min=1e-3)] = 1.0,
-        fmax_hz: Annotated[float, typer.Option(min=1e-3)] = 1000.0,
+        fmin_hz: Annotated[float, typer.Option(min=1e-3, max=1e7, callback=finite)] = 1.0,
+        fmax_hz: Annotated[float, typer.Option(min=1e-3, max=1e7, callback=finite)] = 1000.0,
         points: Annotated[int, typer.Option(min=2, max=100_000)] = 400,
         json_: JsonOpt = False) -> None:
     """Analytic frequency response of one loop at the machine file's gains."""
     m = machines.load(machine)
     ax = m.axis(axis)
     if fmax_hz <= fmin_hz:
-        raise ConfigError(f"--fmax-hz {fmax_hz} must exceed --fmin-hz {fmin_hz}")
+        raise UsageError(f"--fmax-hz {fmax_hz:g} must exceed --fmin-hz {fmin_hz:g}")
     f = np.geomspace(fmin_hz, fmax_hz, points)
     h = model.response(model.Drive.from_axis(ax), model.Gains.from_config(ax.gains),
                        loop.value, not open_, 2 * math.pi * f)
@@ -103,11 +104,7 @@ GAIN_KEYS = ("kpp", "kvp", "kvi")
 
 def _decode(path: Path) -> dict:
     """A gains file as a dict: JSON by suffix .json, TOML by .toml, else whichever parses."""
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"gains file {str(path)!r} cannot be read: {exc.strerror}",
-                          hint="give the path of a TOML or JSON gains file") from None
+    text = machines.read_text(path, "gains file")
     parsers = {".json": (json.loads,), ".toml": (tomllib.loads,)}.get(
         path.suffix.lower(), (json.loads, tomllib.loads))
     for parse in parsers:
@@ -137,17 +134,20 @@ def load_gains(path: Path, m: machines.Machine) -> dict[str, machines.Gains]:
     table = _tune_doc(doc) if isinstance(doc.get("axes"), list) else doc
     out = {}
     for name, g in table.items():
-        ax = m.axis(name)
+        if str(name).upper() not in m.axes:
+            raise ConfigError(f"gains file {str(path)!r}: machine {m.id!r} has no axis {name!r}",
+                              hint=f"use one of {', '.join(m.axes)}")
+        ax = m.axes[str(name).upper()]
         if not isinstance(g, dict) or set(g) - set(GAIN_KEYS):
             extra = sorted(set(g) - set(GAIN_KEYS)) if isinstance(g, dict) else g
-            raise ConfigError(f"gains file: axis {name.upper()} has unknown entries {extra!r}",
+            raise ConfigError(f"gains file {str(path)!r}: axis {name.upper()} has unknown entries {extra!r}",
                               hint="use only kpp, kvp and kvi")
         merged = {**ax.gains.model_dump(), **g}
         try:
-            out[name.upper()] = machines.Gains(**merged)
-        except Exception as exc:  # pydantic ValidationError: a non-number or non-positive gain
-            raise ConfigError(f"gains file: axis {name.upper()}: "
-                              f"{' '.join(str(exc).splitlines()[1:3])}") from None
+            out[name.upper()] = machines.validate_strict(machines.Gains, merged)
+        except ValidationError as exc:   # a non-number or negative gain
+            raise ConfigError(machines.describe(exc, f"gains file {str(path)!r}: axis {name.upper()}"),
+                              hint="give kpp, kvp, kvi as positive numbers") from None
     return out
 
 
@@ -222,8 +222,8 @@ SeedOpt = Annotated[Optional[int], typer.Option(help="Noise seed (default: the m
 @app.command()
 def circle(machine: MachineOpt = "mcu5x",
            plane: Annotated[str, typer.Option(help="Two linear axes, e.g. XY.")] = "XY",
-           radius_mm: Annotated[float, typer.Option(min=1e-6)] = 1.0,
-           freq_hz: Annotated[float, typer.Option(min=1e-3)] = 8.0,
+           radius_mm: Annotated[float, typer.Option(min=1e-6, callback=finite)] = 1.0,
+           freq_hz: Annotated[float, typer.Option(min=1e-3, callback=finite)] = 8.0,
            gains: GainsOpt = None, periods: PeriodsOpt = 2, realism: RealismOpt = True,
            seed: SeedOpt = None, json_: JsonOpt = False) -> None:
     """Circular test (paper Table 8): tracking error per axis and radial contour error."""
@@ -241,9 +241,9 @@ def circle(machine: MachineOpt = "mcu5x",
 def spiral(machine: MachineOpt = "mcu5x",
            axes: Annotated[str, typer.Option(
                help="Three linear axes: circle in the first two, feed in the third.")] = "XYZ",
-           radius_mm: Annotated[float, typer.Option(min=1e-6)] = 2.0,
-           freq_hz: Annotated[float, typer.Option(min=1e-3)] = 1.0,
-           pitch_mm: Annotated[float, typer.Option(help="Rise per turn.")] = 2.0,
+           radius_mm: Annotated[float, typer.Option(min=1e-6, callback=finite)] = 2.0,
+           freq_hz: Annotated[float, typer.Option(min=1e-3, callback=finite)] = 1.0,
+           pitch_mm: Annotated[float, typer.Option(help="Rise per turn.", callback=finite)] = 2.0,
            gains: GainsOpt = None, periods: PeriodsOpt = 2, realism: RealismOpt = True,
            seed: SeedOpt = None, json_: JsonOpt = False) -> None:
     """Helix over three linear axes (paper Figure 12, Table 6): tracking and contour error."""
@@ -268,8 +268,8 @@ def spiral(machine: MachineOpt = "mcu5x",
 @app.command()
 def harmonic(machine: MachineOpt = "mcu5x",
              axis: Annotated[str, typer.Option("--axis", "-a", help="A rotary axis.")] = "A",
-             amplitude_deg: Annotated[float, typer.Option(min=1e-9)] = 10.0,
-             freq_hz: Annotated[float, typer.Option(min=1e-3)] = 2.0,
+             amplitude_deg: Annotated[float, typer.Option(min=1e-9, callback=finite)] = 10.0,
+             freq_hz: Annotated[float, typer.Option(min=1e-3, callback=finite)] = 2.0,
              gains: GainsOpt = None, periods: PeriodsOpt = 2, realism: RealismOpt = True,
              seed: SeedOpt = None, json_: JsonOpt = False) -> None:
     """Sine of a rotary axis (paper Table 7): tracking error RMSE and max."""

@@ -15,7 +15,7 @@ import numpy as np
 from numba import njit
 
 from machdr.shared import model
-from machdr.shared.errors import ConfigError
+from machdr.shared.errors import ConfigError, UsageError
 from machdr.shared.machine import Axis, Gains, Machine
 
 # (axis name, reference relative to the start, m or rad) -> measured position relative to start
@@ -23,6 +23,8 @@ Tracker = Callable[[str, np.ndarray], np.ndarray]
 
 SETTLE_DECAYS = 12.0          # transient allowed to decay to e^-12 ≈ 6e-6 of its start
 SETTLE_RANGE_S = (0.2, 10.0)
+MIN_SAMPLES_PER_PERIOD = 20  # a slower servo cannot draw the path
+MAX_SAMPLES = 20_000_000      # ~2000 s at 10 kHz; a few hundred MB of arrays
 
 
 @dataclass(frozen=True)
@@ -75,11 +77,19 @@ def settle_time_s(axis: Axis, gains: Gains) -> float:
 
 def samples(settle_s: float, freq_hz: float, periods: int, fs_hz: float) -> tuple[int, int]:
     """(total samples, evaluated samples): the transient, then ``periods`` whole periods."""
-    if freq_hz <= 0 or periods < 1:
-        raise ConfigError(f"need freq_hz > 0 and periods >= 1, got {freq_hz}, {periods}")
+    if not (math.isfinite(freq_hz) and freq_hz > 0) or periods < 1:
+        raise UsageError(f"need a finite freq_hz > 0 and periods >= 1, got {freq_hz}, {periods}")
+    if freq_hz > fs_hz / MIN_SAMPLES_PER_PERIOD:
+        raise UsageError(f"{freq_hz:g} Hz leaves fewer than {MIN_SAMPLES_PER_PERIOD} servo samples "
+                         f"a period at {fs_hz:g} Hz sampling",
+                         hint=f"use at most {fs_hz / MIN_SAMPLES_PER_PERIOD:g} Hz")
     per = fs_hz / freq_hz
     n_settle = int(math.ceil(math.ceil(settle_s * freq_hz) * per))  # whole periods of transient
     n_eval = int(round(periods * per))
+    if n_settle + n_eval > MAX_SAMPLES:
+        raise UsageError(f"{freq_hz:g} Hz × {periods} periods needs {n_settle + n_eval:,} samples, "
+                         f"more than the {MAX_SAMPLES:,} a run may take",
+                         hint="raise the frequency or lower --periods")
     return n_settle + n_eval, n_eval
 
 
@@ -136,23 +146,23 @@ def _path_error(a, r, window, start):  # pragma: no cover - compiled
 # --- axis checks ------------------------------------------------------------------------------
 
 def linear_axes(machine: Machine, names: str, count: int) -> list[str]:
-    """``count`` distinct linear axes from a string like "XY", or ConfigError."""
+    """``count`` distinct linear axes from a string like "XY", or UsageError."""
     letters = [c for c in names.upper() if not c.isspace()]
     if len(letters) != count:
-        raise ConfigError(f"{names!r} must name {count} axes, e.g. {'XYZ'[:count]!r}")
+        raise UsageError(f"{names!r} must name {count} axes, e.g. {'XYZ'[:count]!r}")
     if len(set(letters)) != count:
-        raise ConfigError(f"{names!r} names an axis twice", hint="use distinct axes, e.g. XY")
+        raise UsageError(f"{names!r} names an axis twice", hint="use distinct axes, e.g. XY")
     for a in letters:
         if machine.axis(a).kind != "linear":
-            raise ConfigError(f"axis {a} is rotary; {names!r} needs linear axes",
+            raise UsageError(f"axis {a} is rotary; {names!r} needs linear axes",
                               hint="use `machdr-sim harmonic` for rotary axes")
     return letters
 
 
 def rotary_axis(machine: Machine, name: str) -> str:
-    """The named rotary axis, or ConfigError."""
+    """The named rotary axis, or UsageError."""
     if machine.axis(name).kind != "rotary":
-        raise ConfigError(f"axis {name.upper()} is linear; the harmonic test is for rotary axes",
+        raise UsageError(f"axis {name.upper()} is linear; the harmonic test is for rotary axes",
                           hint="use `machdr-sim circle` for linear axes")
     return name.upper()
 

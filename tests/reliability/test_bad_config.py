@@ -152,6 +152,18 @@ def test_every_key_with_a_wrong_type_is_named(schema):
 
 
 @pytest.mark.parametrize("schema", sorted(SCHEMAS))
+def test_a_quoted_number_or_boolean_is_refused_and_named(schema):
+    """``kt = "0.5"`` or ``verify = "true"`` is a mistake in TOML, not a number to coerce."""
+    doc = SCHEMAS[schema][0]()
+    n = 0
+    for path, v in leaves(doc):
+        if isinstance(v, (bool, int, float)):
+            assert_names(schema, put(doc, path, str(v).lower()), dotted(path))
+            n += 1
+    assert n > 10
+
+
+@pytest.mark.parametrize("schema", sorted(SCHEMAS))
 def test_an_unknown_key_is_named_at_every_level(schema):
     doc = SCHEMAS[schema][0]()
     n = 0

@@ -75,11 +75,31 @@ def test_gains_files_change_the_result(capsys, tmp_path, fmt):
     (["circle", "--plane", "XW"], "no axis"),
     (["harmonic", "--axis", "Y"], "linear"),
     (["circle", "--machine", "/nonexistent.toml"], "not found"),
+    (["circle", "--freq-hz", "6000"], "at most 500 Hz"),          # above fs/20 of mcu5x
+    (["circle", "--freq-hz", "0.001", "--periods", "1000"], "samples"),
+    (["frf", "--fmin-hz", "100", "--fmax-hz", "10"], "must exceed"),
 ])
 def test_bad_input_one_line_exit_1(capsys, args, text):
     rc, out, err = run(capsys, *args, "--json")
     assert rc == 1 and out == ""
     assert err.count("\n") == 1 and err.startswith("machdr-sim: error:") and text in err
+
+
+@pytest.mark.parametrize("args", [
+    ["circle", "--freq-hz", "inf"], ["circle", "--radius-mm", "inf"],
+    ["spiral", "--pitch-mm", "nan"], ["harmonic", "--amplitude-deg", "inf"],
+    ["frf", "--fmax-hz", "inf"], ["frf", "--fmax-hz", "nan"],
+])
+def test_non_finite_options_are_usage_errors(capsys, args):
+    rc, out, err = run(capsys, *args, "--json")
+    assert rc == 2 and out == "" and err.count("\n") == 1 and "Invalid value" in err, err
+
+
+def test_a_binary_machine_file_is_one_line(capsys, tmp_path):
+    path = tmp_path / "m.toml"
+    path.write_bytes(b"\xff\xfe\x00binary")
+    rc, _, err = run(capsys, "margins", "--machine", str(path))
+    assert rc == 1 and err.count("\n") == 1 and "not UTF-8" in err, err
 
 
 @pytest.mark.parametrize("content, text", [

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from machdr.shared import model
-from machdr.shared.errors import ConfigError
+from machdr.shared.errors import MachdrError, UsageError
 from machdr.shared.machine import Machine
 from machdr.simulator import trajectory as tr
 from machdr.simulator.tnc640 import SimulatedTNC640
@@ -111,10 +111,10 @@ def test_settle_time_from_the_slowest_pole():
 @pytest.mark.parametrize("plane, match", [("XA", "rotary"), ("XX", "twice"), ("X", "2 axes"),
                                          ("XQ", "no axis")])
 def test_plane_checks(plane, match):
-    with pytest.raises(ConfigError, match=match):
+    with pytest.raises(MachdrError, match=match):
         tr.linear_axes(MCU5X, plane, 2)
 
 
 def test_harmonic_needs_rotary():
-    with pytest.raises(ConfigError, match="linear"):
+    with pytest.raises(UsageError, match="linear"):
         tr.rotary_axis(MCU5X, "X")
