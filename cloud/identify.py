@@ -266,19 +266,28 @@ class _Data:
     coherence: np.ndarray
     amplitude: float      # excitation amplitude (rad/s, or m / rad); 0: friction not modelled
     gains: Gains          # the gains this loop was measured at
+    nodes: np.ndarray | None = None    # (F, K) rad/s: where each band's bins lie (FRF.nodes_hz)
+    node_w: np.ndarray | None = None   # (F, K): their input-power weights
 
 
 def _data(loop: str, frf: FRF, amplitude: float, gains: Gains) -> _Data:
     ok = np.isfinite(frf.h) & (np.abs(frf.h) > 0) & (frf.coherence > 0.05)
     coh = np.clip(frf.coherence[ok], 0.0, COH_MAX)
+    nodes = None if frf.nodes_hz is None else 2 * math.pi * frf.nodes_hz[ok]
+    node_w = None if frf.node_w is None else frf.node_w[ok]
     return _Data(loop, frf.omega_rad_s[ok], frf.h[ok], np.sqrt(coh / (1 - coh)),
-                 frf.coherence[ok], float(amplitude or 0.0), gains)
+                 frf.coherence[ok], float(amplitude or 0.0), gains, nodes, node_w)
 
 
 def _response(space: _Space, gains: Gains, dd: _Data, x: np.ndarray, rigid=False) -> np.ndarray:
     """Closed-loop model response at the data's frequencies, rows of x → (P, F)."""
     d = space.drive(x, rigid, dd)
-    return model.response(d, dd.gains, dd.loop, True, dd.omega[:, None])[..., 0]
+    if dd.nodes is None:
+        return model.response(d, dd.gains, dd.loop, True, dd.omega[:, None])[..., 0]
+    # averaged over each band as H1 was (a lightly damped mode narrower than a band is not
+    # flattened into extra damping)
+    h = model.response(d, dd.gains, dd.loop, True, dd.nodes)
+    return np.sum(h * dd.node_w, axis=-1)
 
 
 def _residuals(space: _Space, gains: Gains, data: list[_Data], x: np.ndarray,

@@ -18,6 +18,8 @@ import numpy as np
 
 from .errors import ModelError
 
+SUB_BANDS = 3   # model-side averaging nodes per band (FRF.averaged)
+
 
 @dataclass(frozen=True)
 class FRF:
@@ -26,6 +28,11 @@ class FRF:
     freq_hz: np.ndarray
     h: np.ndarray
     coherence: np.ndarray
+    # How each band averaged its bins: (F, K) sub-band centroids (Hz) and input-power weights
+    # (rows sum to 1). A model compared with h must be averaged the same way,
+    # or a band wider than a lightly damped resonance biases its damping upwards.
+    nodes_hz: np.ndarray | None = None
+    node_w: np.ndarray | None = None
 
     @property
     def omega_rad_s(self) -> np.ndarray:
@@ -40,7 +47,10 @@ class FRF:
         return np.degrees(np.unwrap(np.angle(self.h)))
 
     def select(self, mask: np.ndarray) -> "FRF":
-        return FRF(self.freq_hz[mask], self.h[mask], self.coherence[mask])
+        sub = lambda a: None if a is None else a[mask]  # noqa: E731
+        return FRF(self.freq_hz[mask], self.h[mask], self.coherence[mask],
+                   sub(self.nodes_hz), sub(self.node_w))
+
 
 
 def spectra(u: np.ndarray, y: np.ndarray, nseg: int) -> tuple[np.ndarray, ...]:
@@ -99,4 +109,23 @@ def band_average(fb, suu, syy, suy, grid_hz) -> FRF:
         h = s_uy / s_uu
         coh = np.abs(s_uy) ** 2 / (s_uu * s_yy)
     coh = np.clip(np.nan_to_num(coh), 0.0, 1.0)
-    return FRF(grid_hz[ok], h[ok], coh[ok])
+    nodes, w = _sub_bands(fb, suu, idx[0][ok], idx[1][ok], grid_hz[ok])
+    return FRF(grid_hz[ok], h[ok], coh[ok], nodes, w)
+
+
+def _sub_bands(fb, suu, i0, i1, centre_hz, k: int = SUB_BANDS) -> tuple[np.ndarray, np.ndarray]:
+    """Each band's bins split in ``k`` runs: S_uu-weighted centroid and share of S_uu of each.
+
+    H1 of a band is Σ S_uu·H / Σ S_uu over its bins; Σ_j w_j·H(f_j) over the runs reproduces that
+    for any smooth H to second order in the run width (bands of one bin give k equal nodes).
+    """
+    c_w = np.concatenate([[0.0], np.cumsum(suu)])
+    c_wf = np.concatenate([[0.0], np.cumsum(suu * fb)])
+    j = np.arange(k + 1)
+    edges = i0[:, None] + ((i1 - i0)[:, None] * j) // k        # (F, k+1) bin indices
+    w = c_w[edges[:, 1:]] - c_w[edges[:, :-1]]
+    wf = c_wf[edges[:, 1:]] - c_wf[edges[:, :-1]]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        nodes = np.where(w > 0, wf / w, centre_hz[:, None])
+        w = w / np.sum(w, axis=1, keepdims=True)
+    return nodes, np.nan_to_num(w)

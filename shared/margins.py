@@ -50,13 +50,13 @@ def grid_hz(fmin_hz: float = 0.1, fmax_hz: float = 5000.0, points: int = 1200) -
 def span_hz(d: Drive, kvp_max=None) -> float:
     """Upper end (Hz) of a grid that holds every crossing and peak of the drive's loops.
 
-    The largest of 5 kHz, 5× the current loop, half the inverse dead time (the delay alone turns
+    The largest of 5 kHz, 2× the current loop, half the inverse dead time (the delay alone turns
     the phase by 180° there), 5× the coupled screw resonance and 10× the velocity loop's
     crossover kt·Kvp/J; over a population, the largest of each. Capped at 1 MHz.
     """
     p = {k: np.asarray(v, float)[..., 0] for k, v in d.arrays().items()}
     jm = p["jm"]
-    cands = [5000.0, 5 * np.max(p["current_loop_hz"])]
+    cands = [5000.0, 2 * np.max(p["current_loop_hz"])]
     if np.any(p["delay_s"] > 0):
         cands.append(0.5 / np.min(p["delay_s"][p["delay_s"] > 0]))
     if d.linear:
