@@ -286,8 +286,19 @@ def _violations(lim: Limits, vel, pos) -> dict:
 
 
 def freq_hz(d: Drive, box: Box, per_decade: int = PER_DECADE) -> np.ndarray:
-    """The axis's search grid (Hz): up to where every crossing of the box's gains lies."""
-    return margins.grid_for(d, box.kvp[1], fmin_hz=0.2, per_decade=per_decade)
+    """The axis's search grid (Hz): up to where every crossing of the box's gains lies, with
+    2 % steps over the screw mode (anti-resonance √(K/Mt) to resonance √(K·(1/Mt + R²/Jm))),
+    where a lightly damped peak or phase crossing would fall between coarse points."""
+    f = margins.grid_for(d, box.kvp[1], fmin_hz=0.2, per_decade=per_decade)
+    if not d.linear:
+        return f
+    k, mt, jm, r = (float(np.max(getattr(d, n))) for n in ("k", "mt", "jm", "r"))
+    fa, fr = math.sqrt(k / mt) / (2 * math.pi), math.sqrt(k * (1 / mt + r * r / jm)) / (2 * math.pi)
+    lo, hi = 0.8 * fa, min(1.25 * fr, f[-1])
+    if hi <= lo:
+        return f
+    mode = np.geomspace(lo, hi, int(math.log(hi / lo) / math.log(1.02)) + 2)
+    return np.union1d(f, mode)
 
 
 def evaluate(d: Drive, box: Box, lim: Limits, kvp, kvi, bw_target_hz: float | None = None,
@@ -318,6 +329,16 @@ def evaluate(d: Drive, box: Box, lim: Limits, kvp, kvi, bw_target_hz: float | No
         Lp = kpp[..., None] * L1
         pos = grid_metrics(Lp, Lp / (1 + Lp), w, 1.0)
     return Population(kvp, kvi, kpp, vel, pos, kmax, _violations(lim, vel, pos))
+
+
+def _toward(pop: Population, ok: np.ndarray, value: np.ndarray, names=CONSTRAINTS,
+            off=0.0) -> np.ndarray:
+    """A zoom score: ``value`` where ``ok``, else below every allowed value by the total scaled
+    violation (plus ``off``), so that a zoom from a grid with no allowed point still walks
+    towards the allowed region, which may be smaller than one grid cell."""
+    miss = sum(np.maximum(pop.viol[k], 0.0) / _SCALE[k] for k in names) + off
+    with np.errstate(invalid="ignore"):
+        return np.where(ok, np.nan_to_num(value, nan=-np.inf), -1e9 - np.nan_to_num(miss, nan=np.inf))
 
 
 def _feasible(pop: Population, names=CONSTRAINTS) -> np.ndarray:
@@ -437,7 +458,7 @@ def _design(d: Drive, lim: Limits, box: Box, method: str, g: Gains, infeasible: 
             binding.append(f"{name}_min")
         elif v >= hi * 0.995:
             binding.append(f"{name}_max")
-    infeasible = list(infeasible)
+    infeasible = [_exact_need(e, slack, lim) for e in infeasible]
     broken = [c for c, s in slack.items() if s < -_TOL[c] * 5
               and c not in {i["constraint"] for i in infeasible}]
     for c in broken:   # never silent: anything the search could not hold is reported
@@ -450,6 +471,19 @@ def _design(d: Drive, lim: Limits, box: Box, method: str, g: Gains, infeasible: 
                                         "kvi": float(g.kvi)},
                   velocity=vel, position=pos, binding=binding, infeasible=infeasible,
                   limits=asdict(lim))
+
+
+def _exact_need(entry: dict, slack: dict, lim: Limits) -> dict:
+    """A relaxation entry, corrected to the design's exact value where the search's grid
+    underestimated it (a sharp resonance peak between grid points): never report less."""
+    c = entry["constraint"]
+    if c not in slack or slack[c] >= -_TOL[c] * 5:
+        return entry
+    peak = c.endswith("peak_db")
+    value = getattr(lim, c) - slack[c] if peak else getattr(lim, c) + slack[c]
+    shown = (math.ceil(value * 1000) if peak else math.floor(value * 1000)) / 1000
+    return {**entry, "needed": shown, "relaxed_by": round(abs(shown - entry["limit"]), 4),
+            "reason": entry["reason"] + "; the design's exact value (the search grid saw less)"}
 
 
 def constraint_slack(lim: Limits, vel: dict, pos: dict) -> dict:
@@ -486,19 +520,21 @@ def polish(d: Drive, box: Box, lim: Limits, g: Gains) -> Gains:
     """The largest Kpp near g.kpp meeting the position constraints on the dense grid.
 
     The search ranks candidates on a coarse grid (46 points a decade); here 57 Kpp values from
-    0.88× to 1.03× are checked on a dense one (700 a decade) at once (the final design is then
-    evaluated exactly).
+    0.88× to 1.03× are checked on a dense one (700 a decade) at once, and if none holds (a sharp
+    mode the coarse grid misjudged) 60 more down to 0.2×; the final design is then evaluated
+    exactly.
     """
-    ks = np.clip(float(g.kpp) * np.geomspace(0.88, 1.03, 57), *box.kpp)
-    vel, pos = _fine(d, Gains(ks, float(g.kvp), float(g.kvi)))
-    with np.errstate(all="ignore"):
-        ok = ((pos.peak_db <= lim.pos_peak_db + _TOL["pos_peak_db"] / 2)
-              & (pos.gm_db >= lim.pos_gm_db - _TOL["pos_gm_db"] / 2)
-              & (pos.pm_deg >= lim.pos_pm_deg - _TOL["pos_pm_deg"] / 2)
-              & (vel.bw_hz / pos.bw_hz >= lim.bw_ratio - _TOL["bw_ratio"] / 2))
-    if not np.any(ok):
-        return g
-    return Gains(float(ks[np.nonzero(ok)[0][-1]]), float(g.kvp), float(g.kvi))
+    for lo, hi, n in ((0.88, 1.03, 57), (0.2, 0.88, 60)):   # the wide range only if needed
+        ks = np.clip(float(g.kpp) * np.geomspace(lo, hi, n), *box.kpp)
+        vel, pos = _fine(d, Gains(ks, float(g.kvp), float(g.kvi)))
+        with np.errstate(all="ignore"):
+            ok = ((pos.peak_db <= lim.pos_peak_db + _TOL["pos_peak_db"] / 2)
+                  & (pos.gm_db >= lim.pos_gm_db - _TOL["pos_gm_db"] / 2)
+                  & (pos.pm_deg >= lim.pos_pm_deg - _TOL["pos_pm_deg"] / 2)
+                  & (vel.bw_hz / pos.bw_hz >= lim.bw_ratio - _TOL["bw_ratio"] / 2))
+        if np.any(ok):
+            return Gains(float(ks[np.nonzero(ok)[0][-1]]), float(g.kvp), float(g.kvi))
+    return g
 
 
 def _pick(pop: Population, i: int) -> Gains:
@@ -507,17 +543,17 @@ def _pick(pop: Population, i: int) -> Gains:
 
 def joint(d: Drive, box: Box, lim: Limits, start=None) -> tuple[Gains | None, int]:
     """Maximise BWpos over (Kvp, Kvi, Kpp) under every constraint; None if infeasible."""
-    score = lambda p: np.where(_feasible(p), np.nan_to_num(p.pos.bw_hz, nan=-np.inf), -np.inf)  # noqa
+    score = lambda p: _toward(p, _feasible(p), p.pos.bw_hz)  # noqa: E731
     pop, i, n = _zoom(d, box, lim, score, start=start)
-    return (_pick(pop, i) if np.isfinite(score(pop)[i]) else None), n
+    return (_pick(pop, i) if _feasible(pop)[i] else None), n
 
 
 def two_step(d: Drive, box: Box, lim: Limits, start=None) -> tuple[Gains | None, int]:
     """The paper's method: maximise BWvel under the velocity constraints, then the largest Kpp."""
     vel_c = [c for c in CONSTRAINTS if c.startswith("vel")]
-    score = lambda p: np.where(_feasible(p, vel_c), np.nan_to_num(p.vel.bw_hz, nan=-np.inf), -np.inf)  # noqa
+    score = lambda p: _toward(p, _feasible(p, vel_c), p.vel.bw_hz, vel_c)  # noqa: E731
     pop, i, n = _zoom(d, box, lim, score, start=start)
-    if not np.isfinite(score(pop)[i]):
+    if not _feasible(pop, vel_c)[i]:
         return None, n
     return _pick(pop, i), n   # Kpp: the largest the position constraints allow (maybe none)
 
@@ -530,10 +566,12 @@ def at_bandwidth(d: Drive, box: Box, lim: Limits, bw_hz: float) -> tuple[Gains |
                                (p.vel.pm_deg - lim.vel_pm_deg) / lim.vel_pm_deg,
                                (p.pos.gm_db - lim.pos_gm_db) / lim.pos_gm_db,
                                (p.pos.pm_deg - lim.pos_pm_deg) / lim.pos_pm_deg])
-        hit = np.abs(p.pos.bw_hz / bw_hz - 1) < 2e-3
-        return np.where(_feasible(p) & hit, np.nan_to_num(s, nan=-np.inf), -np.inf)
+        return _toward(p, ok(p), s, off=np.abs(p.pos.bw_hz / bw_hz - 1))
+
+    def ok(p):
+        return _feasible(p) & (np.abs(p.pos.bw_hz / bw_hz - 1) < 2e-3)
     pop, i, n = _zoom(d, box, lim, score, bw_target_hz=bw_hz)
-    return (_pick(pop, i) if np.isfinite(score(pop)[i]) else None), n
+    return (_pick(pop, i) if ok(pop)[i] else None), n
 
 
 @dataclass

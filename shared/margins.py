@@ -19,7 +19,7 @@ from . import model
 from .model import Drive, Gains
 
 Fn = Callable[[np.ndarray], np.ndarray]  # omega (P+(k,)) or (F,) -> complex response P+(k,)
-_ITER = 26
+_ITER = 18   # bisection in log-ω over one 0.9 % grid cell: 0.009·2^-18 ≈ 3e-8 relative
 
 
 @dataclass(frozen=True)

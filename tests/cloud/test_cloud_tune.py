@@ -127,3 +127,48 @@ def test_gains_always_within_bounds(lo, hi, name):
     for des in at.designs.values():
         if des.gains:
             assert box.contains(Gains(**des.gains), rel=1e-9), des.gains
+
+
+# A linear axis whose 0 dB velocity peak is out of reach by a hair (0.02 dB at 0.4 ms dead time):
+# the relaxed region is smaller than one cell of the first grid. Found by an independent check,
+# which once got the capture-time gains back with a +1.1 dB peak and a group bandwidth of 0 Hz.
+TIGHT = """
+[machine]
+id = "tight"
+name = "tight 4 kHz axis"
+sample_rate_hz = 4000
+sync_groups = []
+[axes.Y]
+kind = "linear"
+lead_mm = 12.0
+kt = 1.5
+delay_s = 0.0004
+[axes.Y.plant]
+jm = 0.01
+bm = 0.02
+mt = 300.0
+ct = 15000.0
+k = 1.7e8
+[axes.Y.gains]
+kpp = 35.0
+kvp = 3.0
+kvi = 250.0
+"""
+
+
+def test_a_tiny_relaxed_region_is_found_not_the_before_gains():
+    import tomllib
+    m = machine.parse(tomllib.loads(TIGHT), "tight.toml")
+    doc = engine.tune_machine(m)
+    ax = doc["axes"][0]
+    assert ax["after"] != ax["before"]
+    assert doc["groups"][0]["bw_hz"] > 1.0
+    relaxed = {i["constraint"]: i for i in ax["infeasible"]}
+    assert set(relaxed) == {"vel_peak_db"} and relaxed["vel_peak_db"]["needed"] < 0.1
+    # the design meets the relaxation it reports and every other limit (exact metrics)
+    d, g = Drive.from_axis(m.axes["Y"]), Gains(**ax["after"])
+    vel, pos = (margins.loop_metrics(d, g, lp) for lp in ("velocity", "position"))
+    assert float(vel.peak_db) <= relaxed["vel_peak_db"]["needed"] + 1e-3
+    assert float(vel.gm_db) >= 10 - 0.05 and float(vel.pm_deg) >= 45 - 0.3
+    assert float(pos.gm_db) >= 15 - 0.05 and float(pos.pm_deg) >= 45 - 0.3
+    assert float(pos.peak_db) <= 0.01 and float(vel.bw_hz) >= 3 * float(pos.bw_hz) * 0.999
