@@ -10,7 +10,7 @@ from typing import Annotated, Optional
 import typer
 
 from machdr.shared.clitools import debug_option, emit_json, main_of, set_debug
-from machdr.shared.errors import ConfigError
+from machdr.shared.errors import ConfigError, UsageError
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help="Machine Dr. cloud service.")
 
@@ -53,10 +53,11 @@ def _masses(specs: list[str], machine, known: bool) -> dict[str, float]:
         try:
             mass = float(value)
         except ValueError:
-            raise ConfigError(f"--mass-kg {spec!r} is not AXIS=KG", hint="e.g. --mass-kg X=250.8") from None
+            raise UsageError(f"--mass-kg {spec!r} is not AXIS=KG", hint="e.g. --mass-kg X=250.8") from None
         ax = machine.axis(name)
         if ax.kind != "linear" or not mass > 0:
-            raise ConfigError(f"--mass-kg {spec!r}: needs a linear axis and a positive mass")
+            raise UsageError(f"--mass-kg {spec!r}: needs a linear axis and a positive mass",
+                             hint="e.g. --mass-kg X=250.8")
         out[name.upper()] = mass
     return out
 
@@ -111,8 +112,9 @@ def _load_models(path: Path) -> list[dict]:
     except (OSError, ValueError) as exc:
         raise ConfigError(f"models file {str(path)!r} is not JSON: {exc}",
                           hint="pass the JSON that `machdr-cloud identify --json` prints") from None
-    if not isinstance(docs, list) or not all(isinstance(d, dict) and "axis" in d for d in docs):
-        raise ConfigError(f"models file {str(path)!r} is not a list of axis models",
+    if not isinstance(docs, list) or not docs or not all(isinstance(d, dict) and "axis" in d
+                                                         for d in docs):
+        raise ConfigError(f"models file {str(path)!r} is not a non-empty list of axis models",
                           hint="pass the JSON that `machdr-cloud identify --json` prints")
     return docs
 

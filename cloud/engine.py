@@ -95,6 +95,10 @@ def identify_captures(machine: Machine, captures: Iterable[capturefile.Capture],
             raise ModelError(f"capture {cap.meta.capture_id} is of machine {cap.meta.machine_id!r}, "
                              f"not {machine.id!r}", hint="pass the matching --machine file")
     by_axis = loops_of(caps)
+    unknown = sorted(a for a in by_axis if a not in machine.axes)
+    if unknown:
+        raise ModelError(f"captures of axis {', '.join(unknown)}, which machine {machine.id!r} "
+                         "does not have", hint="pass the machine file the captures were taken with")
     order = [a for a in machine.axes if a in by_axis]
     def one(a):
         try:

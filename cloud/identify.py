@@ -655,31 +655,44 @@ def identify_axis(axis: str, known: Known, gains: Gains, frfs: dict[str, FRF],
                   if space.hi[space.names.index("fric")] > 1e-9 else None))
 
 
+def _number(doc: dict, table: str, key: str, axis, positive: bool) -> float:
+    """doc[table][key] as a finite number (> 0, or >= 0), else a ModelError naming it."""
+    v = (doc.get(table) or {}).get(key)
+    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    if not ok or (v <= 0 if positive else v < 0):
+        want = "a finite number > 0" if positive else "a finite number >= 0"
+        raise ModelError(f"model of axis {axis!r}: {table}.{key} = {v!r} is not {want}",
+                         hint="pass the JSON that `machdr-cloud identify --json` prints")
+    return float(v)
+
+
 def drive_of(model_doc: dict, known: Known) -> Drive:
     """The Drive an identified model (the dict :meth:`AxisModel.as_dict` gives) stands for.
 
     With mt given the coupled model is rebuilt; with mt null the rigid-motor limit is used
-    (Mt·R² = MU0·Je, table from the groups K/Mt and Ct/Mt), as in the fit.
+    (Mt·R² = MU0·Je, table from the groups K/Mt and Ct/Mt), as in the fit. Every number is
+    checked (finite, positive; damping non-negative): a model file is outside input.
     """
-    p = model_doc.get("params") or {}
+    axis = model_doc.get("axis")
+    if not isinstance(model_doc.get("params"), dict):
+        raise ModelError(f"model of axis {axis!r} has no params table",
+                         hint="pass the JSON that `machdr-cloud identify --json` prints")
+    p = model_doc["params"]
     base = dict(kt=known.kt, r=known.r, current_loop_hz=known.current_loop_hz,
                 delay_s=known.delay_s)
-    try:
-        jm, bm = float(p["jm"]), float(p["bm"])
-    except (KeyError, TypeError, ValueError):
-        raise ModelError(f"model of axis {model_doc.get('axis')!r} has no numeric params.jm/bm",
-                         hint="pass the JSON that `machdr-cloud identify --json` prints") from None
+    jm, bm = (_number(model_doc, "params", "jm", axis, True),
+              _number(model_doc, "params", "bm", axis, False))
     if known.kind != "linear":
         return Drive(kind="rotary", jm=jm, bm=bm, **base)
-    if p.get("mt") is not None and p.get("k") is not None and p.get("ct") is not None:
-        return Drive(kind="linear", jm=jm, bm=bm, mt=float(p["mt"]), ct=float(p["ct"]),
-                     k=float(p["k"]), **base)
+    if all(p.get(k) is not None for k in ("mt", "ct", "k")):
+        mt, ct, k = (_number(model_doc, "params", n, axis, n != "ct") for n in ("mt", "ct", "k"))
+        return Drive(kind="linear", jm=jm, bm=bm, mt=mt, ct=ct, k=k, **base)
     g = model_doc.get("groups") or {}
     if g.get("k_mt") is None or g.get("ct_mt") is None:
-        raise ModelError(f"model of linear axis {model_doc.get('axis')!r} has neither mt/ct/k "
+        raise ModelError(f"model of linear axis {axis!r} has neither mt/ct/k "
                          "nor groups.k_mt/ct_mt", hint="identify it with a position-loop capture")
     r2 = known.r ** 2
     mt = MU0 * jm / r2
-    ct = float(g["ct_mt"]) * mt
+    ct = _number(model_doc, "groups", "ct_mt", axis, False) * mt
     return Drive(kind="linear", jm=jm - mt * r2, bm=bm - ct * r2, mt=mt, ct=ct,
-                 k=float(g["k_mt"]) * mt, **base)
+                 k=_number(model_doc, "groups", "k_mt", axis, True) * mt, **base)

@@ -9,6 +9,8 @@ import numpy as np
 
 from .errors import ConfigError
 
+HINT = "check [excitation] in agent.toml (see deploy/agent.toml) and the --duration-s given"
+
 
 @dataclass(frozen=True)
 class Chirp:
@@ -24,14 +26,16 @@ class Chirp:
     def check(self, fs_hz: float) -> None:
         """Raise ConfigError if the sweep cannot be sampled at ``fs_hz``."""
         if not 0 < self.f0_hz < self.f1_hz:
-            raise ConfigError(f"chirp needs 0 < f0_hz < f1_hz, got {self.f0_hz}, {self.f1_hz}")
+            raise ConfigError(f"chirp needs 0 < f0_hz < f1_hz, got {self.f0_hz}, {self.f1_hz}",
+                              hint=HINT)
         if self.f1_hz >= fs_hz / 2:
             raise ConfigError(f"chirp f1_hz {self.f1_hz} must be below half the sample rate "
-                              f"({fs_hz / 2:g} Hz)")
+                              f"({fs_hz / 2:g} Hz)", hint=HINT)
         if self.duration_s <= 0 or self.periods < 1 or self.amplitude <= 0:
-            raise ConfigError("chirp duration_s, amplitude and periods must be positive")
+            raise ConfigError("chirp duration_s, amplitude and periods must be positive", hint=HINT)
         if 2 * self.fade_s >= self.duration_s:
-            raise ConfigError("chirp fade_s must be shorter than half the duration")
+            raise ConfigError(f"chirp fade_s {self.fade_s:g} s must be shorter than half the "
+                              f"duration ({self.duration_s:g} s)", hint=HINT)
 
     def samples(self, fs_hz: float) -> int:
         return int(round(self.duration_s * fs_hz)) * self.periods

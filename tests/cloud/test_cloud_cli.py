@@ -105,4 +105,32 @@ def test_models_file_that_is_not_models(tmp_path):
     p = tmp_path / "m.json"
     p.write_text(json.dumps({"axis": "X"}))
     r = cli("tune", "--models", str(p))
-    assert r.returncode == 1 and "not a list of axis models" in r.stderr
+    assert r.returncode == 1 and "list of axis models" in r.stderr
+
+
+@pytest.mark.parametrize("change,msg", [
+    (lambda d: d[0]["params"].update(jm=-1.0), "params.jm = -1.0"),
+    (lambda d: d[0]["params"].update(k="abc"), "params.k = 'abc'"),
+    (lambda d: d[0]["params"].update(ct=float("nan")), "params.ct = nan"),
+    (lambda d: d[0].pop("params"), "no params table"),
+    (lambda d: d.clear(), "non-empty list"),
+])
+def test_a_models_file_with_bad_numbers_is_refused_naming_them(models, tmp_path, change, msg):
+    docs = json.loads(json.dumps(models[0]))
+    change(docs)
+    p = tmp_path / "m.json"
+    p.write_text(json.dumps(docs))
+    r = cli("tune", "--models", str(p), "--json")
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 1 and r.stdout == "" and len(lines) == 1 and msg in lines[0], r.stderr
+
+
+def test_captures_of_an_axis_the_machine_file_lacks_are_refused(captures, tmp_path):
+    from importlib import resources
+    text = resources.files("machdr.shared.machines").joinpath("mcu5x.toml").read_text()
+    cut = text[:text.index("[axes.X]")] + text[text.index("[axes.Y]"):]
+    cut = cut.replace('sync_groups = [["X", "Y", "Z", "A", "C"]]', 'sync_groups = [["Y", "Z", "A", "C"]]')
+    m = tmp_path / "m.toml"
+    m.write_text(cut)
+    r = cli("identify", captures[0], "--machine", str(m), "--json")
+    assert r.returncode == 1 and "axis X" in r.stderr and r.stdout == "", r.stderr
