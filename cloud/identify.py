@@ -605,14 +605,19 @@ def identify_axis(axis: str, known: Known, gains: Gains, frfs: dict[str, FRF],
         if xi - lo < 1e-4 * w or hi - xi < 1e-4 * w:
             phys = {"je": "jm", "be": "bm", "wn": "resonance", "zeta": "damping"}[name]
             side = "lower" if xi - lo < 1e-4 * w else "upper"
-            warnings.append(f"{phys} is on its {side} search bound "
-                            f"({'no viscous damping measurable' if name == 'be' else 'check the data'})")
-    for name, val in (("jm", der["je"]), ("bm", der["be"])):
-        s = err["je" if name == "jm" else "be"]
-        if val > 1e-6 * space.b_scale and s / val > 0.05:
-            warnings.append(f"{name} is poorly identifiable: ±{100 * s / val:.0f} % (1σ)")
-        elif val <= 1e-6 * space.b_scale and name == "bm":
+            if name == "be" and side == "lower":
+                warnings.append("bm is at the lower end of its search range: no viscous damping "
+                                "measurable (≈ 0)")
+            else:
+                warnings.append(f"{phys} is on its {side} search bound (check the data)")
+    for name, val in params.items():   # what is reported, with the stderr reported beside it
+        s = stderr.get(name)
+        if val is None or not s or (name == "mt" and mt_given):
+            continue
+        if name == "bm" and abs(val) <= 1e-6 * space.b_scale:
             warnings.append(f"bm is zero within ±{s:.3g} N·m·s/rad (1σ)")
+        elif s / abs(val) > 0.05:
+            warnings.append(f"{name} is poorly identifiable: ±{100 * s / abs(val):.0f} % (1σ)")
     if table:
         for name in ("k_mt", "ct_mt"):
             if err[name] / der[name] > 0.05:
