@@ -110,10 +110,7 @@ class CaptureWriter:
         self._channels: dict[str, int] = {}
         self._loops: dict[str, _LoopState] = {}
         self.finished = False
-        self._w.add_metadata("machdr.capture", {
-            "schema_version": str(meta.schema_version), "capture_id": meta.capture_id,
-            "machine_id": meta.machine_id, "axis": meta.axis, "loops": ",".join(meta.loops),
-            "meta_json": meta.model_dump_json()})
+        self._w.add_metadata("machdr.capture", _flat_meta(meta))
         self._put(META_TOPIC, CaptureMeta, meta, time_ns(), 0)
         self._w.flush()
 
@@ -317,6 +314,21 @@ def read(path: str | Path, *, recover: bool = False) -> Capture:
 
 _RECOVER_HINT = ("re-record the capture, or read what was recorded with "
                  "`machdr-agent inspect --recover FILE`")
+
+
+def _flat_meta(meta: CaptureMeta) -> dict[str, str]:
+    """The metadata record: the facts a generic MCAP tool shows, as flat strings, and the whole
+    CaptureMeta as JSON (MCAP metadata values are strings)."""
+    flat = {"schema_version": str(meta.schema_version), "capture_id": meta.capture_id,
+            "machine_id": meta.machine_id, "machine_name": meta.machine_name, "axis": meta.axis,
+            "axis_kind": meta.axis_kind, "loops": ",".join(meta.loops), "driver": meta.driver,
+            "sample_rate_hz": repr(float(meta.sample_rate_hz)),
+            "kpp": repr(float(meta.gains.kpp)), "kvp": repr(float(meta.gains.kvp)),
+            "kvi": repr(float(meta.gains.kvi)), "software_version": meta.software_version,
+            "created_utc": meta.created_utc}
+    for loop, ex in meta.excitation.items():
+        flat[f"excitation.{loop}"] = ex.model_dump_json()
+    return {**flat, "meta_json": meta.model_dump_json()}
 
 
 def _why(exc: Exception) -> str:

@@ -55,8 +55,15 @@ def test_mcap_library_reads_it_with_json_schemas(good):
             assert len(blk.command) <= 1000
             n += len(blk.command)
         assert n == len(recs[0])
-        names = {m.name for m in reader.iter_metadata()}
-        assert names == {"machdr.capture", "machdr.capture_end"}
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        assert set(meta) == {"machdr.capture", "machdr.capture_end"}
+        flat = meta["machdr.capture"]   # what a generic MCAP tool shows, without our reader
+        cap = capturefile.read(path)
+        assert flat["machine_id"] == cap.meta.machine_id and flat["axis"] == "Y"
+        assert float(flat["sample_rate_hz"]) == cap.meta.sample_rate_hz
+        assert float(flat["kvp"]) == cap.meta.gains.kvp and flat["driver"] == cap.meta.driver
+        assert json.loads(flat["excitation.velocity"]) == cap.meta.excitation["velocity"].model_dump(mode="json")
+        assert flat["software_version"] and flat["capture_id"] == cap.meta.capture_id
 
 
 def test_nan_survives_and_json_stays_standard(tmp_path):
