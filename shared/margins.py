@@ -107,9 +107,11 @@ def phase_crossings(L: np.ndarray) -> np.ndarray:
     an undamped pole at infinity, not through -1's axis: it is not a crossing.
     """
     a, b = L[..., :-1], L[..., 1:]
+    cross = (np.signbit(a.imag) != np.signbit(b.imag)) & (a.real + b.real < 0)
+    idx = np.nonzero(cross)            # few: test the turn only there
     with np.errstate(all="ignore"):
-        smooth = np.abs(np.angle(b / a)) < 0.5 * math.pi
-    return (np.signbit(a.imag) != np.signbit(b.imag)) & (a.real + b.real < 0) & smooth
+        cross[idx] = np.abs(np.angle(b[idx] / a[idx])) < 0.5 * math.pi
+    return cross
 
 
 def gain_margin(fn: Fn, w: np.ndarray, L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

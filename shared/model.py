@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields, replace
+from functools import cached_property
 from typing import Literal
 
 import numpy as np
@@ -58,9 +59,19 @@ class Drive:
         return replace(self, **kw)
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """Numeric fields as arrays with one trailing axis for frequency broadcasting."""
-        return {f.name: np.asarray(getattr(self, f.name), dtype=float)[..., None]
-                for f in fields(self) if f.name != "kind"}
+        """Numeric fields as arrays with one trailing axis for frequency broadcasting (read-only:
+        built once per Drive, which is frozen; the search evaluates one Drive thousands of times)."""
+        return self._arrays
+
+    @cached_property
+    def _arrays(self) -> dict[str, np.ndarray]:
+        out = {}
+        for f in fields(self):
+            if f.name != "kind":
+                a = np.array(getattr(self, f.name), dtype=float)[..., None]
+                a.flags.writeable = False
+                out[f.name] = a
+        return out
 
 
 @dataclass(frozen=True)
