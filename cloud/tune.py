@@ -41,7 +41,7 @@ GRID = 12          # points per gain of the first grid
 ZOOM = 7           # points per gain of each zoom level
 LEVELS = 6
 PER_DECADE = 46        # search grid density (points a decade from 0.2 Hz)
-FINE_PER_DECADE = 700  # density of the polish grid
+FINE_PER_DECADE = 400  # density of the polish grid (0.6 % steps; the peak is interpolated)
 BW_LEVEL = 10 ** (-3 / 20)   # bandwidth at exactly -3 dB, as python-control and shared.margins
 
 
@@ -520,7 +520,7 @@ def polish(d: Drive, box: Box, lim: Limits, g: Gains) -> Gains:
     """The largest Kpp near g.kpp meeting the position constraints on the dense grid.
 
     The search ranks candidates on a coarse grid (46 points a decade); here 57 Kpp values from
-    0.88× to 1.03× are checked on a dense one (700 a decade) at once, and if none holds (a sharp
+    0.88× to 1.03× are checked on a dense one (400 a decade) at once, and if none holds (a sharp
     mode the coarse grid misjudged) 60 more down to 0.2×; the final design is then evaluated
     exactly.
     """
