@@ -24,7 +24,7 @@ from machdr.agent.audit import AuditLog
 from machdr.shared import machine, topics, zconf
 from machdr.shared.machine import Gains
 from machdr.shared.recommendation import AxisModel, AxisRecommendation, LoopPrediction, Recommendation
-from testkit import cli, free_port, spawn, wait_for
+from testkit import agent_doc, cli, cloud_doc, free_port, spawn, toml_text, wait_for
 
 BIN = Path(sys.executable).parent
 MCU = machine.load("mcu5x")
@@ -36,37 +36,8 @@ class System:
         self.root, self.endpoint = root, endpoint
         self.agent_toml, self.cloud_toml = root / "agent.toml", root / "cloud.toml"
         self.state = root / "state"
-        self.agent_toml.write_text(f"""
-[agent]
-machine = "mcu5x"
-out_dir = "captures"
-spool_dir = "spool"
-[zenoh]
-connect = ["{endpoint}"]
-connect_timeout_ms = 3000
-[upload]
-ack_timeout_s = 3.0
-[daemon]
-state_dir = "state"
-policy = "auto"
-monitor_rate_hz = 200.0
-status_period_s = 0.5
-resend_period_s = 1.0
-verify_duration_s = 2.0
-[excitation.velocity]
-duration_s = 3.0
-[excitation.position]
-duration_s = 3.0
-""")
-        self.cloud_toml.write_text(f"""
-[cloud]
-data_dir = "cloud-data"
-[zenoh]
-listen = []
-connect = ["{endpoint}"]
-[monitor]
-summary_s = 1.0
-""")
+        self.agent_toml.write_text(toml_text(agent_doc(endpoint, verify_duration_s=2.0)))
+        self.cloud_toml.write_text(toml_text(cloud_doc(endpoint)))
         self.procs: dict[str, subprocess.Popen] = {}
 
     def start(self, name: str) -> None:

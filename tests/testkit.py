@@ -53,3 +53,42 @@ def spawn(root: Path, name: str, *args: str) -> subprocess.Popen:
     log = open(root / f"{name}.log", "ab")
     return subprocess.Popen([str(BIN / args[0]), *args[1:]], stdout=log,
                             stderr=subprocess.STDOUT, cwd=root)
+
+
+def toml_text(doc: dict) -> str:
+    """A TOML document from nested dicts of str/int/float/bool/list values (tables last)."""
+    def value(v) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        return repr(v)
+
+    def table(prefix: str, d: dict) -> list[str]:
+        lines = [f"[{prefix}]"] if prefix else []
+        lines += [f"{k} = {value(v)}" for k, v in d.items() if not isinstance(v, dict)]
+        for k, v in d.items():
+            if isinstance(v, dict):
+                lines += table(f"{prefix}.{k}" if prefix else k, v)
+        return lines
+    return "\n".join(table("", doc)) + "\n"
+
+
+def agent_doc(endpoint: str, *, duration_s: float = 3.0, **daemon) -> dict:
+    """An agent.toml for the simulated mcu5x on a test router: short sweeps, fast periods."""
+    return {"agent": {"machine": "mcu5x", "out_dir": "captures", "spool_dir": "spool"},
+            "zenoh": {"connect": [endpoint], "connect_timeout_ms": 3000},
+            "upload": {"ack_timeout_s": 3.0},
+            "daemon": {"state_dir": "state", "policy": "auto", "monitor_rate_hz": 200.0,
+                       "status_period_s": 0.5, "resend_period_s": 1.0, **daemon},
+            "excitation": {"velocity": {"duration_s": duration_s},
+                           "position": {"duration_s": duration_s}}}
+
+
+def cloud_doc(endpoint: str, *, summary_s: float = 1.0, **cloud) -> dict:
+    """A cloud.toml that joins a test router as a client (the router is the test's)."""
+    return {"cloud": {"data_dir": "cloud-data", **cloud},
+            "zenoh": {"listen": [], "connect": [endpoint]},
+            "monitor": {"summary_s": summary_s}}

@@ -50,44 +50,12 @@ class System:
         self.state = root / "state"
         self.data = root / "cloud-data"
         self.cloud_toml, self.agent_toml = root / "cloud.toml", root / "agent.toml"
-        self.cloud_toml.write_text(f"""
-[cloud]
-data_dir = "cloud-data"
-[zenoh]
-listen = []
-connect = ["{endpoint}"]
-[monitor]
-summary_s = 1.0
-[http]
-enabled = true
-host = "127.0.0.1"
-port = {self.port}
-token = "{TOKEN}"
-max_request_bytes = {MAX_BODY}
-""")
-        self.agent_toml.write_text(f"""
-[agent]
-machine = "mcu5x"
-out_dir = "captures"
-spool_dir = "spool"
-[zenoh]
-connect = ["{endpoint}"]
-connect_timeout_ms = 3000
-[upload]
-ack_timeout_s = 3.0
-[daemon]
-state_dir = "state"
-policy = "manual"
-monitor_rate_hz = 200.0
-monitor_block_s = 0.05
-status_period_s = 0.5
-resend_period_s = 1.0
-verify = false
-[excitation.velocity]
-duration_s = 3.0
-[excitation.position]
-duration_s = 3.0
-""")
+        doc = testkit.cloud_doc(endpoint)
+        doc["http"] = {"enabled": True, "host": "127.0.0.1", "port": self.port, "token": TOKEN,
+                       "max_request_bytes": MAX_BODY}
+        self.cloud_toml.write_text(testkit.toml_text(doc))
+        self.agent_toml.write_text(testkit.toml_text(testkit.agent_doc(
+            endpoint, policy="manual", monitor_block_s=0.05, verify=False)))
         self.procs: dict[str, subprocess.Popen] = {}
 
     def start(self, name: str) -> None:

@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 
 import pytest
-from testkit import free_port, spawn, wait_for
+from testkit import agent_doc, cloud_doc, free_port, spawn, toml_text, wait_for
 
 BIN = Path(sys.executable).parent
 MACHINES = Path(__file__).resolve().parents[2] / "shared" / "machines"
@@ -71,45 +71,15 @@ class Rig:
         solo = (MACHINES / "mcu5x.toml").read_text()
         (root / "mcu5x-solo.toml").write_text(
             re.sub(r"(?m)^sync_groups = .*$", "sync_groups = []", solo))
-        self.agent_toml.write_text(f"""
-[agent]
-machine = "mcu5x"
-out_dir = "{out_dir}"
-spool_dir = "{spool_dir}"
-[zenoh]
-connect = ["{self.endpoint}"]
-connect_timeout_ms = 3000
-[upload]
-ack_timeout_s = 2.0
-match_timeout_s = 1.0
-[daemon]
-state_dir = "state"
-policy = "{policy}"
-verify = false
-monitor_rate_hz = 200.0
-monitor_block_s = 0.02
-status_period_s = 0.5
-resend_period_s = 0.5
-lease_ms = 1000
-[excitation.velocity]
-duration_s = 2.0
-[excitation.position]
-duration_s = 2.0
-{agent_extra}
-""")
-        self.cloud_toml.write_text(f"""
-[cloud]
-data_dir = "{data_dir}"
-[zenoh]
-listen = []
-connect = ["{self.endpoint}"]
-lease_ms = 1000
-[monitor]
-summary_s = 0.5
-[machines.mcu5x]
-file = "mcu5x-solo.toml"
-{cloud_extra}
-""")
+        doc = agent_doc(self.endpoint, duration_s=2.0, policy=policy, verify=False,
+                        monitor_block_s=0.02, resend_period_s=0.5, lease_ms=1000)
+        doc["agent"].update(out_dir=out_dir, spool_dir=spool_dir)
+        doc["upload"].update(ack_timeout_s=2.0, match_timeout_s=1.0)
+        self.agent_toml.write_text(toml_text(doc) + agent_extra + "\n")
+        doc = cloud_doc(self.endpoint, summary_s=0.5, data_dir=data_dir)
+        doc["zenoh"]["lease_ms"] = 1000
+        doc["machines"] = {"mcu5x": {"file": "mcu5x-solo.toml"}}
+        self.cloud_toml.write_text(toml_text(doc) + cloud_extra + "\n")
         self.procs: dict[str, subprocess.Popen] = {}
 
     # --- processes ------------------------------------------------------------------------
