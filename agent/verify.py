@@ -19,16 +19,22 @@ from machdr.shared.recommendation import Recommendation
 from . import capture as cap
 
 
-def compare(rec_axis, recording, start: float, tol_db: float, min_coherence: float = 0.9) -> dict:
-    """Max |measured − predicted| (dB) of x/x_ref over the trusted band of one axis."""
+def compare(rec_axis, recording, start: float, tol_db: float, min_coherence: float = 0.9,
+            f0_hz: float = 1.0, f1_hz: float | None = None) -> dict:
+    """Max |measured − predicted| (dB) of x/x_ref over the trusted band of one axis.
+
+    The band: inside the sweep ``f0_hz``…``f1_hz`` by 20 % (its faded ends excite little), up to
+    10× the predicted bandwidth — below it the closed loop is ~1 whatever the plant, above it the
+    velocity loop and the table mode show, which is where a wrong model differs — and below fs/15,
+    as the identification's fit band. The FRF is the unwindowed sweep estimate, as there.
+    """
     g = rec_axis.after
     gp = ModelGains(kpp=g.kpp, kvp=g.kvp, kvi=g.kvi)
-    pred_bw = model_bw(rec_axis)
     fs = recording.sample_rate_hz
-    # up to 10x the bandwidth: below it the closed loop is ~1 whatever the plant, above it the
-    # velocity loop and the table mode show, which is where a wrong model differs
-    f = np.geomspace(1.0, max(2.0, min(10 * pred_bw, 0.2 * fs)), 80)
-    est = frf.h1(recording.command, np.asarray(recording.position) - start, fs, f)
+    lo = 1.2 * f0_hz
+    hi = min(10 * model_bw(rec_axis), (f1_hz or 0.4 * fs) / 1.2, fs / 15)
+    f = np.geomspace(lo, max(hi, 2 * lo), 80)
+    est = frf.sweep_h1(recording.command, np.asarray(recording.position) - start, fs, f)
     ok = est.coherence >= min_coherence
     if ok.sum() < 5:
         return {"axis": rec_axis.axis, "ok": False, "max_error_db": None,
@@ -60,8 +66,9 @@ def verify_applied(driver, machine, cfg, rec: Recommendation, out_dir, machine_i
             results.append({"axis": ra.axis, "ok": False, "reason": f"capture aborted: {res.reason}"})
             continue
         c = capturefile.read(res.path)
+        ex = c.meta.excitation["position"]
         results.append(compare(ra, c.recordings["position"], c.meta.start_position,
-                               d.verify_tolerance_db))
+                               d.verify_tolerance_db, f0_hz=ex.f0_hz, f1_hz=ex.f1_hz))
     ok = all(r["ok"] for r in results)
     summary = "; ".join(f"{r['axis']}: " + (f"max {r['max_error_db']:.2f} dB" if r.get("max_error_db")
                                              is not None else r.get("reason", "")) for r in results)

@@ -175,7 +175,9 @@ def tune_machine(machine: Machine, models: list[dict] | None = None, method: str
         d, info = plants[name]
         t = machine.tuning_for(name)
         before = _before(machine, name, info)
-        box = tune.Box.of(machine.axes[name], t, before)
+        # bounds from the machine file's gains, as the agent checks them (bounds relative to
+        # the current gains would ratchet: each retune could move them another step)
+        box = tune.Box.of(machine.axes[name], t, machine.axes[name].gains)
         if max_step_ratio:
             box = box.within_step(before, max_step_ratio)
         return d, box, tune.tune_axis(d, box, tune.Limits.from_tuning(t)), before, info

@@ -27,7 +27,7 @@ from scipy.optimize import least_squares
 from machdr.shared import margins, model
 from machdr.shared.driver import Recording
 from machdr.shared.errors import ModelError
-from machdr.shared.frf import FRF, band_average
+from machdr.shared.frf import FRF, sweep_h1
 from machdr.shared.model import Drive, Gains
 
 from . import pso as popt
@@ -144,23 +144,6 @@ def check_recording(rec: Recording, current_limit_a: float | None = None) -> Non
                                         hint="re-record with a smaller amplitude")
 
 
-def spectra(u: np.ndarray, y: np.ndarray, periods: int = 1) -> tuple[np.ndarray, ...]:
-    """Per-bin S_uu, S_yy, S_uy of a transient-complete or periodic sweep, without a window.
-
-    A chirp with fade in/out that starts and ends at rest needs no window: the DFT of the whole
-    record (or of each period, summed) is exact, so the band edges carry no leakage bias (a Hann
-    window over a sweep weights its first and last frequencies by almost nothing).
-    """
-    n = u.size // periods
-    suu = syy = 0.0
-    suy = 0.0j
-    for i in range(periods):
-        us, ys = u[i * n:(i + 1) * n], y[i * n:(i + 1) * n]
-        U, Y = np.fft.rfft(us - us.mean()), np.fft.rfft(ys - ys.mean())
-        suu, syy, suy = suu + np.abs(U) ** 2, syy + np.abs(Y) ** 2, suy + np.conj(U) * Y
-    return np.asarray(suu), np.asarray(syy), np.asarray(suy), n
-
-
 def fit_band_hz(f0_hz: float, f1_hz: float | None, fs_hz: float) -> tuple[float, float]:
     """Frequencies the fit uses: inside the sweep by 20 % and below fs/15.
 
@@ -175,8 +158,8 @@ def frf_of(rec: Recording, f0_hz: float = 1.0, f1_hz: float | None = None, point
            current_limit_a: float | None = None, periods: int = 1) -> FRF:
     """FRF of one recording: θ'/ω_cmd (velocity loop) or x/x_ref (position loop).
 
-    H1 = S_uy/S_uu with coherence, from the unwindowed sweep spectra (:func:`spectra`) summed over
-    log-spaced bands by :func:`machdr.shared.frf.band_average`, on the fit band of the sweep.
+    H1 = S_uy/S_uu with coherence, from the unwindowed sweep spectra summed over log-spaced
+    bands (:func:`machdr.shared.frf.sweep_h1`), on the fit band of the sweep.
     """
     check_recording(rec, current_limit_a)
     fs = rec.sample_rate_hz
@@ -186,9 +169,7 @@ def frf_of(rec: Recording, f0_hz: float = 1.0, f1_hz: float | None = None, point
         raise IdentificationRefused(f"{rec.axis} {rec.loop} loop: the sweep {f0_hz:g}-"
                                     f"{f1_hz or 0.4 * fs:g} Hz leaves no band to fit")
     periods = max(int(periods), 1) if rec.command.size % max(int(periods), 1) == 0 else 1
-    suu, syy, suy, n = spectra(np.asarray(rec.command, float), np.asarray(out, float), periods)
-    fb = np.fft.rfftfreq(n, 1.0 / fs)
-    return band_average(fb, suu, syy, suy, np.geomspace(lo, hi, points))
+    return sweep_h1(rec.command, out, fs, np.geomspace(lo, hi, points), periods)
 
 
 # --- the parametrised model ---------------------------------------------------------------------

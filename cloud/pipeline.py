@@ -87,26 +87,32 @@ class Pipeline:
 
     def drift(self, old: dict | None, new: dict) -> dict:
         """Relative change of the identifiable groups since the last model (paper: 'stiffness
-        has changed'); flagged beyond ``tuning.drift_threshold``."""
+        has changed'); flagged beyond ``tuning.drift_threshold`` and beyond 3σ of the two
+        estimates together (a noisy Bm moving 8 % at ±12 % is not drift)."""
         if not old:
             return {}
-        changes = {}
-        for key in ("jm", "bm"):   # skip a parameter that is zero within its uncertainty (C's Bm)
-            a, b = old["params"].get(key), new["params"].get(key)
-            sa, sb = (old.get("stderr") or {}).get(key) or 0.0, (new.get("stderr") or {}).get(key) or 0.0
-            if a and b and a > 3 * sa and b > 3 * sb:
-                changes[key] = b / a - 1
-        for key in ("k_mt", "ct_mt"):   # the identifiable table groups K/Mt, Ct/Mt
-            a, b = (old.get("groups") or {}).get(key), (new.get("groups") or {}).get(key)
-            if a and b is not None:
-                changes[key] = b / a - 1
+        changes, sigma = {}, {}
+        pairs = [(k, old["params"].get(k), new["params"].get(k),
+                  (old.get("stderr") or {}).get(k), (new.get("stderr") or {}).get(k))
+                 for k in ("jm", "bm")]
+        og, ng = old.get("groups") or {}, new.get("groups") or {}
+        pairs += [(k, og.get(k), ng.get(k), og.get(f"{k}_stderr"), ng.get(f"{k}_stderr"))
+                  for k in ("k_mt", "ct_mt")]   # the identifiable table groups K/Mt, Ct/Mt
+        for key, a, b, sa, sb in pairs:
+            sa, sb = sa or 0.0, sb or 0.0
+            if not (a and b) or a <= 3 * sa or b <= 3 * sb:   # zero within its uncertainty
+                continue
+            changes[key] = b / a - 1
+            sigma[key] = (b / a) * math.hypot(sa / a, sb / b)
         if not changes:
             return {}
-        worst = max(changes, key=lambda k: abs(changes[k]))
-        flag = abs(changes[worst]) > self.cfg.tuning.drift_threshold
+        real = {k: v for k, v in changes.items() if abs(v) > 3 * sigma[k]}
+        worst = max(real or changes, key=lambda k: abs(changes[k]))
+        flag = bool(real) and abs(changes[worst]) > self.cfg.tuning.drift_threshold
         word = "down" if changes[worst] < 0 else "up"
-        return {"flag": flag, "changes": changes,
-                "message": f"{worst} {word} {abs(changes[worst]) * 100:.1f} % since the last model"}
+        return {"flag": flag, "changes": changes, "sigma": sigma,
+                "message": f"{worst} {word} {abs(changes[worst]) * 100:.1f} % "
+                           f"(±{sigma[worst] * 100:.1f} %, 1σ) since the last model"}
 
     # --- tuning ---------------------------------------------------------------------------
     def group_of(self, machine: Machine, axis: str) -> list[str]:
@@ -127,7 +133,11 @@ class Pipeline:
         if done and done[-1]["payload"].get("_model_ids") == ids:
             return None   # nothing new since the last recommendation of this group
         sub = _subset(m, group)
-        doc = engine.tune_machine(sub, models=[latest[a]["model"] for a in group],
+        changes = self.store.changes(machine_id)
+        models = [{**latest[a]["model"], "gains": current_gains(latest[a]["model"].get("gains"),
+                                                                 [c for c in changes if c["axis"] == a])}
+                  for a in group]
+        doc = engine.tune_machine(sub, models=models,
                                   method=self.cfg.tuning.method, verify=True, circle=True,
                                   max_step_ratio=self.cfg.tuning.max_step_ratio)
         reason = "; ".join(f"{a}: {latest[a]['drift']['message']}" for a in group
@@ -159,6 +169,29 @@ class Pipeline:
         return Recommendation(rec_id=uuid.uuid4().hex, machine_id=m.id, seq=seq,
                               created_utc=dt.datetime.now(dt.timezone.utc).isoformat(),
                               reason=reason, method=doc.get("method", ""), groups=groups, axes=axes)
+
+
+def current_gains(captured: dict | None, changes: list[dict]) -> dict | None:
+    """The axis's gains now: from those its model was captured at, followed through the agent's
+    reported changes in order (applied: before -> after; rolled back: -> the restored set).
+
+    Clock-free: a change counts when its "before" is the set we have got to, so a model captured
+    before two applies ends at the second one's "after", and one captured after them stays put.
+    """
+    now = dict(captured) if isinstance(captured, dict) else None
+    for c in changes:
+        b, a = c.get("before"), c.get("after")
+        if c.get("action") in ("applied", "rolled_back") and isinstance(a, dict) and \
+                isinstance(b, dict) and now is not None and _same(b, now):
+            now = {k: float(a[k]) for k in ("kpp", "kvp", "kvi")}
+    return now
+
+
+def _same(a: dict, b: dict) -> bool:
+    try:
+        return all(math.isclose(float(a[k]), float(b[k]), rel_tol=1e-9) for k in ("kpp", "kvp", "kvi"))
+    except (KeyError, TypeError, ValueError):
+        return False
 
 
 def _finite(d: dict) -> dict:

@@ -75,7 +75,8 @@ class Box:
 
     @classmethod
     def of(cls, axis, tuning, current) -> "Box":
-        """``axis.bounds`` where given, else ``tuning.gain_range`` × the current gains."""
+        """``axis.bounds`` where given, else ``tuning.gain_range`` × ``current`` (the engine
+        passes the machine file's gains, as the agent's check does)."""
         lo, hi = tuning.gain_range
         out = {}
         for name in ("kpp", "kvp", "kvi"):

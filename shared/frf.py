@@ -70,6 +70,30 @@ def spectra(u: np.ndarray, y: np.ndarray, nseg: int) -> tuple[np.ndarray, ...]:
     return np.asarray(suu), np.asarray(syy), np.asarray(suy)
 
 
+def sweep_spectra(u: np.ndarray, y: np.ndarray, periods: int = 1) -> tuple[np.ndarray, ...]:
+    """Per-bin S_uu, S_yy, S_uy of a transient-complete or periodic sweep, without a window,
+    and the bins' record length.
+
+    A chirp with fade in/out that starts and ends at rest needs no window: the DFT of the whole
+    record (or of each period, summed) is exact, so the band edges carry no leakage bias (a Hann
+    window over a sweep weights its first and last frequencies by almost nothing).
+    """
+    n = u.size // periods
+    suu = syy = 0.0
+    suy = 0.0j
+    for i in range(periods):
+        us, ys = u[i * n:(i + 1) * n], y[i * n:(i + 1) * n]
+        U, Y = np.fft.rfft(us - us.mean()), np.fft.rfft(ys - ys.mean())
+        suu, syy, suy = suu + np.abs(U) ** 2, syy + np.abs(Y) ** 2, suy + np.conj(U) * Y
+    return np.asarray(suu), np.asarray(syy), np.asarray(suy), n
+
+
+def sweep_h1(u, y, fs_hz: float, freq_hz: np.ndarray, periods: int = 1) -> FRF:
+    """H1 of a recorded sweep (:func:`sweep_spectra`) summed over log bands on ``freq_hz``."""
+    suu, syy, suy, n = sweep_spectra(np.asarray(u, float), np.asarray(y, float), periods)
+    return band_average(np.fft.rfftfreq(n, 1.0 / fs_hz), suu, syy, suy, np.asarray(freq_hz, float))
+
+
 def h1(u, y, fs_hz: float, freq_hz: np.ndarray | None = None, *, segment_s: float | None = None,
        fmin_hz: float = 1.0, fmax_hz: float | None = None, points: int = 200) -> FRF:
     """H1 estimate of y/u on a log grid (``freq_hz``, or ``points`` from fmin to fmax).
