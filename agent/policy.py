@@ -1,7 +1,8 @@
 """The agent's own check of a recommendation, before any gain reaches the drive.
 
-Independent of the cloud's tuner: bounds from the agent's machine file, a maximum change per step,
-and the margins recomputed here from the model the recommendation carries. A recommendation
+Independent of the cloud's tuner: the "before" gains must be the axis's gains now, bounds from
+the agent's machine file, a maximum change per step, and the margins recomputed here from the
+model the recommendation carries. A recommendation
 passes only if every axis passes (a sync group is applied whole or not at all).
 """
 
@@ -45,10 +46,22 @@ def check_axis(machine: Machine, rec: AxisRecommendation, current: Gains,
     """Reasons this axis's recommendation is refused (empty: it passes)."""
     if rec.axis not in machine.axes:
         return [f"axis {rec.axis} is not on machine {machine.id}"]
-    reasons = _bounds(machine, rec) + _steps(rec, current, policy)
+    reasons = _stale(rec, current) + _bounds(machine, rec) + _steps(rec, current, policy)
     if rec.model.kind != machine.axes[rec.axis].kind:
         reasons.append(f"{rec.axis}: model kind {rec.model.kind} does not match the machine")
     return reasons or _margins(machine, rec, policy)
+
+
+def _stale(rec: AxisRecommendation, current: Gains) -> list[str]:
+    """A recommendation computed from other gains than the axis has is stale: its predictions
+    and its step were for another starting point."""
+    off = [g for g in GAINS if not math.isclose(float(getattr(rec.before, g)),
+                                                float(getattr(current, g)), rel_tol=1e-3)]
+    if not off:
+        return []
+    pair = ", ".join(f"{g} {float(getattr(rec.before, g)):g} vs {float(getattr(current, g)):g}"
+                     for g in off)
+    return [f"{rec.axis}: computed from other gains than the axis has ({pair}); capture again"]
 
 
 def _bounds(machine: Machine, rec: AxisRecommendation) -> list[str]:

@@ -61,6 +61,15 @@ def test_wrong_machine_and_unstable_model_are_refused():
     assert any("unstable" in r for r in check(MCU, wild, current(), Policy())["X"])
 
 
+def test_a_recommendation_computed_from_other_gains_is_stale():
+    """The cloud tuned from the file's gains, but the axis has been changed since."""
+    now = current()
+    now["X"] = scaled("X", 1.1)
+    out = check(MCU, rec_for({"X": scaled("X", 1.2)}), now, Policy())
+    assert "X" in out and any("other gains than the axis has" in r and "kpp 48 vs 52.8" in r
+                              for r in out["X"]), out
+
+
 def test_bounds_default_to_gain_range_of_the_file():
     lo, hi = bounds(MCU, "Y")["kpp"]
     assert (lo, hi) == pytest.approx((0.2 * 32.0, 5.0 * 32.0))
