@@ -36,6 +36,15 @@ from .recommendations import Recommendations
 from .spool import Spool
 
 log = logging.getLogger("machdr.agent")
+
+
+def _log_entry(e) -> None:
+    """One journal line per audit entry, so the daemon's log tells what it did to the machine."""
+    g = lambda x: "" if not x else "/".join(f"{x[k]:.4g}" for k in ("kpp", "kvp", "kvi"))  # noqa: E731
+    gains = f" {g(e.before)} -> {g(e.after)}" if e.after else ""
+    log.info("audit %s%s%s%s%s", e.action, f" {e.axis}" if e.axis else "",
+             f" rec {e.rec_id[:12]}" if e.rec_id else "", gains,
+             f": {e.reason}" if e.reason else "")
 JSON = zenoh.Encoding.APPLICATION_JSON
 
 
@@ -92,8 +101,17 @@ class Agent:
     def record(self, action: str, **kw):
         """Write an audit entry (durably, first) and publish it; the outbox re-sends later."""
         e = self.audit.append(action, **kw)
+        _log_entry(e)
         self.publish_audit(e)
         return e
+
+    def announce(self, change_ids) -> None:
+        """Log and publish entries another module wrote to the audit log (apply, rollback)."""
+        for cid in change_ids:
+            e = self.audit.get(cid)
+            if e:
+                _log_entry(e)
+                self.publish_audit(e)
 
     def publish_audit(self, e) -> None:
         s = self.z.session

@@ -138,10 +138,7 @@ class Control:
                                    action="rolled_back")
         finally:
             a.drv.busy = False
-        for cid in res.change_ids:
-            e = a.audit.get(cid)
-            if e:
-                a.publish_audit(e)
+        a.announce(res.change_ids)
         if not res.applied:
             raise MachdrError(f"rollback failed: {res.reason}")
         self.presence.publish()

@@ -144,10 +144,7 @@ class Recommendations:
                                    reason=reason)
         finally:
             a.drv.busy = False
-        for cid in res.change_ids:
-            e = a.audit.get(cid)
-            if e:
-                a.publish_audit(e)
+        a.announce(res.change_ids)
         (a.pending_dir / f"{rec.rec_id}.json").unlink(missing_ok=True)
         if not res.applied:
             return {"status": "failed", "reason": res.reason}
@@ -178,10 +175,7 @@ class Recommendations:
                                    reason=f"verification failed: {report['summary']}")
         finally:
             a.drv.busy = False
-        for cid in ids:
-            e = a.audit.get(cid)
-            if e:
-                a.publish_audit(e)
+        a.announce(ids)
         return report
 
     async def close(self) -> None:
