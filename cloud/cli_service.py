@@ -103,11 +103,12 @@ def history(machine_id: Annotated[str, typer.Argument(help="Machine id, e.g. mcu
     if json_:
         emit_json(events)
         return
+    width = max((len(str(e["id"])) for e in events), default=0)   # whole ids: they must be told apart
     for e in events:
         t = dt.datetime.fromtimestamp(e["at"] or 0, dt.timezone.utc).strftime("%Y-%m-%d %H:%M:%S")
         det = e.get("detail") or {}
         extra = det.get("reason") or det.get("status") or ""
-        typer.echo(f"{t}  {e['kind']:14} {e.get('axis') or '-':2} {str(e['id'])[:28]:28} {extra}")
+        typer.echo(f"{t}  {e['kind']:14} {e.get('axis') or '-':2} {str(e['id']):{width}} {extra}")
 
 
 def register(app: typer.Typer) -> None:
