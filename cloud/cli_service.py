@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
+import sys
 import time
 from pathlib import Path
 from typing import Annotated, Optional
@@ -67,9 +68,13 @@ def monitor(machine: Annotated[Optional[str], typer.Option("--machine", help="On
                 time.sleep(duration_s)
                 emit_json(fleet.snapshot())
                 return
+            from rich.console import Console
             from rich.live import Live
             end = time.monotonic() + (duration_s or float("inf"))
-            with Live(render(fleet.snapshot()), refresh_per_second=4, screen=False) as live:
+            # into a file or pipe rich would assume 80 columns and cut every cell to "ga…"
+            console = Console() if sys.stdout.isatty() else Console(width=200)
+            with Live(render(fleet.snapshot()), refresh_per_second=4, screen=False,
+                      console=console) as live:
                 while time.monotonic() < end:
                     time.sleep(0.25)
                     live.update(render(fleet.snapshot()))

@@ -133,10 +133,10 @@ class Fleet:
 def render(snap: dict):
     """A rich Table of the snapshot."""
     from rich.table import Table
-    t = Table(title=f"Machine Dr. fleet — {time.strftime('%H:%M:%S')}", expand=True)
+    t = Table(title=f"Machine Dr. fleet — {time.strftime('%H:%M:%S')}")
     for col in ("machine", "alive", "axis", "state", "FE rms µm", "FE max µm", "I rms A",
                 "Kpp", "Kvp", "Kvi", "last capture", "last rec", "applied"):
-        t.add_column(col)
+        t.add_column(col, overflow="fold")   # a narrow terminal wraps, never hides
     for mid, m in snap["machines"].items():
         axes = m["axes"] or {a: {} for a in m["gains"]}
         for i, (ax, v) in enumerate(sorted(axes.items())):
