@@ -14,7 +14,8 @@ import typer
 from machdr.shared.clitools import debug_option, emit_json, main_of, set_debug
 from machdr.shared.errors import SafetyAbort
 
-app = typer.Typer(no_args_is_help=True, add_completion=False, help="Machine Dr. edge agent.")
+app = typer.Typer(no_args_is_help=True, add_completion=False, rich_markup_mode="markdown",
+                  help="Machine Dr. edge agent.")  # markdown: "[daemon] x" is not a rich tag
 
 
 class LoopOpt(str, Enum):

@@ -12,7 +12,8 @@ import typer
 from machdr.shared.clitools import debug_option, emit_json, main_of, set_debug
 from machdr.shared.errors import ConfigError, UsageError
 
-app = typer.Typer(no_args_is_help=True, add_completion=False, help="Machine Dr. cloud service.")
+app = typer.Typer(no_args_is_help=True, add_completion=False, rich_markup_mode="markdown",
+                  help="Machine Dr. cloud service.")  # markdown: "[http] token" is not a rich tag
 
 MachineOpt = Annotated[str, typer.Option("--machine", "-m",
                                          help="Machine TOML file or built-in name (mcu5x).")]

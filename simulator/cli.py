@@ -20,7 +20,7 @@ from machdr.shared.errors import ConfigError, UsageError
 
 # tnc640/trajectory pull in numba; imported inside the commands that need them
 
-app = typer.Typer(no_args_is_help=True, add_completion=False,
+app = typer.Typer(no_args_is_help=True, add_completion=False, rich_markup_mode="markdown",
                   help="The virtual MCU-5X / any machine file: analytic FRFs, margins, trajectory tests.")
 
 MachineOpt = Annotated[str, typer.Option("--machine", "-m",

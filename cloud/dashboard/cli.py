@@ -66,7 +66,7 @@ def register(app: typer.Typer) -> None:
 
 def main() -> None:   # `python -m machdr.cloud.dashboard.cli` before the command is registered
     from machdr.shared.clitools import main_of
-    app = typer.Typer(add_completion=False)
+    app = typer.Typer(add_completion=False, rich_markup_mode="markdown")
     register(app)
 
     @app.callback()
