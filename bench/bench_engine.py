@@ -120,6 +120,9 @@ def control_per_candidate(d: Drive, n: int = 20) -> float:
     return (time.perf_counter() - t0) / n
 
 
+RUNS = 5
+
+
 def main() -> bool:
     from machdr.cloud import engine, tune
     ok = True
@@ -157,7 +160,7 @@ def main() -> bool:
 
     # --- speed: identification of all axes + synchronised tuning -------------------------------
     times = []
-    for _ in range(3):
+    for _ in range(RUNS):   # the least of several runs: what the code costs on a quiet host
         t0 = time.perf_counter()
         refused = []
         models = engine.identify_captures(m, caps, refused=refused)
@@ -170,8 +173,10 @@ def main() -> bool:
         t2 = time.perf_counter()
         times.append((t1 - t0, t2 - t1, t2 - t0))
     ti, tt, tw = min(times, key=lambda x: x[2])
+    median = sorted(x[2] for x in times)[len(times) // 2]
     print(f"wall: identification {ti:.3f} s + tuning {tt:.3f} s = {tw:.3f} s "
-          f"(best of 3; target < {TARGET['wall_s']} s; refused axes tuned on the machine plant)")
+          f"(best of {RUNS}, median {median:.3f} s; target < {TARGET['wall_s']} s; refused axes "
+          "tuned on the machine plant)")
     if tw > TARGET["wall_s"]:
         print("  TARGET MISSED: wall time")
         ok = False
