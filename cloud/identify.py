@@ -562,6 +562,7 @@ def identify_axis(axis: str, known: Known, gains: Gains, frfs: dict[str, FRF],
     mt_fitted = linear and table and not mt_given and err["mu"] < MU_TRUST * der["mu"]
     if table and (mt_given or mt_fitted):
         params = {k: der[k] for k in ("jm", "bm", "mt", "ct", "k")}
+        params["bm"] = max(der["bm"], 0.0)   # Be − Ct·R² < 0 is within its error: no motor damping
         stderr = {k: err[k] for k in ("jm", "bm", "mt", "ct", "k")}
         if mt_given:
             stderr["mt"] = 0.0
@@ -616,8 +617,8 @@ def identify_axis(axis: str, known: Known, gains: Gains, frfs: dict[str, FRF],
                             f"(Mt·R²/Je = {der['mu']:.3g} ± {err['mu']:.2g}); give --mass-kg "
                             "for K and Ct you can rely on")
         if (mt_given or mt_fitted) and der["bm"] < 0:
-            warnings.append("bm came out negative: Ct·R² exceeds the effective damping; "
-                            "check the given table mass")
+            warnings.append(f"bm came out negative ({der['bm']:.3g}): Ct·R² exceeds the effective "
+                            "damping; reported as 0 — check the given table mass")
     elif linear:
         warnings.append("no position-loop capture: the table (K, Ct) is not identified")
     if abs(dtau) > max(0.2 * known.delay_s, 20e-6):

@@ -332,14 +332,18 @@ def evaluate(d: Drive, box: Box, lim: Limits, kvp, kvi, bw_target_hz: float | No
     return Population(kvp, kvi, kpp, vel, pos, kmax, _violations(lim, vel, pos))
 
 
+FLOOR = -1e9   # zoom scores above it are allowed candidates; below, not allowed
+
+
 def _toward(pop: Population, ok: np.ndarray, value: np.ndarray, names=CONSTRAINTS,
             off=0.0) -> np.ndarray:
-    """A zoom score: ``value`` where ``ok``, else below every allowed value by the total scaled
-    violation (plus ``off``), so that a zoom from a grid with no allowed point still walks
+    """A zoom score: ``value`` where ``ok`` (and not NaN), else below :data:`FLOOR` by the total
+    scaled violation (plus ``off``), so that a zoom from a grid with no allowed point still walks
     towards the allowed region, which may be smaller than one grid cell."""
     miss = sum(np.maximum(pop.viol[k], 0.0) / _SCALE[k] for k in names) + off
+    good = ok & ~np.isnan(value)
     with np.errstate(invalid="ignore"):
-        return np.where(ok, np.nan_to_num(value, nan=-np.inf), -1e9 - np.nan_to_num(miss, nan=np.inf))
+        return np.where(good, value, FLOOR - 1.0 - np.nan_to_num(miss, nan=np.inf))
 
 
 def _feasible(pop: Population, names=CONSTRAINTS) -> np.ndarray:
@@ -546,7 +550,7 @@ def joint(d: Drive, box: Box, lim: Limits, start=None) -> tuple[Gains | None, in
     """Maximise BWpos over (Kvp, Kvi, Kpp) under every constraint; None if infeasible."""
     score = lambda p: _toward(p, _feasible(p), p.pos.bw_hz)  # noqa: E731
     pop, i, n = _zoom(d, box, lim, score, start=start)
-    return (_pick(pop, i) if _feasible(pop)[i] else None), n
+    return (_pick(pop, i) if score(pop)[i] > FLOOR else None), n
 
 
 def two_step(d: Drive, box: Box, lim: Limits, start=None) -> tuple[Gains | None, int]:
@@ -554,7 +558,7 @@ def two_step(d: Drive, box: Box, lim: Limits, start=None) -> tuple[Gains | None,
     vel_c = [c for c in CONSTRAINTS if c.startswith("vel")]
     score = lambda p: _toward(p, _feasible(p, vel_c), p.vel.bw_hz, vel_c)  # noqa: E731
     pop, i, n = _zoom(d, box, lim, score, start=start)
-    if not _feasible(pop, vel_c)[i]:
+    if not score(pop)[i] > FLOOR:
         return None, n
     return _pick(pop, i), n   # Kpp: the largest the position constraints allow (maybe none)
 
@@ -572,7 +576,7 @@ def at_bandwidth(d: Drive, box: Box, lim: Limits, bw_hz: float) -> tuple[Gains |
     def ok(p):
         return _feasible(p) & (np.abs(p.pos.bw_hz / bw_hz - 1) < 2e-3)
     pop, i, n = _zoom(d, box, lim, score, bw_target_hz=bw_hz)
-    return (_pick(pop, i) if ok(pop)[i] else None), n
+    return (_pick(pop, i) if score(pop)[i] > FLOOR else None), n
 
 
 @dataclass

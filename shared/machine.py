@@ -238,7 +238,12 @@ def validate_strict(model: type[BaseModel], data: dict):
 
     Through JSON so that arrays may fill tuple fields and strings path fields, as in a file.
     """
-    return model.model_validate_json(json.dumps(data, default=str), strict=True)
+    return model.model_validate_json(json.dumps(data, default=_no_dates), strict=True)
+
+
+def _no_dates(obj):
+    """json.dumps default: a TOML date or time is no value of any of our keys."""
+    return {"<a TOML date/time, not allowed here>": str(obj)}
 
 
 def parse(data: dict, source: str = "<machine>") -> Machine:
