@@ -37,6 +37,8 @@ from .spool import Spool
 
 log = logging.getLogger("machdr.agent")
 
+JSON = zenoh.Encoding.APPLICATION_JSON
+
 
 def _log_entry(e) -> None:
     """One journal line per audit entry, so the daemon's log tells what it did to the machine."""
@@ -45,7 +47,6 @@ def _log_entry(e) -> None:
     log.info("audit %s%s%s%s%s", e.action, f" {e.axis}" if e.axis else "",
              f" rec {e.rec_id[:12]}" if e.rec_id else "", gains,
              f": {e.reason}" if e.reason else "")
-JSON = zenoh.Encoding.APPLICATION_JSON
 
 
 class DriverComponent:

@@ -23,16 +23,16 @@ def compare(rec_axis, recording, start: float, tol_db: float, min_coherence: flo
             f0_hz: float = 1.0, f1_hz: float | None = None) -> dict:
     """Max |measured − predicted| (dB) of x/x_ref over the trusted band of one axis.
 
-    The band: inside the sweep ``f0_hz``…``f1_hz`` by 20 % (its faded ends excite little), up to
-    10× the predicted bandwidth — below it the closed loop is ~1 whatever the plant, above it the
-    velocity loop and the table mode show, which is where a wrong model differs — and below fs/15,
-    as the identification's fit band. The FRF is the unwindowed sweep estimate, as there.
+    The band: the identification's fit band of the sweep (:func:`machdr.shared.frf.fit_band_hz`),
+    up to 10× the predicted bandwidth — below it the closed loop is ~1 whatever the plant, above
+    it the velocity loop and the table mode show, which is where a wrong model differs. The FRF is
+    the unwindowed sweep estimate, as there.
     """
     g = rec_axis.after
     gp = ModelGains(kpp=g.kpp, kvp=g.kvp, kvi=g.kvi)
     fs = recording.sample_rate_hz
-    lo = 1.2 * f0_hz
-    hi = min(10 * model_bw(rec_axis), (f1_hz or 0.4 * fs) / 1.2, fs / 15)
+    lo, top = frf.fit_band_hz(f0_hz, f1_hz, fs)
+    hi = min(10 * model_bw(rec_axis), top)
     f = np.geomspace(lo, max(hi, 2 * lo), 80)
     est = frf.sweep_h1(recording.command, np.asarray(recording.position) - start, fs, f)
     ok = est.coherence >= min_coherence

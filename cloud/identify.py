@@ -27,7 +27,7 @@ from scipy.optimize import least_squares
 from machdr.shared import margins, model
 from machdr.shared.driver import Recording
 from machdr.shared.errors import ModelError
-from machdr.shared.frf import FRF, sweep_h1
+from machdr.shared.frf import FRF, fit_band_hz, sweep_h1
 from machdr.shared.model import Drive, Gains
 
 from . import pso as popt
@@ -142,16 +142,6 @@ def check_recording(rec: Recording, current_limit_a: float | None = None) -> Non
         if _clipped(x):
             raise IdentificationRefused(f"{what}: the {name} is clipped (flat tops)",
                                         hint="re-record with a smaller amplitude")
-
-
-def fit_band_hz(f0_hz: float, f1_hz: float | None, fs_hz: float) -> tuple[float, float]:
-    """Frequencies the fit uses: inside the sweep by 20 % and below fs/15.
-
-    Above fs/15 the sample-and-hold droop (sinc(ωTs/2) > 0.06 dB), which the continuous model
-    does not have, starts to show; below that the delay_s (which includes Ts/2) is exact enough.
-    """
-    top = min((f1_hz or 0.4 * fs_hz) / 1.2, fs_hz / 15)
-    return 1.2 * f0_hz, top
 
 
 def frf_of(rec: Recording, f0_hz: float = 1.0, f1_hz: float | None = None, points: int = 160,

@@ -18,6 +18,7 @@ smallest relaxation that makes it feasible, named, and is tuned under the relaxe
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import asdict, dataclass, field, replace
 
@@ -286,14 +287,22 @@ def _violations(lim: Limits, vel, pos) -> dict:
     return {k: np.where(np.isnan(a), np.inf, a) - _TOL[k] for k, a in v.items()}
 
 
+@functools.lru_cache(maxsize=64)   # one grid per (axis, box): every zoom level evaluates on it
 def freq_hz(d: Drive, box: Box, per_decade: int = PER_DECADE) -> np.ndarray:
-    """The axis's search grid (Hz): up to where every crossing of the box's gains lies, with
-    2 % steps over the screw mode (anti-resonance √(K/Mt) to resonance √(K·(1/Mt + R²/Jm))),
-    where a lightly damped peak or phase crossing would fall between coarse points."""
-    f = margins.grid_for(d, box.kvp[1], fmin_hz=0.2, per_decade=per_decade)
+    """The axis's search grid (Hz, read-only): up to where every crossing of the box's gains
+    lies, with 2 % steps over the screw mode (anti-resonance √(K/Mt) to resonance
+    √(K·(1/Mt + R²/Jm))), where a lightly damped peak or phase crossing would fall between coarse
+    points. ``d`` is one axis (scalar parameters), as everywhere in the search."""
+    f = _with_mode(d, margins.grid_for(d, box.kvp[1], fmin_hz=0.2, per_decade=per_decade))
+    f.flags.writeable = False
+    return f
+
+
+def _with_mode(d: Drive, f: np.ndarray) -> np.ndarray:
+    """``f`` with the screw-mode band added (linear axes)."""
     if not d.linear:
         return f
-    k, mt, jm, r = (float(np.max(getattr(d, n))) for n in ("k", "mt", "jm", "r"))
+    k, mt, jm, r = (float(getattr(d, n)) for n in ("k", "mt", "jm", "r"))
     fa, fr = math.sqrt(k / mt) / (2 * math.pi), math.sqrt(k * (1 / mt + r * r / jm)) / (2 * math.pi)
     lo, hi = 0.8 * fa, min(1.25 * fr, f[-1])
     if hi <= lo:

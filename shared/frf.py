@@ -18,7 +18,7 @@ import numpy as np
 
 from .errors import ModelError
 
-SUB_BANDS = 3   # model-side averaging nodes per band (FRF.averaged)
+SUB_BANDS = 3   # model-side averaging nodes per band (FRF.nodes_hz, FRF.node_w)
 
 
 @dataclass(frozen=True)
@@ -50,7 +50,6 @@ class FRF:
         sub = lambda a: None if a is None else a[mask]  # noqa: E731
         return FRF(self.freq_hz[mask], self.h[mask], self.coherence[mask],
                    sub(self.nodes_hz), sub(self.node_w))
-
 
 
 def spectra(u: np.ndarray, y: np.ndarray, nseg: int) -> tuple[np.ndarray, ...]:
@@ -94,6 +93,16 @@ def sweep_h1(u, y, fs_hz: float, freq_hz: np.ndarray, periods: int = 1) -> FRF:
     return band_average(np.fft.rfftfreq(n, 1.0 / fs_hz), suu, syy, suy, np.asarray(freq_hz, float))
 
 
+def fit_band_hz(f0_hz: float, f1_hz: float | None, fs_hz: float) -> tuple[float, float]:
+    """The band a model may be compared with a sweep in: inside it by 20 % and below fs/15.
+
+    Above fs/15 the sample-and-hold droop (sinc(ωTs/2) > 0.06 dB), which the continuous model
+    does not have, starts to show; below that the delay_s (which includes Ts/2) is exact enough.
+    """
+    top = min((f1_hz or 0.4 * fs_hz) / 1.2, fs_hz / 15)
+    return 1.2 * f0_hz, top
+
+
 def h1(u, y, fs_hz: float, freq_hz: np.ndarray | None = None, *, segment_s: float | None = None,
        fmin_hz: float = 1.0, fmax_hz: float | None = None, points: int = 200) -> FRF:
     """H1 estimate of y/u on a log grid (``freq_hz``, or ``points`` from fmin to fmax).
@@ -133,17 +142,18 @@ def band_average(fb, suu, syy, suy, grid_hz) -> FRF:
         h = s_uy / s_uu
         coh = np.abs(s_uy) ** 2 / (s_uu * s_yy)
     coh = np.clip(np.nan_to_num(coh), 0.0, 1.0)
-    nodes, w = _sub_bands(fb, suu, idx[0][ok], idx[1][ok], grid_hz[ok])
+    nodes, w = _sub_bands(fb, suu, c_uu, idx[0][ok], idx[1][ok], grid_hz[ok])
     return FRF(grid_hz[ok], h[ok], coh[ok], nodes, w)
 
 
-def _sub_bands(fb, suu, i0, i1, centre_hz, k: int = SUB_BANDS) -> tuple[np.ndarray, np.ndarray]:
+def _sub_bands(fb, suu, c_w, i0, i1, centre_hz, k: int = SUB_BANDS
+               ) -> tuple[np.ndarray, np.ndarray]:
     """Each band's bins split in ``k`` runs: S_uu-weighted centroid and share of S_uu of each.
 
     H1 of a band is Σ S_uu·H / Σ S_uu over its bins; Σ_j w_j·H(f_j) over the runs reproduces that
-    for any smooth H to second order in the run width (bands of one bin give k equal nodes).
+    for any smooth H to second order in the run width (a band of fewer bins than runs has empty
+    runs of weight 0). ``c_w``: the cumulative S_uu band_average already summed.
     """
-    c_w = np.concatenate([[0.0], np.cumsum(suu)])
     c_wf = np.concatenate([[0.0], np.cumsum(suu * fb)])
     j = np.arange(k + 1)
     edges = i0[:, None] + ((i1 - i0)[:, None] * j) // k        # (F, k+1) bin indices

@@ -42,11 +42,6 @@ class LoopMetrics:
                 "stable": bool(self.stable)}
 
 
-def grid_hz(fmin_hz: float = 0.1, fmax_hz: float = 5000.0, points: int = 1200) -> np.ndarray:
-    """Log-spaced frequency grid in Hz."""
-    return np.geomspace(fmin_hz, fmax_hz, points)
-
-
 def span_hz(d: Drive, kvp_max=None) -> float:
     """Upper end (Hz) of a grid that holds every crossing and peak of the drive's loops.
 
@@ -54,17 +49,17 @@ def span_hz(d: Drive, kvp_max=None) -> float:
     the phase by 180° there), 5× the coupled screw resonance and 10× the velocity loop's
     crossover kt·Kvp/J; over a population, the largest of each. Capped at 1 MHz.
     """
-    p = {k: np.asarray(v, float)[..., 0] for k, v in d.arrays().items()}
-    jm = p["jm"]
+    p = {k: v[..., 0] for k, v in d.arrays().items()}
+    je = p["jm"]   # the inertia the velocity loop moves: motor plus reflected table
     cands = [5000.0, 2 * np.max(p["current_loop_hz"])]
     if np.any(p["delay_s"] > 0):
         cands.append(0.5 / np.min(p["delay_s"][p["delay_s"] > 0]))
     if d.linear:
-        jm = jm + p["mt"] * p["r"] ** 2
+        je = je + p["mt"] * p["r"] ** 2
         w_res = np.sqrt(p["k"] * (1 / p["mt"] + p["r"] ** 2 / p["jm"]))
         cands.append(5 * np.max(w_res) / (2 * math.pi))
     if kvp_max is not None:
-        cands.append(10 * np.max(p["kt"] * np.asarray(kvp_max, float) / jm) / (2 * math.pi))
+        cands.append(10 * np.max(p["kt"] * np.asarray(kvp_max, float) / je) / (2 * math.pi))
     return float(min(max(float(c) for c in cands), 1e6))
 
 

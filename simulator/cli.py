@@ -134,19 +134,19 @@ def load_gains(path: Path, m: machines.Machine) -> dict[str, machines.Gains]:
     table = _tune_doc(doc) if isinstance(doc.get("axes"), list) else doc
     out = {}
     for name, g in table.items():
-        if str(name).upper() not in m.axes:
-            raise ConfigError(f"gains file {str(path)!r}: machine {m.id!r} has no axis {name!r}",
+        key, where = str(name).upper(), f"gains file {str(path)!r}"
+        if key not in m.axes:
+            raise ConfigError(f"{where}: machine {m.id!r} has no axis {name!r}",
                               hint=f"use one of {', '.join(m.axes)}")
-        ax = m.axes[str(name).upper()]
         if not isinstance(g, dict) or set(g) - set(GAIN_KEYS):
             extra = sorted(set(g) - set(GAIN_KEYS)) if isinstance(g, dict) else g
-            raise ConfigError(f"gains file {str(path)!r}: axis {name.upper()} has unknown entries {extra!r}",
+            raise ConfigError(f"{where}: axis {key} has unknown entries {extra!r}",
                               hint="use only kpp, kvp and kvi")
-        merged = {**ax.gains.model_dump(), **g}
+        merged = {**m.axes[key].gains.model_dump(), **g}
         try:
-            out[name.upper()] = machines.validate_strict(machines.Gains, merged)
+            out[key] = machines.validate_strict(machines.Gains, merged)
         except ValidationError as exc:   # a non-number or negative gain
-            raise ConfigError(machines.describe(exc, f"gains file {str(path)!r}: axis {name.upper()}"),
+            raise ConfigError(machines.describe(exc, f"{where}: axis {key}"),
                               hint="give kpp, kvp, kvi as positive numbers") from None
     return out
 
