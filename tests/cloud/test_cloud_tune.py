@@ -9,7 +9,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from machdr.cloud import engine, tune
+from machdr.cloud import engine, kpp, tune
 from machdr.shared import machine, margins, model
 from machdr.shared.model import Drive, Gains
 
@@ -101,8 +101,8 @@ def test_closed_form_kpp_limits_match_the_metrics():
     d, box, lim = setup("Y")
     w = 2 * math.pi * margins.grid_for(d, 10.0, fmin_hz=0.2, per_decade=tune.FINE_PER_DECADE)
     L1 = model.position_open(d, Gains(1.0, 10.0, 1000.0), w)
-    for kfun, name, val in ((tune.k_gm, "gm_db", 15.0), (tune.k_pm, "pm_deg", 80.0),
-                            (tune.k_peak, "peak_db", 0.5)):
+    for kfun, name, val in ((kpp.k_gm, "gm_db", 15.0), (kpp.k_pm, "pm_deg", 80.0),
+                            (kpp.k_peak, "peak_db", 0.5)):
         k = float(kfun(L1, val))
         got = getattr(margins.loop_metrics(d, Gains(k, 10.0, 1000.0), "position"), name)
         assert float(got) == pytest.approx(val, abs=0.05 if name != "pm_deg" else 0.3), name
