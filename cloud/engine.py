@@ -25,6 +25,7 @@ from machdr.shared.machine import Machine
 from machdr.shared.model import Drive, Gains
 
 from . import identify as idf
+from . import sweeps
 from . import tune
 
 METHODS = ("two-step", "joint")
@@ -66,8 +67,8 @@ def identify_loops(machine: Machine, axis: str, loops: dict[str, LoopData],
     ax = machine.axis(axis)
     frfs, amps, gains = {}, {}, {}
     for loop, ld in loops.items():
-        frfs[loop] = idf.frf_of(ld.recording, ld.f0_hz, ld.f1_hz,
-                                current_limit_a=ax.current_limit_a, periods=ld.periods)
+        frfs[loop] = sweeps.frf_of(ld.recording, ld.f0_hz, ld.f1_hz,
+                                   current_limit_a=ax.current_limit_a, periods=ld.periods)
         amps[loop] = ld.amplitude if ld.amplitude else _amplitude(ld.recording)
         gains[loop] = ld.gains
     ts = 1.0 / next(iter(loops.values())).recording.sample_rate_hz

@@ -31,10 +31,10 @@ from machdr.shared.errors import MachdrError
 if TYPE_CHECKING:
     import numpy as np
 
+    from machdr.shared.frf import FRF
     from machdr.shared.machine import Machine
     from machdr.shared.model import Drive, Gains
 
-    from . import identify as idf
     from .store import Store
 
 # numpy, the model, engine/identify (scipy, python-control), plots (matplotlib), capturefile
@@ -128,11 +128,10 @@ def _same_gains(a: dict, b: dict) -> bool:
 
 
 def _measured(store: Store, data_dir: Path, m: Machine, part: AxisPart, capture_ids: list[str]
-              ) -> dict[str, tuple[idf.FRF, Gains, float, dict]]:
+              ) -> dict[str, tuple[FRF, Gains, float, dict]]:
     """{loop: (FRF, gains as run, fs, capture row)} of the given captures; problems as notes."""
     from machdr.shared import capturefile
-    from . import engine
-    from . import identify as idf
+    from . import engine, sweeps
     ax = m.axis(part.axis)
     rows = {c["capture_id"]: c for c in store.captures(m.id, part.axis)}
     out = {}
@@ -148,8 +147,8 @@ def _measured(store: Store, data_dir: Path, m: Machine, part: AxisPart, capture_
             continue
         for loop, ld in engine.loops_of([cap]).get(part.axis, {}).items():
             try:
-                frf = idf.frf_of(ld.recording, ld.f0_hz, ld.f1_hz,
-                                 current_limit_a=ax.current_limit_a, periods=ld.periods)
+                frf = sweeps.frf_of(ld.recording, ld.f0_hz, ld.f1_hz,
+                                    current_limit_a=ax.current_limit_a, periods=ld.periods)
             except MachdrError as exc:
                 part.notes.append(f"{loop} loop of {cid}: {exc}")
                 continue
@@ -157,7 +156,7 @@ def _measured(store: Store, data_dir: Path, m: Machine, part: AxisPart, capture_
     return out
 
 
-def _grid(frf: idf.FRF) -> np.ndarray:
+def _grid(frf: FRF) -> np.ndarray:
     import numpy as np
     return np.geomspace(float(frf.freq_hz.min()), float(frf.freq_hz.max()), MODEL_POINTS)
 

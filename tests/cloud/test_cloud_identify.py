@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from machdr.cloud import identify as idf
+from machdr.cloud import sweeps
 from machdr.cloud import pso
 from machdr.shared import machine, model
 from machdr.shared.driver import Recording
@@ -122,17 +123,17 @@ def test_nan_is_refused():
     y = chirp()
     y[500] = np.nan
     with pytest.raises(idf.IdentificationRefused, match="NaN"):
-        idf.frf_of(rec(chirp(), y))
+        sweeps.frf_of(rec(chirp(), y))
 
 
 def test_aborted_constant_and_clipped_recordings_are_refused():
     u = chirp()
     with pytest.raises(idf.IdentificationRefused, match="aborted"):
-        idf.frf_of(rec(u, u, aborted=True, reason="following error"))
+        sweeps.frf_of(rec(u, u, aborted=True, reason="following error"))
     with pytest.raises(idf.IdentificationRefused, match="constant"):
-        idf.frf_of(rec(u, np.zeros_like(u)))
+        sweeps.frf_of(rec(u, np.zeros_like(u)))
     with pytest.raises(idf.IdentificationRefused, match="clipped"):
-        idf.frf_of(rec(u, np.clip(1.7 * u, -1, 1)))
+        sweeps.frf_of(rec(u, np.clip(1.7 * u, -1, 1)))
 
 
 def test_saturated_current_is_refused():
@@ -140,7 +141,7 @@ def test_saturated_current_is_refused():
     r = rec(u, u)
     r.current_a = 40.0 * np.sign(u)
     with pytest.raises(idf.IdentificationRefused, match="limit"):
-        idf.frf_of(r, current_limit_a=40.0)
+        sweeps.frf_of(r, current_limit_a=40.0)
 
 
 def test_no_coherence_is_refused_never_a_model():
