@@ -2,7 +2,7 @@
 
 Each wire model gets a *valid* document builder and :func:`corpus` derives malformed variants of
 it, one of the kinds in :data:`KINDS`. Every variant is invalid **by construction** for the model
-it targets (``test_fuzz.test_corpus_is_really_malformed`` checks that with the model's own
+it targets (``test_fuzz_cloud.test_corpus_is_really_malformed`` checks that with the model's own
 ``from_bytes``), so a handler that accepts one has a bug, and the count of refusals a handler logs
 must equal the count sent.
 
