@@ -1,7 +1,7 @@
 """`machdr-agent run`: the long-running agent beside the machine, as components on one loop.
 
-zenoh link · driver (one owner, one thread) · audit (append-only, re-sent until acked) · presence
-(liveliness + status) · monitoring · spool (captures re-sent until acked) · recommendations
+zenoh link · driver (one owner, one thread: ``owner.py``) · audit (append-only, re-sent until acked) · presence
+(liveliness + status) · monitoring (``monitoring.py``) · spool (captures re-sent until acked) · recommendations
 (verify → check → policy → apply, in ``recommendations.py``) · control socket and remote
 queryables (``handlers.py``) for the CLI and the dashboard.
 """
@@ -10,12 +10,9 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 
 import zenoh
-import zenoh.ext as zx
 
 from machdr.shared import machine as machines
 from machdr.shared import topics
@@ -23,7 +20,7 @@ from machdr.shared.daemon import Daemon, ZenohComponent, undeclare
 from machdr.shared.errors import ConfigError, MachdrError
 from machdr.shared.machine import Gains, Machine
 from machdr.shared.messages import MessageError
-from machdr.shared.recommendation import AgentStatus, AuditReport, MonitorBlock, Recommendation
+from machdr.shared.recommendation import AgentStatus, AuditReport, Recommendation
 
 from . import apply as ap
 from .audit import AuditLog
@@ -31,6 +28,8 @@ from .config import AgentConfig
 from .control import ControlServer, socket_path
 from .drivers import open_driver
 from .handlers import Control, RemoteRequests
+from .monitoring import Monitor
+from .owner import DriverOwner
 from .policy import Policy
 from .recommendations import Recommendations
 from .spool import Spool
@@ -49,34 +48,6 @@ def _log_entry(e) -> None:
              f": {e.reason}" if e.reason else "")
 
 
-class DriverComponent:
-    """The only owner of the driver: every call runs on one dedicated thread, in order."""
-
-    name = "driver"
-
-    def __init__(self, machine: Machine, cfg: AgentConfig, drv_name: str):
-        self.machine, self.cfg, self.drv_name = machine, cfg, drv_name
-        self.driver = None
-        self.busy = False           # an excitation or an apply is running
-        self._ex = ThreadPoolExecutor(max_workers=1, thread_name_prefix="driver")
-
-    async def start(self, daemon: Daemon) -> None:
-        self.driver = await self.call(open_driver, self.drv_name, self.machine, self.cfg,
-                                      seed=self.cfg.sim.seed)
-
-    async def call(self, fn, *args, **kw):
-        loop = asyncio.get_running_loop()
-        return await loop.run_in_executor(self._ex, lambda: fn(*args, **kw))
-
-    def gains(self) -> dict[str, Gains]:
-        return {a: self.driver.read_gains(a) for a in self.machine.axes}
-
-    async def close(self) -> None:
-        if self.driver is not None:
-            await self.call(self.driver.close)
-        self._ex.shutdown(wait=True)
-
-
 class Agent:
     """State shared by the components of one agent process."""
 
@@ -89,7 +60,10 @@ class Agent:
         self.policy = Policy(mode=d.policy, max_step_ratio=d.max_step_ratio)
         self.z = ZenohComponent(connect=cfg.zenoh.connect, lease_ms=d.lease_ms,
                                 config=cfg.zenoh.role_config(cfg.path), hosts_router=False)
-        self.drv = DriverComponent(machine, cfg, drv_name)
+        self.drv_name = drv_name
+        self.drv = DriverOwner(machine.axes, lambda: open_driver(drv_name, machine, cfg,
+                                                                 seed=cfg.sim.seed),
+                               refresh_s=1.0 / d.monitor_rate_hz)
         self.audit = AuditLog(self.state_dir / "audit.db", self.machine_id)
         self.spool = Spool(cfg.path(cfg.agent.spool_dir), cfg.upload.chunk_size_bytes)
         self.out_dir = cfg.path(cfg.agent.out_dir)
@@ -147,9 +121,10 @@ class Recovery:
 
     async def start(self, daemon: Daemon) -> None:
         for rec_id, before in self.interrupted().items():
-            ids = await self.a.drv.call(ap.restore, self.a.drv.driver, self.a.audit, before,
-                                        rec_id=rec_id, reason=f"recovered an interrupted apply of "
-                                        f"{rec_id}: previous gains restored on every axis")
+            why = f"recovered an interrupted apply of {rec_id}: previous gains restored on every axis"
+            ids = await self.a.drv.exclusive("recovery", list(before), ap.restore,
+                                             self.a.drv.driver, self.a.audit, before,
+                                             rec_id=rec_id, reason=why)
             log.warning("recovered interrupted apply %s (%d entries)", rec_id, len(ids))
         self.partial_captures()
 
@@ -241,8 +216,8 @@ class Presence:
     def status(self) -> AgentStatus:
         a = self.a
         return AgentStatus(machine_id=a.machine_id, machine_name=a.machine.machine.name,
-                           driver=a.drv.drv_name, policy=a.policy.mode, at=time.time(),
-                           gains=a.drv.gains(), pending=[r.rec_id for r in a.pending()],
+                           driver=a.drv_name, policy=a.policy.mode, at=time.time(),
+                           gains=a.drv.last_gains(), pending=[r.rec_id for r in a.pending()],
                            spooled=len(a.spool.pending()), last_capture=a.last["capture"],
                            last_recommendation=a.last["recommendation"],
                            last_applied=a.last["applied"])
@@ -253,79 +228,6 @@ class Presence:
 
     async def close(self) -> None:
         undeclare(self._pub, self._tok)
-
-
-class Monitor:
-    """Samples every axis at ``monitor_rate_hz`` on its own thread; publishes blocks per axis."""
-
-    name = "monitor"
-
-    def __init__(self, agent: Agent):
-        self.a = agent
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._pubs: dict[str, object] = {}
-        self.seq = 0
-
-    async def start(self, daemon: Daemon) -> None:
-        def declare() -> None:
-            pubs = {}
-            for ax in self.a.machine.axes:
-                pubs[ax] = zx.declare_advanced_publisher(
-                    self.a.z.session, topics.monitor(self.a.machine_id, ax), encoding=JSON,
-                    cache=zx.CacheConfig(max_samples=50),
-                    sample_miss_detection=zx.MissDetectionConfig(heartbeat=0.5, sporadic_heartbeat=None),
-                    publisher_detection=True)
-            self._pubs = pubs
-        self.a.z.on_ready(declare)
-        self._thread = threading.Thread(target=self._run, name="monitor", daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        d = self.a.cfg.daemon
-        n = max(1, int(round(d.monitor_rate_hz * d.monitor_block_s)))
-        period = 1.0 / d.monitor_rate_hz
-        axes = list(self.a.machine.axes)
-        while not self._stop.is_set():
-            t0 = time.time()
-            buf = {ax: {"position": [], "following_error": [], "current_a": [], "speed_rad_s": []}
-                   for ax in axes}
-            gains, state = {}, {}
-            for i in range(n):
-                if self._stop.is_set():
-                    return
-                for ax in axes:
-                    st = self._state(ax)
-                    if st is None:
-                        continue
-                    b = buf[ax]
-                    b["position"].append(st.position)
-                    b["following_error"].append(st.following_error)
-                    b["current_a"].append(st.current_a)
-                    b["speed_rad_s"].append(st.speed_rad_s)
-                    gains[ax], state[ax] = st.gains, st.state
-                time.sleep(max(0.0, t0 + (i + 1) * period - time.time()))
-            for ax in axes:
-                if ax in gains and buf[ax]["position"] and ax in self._pubs:
-                    blk = MonitorBlock(machine_id=self.a.machine_id, axis=ax, seq=self.seq, t0_s=t0,
-                                       rate_hz=d.monitor_rate_hz, gains=gains[ax], state=state[ax],
-                                       **buf[ax])
-                    self._pubs[ax].put(blk.to_bytes())
-            self.seq += 1
-
-    def _state(self, ax: str):
-        if self.a.drv.busy:   # the driver thread is exciting or applying: report nothing
-            return None
-        try:
-            return self.a.drv.driver.read_state(ax)
-        except Exception:
-            return None
-
-    async def close(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5)
-        undeclare(*self._pubs.values())
 
 
 class Uploads:

@@ -43,13 +43,12 @@ class Control:
         loops = cap.loop_names(req.get("loop", "both"))
         parts = set(a.out_dir.glob("*.part"))
         failed = None
-        a.drv.busy = True
+        plan = await self._plan(axis, loops, req.get("duration_s"))
         try:
-            result = await a.drv.call(self._capture, axis, loops, req.get("duration_s"))
+            result = await a.drv.exclusive("capture", axis, cap.run, a.drv.driver, plan,
+                                           a.out_dir, driver_name=a.drv_name)
         except OSError as exc:   # out_dir full or read-only
             failed = exc.strerror or str(exc)
-        finally:
-            a.drv.busy = False
         if failed is not None:   # outside the except block: the exception is released
             raise await self._write_failed(axis, failed, parts)
         a.last["capture"] = result.capture_id
@@ -86,13 +85,20 @@ class Control:
         return MachdrError(f"capture of {axis} failed: {why}",
                            hint=f"free space in or make {self.a.out_dir} writable, then capture again")
 
-    def _capture(self, axis, loops, duration_s):
-        d = self.a.drv.driver
-        plan = cap.plan_capture(self.a.machine, axis, loops, self.a.cfg, d.read_gains(axis),
-                                d.read_state(axis).position, duration_s=duration_s,
-                                machine_id=self.a.machine_id)
-        plan.check()
-        return cap.run(d, plan, self.a.out_dir, driver_name=self.a.drv.drv_name)
+    async def _plan(self, axis, loops, duration_s) -> cap.Plan:
+        """The capture's plan from the axis's gains and position now. The planning (a model
+        prediction) runs off the driver thread, which meanwhile keeps the monitoring fed; the
+        capture refuses to run if the gains changed in between."""
+        a = self.a
+        d = a.drv.driver
+        gains, position = await a.drv.call(lambda: (d.read_gains(axis), d.read_state(axis).position))
+
+        def plan() -> cap.Plan:
+            p = cap.plan_capture(a.machine, axis, loops, a.cfg, gains, position,
+                                 duration_s=duration_s, machine_id=a.machine_id)
+            p.check()
+            return p
+        return await asyncio.to_thread(plan)
 
     async def pending(self, req: dict) -> dict:
         return {"pending": [r.model_dump(mode="json") for r in self.a.pending()]}
@@ -131,13 +137,9 @@ class Control:
                 raise ConfigError("nothing to roll back: no applied recommendation")
             rid = last[-1].rec_id
             targets = {e.axis: Gains(**e.before) for e in last if e.rec_id == rid}
-        a.drv.busy = True
-        try:
-            res = await a.drv.call(ap.apply, a.drv.driver, a.audit, targets, rec_id=None,
-                                   reason=f"rollback requested by {req.get('who') or 'operator'}",
-                                   action="rolled_back")
-        finally:
-            a.drv.busy = False
+        res = await a.drv.exclusive("rollback", list(targets), ap.apply, a.drv.driver, a.audit,
+                                    targets, rec_id=None, action="rolled_back",
+                                    reason=f"rollback requested by {req.get('who') or 'operator'}")
         a.announce(res.change_ids)
         if not res.applied:
             raise MachdrError(f"rollback failed: {res.reason}")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import json
 import logging
 from typing import TYPE_CHECKING
@@ -20,6 +21,7 @@ from .policy import check
 from .verify import verify_applied
 
 log = logging.getLogger("machdr.agent")
+HANDLED_KEPT = 16   # digests of handled recommendations remembered across restarts
 
 if TYPE_CHECKING:
     from .daemon import Agent, Presence
@@ -82,15 +84,22 @@ class Recommendations:
     def _spawn(self, data: bytes, key: str) -> None:
         self.daemon.spawn(self.handle(data, key), f"rec:{key}")
 
-    def _last_seq(self) -> int:
+    def _seen(self) -> dict:
         try:
-            return int(json.loads(self._seen_path.read_text())["seq"])
-        except (OSError, ValueError, KeyError):
-            return 0
+            doc = json.loads(self._seen_path.read_text())
+            return {"seq": int(doc["seq"]), "handled": [str(h) for h in doc.get("handled", [])]}
+        except (OSError, ValueError, KeyError, TypeError):
+            return {"seq": 0, "handled": []}
 
-    def _remember(self, seq: int) -> None:
+    def _last_seq(self) -> int:
+        return self._seen()["seq"]
+
+    def _remember(self, seq: int, digest: str) -> None:
+        """The newest seq taken, and the digests of the last messages handled (the cloud's
+        publisher cache re-sends its last one to every agent that (re)connects)."""
+        handled = (self._seen()["handled"] + [digest])[-HANDLED_KEPT:]
         tmp = self._seen_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"seq": seq}))
+        tmp.write_text(json.dumps({"seq": seq, "handled": handled}))
         tmp.replace(self._seen_path)
 
     async def handle(self, data: bytes, key: str) -> dict:
@@ -99,6 +108,10 @@ class Recommendations:
 
     async def _handle(self, data: bytes, key: str) -> dict:
         a = self.a
+        digest = hashlib.sha256(data).hexdigest()
+        if digest in self._seen()["handled"]:   # the very bytes handled before: nothing to say
+            log.debug("recommendation on %s already handled (%s)", key, digest[:12])
+            return {"status": "duplicate"}
         try:
             data = self._unwrap(data)
         except MachdrError as exc:
@@ -115,7 +128,7 @@ class Recommendations:
         if rec.seq <= self._last_seq():
             log.info("recommendation %s (seq %d) already handled", rec.rec_id, rec.seq)
             return {"status": "duplicate"}
-        self._remember(rec.seq)
+        self._remember(rec.seq, digest)
         a.last["recommendation"] = rec.rec_id
         a.record("received", rec_id=rec.rec_id, reason=f"seq {rec.seq}: {rec.reason}")
         current = await a.drv.call(a.drv.gains)
@@ -138,12 +151,8 @@ class Recommendations:
     async def apply(self, rec: Recommendation, reason: str) -> dict:
         a = self.a
         targets = {x.axis: x.after for x in rec.axes}
-        a.drv.busy = True
-        try:
-            res = await a.drv.call(ap.apply, a.drv.driver, a.audit, targets, rec_id=rec.rec_id,
-                                   reason=reason)
-        finally:
-            a.drv.busy = False
+        res = await a.drv.exclusive("apply", list(targets), ap.apply, a.drv.driver, a.audit,
+                                    targets, rec_id=rec.rec_id, reason=reason)
         a.announce(res.change_ids)
         (a.pending_dir / f"{rec.rec_id}.json").unlink(missing_ok=True)
         if not res.applied:
@@ -158,23 +167,17 @@ class Recommendations:
     async def verify(self, rec: Recommendation, res) -> dict:
         """Re-capture the position loop of each applied axis; roll back on a mismatch."""
         a = self.a
-        a.drv.busy = True
-        try:
-            report = await a.drv.call(verify_applied, a.drv.driver, a.machine, a.cfg, rec,
-                                      a.out_dir, a.machine_id)
-        finally:
-            a.drv.busy = False
+        axes = [x.axis for x in rec.axes]
+        report = await a.drv.exclusive("verify", axes, verify_applied, a.drv.driver, a.machine,
+                                       a.cfg, rec, a.out_dir, a.machine_id)
         for path in report.get("files", []):
             a.spool.add(path)
         if report["ok"]:
             a.record("verified", rec_id=rec.rec_id, reason=report["summary"])
             return report
-        a.drv.busy = True
-        try:
-            ids = await a.drv.call(ap.restore, a.drv.driver, a.audit, res.before, rec_id=rec.rec_id,
-                                   reason=f"verification failed: {report['summary']}")
-        finally:
-            a.drv.busy = False
+        ids = await a.drv.exclusive("rollback", axes, ap.restore, a.drv.driver, a.audit,
+                                    res.before, rec_id=rec.rec_id,
+                                    reason=f"verification failed: {report['summary']}")
         a.announce(ids)
         return report
 

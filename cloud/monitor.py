@@ -105,7 +105,8 @@ class Fleet:
                 "fe_rms": float(np.sqrt(np.mean(fe**2))) if fe.size else None,
                 "fe_max": float(np.max(np.abs(fe))) if fe.size else None,
                 "current_rms": float(np.sqrt(np.mean(cur**2))) if cur.size else None,
-                "gains": b.gains.model_dump(), "state": b.state, "seq": b.seq, "at": b.t0_s}
+                "gains": b.gains.model_dump(), "state": b.state, "activity": b.activity,
+                "seq": b.seq, "at": b.t0_s}
 
     def _on_miss(self, miss) -> None:
         with self._lock:
@@ -143,7 +144,7 @@ def render(snap: dict):
             g = v.get("gains") or m["gains"].get(ax, {})
             um = lambda x: "-" if x is None else f"{x * 1e6:.2f}"  # noqa: E731
             t.add_row(mid if i == 0 else "", ("yes" if m["alive"] else "NO") if i == 0 else "", ax,
-                      v.get("state", "-"), um(v.get("fe_rms")), um(v.get("fe_max")),
+                      v.get("activity") or v.get("state", "-"), um(v.get("fe_rms")), um(v.get("fe_max")),
                       "-" if v.get("current_rms") is None else f"{v['current_rms']:.2f}",
                       *(f"{g.get(k, 0):.4g}" if g else "-" for k in ("kpp", "kvp", "kvi")),
                       (m["last_capture"] or "-")[-22:] if i == 0 else "",

@@ -109,7 +109,12 @@ class AuditReport(Message):
 
 
 class MonitorBlock(Message):
-    """Monitoring samples of one axis at ``rate_hz`` from unix time ``t0_s`` (SI signals)."""
+    """Monitoring samples of one axis at ``rate_hz`` from unix time ``t0_s`` (SI signals).
+
+    ``seq`` counts the axis's blocks (a jump is a block lost on the way; a pause at the source
+    is a later ``t0_s``). ``state`` is "exciting" if the axis was excited during the block;
+    ``activity`` says what the agent was doing with the axis ("capture", "apply", ...).
+    """
 
     NAME: ClassVar[str] = "machdr.MonitorBlock"
     machine_id: Ident
@@ -123,6 +128,7 @@ class MonitorBlock(Message):
     speed_rad_s: list[float] = Field(max_length=100_000)
     gains: Gains
     state: str
+    activity: Literal["", "capture", "apply", "verify", "rollback", "recovery"] = ""
 
 
 class AgentStatus(Message):

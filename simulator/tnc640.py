@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -99,6 +100,15 @@ class SimulatedTNC640:
                       for i, (n, a) in enumerate(machine.axes.items())}
         for name, g in self._load_memory().items():
             self._axes[name].gains = check_gains(self._axes[name].axis, g)
+        self._warm()
+
+    def _warm(self) -> None:
+        """Load the compiled engine now: its first call costs ~0.4 s, which would otherwise
+        stall the first excitation (and the monitoring the driver's owner feeds meanwhile)."""
+        ax = next(iter(self._axes.values()))
+        scratch = copy.deepcopy(ax.state)   # the axis's own state and noise stream stay untouched
+        engine.run(ax.plant, ax.sensors, ax.gains, ax.limits, scratch, "position",
+                   np.full(2, ax.hold), None)
 
     def _load_memory(self) -> dict[str, Gains]:
         if not self.memory_file or not self.memory_file.exists():

@@ -3,6 +3,7 @@ Zenoh as the dashboard does, or by the CLI), applied with read-back, and rolled 
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import json
 import subprocess
@@ -44,25 +45,35 @@ def keys(tmp_path):
             "other": (other, signing.key_id(other.public_key()))}
 
 
+def _toml(tmp_path, ep: str, signed: bool) -> Path:
+    toml = tmp_path / "agent.toml"
+    sec = ('[security]\npublic_keys = ["cloud.pub"]\nrequire_signature = true\n'
+           if signed else "")
+    toml.write_text(f'[zenoh]\nconnect = ["{ep}"]\n[daemon]\nstate_dir = "state"\npolicy = "manual"\n'
+                    f'status_period_s = 0.5\nverify = false\n{sec}')
+    return toml
+
+
+@contextlib.contextmanager
+def _agent_process(tmp_path, toml):
+    p = subprocess.Popen([str(BIN / "machdr-agent"), "run", "-c", str(toml)], cwd=tmp_path,
+                         stdout=open(tmp_path / "agent.log", "ab"), stderr=subprocess.STDOUT)
+    try:
+        wait_for(lambda: control.daemon_running(tmp_path / "state"), 30, "the agent")
+        time.sleep(0.5)   # let the agent's subscriber match
+        yield p
+    finally:
+        p.terminate()
+        assert p.wait(30) == 0
+
+
 @pytest.fixture(params=[False], ids=["unsigned"])
 def agent(request, tmp_path, keys):
     ep = f"tcp/127.0.0.1:{free_port()}"
-    toml = tmp_path / "agent.toml"
-    sec = ('[security]\npublic_keys = ["cloud.pub"]\nrequire_signature = true\n'
-           if request.param else "")
-    toml.write_text(f'[zenoh]\nconnect = ["{ep}"]\n[daemon]\nstate_dir = "state"\npolicy = "manual"\n'
-                    f'status_period_s = 0.5\nverify = false\n{sec}')
-    with zconf.router([ep]):
-        p = subprocess.Popen([str(BIN / "machdr-agent"), "run", "-c", str(toml)], cwd=tmp_path,
-                             stdout=open(tmp_path / "agent.log", "wb"), stderr=subprocess.STDOUT)
-        try:
-            wait_for(lambda: control.daemon_running(tmp_path / "state"), 30, "the agent")
-            with zconf.session("client", connect=[ep], connect_timeout_ms=5000) as s:
-                time.sleep(0.5)   # let the agent's subscriber match
-                yield {"session": s, "state": tmp_path / "state", "toml": toml}
-        finally:
-            p.terminate()
-            assert p.wait(30) == 0
+    toml = _toml(tmp_path, ep, request.param)
+    with zconf.router([ep]), _agent_process(tmp_path, toml):
+        with zconf.session("client", connect=[ep], connect_timeout_ms=5000) as s:
+            yield {"session": s, "state": tmp_path / "state", "toml": toml}
 
 
 def audit(state):
@@ -127,10 +138,34 @@ def test_signatures_are_checked_before_anything_else(agent, keys):
     good = signing.sign(rec(3, 1.1).to_bytes(), *keys["cloud"], ttl_s=60)
     s.put(key, good)
     wait_for(lambda: any(e.action == "pending" for e in audit(state)), 20, "the signed one pending")
-    s.put(key, good)                                                            # replayed
-    time.sleep(1.0)
+    n = len(audit(state))
+    s.put(key, good)          # the same bytes again (the cloud's cache after a restart): silent
+    env = json.loads(good)    # the same envelope re-encoded: a replay of its nonce, refused
+    s.put(key, json.dumps(env, indent=1).encode())
+    wait_for(lambda: len(audit(state)) > n, 10, "the re-encoded replay refused")
+    time.sleep(0.5)
     refused = [e.reason for e in audit(state) if e.action == "refused"]
     assert any("unsigned" in r for r in refused)
     assert any("unknown_key" in r for r in refused)
-    assert any("replayed_nonce" in r or "stale_seq" in r for r in refused)
+    assert sum("replayed_nonce" in r or "stale_seq" in r for r in refused) == 1
+    assert len(audit(state)) == n + 1
     assert [e.rec_id for e in audit(state) if e.action == "pending"] == ["r0003"]
+
+
+def test_restart_says_nothing_of_the_recommendation_it_handled(tmp_path, keys):
+    """The cloud's advanced publisher re-sends its cached recommendation to an agent that
+    (re)connects: the restarted agent recognises the bytes it handled and writes no refusal."""
+    from machdr.shared import signing
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    toml, state = _toml(tmp_path, ep, True), tmp_path / "state"
+    key = topics.recommendation("mcu5x", "XY")
+    good = signing.sign(rec(4, 1.1).to_bytes(), *keys["cloud"], ttl_s=60)
+    with zconf.router([ep]), zconf.session("client", connect=[ep], connect_timeout_ms=5000) as s:
+        with _agent_process(tmp_path, toml):
+            s.put(key, good)
+            wait_for(lambda: any(e.action == "pending" for e in audit(state)), 20, "pending")
+        n = len(audit(state))
+        with _agent_process(tmp_path, toml):
+            s.put(key, good)
+            time.sleep(1.5)
+    assert len(audit(state)) == n, [e.reason for e in audit(state)[n:]]

@@ -156,5 +156,5 @@ class LiveFleet(Fleet):
         step = n / min(n, MAX_POINTS) if n else 1.0
         self.hub.publish("monitor", b.machine_id, {
             "machine_id": b.machine_id, "axis": b.axis, "seq": b.seq, "t0_s": b.t0_s,
-            "rate_hz": b.rate_hz / step, "n": n, "state": b.state,
+            "rate_hz": b.rate_hz / step, "n": n, "state": b.state, "activity": b.activity,
             "following_error": _thin(b.following_error), "current_a": _thin(b.current_a)})

@@ -57,7 +57,8 @@ class AgentRig:
         return self.loop.run(self.recs.handle(data, key))
 
     def gains(self) -> dict:
-        return {a: self.agent.drv.driver.read_gains(a) for a in self.agent.machine.axes}
+        """The control's gains, read on the driver's own thread (its owner refuses others)."""
+        return self.loop.run(self.agent.drv.call(self.agent.drv.gains))
 
 
 @pytest.fixture
