@@ -7,25 +7,17 @@ mismatch or error restores every axis already touched (and reads that back too).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 from machdr.shared.driver import Driver
 from machdr.shared.errors import DriverError
-from machdr.shared.machine import Gains
+from machdr.shared.gains import Gains
 
 from .audit import AuditLog
 
-GAINS = ("kpp", "kvp", "kvi")
-
-
-def same(a: Gains, b: Gains, rel: float = 1e-9) -> bool:
-    """Gains equal to within float round-off (a drive may store them in float32: 1e-6 is used)."""
-    return all(math.isclose(getattr(a, g), getattr(b, g), rel_tol=rel, abs_tol=1e-12) for g in GAINS)
-
 
 def as_dict(g: Gains | None) -> dict | None:
-    return None if g is None else {k: getattr(g, k) for k in GAINS}
+    return None if g is None else g.as_dict()
 
 
 @dataclass
@@ -42,7 +34,7 @@ class ApplyResult:
 def _write_checked(driver: Driver, axis: str, gains: Gains) -> None:
     driver.write_gains(axis, gains)
     back = driver.read_gains(axis)
-    if not same(back, gains, rel=1e-6):
+    if not back.same(gains):
         raise DriverError(f"{axis}: read back {as_dict(back)} after writing {as_dict(gains)}")
 
 

@@ -69,7 +69,7 @@ def predict_series(axis: Axis, gains: Gains, loop: str, command: np.ndarray,
     U = np.fft.rfft(command, nfft)
     w = 2 * math.pi * np.fft.rfftfreq(nfft, 1 / fs_hz)
     w[0] = 1e-6  # the responses are finite at DC; avoid 0/0 in the model's 1/s terms
-    d, g = model.Drive.from_axis(axis), model.Gains.from_config(gains)
+    d, g = model.Drive.from_axis(axis), gains
     s = 1j * w
     nn, q, tx = (np.broadcast_to(a, w.shape) for a in model.mechanics(d, s))
     r = axis.r_m_rad
@@ -248,7 +248,7 @@ def run(driver: Driver, plan: Plan, out_dir: str | Path, *, capture_id: str | No
     cid = capture_id or new_capture_id(plan.machine_id, axis)
     ax = plan.machine.axis(axis)
     guard = GainGuard(driver, axis).__enter__()
-    if guard.before != plan.gains:
+    if not guard.before.same(plan.gains):
         raise DriverError(f"axis {axis}: gains {guard.before} differ from the planned {plan.gains}",
                           hint="plan the capture again")
     meta = CaptureMeta(

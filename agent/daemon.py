@@ -15,6 +15,7 @@ import time
 import zenoh
 
 from machdr.shared import machine as machines
+from machdr.shared import gains as gainset
 from machdr.shared import topics
 from machdr.shared.daemon import Daemon, ZenohComponent, undeclare
 from machdr.shared.errors import ConfigError, MachdrError
@@ -41,8 +42,7 @@ JSON = zenoh.Encoding.APPLICATION_JSON
 
 def _log_entry(e) -> None:
     """One journal line per audit entry, so the daemon's log tells what it did to the machine."""
-    g = lambda x: "" if not x else "/".join(f"{x[k]:.4g}" for k in ("kpp", "kvp", "kvi"))  # noqa: E731
-    gains = f" {g(e.before)} -> {g(e.after)}" if e.after else ""
+    gains = f" {gainset.text(e.before)} -> {gainset.text(e.after)}" if e.after else ""
     log.info("audit %s%s%s%s%s", e.action, f" {e.axis}" if e.axis else "",
              f" rec {e.rec_id[:12]}" if e.rec_id else "", gains,
              f": {e.reason}" if e.reason else "")

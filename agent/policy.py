@@ -11,13 +11,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from machdr.shared import gains as gainset
 from machdr.shared import margins
-from machdr.shared.machine import Gains, Machine
-from machdr.shared.model import Gains as ModelGains
+from machdr.shared.gains import GAIN_NAMES as GAINS
+from machdr.shared.gains import Gains
+from machdr.shared.machine import Machine
 from machdr.shared.recommendation import AxisRecommendation, Recommendation
-
-GAINS = ("kpp", "kvp", "kvi")
-
 
 @dataclass(frozen=True)
 class Policy:
@@ -31,14 +30,7 @@ class Policy:
 
 def bounds(machine: Machine, axis: str) -> dict[str, tuple[float, float]]:
     """Allowed range per gain: the file's absolute bounds, else gain_range × the file's gains."""
-    ax = machine.axis(axis)
-    lo, hi = machine.tuning_for(axis).gain_range
-    out = {}
-    for g in GAINS:
-        given = getattr(ax.bounds, g)
-        ref = getattr(ax.gains, g)
-        out[g] = tuple(given) if given else (lo * ref, hi * ref)
-    return out
+    return gainset.bounds(machine.axis(axis), machine.tuning_for(axis).gain_range)
 
 
 def check_axis(machine: Machine, rec: AxisRecommendation, current: Gains,
@@ -55,10 +47,10 @@ def check_axis(machine: Machine, rec: AxisRecommendation, current: Gains,
 def _stale(rec: AxisRecommendation, current: Gains) -> list[str]:
     """A recommendation computed from other gains than the axis has is stale: its predictions
     and its step were for another starting point."""
-    off = [g for g in GAINS if not math.isclose(float(getattr(rec.before, g)),
-                                                float(getattr(current, g)), rel_tol=1e-3)]
-    if not off:
+    if rec.before.same(current):
         return []
+    off = [g for g in GAINS if not gainset.same({g: getattr(rec.before, g)}, {g: getattr(current, g)},
+                                                names=(g,))]
     pair = ", ".join(f"{g} {float(getattr(rec.before, g)):g} vs {float(getattr(current, g)):g}"
                      for g in off)
     return [f"{rec.axis}: computed from other gains than the axis has ({pair}); capture again"]
@@ -88,7 +80,7 @@ def _steps(rec: AxisRecommendation, current: Gains, policy: Policy) -> list[str]
 def _margins(machine: Machine, rec: AxisRecommendation, policy: Policy) -> list[str]:
     t = machine.tuning_for(rec.axis)
     d = rec.model.drive()
-    g = ModelGains(kpp=rec.after.kpp, kvp=rec.after.kvp, kvi=rec.after.kvi)
+    g = rec.after
     out = []
     limits = {"velocity": (t.vel_gm_db, t.vel_pm_deg, t.vel_peak_db),
               "position": (t.pos_gm_db, t.pos_pm_deg, t.pos_peak_db)}

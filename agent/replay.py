@@ -15,8 +15,9 @@ from pathlib import Path
 import numpy as np
 
 from machdr.shared import capturefile
+from machdr.shared import gains as gainset
 from machdr.shared.driver import AxisState, BlockCheck, Loop, Recording
-from machdr.shared.errors import DriverError, GainError
+from machdr.shared.errors import DriverError
 from machdr.shared.machine import Gains, Machine
 from machdr.shared.messages import SIGNALS, Excitation
 
@@ -59,15 +60,7 @@ class ReplayDriver:
     def write_gains(self, axis: str, gains: Gains) -> None:
         """Validated like a control would: finite, positive, inside the machine file's bounds."""
         name = self._check_axis(axis)
-        bounds = self.machine.axes[name].bounds
-        for g in ("kpp", "kvp", "kvi"):
-            v = float(getattr(gains, g))
-            if not math.isfinite(v) or v < 0 or (v == 0 and g != "kvi"):
-                raise GainError(f"{g} = {v!r} must be finite and positive")
-            b = getattr(bounds, g)
-            if b is not None and not b[0] <= v <= b[1]:
-                raise GainError(f"{g} = {v:g} is outside [{b[0]:g}, {b[1]:g}]")
-        self._gains = Gains(kpp=gains.kpp, kvp=gains.kvp, kvi=gains.kvi)
+        self._gains = gainset.check(self.machine.axes[name], gains, (0.0, math.inf))
 
     def read_state(self, axis: str) -> AxisState:
         self._check_axis(axis)

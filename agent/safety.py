@@ -129,12 +129,12 @@ class GainGuard:
 
     def restore(self) -> Gains:
         now = self.driver.read_gains(self.axis)
-        if now != self.before:
+        if not now.same(self.before):
             log.warning("axis %s gains changed during the capture (%s); restoring %s",
                         self.axis, now, self.before)
             self.driver.write_gains(self.axis, self.before)
             now = self.driver.read_gains(self.axis)
-            if now != self.before:
+            if not now.same(self.before):
                 raise DriverError(f"axis {self.axis}: gains read back as {now} after restoring "
                                   f"{self.before}", hint="check the control's parameters by hand")
             self.restored = True

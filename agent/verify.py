@@ -13,7 +13,6 @@ import math
 import numpy as np
 
 from machdr.shared import capturefile, frf, model
-from machdr.shared.model import Gains as ModelGains
 from machdr.shared.recommendation import Recommendation
 
 from . import capture as cap
@@ -28,8 +27,6 @@ def compare(rec_axis, recording, start: float, tol_db: float, min_coherence: flo
     it the velocity loop and the table mode show, which is where a wrong model differs. The FRF is
     the unwindowed sweep estimate, as there.
     """
-    g = rec_axis.after
-    gp = ModelGains(kpp=g.kpp, kvp=g.kvp, kvi=g.kvi)
     fs = recording.sample_rate_hz
     lo, top = frf.fit_band_hz(f0_hz, f1_hz, fs)
     hi = min(10 * model_bw(rec_axis), top)
@@ -39,7 +36,7 @@ def compare(rec_axis, recording, start: float, tol_db: float, min_coherence: flo
     if ok.sum() < 5:
         return {"axis": rec_axis.axis, "ok": False, "max_error_db": None,
                 "reason": f"only {int(ok.sum())} points with coherence >= {min_coherence}"}
-    h = model.position_closed(rec_axis.model.drive(), gp, 2 * math.pi * est.freq_hz[ok])
+    h = model.position_closed(rec_axis.model.drive(), rec_axis.after, 2 * math.pi * est.freq_hz[ok])
     err = np.abs(20 * np.log10(np.abs(est.h[ok]) / np.abs(h)))
     worst = float(np.max(err))
     return {"axis": rec_axis.axis, "ok": worst <= tol_db, "max_error_db": worst,

@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from machdr.shared import capturefile, machine as machines, margins, model
-from machdr.shared.model import Drive, Gains
+from machdr.shared.gains import GainArray
+from machdr.shared.model import Drive
 
 TARGET = {"je_bm_pct": 1.0, "groups_pct": 2.0, "bw_pct": 1.0, "wall_s": 1.0}
 
@@ -67,7 +68,7 @@ def brute_force(d: Drive, box, lim, n_vel: int = 60, iters: int = 24) -> float:
     w = 2 * math.pi * np.geomspace(0.2, 4000.0, 600)
     kvp, kvi = (a.ravel() for a in np.meshgrid(np.geomspace(*box.kvp, n_vel),
                                                  np.geomspace(*box.kvi, n_vel), indexing="ij"))
-    gv = Gains(1.0, kvp, kvi)
+    gv = GainArray(1.0, kvp, kvi)
     vel = margins.metrics_from(lambda x: model.response(d, gv, "velocity", False, x),
                                lambda x: model.response(d, gv, "velocity", True, x), w,
                                np.ones(kvp.shape, bool))
@@ -78,7 +79,7 @@ def brute_force(d: Drive, box, lim, n_vel: int = 60, iters: int = 24) -> float:
         return 0.0
 
     def pos(k):
-        g = Gains(k, kvp, kvi)
+        g = GainArray(k, kvp, kvi)
         m = margins.metrics_from(lambda x: model.response(d, g, "position", False, x),
                                  lambda x: model.response(d, g, "position", True, x), w,
                                  np.ones(kvp.shape, bool))
@@ -110,7 +111,7 @@ def control_per_candidate(d: Drive, n: int = 20) -> float:
     rng = np.random.default_rng(0)
     t0 = time.perf_counter()
     for _ in range(n):
-        g = Gains(float(rng.uniform(20, 100)), float(rng.uniform(5, 20)), float(rng.uniform(300, 2000)))
+        g = GainArray(float(rng.uniform(20, 100)), float(rng.uniform(5, 20)), float(rng.uniform(300, 2000)))
         lv, lp = control_loops(d, g)
         for L in (lv, lp):
             ct.stability_margins(L)
@@ -202,7 +203,7 @@ def main() -> bool:
     for n, ax in m.axes.items():
         d = plants[n][0]
         t = m.tuning_for(n)
-        box = tune.Box.of(ax, t, ax.gains)
+        box = tune.Box.of(ax, t)
         at = tune.tune_axis(d, box, tune.Limits.from_tuning(t))
         evals += at.evaluations
         bests[n] = (at.best().bw_hz, brute_force(d, box, at.limits), at.relaxed)

@@ -22,7 +22,8 @@ from machdr.shared import capturefile, margins, model
 from machdr.shared.driver import Recording
 from machdr.shared.errors import ModelError
 from machdr.shared.machine import Machine
-from machdr.shared.model import Drive, Gains
+from machdr.shared.gains import Gains
+from machdr.shared.model import Drive
 
 from . import identify as idf
 from . import sweeps
@@ -55,7 +56,7 @@ def loops_of(captures: Iterable[capturefile.Capture]) -> dict[str, dict[str, Loo
         for loop, rec in cap.recordings.items():
             e = cap.meta.excitation.get(loop)
             out.setdefault(cap.meta.axis.upper(), {})[loop] = LoopData(
-                recording=rec, gains=Gains(g.kpp, g.kvp, g.kvi),
+                recording=rec, gains=g,
                 f0_hz=e.f0_hz if e else 1.0, f1_hz=e.f1_hz if e else None,
                 amplitude=e.amplitude if e else None, periods=e.periods if e else 1)
     return out
@@ -154,13 +155,9 @@ def drives(machine: Machine, models: list[dict] | None = None) -> dict[str, tupl
     return out
 
 
-def _gains_dict(g) -> dict:
-    return {"kpp": float(g.kpp), "kvp": float(g.kvp), "kvi": float(g.kvi)}
-
-
 def _before(machine: Machine, name: str, info: dict) -> Gains:
-    g = info.get("gains") or _gains_dict(machine.axes[name].gains)
-    return Gains(float(g["kpp"]), float(g["kvp"]), float(g["kvi"]))
+    g = info.get("gains")
+    return Gains(**g) if g else machine.axes[name].gains
 
 
 def tune_machine(machine: Machine, models: list[dict] | None = None, method: str = "auto",
@@ -178,7 +175,7 @@ def tune_machine(machine: Machine, models: list[dict] | None = None, method: str
         before = _before(machine, name, info)
         # bounds from the machine file's gains, as the agent checks them (bounds relative to
         # the current gains would ratchet: each retune could move them another step)
-        box = tune.Box.of(machine.axes[name], t, machine.axes[name].gains)
+        box = tune.Box.of(machine.axes[name], t)
         if max_step_ratio:
             box = box.within_step(before, max_step_ratio)
         return d, box, tune.tune_axis(d, box, tune.Limits.from_tuning(t)), before, info
@@ -224,7 +221,7 @@ def _metrics(d: Drive, g: Gains) -> dict:
 
 def _axis_doc(name, d, before, design, at, info, verify) -> dict:
     g = Gains(**design.gains)
-    doc = {"axis": name, "before": _gains_dict(before), "after": design.gains,
+    doc = {"axis": name, "before": before.as_dict(), "after": design.gains,
            "method": design.method,
            "predicted": {"velocity": _public(design.velocity), "position": _public(design.position)},
            "predicted_before": {k: _public(v) for k, v in _metrics(d, before).items()},

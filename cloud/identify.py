@@ -27,7 +27,8 @@ from scipy.optimize import least_squares
 from machdr.shared import margins, model
 from machdr.shared.errors import ModelError
 from machdr.shared.frf import FRF
-from machdr.shared.model import Drive, Gains
+from machdr.shared.gains import Gains
+from machdr.shared.model import Drive, pi_as_run
 
 from . import pso as popt
 from .sweeps import IdentificationRefused
@@ -452,8 +453,7 @@ def identify_axis(axis: str, known: Known, gains: Gains, frfs: dict[str, FRF],
     fit_gains = gains
     if integrator_ts_s:
         per = gains if isinstance(gains, dict) else {lp: gains for lp in frfs}
-        fit_gains = {lp: Gains(g.kpp, float(g.kvp) + float(g.kvi) * integrator_ts_s / 2, g.kvi)
-                     for lp, g in per.items()}
+        fit_gains = {lp: pi_as_run(g, integrator_ts_s) for lp, g in per.items()}
     space, x, data = fit(known, fit_gains, frfs, solver, pso_settings, seed, amplitudes)
     der = _derived(space, x)
     err, _ = _uncertainty(space, gains, data, x)
@@ -477,8 +477,7 @@ def identify_axis(axis: str, known: Known, gains: Gains, frfs: dict[str, FRF],
     one = lambda v: float(np.asarray(v).ravel()[0])  # noqa: E731
     if isinstance(gains, dict):   # metrics at the gains of the position loop's capture
         gains = gains.get("position") or next(iter(gains.values()))
-    g1 = Gains(*(float(v) for v in (gains.kpp, gains.kvp, gains.kvi)))
-    mets = {lp: margins.loop_metrics(d, g1, lp).as_dict() for lp in model.LOOPS}
+    mets = {lp: margins.loop_metrics(d, gains, lp).as_dict() for lp in model.LOOPS}
     if not (mets["velocity"]["stable"] and mets["position"]["stable"]):
         raise IdentificationRefused(f"{axis}: the identified model is unstable at the capture's "
                                     "gains, which the machine ran stably")

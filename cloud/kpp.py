@@ -15,7 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from machdr.shared import margins, model
-from machdr.shared.model import Drive, Gains
+from machdr.shared.gains import GainArray
+from machdr.shared.model import Drive
 
 BW_LEVEL = 10 ** (-3 / 20)   # bandwidth at exactly -3 dB, as python-control and shared.margins
 
@@ -107,7 +108,7 @@ def k_bandwidth(d: Drive, kvp, kvi, bw_hz) -> np.ndarray:
     """Kpp at which |Gp(j·2π·bw)| = 10^(-3/20) (the bandwidth equals bw when |Gp| falls
     monotonically): the positive root of k²|L1|²(1 − ℓ²) − 2ℓ²k·Re L1 − ℓ² = 0."""
     w = 2 * math.pi * np.asarray(bw_hz, float)
-    L = model.position_open(d, Gains(1.0, kvp, kvi), w[..., None])[..., 0]
+    L = model.position_open(d, GainArray(1.0, kvp, kvi), w[..., None])[..., 0]
     a2, re, l2 = np.abs(L) ** 2, L.real, BW_LEVEL ** 2
     return (l2 * re + np.sqrt(l2 * l2 * re * re + l2 * a2 * (1 - l2))) / (a2 * (1 - l2))
 

@@ -14,6 +14,7 @@ import uuid
 from pathlib import Path
 
 from machdr.shared import capturefile
+from machdr.shared import gains as gainset
 from machdr.shared import machine as machines
 from machdr.shared.errors import MachdrError
 from machdr.shared.machine import Gains, Machine
@@ -182,16 +183,9 @@ def current_gains(captured: dict | None, changes: list[dict]) -> dict | None:
     for c in changes:
         b, a = c.get("before"), c.get("after")
         if c.get("action") in ("applied", "rolled_back") and isinstance(a, dict) and \
-                isinstance(b, dict) and now is not None and _same(b, now):
-            now = {k: float(a[k]) for k in ("kpp", "kvp", "kvi")}
+                isinstance(b, dict) and gainset.same(b, now):
+            now = {k: float(a[k]) for k in gainset.GAIN_NAMES}
     return now
-
-
-def _same(a: dict, b: dict) -> bool:
-    try:
-        return all(math.isclose(float(a[k]), float(b[k]), rel_tol=1e-9) for k in ("kpp", "kvp", "kvi"))
-    except (KeyError, TypeError, ValueError):
-        return False
 
 
 def _finite(d: dict) -> dict:

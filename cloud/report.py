@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING
 
 import typer
 
+from machdr.shared import gains as gainset
 from machdr.shared.errors import MachdrError
 
 from . import reportpage
@@ -32,7 +33,8 @@ if TYPE_CHECKING:
 
     from machdr.shared.frf import FRF
     from machdr.shared.machine import Machine
-    from machdr.shared.model import Drive, Gains
+    from machdr.shared.gains import Gains
+    from machdr.shared.model import Drive
 
     from .store import Store
 
@@ -104,11 +106,9 @@ def _latest_rec(store: Store, machine_id: str, axis: str) -> tuple[dict | None, 
 def _pi_as_run(g: Gains, fs_hz: float) -> Gains:
     """The gains as the drive's backward-Euler PI acts on the FRF (what identification fits):
     Kvp + Kvi·Ts/2 in place of Kvp (``identify.identify_axis``, ``integrator_ts_s``)."""
-    from machdr.shared.model import Gains
+    from machdr.shared.model import pi_as_run
     from . import engine
-    if not engine.DISCRETE_PI:
-        return g
-    return Gains(g.kpp, float(g.kvp) + float(g.kvi) / (2 * fs_hz), g.kvi)
+    return pi_as_run(g, 1.0 / fs_hz) if engine.DISCRETE_PI else g
 
 
 def _tuned_drive(doc_model: dict) -> Drive:
@@ -118,12 +118,8 @@ def _tuned_drive(doc_model: dict) -> Drive:
 
 
 def _gains(d: dict) -> Gains:
-    from machdr.shared.model import Gains
-    return Gains(float(d["kpp"]), float(d["kvp"]), float(d["kvi"]))
-
-
-def _same_gains(a: dict, b: dict) -> bool:
-    return all(math.isclose(float(a[k]), float(b[k]), rel_tol=1e-6) for k in ("kpp", "kvp", "kvi"))
+    from machdr.shared.gains import Gains
+    return Gains(**{k: float(d[k]) for k in ("kpp", "kvp", "kvi")})
 
 
 def _measured(store: Store, data_dir: Path, m: Machine, part: AxisPart, capture_ids: list[str]
@@ -184,7 +180,7 @@ def _after_captures(store: Store, m: Machine, part: AxisPart) -> dict | None:
     after = part.tuned["after"]
     for c in reversed(store.captures(m.id, part.axis)):
         g = (c["meta"] or {}).get("gains")
-        if "position" in c["loops"] and not c["aborted"] and g and _same_gains(g, after):
+        if "position" in c["loops"] and not c["aborted"] and gainset.same(g, after):
             return c
     return None
 
@@ -265,19 +261,17 @@ def _circle_sim(m: Machine, doc: dict, a: str, b: str, which: str, radius_m: flo
     """One period after settling on the simulated TNC640 (machine-file plant, realism on)."""
     import numpy as np
 
-    from machdr.shared.machine import Gains as MGains
     from machdr.simulator import trajectory
     from machdr.simulator.tnc640 import SimulatedTNC640
     axes = {x["axis"]: x for x in doc["axes"]}
-    gains = {k: MGains(**{g: float(axes[k][which][g]) for g in ("kpp", "kvp", "kvi")})
-             for k in (a, b)}
+    gs = {k: _gains(axes[k][which]) for k in (a, b)}
     fs = float(m.machine.sample_rate_hz)
-    settle = max(trajectory.settle_time_s(m.axes[k], gains[k]) for k in (a, b))
+    settle = max(trajectory.settle_time_s(m.axes[k], gs[k]) for k in (a, b))
     n, n_eval = trajectory.samples(settle, freq_hz, 1, fs)
     ref = trajectory.circle(radius_m, freq_hz, n, fs)
     with SimulatedTNC640(m, realism=True, seed=0) as sim:
         for k in (a, b):
-            sim.write_gains(k, gains[k])
+            sim.write_gains(k, gs[k])
         act = np.column_stack([sim.follow(k, ref[:, i]) for i, k in enumerate((a, b))])
     return act[-n_eval:] + np.array([radius_m, 0.0])   # centre (-R, 0) moved to the origin
 

@@ -26,7 +26,9 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 
 from machdr.shared import margins, model
-from machdr.shared.model import Drive, Gains
+from machdr.shared import gains as gainset
+from machdr.shared.gains import GainArray, Gains
+from machdr.shared.model import Drive
 
 from .kpp import GridMetrics, grid_metrics, k_bandwidth, k_gm, k_peak, k_pm
 
@@ -77,15 +79,11 @@ class Box:
     kvi: tuple[float, float]
 
     @classmethod
-    def of(cls, axis, tuning, current) -> "Box":
-        """``axis.bounds`` where given, else ``tuning.gain_range`` × ``current`` (the engine
-        passes the machine file's gains, as the agent's check does)."""
-        lo, hi = tuning.gain_range
-        out = {}
-        for name in ("kpp", "kvp", "kvi"):
-            b = getattr(axis.bounds, name)
-            out[name] = tuple(float(v) for v in b) if b is not None else (
-                lo * float(getattr(current, name)), hi * float(getattr(current, name)))
+    def of(cls, axis, tuning) -> "Box":
+        """The gains the agent allows (:func:`machdr.shared.gains.bounds`: ``axis.bounds`` where
+        given, else ``tuning.gain_range`` × the machine file's gains, never the current ones,
+        which would ratchet with every retune)."""
+        out = gainset.bounds(axis, tuning.gain_range)
         if out["kvi"][0] <= 0:      # a log grid needs a positive floor; Kvi = 0 is P-only
             out["kvi"] = (max(out["kvi"][1] * 1e-4, 1e-9), out["kvi"][1])
         return cls(**out)
@@ -187,7 +185,7 @@ def evaluate(d: Drive, box: Box, lim: Limits, kvp, kvi, bw_target_hz: float | No
     w = 2 * math.pi * freq_hz(d, box) if w is None else w
     kvp, kvi = np.asarray(kvp, float), np.asarray(kvi, float)
     s = 1j * w
-    g1 = Gains(1.0, kvp, kvi)
+    g1 = GainArray(1.0, kvp, kvi)
     Lv = model.velocity_open(d, g1, w)
     Tv = Lv / (1 + Lv)
     vel = grid_metrics(Lv, Tv, w, _dc(d, g1))
@@ -382,7 +380,7 @@ def constraint_slack(lim: Limits, vel: dict, pos: dict) -> dict:
             "bw_ratio": ratio - lim.bw_ratio}
 
 
-def _fine(d: Drive, g: Gains) -> tuple[GridMetrics, GridMetrics]:
+def _fine(d: Drive, g: Gains | GainArray) -> tuple[GridMetrics, GridMetrics]:
     """Grid metrics of both loops on a dense grid (population of gains)."""
     w = 2 * math.pi * margins.grid_for(d, g.kvp, fmin_hz=0.2, per_decade=FINE_PER_DECADE)
     Lv = model.velocity_open(d, g, w)
@@ -394,7 +392,7 @@ def _fine(d: Drive, g: Gains) -> tuple[GridMetrics, GridMetrics]:
     return grid_metrics(Lv, Tv, w, dc), grid_metrics(Lp, Lp / (1 + Lp), w, 1.0)
 
 
-def _dc(d: Drive, g: Gains) -> np.ndarray:
+def _dc(d: Drive, g: Gains | GainArray) -> np.ndarray:
     """|Gv| near ω = 0 (1 with an integral gain; kt·Kvp/(Bm + kt·Kvp) without)."""
     return np.abs(model.velocity_closed(d, g, np.array([1e-5]))[..., 0])
 
@@ -409,19 +407,19 @@ def polish(d: Drive, box: Box, lim: Limits, g: Gains) -> Gains:
     """
     for lo, hi, n in ((0.88, 1.03, 57), (0.2, 0.88, 60)):   # the wide range only if needed
         ks = np.clip(float(g.kpp) * np.geomspace(lo, hi, n), *box.kpp)
-        vel, pos = _fine(d, Gains(ks, float(g.kvp), float(g.kvi)))
+        vel, pos = _fine(d, GainArray(ks, float(g.kvp), float(g.kvi)))
         with np.errstate(all="ignore"):
             ok = ((pos.peak_db <= lim.pos_peak_db + _TOL["pos_peak_db"] / 2)
                   & (pos.gm_db >= lim.pos_gm_db - _TOL["pos_gm_db"] / 2)
                   & (pos.pm_deg >= lim.pos_pm_deg - _TOL["pos_pm_deg"] / 2)
                   & (vel.bw_hz / pos.bw_hz >= lim.bw_ratio - _TOL["bw_ratio"] / 2))
         if np.any(ok):
-            return Gains(float(ks[np.nonzero(ok)[0][-1]]), float(g.kvp), float(g.kvi))
+            return g.update(kpp=float(ks[np.nonzero(ok)[0][-1]]))
     return g
 
 
 def _pick(pop: Population, i: int) -> Gains:
-    return Gains(float(pop.kpp[i]), float(pop.kvp[i]), float(pop.kvi[i]))
+    return Gains(kpp=float(pop.kpp[i]), kvp=float(pop.kvp[i]), kvi=float(pop.kvi[i]))
 
 
 def joint(d: Drive, box: Box, lim: Limits, start=None) -> tuple[Gains | None, int]:
@@ -525,10 +523,10 @@ def match_bandwidth(d: Drive, box: Box, g: Gains, bw_hz: float) -> Gains:
     """Kpp adjusted so that the position bandwidth equals ``bw_hz`` (interpolated between 61
     dense-grid evaluations from 0.98× to 1.02×; Kvp and Kvi kept)."""
     ks = np.clip(float(g.kpp) * np.geomspace(0.98, 1.02, 61), *box.kpp)
-    bw = _fine(d, Gains(ks, float(g.kvp), float(g.kvi)))[1].bw_hz
+    bw = _fine(d, GainArray(ks, float(g.kvp), float(g.kvi)))[1].bw_hz
     ok = np.isfinite(bw)
     if np.sum(ok) < 2 or not (bw[ok].min() <= bw_hz <= bw[ok].max()):
         return g
     order = np.argsort(bw[ok])
     k = float(np.exp(np.interp(math.log(bw_hz), np.log(bw[ok][order]), np.log(ks[ok][order]))))
-    return Gains(k, float(g.kvp), float(g.kvi))
+    return g.update(kpp=float(k))

@@ -15,6 +15,7 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from .errors import ConfigError
+from .gains import Gains
 
 AXIS_NAMES = ("X", "Y", "Z", "U", "V", "W", "A", "B", "C")
 BUILTIN = ("mcu5x",)
@@ -35,14 +36,6 @@ class Plant(_Strict):
     mt: Pos | None = Field(None, description="table mass, kg")
     ct: NonNeg | None = Field(None, description="table (guideway) damping, N·s/m")
     k: Pos | None = Field(None, description="axial stiffness of screw/nut/bearings, N/m")
-
-
-class Gains(_Strict):
-    """Cascade gains: P position loop, PI velocity loop."""
-
-    kpp: Pos = Field(description="position gain, 1/s")
-    kvp: Pos = Field(description="velocity proportional gain, A/(rad/s)")
-    kvi: NonNeg = Field(description="velocity integral gain, A/rad")
 
 
 class GainBounds(_Strict):

@@ -16,7 +16,8 @@ from typing import Callable
 import numpy as np
 
 from . import model
-from .model import Drive, Gains
+from .gains import GainArray, Gains
+from .model import Drive
 
 Fn = Callable[[np.ndarray], np.ndarray]  # omega (P+(k,)) or (F,) -> complex response P+(k,)
 _ITER = 18   # bisection in log-ω over one 0.9 % grid cell: 0.009·2^-18 ≈ 3e-8 relative
@@ -174,7 +175,7 @@ def metrics_from(open_fn: Fn, closed_fn: Fn, omega: np.ndarray, stable) -> LoopM
                        wpc_rad_s=wpc, wgc_rad_s=wgc, stable=np.asarray(stable))
 
 
-def loop_metrics(d: Drive, g: Gains, loop: str, freq_hz: np.ndarray | None = None) -> LoopMetrics:
+def loop_metrics(d: Drive, g: Gains | GainArray, loop: str, freq_hz: np.ndarray | None = None) -> LoopMetrics:
     """Metrics of the velocity or position loop of the drive(s) at the gain(s)."""
     w = 2 * math.pi * (grid_for(d, g.kvp) if freq_hz is None else np.asarray(freq_hz, float))
     return metrics_from(lambda x: model.response(d, g, loop, False, x),

@@ -23,6 +23,7 @@ from typing import Literal
 import numpy as np
 
 from .errors import ModelError
+from .gains import GainArray, Gains
 
 Loop = Literal["velocity", "position"]
 LOOPS = ("velocity", "position")
@@ -74,20 +75,10 @@ class Drive:
         return out
 
 
-@dataclass(frozen=True)
-class Gains:
-    """Controller gains Kpp [1/s], Kvp [A/(rad/s)], Kvi [A/rad]; scalars or arrays."""
-
-    kpp: np.ndarray | float
-    kvp: np.ndarray | float
-    kvi: np.ndarray | float
-
-    @classmethod
-    def from_config(cls, g) -> "Gains":
-        return cls(kpp=g.kpp, kvp=g.kvp, kvi=g.kvi)
-
-    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        return tuple(np.asarray(v, dtype=float)[..., None] for v in (self.kpp, self.kvp, self.kvi))
+def pi_as_run(g: Gains, ts_s: float) -> Gains:
+    """The continuous PI that a backward-Euler integrator at sample time ``ts_s`` (the TNC's and
+    the simulator's) acts as: z/(z−1) is Kvi/s plus Kvi·Ts/2 added to Kvp."""
+    return g.update(kvp=float(g.kvp) + float(g.kvi) * ts_s / 2) if ts_s else g
 
 
 def _s(omega_rad_s) -> np.ndarray:
@@ -119,26 +110,26 @@ def actuator(d: Drive, s: np.ndarray) -> np.ndarray:
     return p["kt"] * np.exp(-s * p["delay_s"]) / (1 + s / wc)
 
 
-def pi(g: Gains, s: np.ndarray) -> np.ndarray:
+def pi(g: Gains | GainArray, s: np.ndarray) -> np.ndarray:
     """PI speed controller Kvp + Kvi/s, A/(rad/s)."""
     _, kvp, kvi = g.arrays()
     return kvp + kvi / s
 
 
-def velocity_open(d: Drive, g: Gains, omega_rad_s) -> np.ndarray:
+def velocity_open(d: Drive, g: Gains | GainArray, omega_rad_s) -> np.ndarray:
     """Open velocity loop L_v(jω) = C·A·N/Q (dimensionless)."""
     s = _s(omega_rad_s)
     n, q, _ = mechanics(d, s)
     return pi(g, s) * actuator(d, s) * n / q
 
 
-def velocity_closed(d: Drive, g: Gains, omega_rad_s) -> np.ndarray:
+def velocity_closed(d: Drive, g: Gains | GainArray, omega_rad_s) -> np.ndarray:
     """Closed velocity loop θ'/ω_cmd (position loop open)."""
     lv = velocity_open(d, g, omega_rad_s)
     return lv / (1 + lv)
 
 
-def position_open(d: Drive, g: Gains, omega_rad_s) -> np.ndarray:
+def position_open(d: Drive, g: Gains | GainArray, omega_rad_s) -> np.ndarray:
     """Open position loop L_p(jω) = Kpp·Gv·Tx/s; R cancels (ω_cmd = Kpp·e/R)."""
     s = _s(omega_rad_s)
     n, q, tx = mechanics(d, s)
@@ -147,13 +138,13 @@ def position_open(d: Drive, g: Gains, omega_rad_s) -> np.ndarray:
     return kpp * lv / (1 + lv) * tx / s
 
 
-def position_closed(d: Drive, g: Gains, omega_rad_s) -> np.ndarray:
+def position_closed(d: Drive, g: Gains | GainArray, omega_rad_s) -> np.ndarray:
     """Closed position loop x/x_ref (θ/θ_ref for rotary axes)."""
     lp = position_open(d, g, omega_rad_s)
     return lp / (1 + lp)
 
 
-def response(d: Drive, g: Gains, loop: str, closed: bool, omega_rad_s) -> np.ndarray:
+def response(d: Drive, g: Gains | GainArray, loop: str, closed: bool, omega_rad_s) -> np.ndarray:
     """The named loop's frequency response."""
     if loop not in LOOPS:
         raise ModelError(f"unknown loop {loop!r}", hint="use 'velocity' or 'position'")
@@ -205,7 +196,7 @@ def _mech_poly(d: Drive) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return n, q, k[..., None]
 
 
-def char_poly(d: Drive, g: Gains, loop: str, pade_order: int = 3) -> np.ndarray:
+def char_poly(d: Drive, g: Gains | GainArray, loop: str, pade_order: int = 3) -> np.ndarray:
     """Closed-loop characteristic polynomial (ascending), batched over the population.
 
     velocity: c_den·(1 + s/ωc)·pd·Q + kt·c_num·pn·N;  position: s·(velocity) + Kpp·kt·c_num·pn·Kx,
@@ -232,7 +223,7 @@ def char_poly(d: Drive, g: Gains, loop: str, pade_order: int = 3) -> np.ndarray:
     return polyadd(polymul(s1, vel), extra)
 
 
-def poles(d: Drive, g: Gains, loop: str, pade_order: int = 3) -> np.ndarray:
+def poles(d: Drive, g: Gains | GainArray, loop: str, pade_order: int = 3) -> np.ndarray:
     """Closed-loop poles (rad/s), batched; the dead time enters through a Padé approximant."""
     delay = np.asarray(d.delay_s, float)
     if not np.any(delay > 0):
@@ -248,6 +239,6 @@ def poles(d: Drive, g: Gains, loop: str, pade_order: int = 3) -> np.ndarray:
     return np.linalg.eigvals(comp)
 
 
-def stable(d: Drive, g: Gains, loop: str) -> np.ndarray:
+def stable(d: Drive, g: Gains | GainArray, loop: str) -> np.ndarray:
     """True where every closed-loop pole has a negative real part."""
     return np.all(poles(d, g, loop).real < 0, axis=-1)

@@ -40,7 +40,7 @@ def _root(debug: Annotated[bool, debug_option()] = False) -> None:
 
 def axis_metrics(axis) -> dict:
     """Velocity- and position-loop metrics of one axis at its configured gains."""
-    d, g = model.Drive.from_axis(axis), model.Gains.from_config(axis.gains)
+    d, g = model.Drive.from_axis(axis), axis.gains
     out = {lp: margins.loop_metrics(d, g, lp).as_dict() for lp in model.LOOPS}
     return {"stable": out["velocity"]["stable"] and out["position"]["stable"], **out}
 
@@ -60,7 +60,7 @@ def frf(machine: MachineOpt = "mcu5x",
     if fmax_hz <= fmin_hz:
         raise UsageError(f"--fmax-hz {fmax_hz:g} must exceed --fmin-hz {fmin_hz:g}")
     f = np.geomspace(fmin_hz, fmax_hz, points)
-    h = model.response(model.Drive.from_axis(ax), model.Gains.from_config(ax.gains),
+    h = model.response(model.Drive.from_axis(ax), ax.gains,
                        loop.value, not open_, 2 * math.pi * f)
     doc = {"axis": axis.upper(), "loop": loop.value, "closed": not open_, "freq_hz": f,
            "mag": np.abs(h), "phase_deg": np.degrees(np.unwrap(np.angle(h)))}

@@ -13,8 +13,10 @@ from pathlib import Path
 import numpy as np
 
 from machdr.shared.driver import AxisState, BlockCheck, Loop, Recording
-from machdr.shared.errors import DriverError, GainError, SafetyAbort
-from machdr.shared.machine import Axis, Gains, Machine
+from machdr.shared.errors import DriverError, SafetyAbort
+from machdr.shared import gains as gainset
+from machdr.shared.gains import Gains
+from machdr.shared.machine import Axis, Machine
 
 from . import engine
 
@@ -48,28 +50,9 @@ def _start_position(axis: Axis) -> float:
 
 
 def check_gains(axis: Axis, gains) -> Gains:
-    """The gains as a validated :class:`Gains`, or GainError naming the offending value.
-
-    Each gain must be finite, > 0 (kvi >= 0) and inside ``axis.bounds`` where given, else inside
-    0.01x-100x of the machine file's gains.
-    """
-    out = {}
-    for name in ("kpp", "kvp", "kvi"):
-        try:
-            v = float(getattr(gains, name))
-        except (AttributeError, TypeError, ValueError):
-            raise GainError(f"gain {name} is missing or not a number") from None
-        if not math.isfinite(v) or v < 0 or (v == 0 and name != "kvi"):
-            need = ">= 0" if name == "kvi" else "> 0"
-            raise GainError(f"{name} = {v!r} must be finite and {need}")
-        bounds = getattr(axis.bounds, name)
-        if bounds is None:
-            ref = getattr(axis.gains, name)
-            bounds = (DEFAULT_RANGE[0] * ref, DEFAULT_RANGE[1] * ref)
-        if not bounds[0] <= v <= bounds[1]:
-            raise GainError(f"{name} = {v:g} is outside [{bounds[0]:g}, {bounds[1]:g}]")
-        out[name] = v
-    return Gains(**out)
+    """The gains as a validated :class:`Gains`, or GainError naming the offending value: finite,
+    > 0 (kvi >= 0), inside ``axis.bounds`` where given, else 0.01x-100x the file's gains."""
+    return gainset.check(axis, gains, DEFAULT_RANGE)
 
 
 class SimulatedTNC640:

@@ -65,7 +65,7 @@ def harmonic(amplitude: float, freq_hz: float, n: int, fs_hz: float) -> np.ndarr
 def settle_time_s(axis: Axis, gains: Gains) -> float:
     """Time for the position loop's slowest closed-loop mode to decay by e^-SETTLE_DECAYS."""
     d = model.Drive.from_axis(axis)
-    p = model.poles(d, model.Gains.from_config(gains), "position")
+    p = model.poles(d, gains, "position")
     if gains.kvi == 0:  # model.char_poly adds a cancelled root at -1 rad/s for a pure P
         p = p[np.abs(p + 1.0) > 1e-6]
     slowest = float(np.min(-p.real))

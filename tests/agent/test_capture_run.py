@@ -64,7 +64,7 @@ def test_h1_frf_matches_the_analytic_model(axis, tmp_path):
         _, res = _capture(d, axis, tmp_path, duration_s=3.0)
     cap = capturefile.read(res.path)
     ax = MCU.axes[axis]
-    D, G = model.Drive.from_axis(ax), model.Gains.from_config(ax.gains)
+    D, G = model.Drive.from_axis(ax), ax.gains
     for loop, rec in cap.recordings.items():
         y = rec.speed_rad_s if loop == "velocity" else rec.position - cap.meta.start_position
         est = frf.h1(rec.command, y, rec.sample_rate_hz)
@@ -81,7 +81,7 @@ def test_frf_with_realism_on_is_still_close(sim, tmp_path):
     rec = capturefile.read(res.path).recordings["velocity"]
     ax = MCU.axes["Y"]
     est = frf.h1(rec.command, rec.speed_rad_s, rec.sample_rate_hz)
-    h = model.response(model.Drive.from_axis(ax), model.Gains.from_config(ax.gains), "velocity",
+    h = model.response(model.Drive.from_axis(ax), ax.gains, "velocity",
                        True, 2 * math.pi * est.freq_hz)
     ok = (est.coherence > 0.95) & (est.freq_hz > 10) & (est.freq_hz < 1000)
     assert np.median(np.abs(20 * np.log10(np.abs(est.h[ok] / h[ok])))) < 0.3

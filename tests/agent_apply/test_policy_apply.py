@@ -82,7 +82,7 @@ def test_apply_writes_reads_back_and_logs(tmp_path):
     res = ap.apply(drv, log, targets, rec_id="r1", reason="test")
     assert res.applied
     for a, g in targets.items():
-        assert ap.same(drv.read_gains(a), g)
+        assert drv.read_gains(a).same(g)
     actions = [e.action for e in log.entries()]
     assert actions == ["applying", "applying", "applied", "applied"]
     assert log.entries(action="applied")[0].before == ap.as_dict(MCU.axes["X"].gains)
@@ -96,7 +96,7 @@ class FailingOn(SimulatedTNC640):
         self.fail_axis = fail_axis
 
     def write_gains(self, axis, gains):
-        if axis == self.fail_axis and not ap.same(gains, MCU.axes[axis].gains):
+        if axis == self.fail_axis and not gains.same(MCU.axes[axis].gains):
             raise DriverError(f"{axis}: drive refused the write")
         super().write_gains(axis, gains)
 
@@ -106,7 +106,7 @@ def test_failure_on_one_axis_restores_every_axis(tmp_path):
     log = AuditLog(tmp_path / "a.db", "mcu5x")
     res = ap.apply(drv, log, {"X": scaled("X", 1.2), "Y": scaled("Y", 1.1)}, rec_id="r1", reason="t")
     assert not res.applied and "refused" in res.reason
-    assert ap.same(drv.read_gains("X"), MCU.axes["X"].gains)
-    assert ap.same(drv.read_gains("Y"), MCU.axes["Y"].gains)
+    assert drv.read_gains("X").same(MCU.axes["X"].gains)
+    assert drv.read_gains("Y").same(MCU.axes["Y"].gains)
     assert [e.axis for e in log.entries(action="rolled_back")] == ["X", "Y"]
     assert not log.entries(action="applied")

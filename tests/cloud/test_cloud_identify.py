@@ -13,7 +13,8 @@ from machdr.cloud import pso
 from machdr.shared import machine, model
 from machdr.shared.driver import Recording
 from machdr.shared.frf import FRF
-from machdr.shared.model import Drive, Gains
+from machdr.shared.gains import Gains
+from machdr.shared.model import Drive
 
 M = machine.load("mcu5x")
 F = np.geomspace(1.5, 600, 160)
@@ -33,7 +34,7 @@ def analytic(d: Drive, g: Gains, noise: float = 0.005, seed: int = 0) -> dict[st
 @pytest.mark.parametrize("name", ["X", "Y", "Z"])
 def test_linear_axis_with_mass_given_recovers_every_parameter(name):
     ax = M.axis(name)
-    d, g = Drive.from_axis(ax), Gains.from_config(ax.gains)
+    d, g = Drive.from_axis(ax), ax.gains
     res = idf.identify_axis(name, idf.Known.from_axis(ax, ax.plant.mt), g, analytic(d, g))
     p = ax.plant
     for k in ("jm", "k", "ct"):
@@ -47,7 +48,7 @@ def test_linear_axis_with_mass_given_recovers_every_parameter(name):
 
 def test_linear_axis_without_mass_reports_effective_values_and_groups():
     ax = M.axis("X")
-    d, g = Drive.from_axis(ax), Gains.from_config(ax.gains)
+    d, g = Drive.from_axis(ax), ax.gains
     res = idf.identify_axis("X", idf.Known.from_axis(ax), g, analytic(d, g))
     p, r2 = ax.plant, ax.r_m_rad ** 2
     assert res.effective["jm"] == pytest.approx(p.jm + p.mt * r2, rel=0.01)
@@ -62,7 +63,7 @@ def test_linear_axis_without_mass_reports_effective_values_and_groups():
 def test_truth_does_not_leak_without_a_given_mass():
     """Changing the machine file's plant must not change what is identified from the same FRF."""
     ax = M.axis("Y")
-    d, g = Drive.from_axis(ax), Gains.from_config(ax.gains)
+    d, g = Drive.from_axis(ax), ax.gains
     frfs = analytic(d, g)
     other = ax.model_copy(update={"plant": ax.plant.model_copy(update={"mt": 1.0, "k": 1.0})})
     a = idf.identify_axis("Y", idf.Known.from_axis(ax), g, frfs)
@@ -73,7 +74,7 @@ def test_truth_does_not_leak_without_a_given_mass():
 @pytest.mark.parametrize("name", ["A", "C"])
 def test_rotary_axis_rigid_model(name):
     ax = M.axis(name)
-    d, g = Drive.from_axis(ax), Gains.from_config(ax.gains)
+    d, g = Drive.from_axis(ax), ax.gains
     res = idf.identify_axis(name, idf.Known.from_axis(ax), g, analytic(d, g, noise=0.002))
     assert set(res.params) == {"jm", "bm"}
     assert res.params["jm"] == pytest.approx(ax.plant.jm, rel=0.01)
@@ -85,7 +86,7 @@ def test_rotary_axis_rigid_model(name):
 
 def test_dead_time_shows_in_the_phase():
     ax = M.axis("Z")
-    d, g = Drive.from_axis(ax), Gains.from_config(ax.gains)
+    d, g = Drive.from_axis(ax), ax.gains
     known = idf.Known.from_axis(ax, ax.plant.mt)
     ok = idf.identify_axis("Z", known, g, analytic(d, g))
     assert not any("dead time" in w for w in ok.warnings)
@@ -97,7 +98,7 @@ def test_dead_time_shows_in_the_phase():
 
 def test_pso_solver_agrees_with_least_squares():
     ax = M.axis("C")
-    d, g = Drive.from_axis(ax), Gains.from_config(ax.gains)
+    d, g = Drive.from_axis(ax), ax.gains
     frfs = analytic(d, g, noise=0.002)
     a = idf.identify_axis("C", idf.Known.from_axis(ax), g, frfs)
     b = idf.identify_axis("C", idf.Known.from_axis(ax), g, frfs, solver="pso",
@@ -150,7 +151,7 @@ def test_no_coherence_is_refused_never_a_model():
               rng.uniform(0.0, 0.3, F.size))
     ax = M.axis("X")
     with pytest.raises(idf.IdentificationRefused, match="coherence"):
-        idf.identify_axis("X", idf.Known.from_axis(ax), Gains.from_config(ax.gains),
+        idf.identify_axis("X", idf.Known.from_axis(ax), ax.gains,
                           {"velocity": frf, "position": frf})
 
 
@@ -160,7 +161,7 @@ def test_noise_with_coherence_but_no_model_is_refused():
               np.full(F.size, 0.9))
     ax = M.axis("C")
     with pytest.raises(idf.IdentificationRefused, match="does not fit"):
-        idf.identify_axis("C", idf.Known.from_axis(ax), Gains.from_config(ax.gains),
+        idf.identify_axis("C", idf.Known.from_axis(ax), ax.gains,
                           {"velocity": frf})
 
 

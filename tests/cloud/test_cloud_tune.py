@@ -11,7 +11,8 @@ from hypothesis import strategies as st
 
 from machdr.cloud import engine, kpp, tune
 from machdr.shared import machine, margins, model
-from machdr.shared.model import Drive, Gains
+from machdr.shared.gains import GainArray
+from machdr.shared.model import Drive
 
 M = machine.load("mcu5x")
 
@@ -19,7 +20,7 @@ M = machine.load("mcu5x")
 def setup(name, **lim):
     ax = M.axis(name)
     t = M.tuning_for(name)
-    return (Drive.from_axis(ax), tune.Box.of(ax, t, ax.gains),
+    return (Drive.from_axis(ax), tune.Box.of(ax, t),
             tune.Limits.from_tuning(t).relaxed(**lim))
 
 
@@ -66,7 +67,7 @@ def test_recommendation_meets_every_constraint_it_does_not_report(plant_doc):
     """Checked independently: python-control's margins of the recommended gains."""
     for a in plant_doc["axes"]:
         d = engine.drives(M)[a["axis"]][0]
-        ctl = engine.check_with_control(d, Gains(**a["after"]))
+        ctl = engine.check_with_control(d, GainArray(**a["after"]))
         reported = {i["constraint"] for i in a["infeasible"]}
         base = tune.Limits.from_tuning(M.tuning_for(a["axis"])).__dict__
         for c, ok in limits_hold(base, ctl).items():
@@ -100,11 +101,11 @@ def test_gm_limit_binds_exactly():
 def test_closed_form_kpp_limits_match_the_metrics():
     d, box, lim = setup("Y")
     w = 2 * math.pi * margins.grid_for(d, 10.0, fmin_hz=0.2, per_decade=tune.FINE_PER_DECADE)
-    L1 = model.position_open(d, Gains(1.0, 10.0, 1000.0), w)
+    L1 = model.position_open(d, GainArray(1.0, 10.0, 1000.0), w)
     for kfun, name, val in ((kpp.k_gm, "gm_db", 15.0), (kpp.k_pm, "pm_deg", 80.0),
                             (kpp.k_peak, "peak_db", 0.5)):
         k = float(kfun(L1, val))
-        got = getattr(margins.loop_metrics(d, Gains(k, 10.0, 1000.0), "position"), name)
+        got = getattr(margins.loop_metrics(d, GainArray(k, 10.0, 1000.0), "position"), name)
         assert float(got) == pytest.approx(val, abs=0.05 if name != "pm_deg" else 0.3), name
 
 
@@ -122,11 +123,11 @@ def test_tightening_a_constraint_never_raises_the_bandwidth(gm, extra):
 def test_gains_always_within_bounds(lo, hi, name):
     ax = M.axis(name)
     t = M.tuning_for(name).model_copy(update={"gain_range": (lo, hi)})
-    box = tune.Box.of(ax, t, ax.gains)
+    box = tune.Box.of(ax, t)
     at = tune.tune_axis(Drive.from_axis(ax), box, tune.Limits.from_tuning(t))
     for des in at.designs.values():
         if des.gains:
-            assert box.contains(Gains(**des.gains), rel=1e-9), des.gains
+            assert box.contains(GainArray(**des.gains), rel=1e-9), des.gains
 
 
 # A linear axis whose 0 dB velocity peak is out of reach by a hair (0.02 dB at 0.4 ms dead time):
@@ -166,7 +167,7 @@ def test_a_tiny_relaxed_region_is_found_not_the_before_gains():
     relaxed = {i["constraint"]: i for i in ax["infeasible"]}
     assert set(relaxed) == {"vel_peak_db"} and relaxed["vel_peak_db"]["needed"] < 0.1
     # the design meets the relaxation it reports and every other limit (exact metrics)
-    d, g = Drive.from_axis(m.axes["Y"]), Gains(**ax["after"])
+    d, g = Drive.from_axis(m.axes["Y"]), GainArray(**ax["after"])
     vel, pos = (margins.loop_metrics(d, g, lp) for lp in ("velocity", "position"))
     assert float(vel.peak_db) <= relaxed["vel_peak_db"]["needed"] + 1e-3
     assert float(vel.gm_db) >= 10 - 0.05 and float(vel.pm_deg) >= 45 - 0.3

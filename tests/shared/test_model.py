@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from machdr.shared import machine, margins, model
-from machdr.shared.model import Drive, Gains
+from machdr.shared.gains import GainArray
+from machdr.shared.model import Drive
 
 MCU = machine.load("mcu5x")
 W = 2 * math.pi * np.geomspace(0.5, 4000, 300)
@@ -47,7 +48,7 @@ def ct_loops(ax, gains, delay=True):
 @pytest.mark.parametrize("name", list(MCU.axes))
 def test_open_and_closed_loops_match_python_control(name):
     ax = MCU.axes[name]
-    d, g = Drive.from_axis(ax), Gains.from_config(ax.gains)
+    d, g = Drive.from_axis(ax), ax.gains
     lv, lp = ct_loops(ax, ax.gains)
     np.testing.assert_allclose(model.velocity_open(d, g, W), lv, rtol=1e-3)
     np.testing.assert_allclose(model.position_open(d, g, W), lp, rtol=1e-3)
@@ -58,17 +59,17 @@ def test_open_and_closed_loops_match_python_control(name):
 def test_population_broadcasts_like_single_evaluations():
     ax = MCU.axes["Y"]
     d = Drive.from_axis(ax).replace(k=np.array([5e7, 7e7, 9e7]))
-    g = Gains(kpp=np.array([[20.0], [40.0]]), kvp=10.0, kvi=1000.0)
+    g = GainArray(kpp=np.array([[20.0], [40.0]]), kvp=10.0, kvi=1000.0)
     h = model.position_closed(d, g, W)
     assert h.shape == (2, 3, W.size)
-    single = model.position_closed(Drive.from_axis(ax).replace(k=9e7), Gains(40.0, 10.0, 1000.0), W)
+    single = model.position_closed(Drive.from_axis(ax).replace(k=9e7), GainArray(40.0, 10.0, 1000.0), W)
     np.testing.assert_allclose(h[1, 2], single, rtol=1e-12)
 
 
 def test_rigid_p_velocity_loop_has_first_order_bandwidth():
     """Rotary, P only, ideal current loop, no delay: Gv = a/(s + a), a = (Bm + kt·Kvp)/Jm."""
     d = Drive(kind="rotary", jm=2.0, bm=3.0, kt=1.5, current_loop_hz=1e9, delay_s=0.0)
-    g = Gains(kpp=1.0, kvp=40.0, kvi=0.0)
+    g = GainArray(kpp=1.0, kvp=40.0, kvi=0.0)
     m = margins.loop_metrics(d, g, "velocity", np.geomspace(0.01, 1e4, 400))
     a = (3.0 + 1.5 * 40.0) / 2.0
     dc = 60.0 / 63.0
@@ -86,7 +87,7 @@ def test_velocity_peak_boundary_of_rigid_pi(kvi_scale, expect_peak):
     jm, bm, kt, kvp = 0.5, 4.0, 2.0, 3.0
     kvi_edge = (bm**2 + 2 * kt * bm * kvp) / (2 * kt * jm)
     d = Drive(kind="rotary", jm=jm, bm=bm, kt=kt, current_loop_hz=1e9, delay_s=0.0)
-    g = Gains(kpp=1.0, kvp=kvp, kvi=kvi_scale * kvi_edge)
+    g = GainArray(kpp=1.0, kvp=kvp, kvi=kvi_scale * kvi_edge)
     m = margins.loop_metrics(d, g, "velocity", np.geomspace(1e-3, 1e4, 800))
     assert (m.peak_db > 1e-9) == expect_peak
 
@@ -95,7 +96,7 @@ def test_velocity_peak_boundary_of_rigid_pi(kvi_scale, expect_peak):
 def test_margins_match_python_control(name):
     """Without dead time every response is rational, so python-control's margins are exact."""
     ax = MCU.axes[name].model_copy(update={"delay_s": 0.0})
-    d, g = Drive.from_axis(ax), Gains.from_config(ax.gains)
+    d, g = Drive.from_axis(ax), ax.gains
     g_w, g_x = ct_plant(ax)
     wc = 2 * math.pi * ax.current_loop_hz
     fwd = ct.tf([ax.gains.kvp, ax.gains.kvi], [1, 0]) * ax.kt * ct.tf([1], [1 / wc, 1])
@@ -118,7 +119,7 @@ def test_stability_agrees_with_pade_closed_loop_poles():
     ax = MCU.axes["X"]
     kvps = np.geomspace(1, 400, 25)
     d = Drive.from_axis(ax)
-    ours = model.stable(d, Gains(kpp=48.0, kvp=kvps, kvi=100 * kvps), "velocity")
+    ours = model.stable(d, GainArray(kpp=48.0, kvp=kvps, kvi=100 * kvps), "velocity")
     g_w, _ = ct_plant(ax)
     num, den = ct.pade(ax.delay_s, 3)
     wc = 2 * math.pi * ax.current_loop_hz
@@ -133,7 +134,7 @@ def test_stability_agrees_with_pade_closed_loop_poles():
 
 def test_delay_is_visible_only_in_phase():
     ax = MCU.axes["Z"]
-    d, g = Drive.from_axis(ax), Gains.from_config(ax.gains)
+    d, g = Drive.from_axis(ax), ax.gains
     a = model.velocity_open(d, g, W)
     b = model.velocity_open(d.replace(delay_s=0.0), g, W)
     np.testing.assert_allclose(np.abs(a), np.abs(b), rtol=1e-12)
@@ -162,4 +163,4 @@ def test_two_mass_speed_response_is_exact():
 def test_unknown_loop_is_a_model_error():
     ax = MCU.axes["X"]
     with pytest.raises(Exception, match="unknown loop"):
-        model.response(Drive.from_axis(ax), Gains.from_config(ax.gains), "current", True, W)
+        model.response(Drive.from_axis(ax), ax.gains, "current", True, W)

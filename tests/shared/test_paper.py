@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from machdr.shared import machine, model
-from machdr.shared.model import Drive, Gains
+from machdr.shared.model import Drive
 
 MCU = machine.load("mcu5x")
 
@@ -28,4 +28,4 @@ def test_paper_eq3_as_printed_versus_derived_model(name, paper_stable):
     # The model derived from Eq. (1) is stable at the same gains, for kt = 1 as for the shipped kt.
     for kt in (1.0, ax.kt):
         d = Drive.from_axis(ax).replace(kt=kt)
-        assert bool(model.stable(d, Gains.from_config(ax.gains), "position"))
+        assert bool(model.stable(d, ax.gains, "position"))

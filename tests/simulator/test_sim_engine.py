@@ -37,7 +37,7 @@ def measured(axis, loop: str, freq_hz: float, amplitude: float) -> complex:
 @pytest.mark.parametrize("name", list(MCU5X.axes))
 def test_matches_analytic_model(name, loop):
     axis = MCU5X.axes[name]
-    h_model = model.response(model.Drive.from_axis(axis), model.Gains.from_config(axis.gains),
+    h_model = model.response(model.Drive.from_axis(axis), axis.gains,
                              loop, True, 2 * math.pi * np.array(FREQS_HZ))
     amp = 1.0 if loop == "velocity" else 1e-4
     for f, h0 in zip(FREQS_HZ, h_model):
@@ -50,7 +50,7 @@ def test_delay_accounting_is_visible():
     """The same comparison fails by several degrees if the hold's Ts/2 were not counted."""
     axis = MCU5X.axes["X"]
     wrong = model.Drive.from_axis(axis).replace(delay_s=axis.delay_s - TS_S / 2)
-    h0 = model.response(wrong, model.Gains.from_config(axis.gains), "velocity", True,
+    h0 = model.response(wrong, axis.gains, "velocity", True,
                         2 * math.pi * np.array([500.0]))[0]
     err_deg = math.degrees(np.angle(measured(axis, "velocity", 500.0, 1.0) / h0))
     assert err_deg < -5.0

@@ -27,7 +27,7 @@ def twin_x() -> Machine:
 
 def gp(axis, freq_hz: float) -> complex:
     return complex(model.position_closed(model.Drive.from_axis(axis),
-                                         model.Gains.from_config(axis.gains),
+                                         axis.gains,
                                          np.array([2 * math.pi * freq_hz]))[0])
 
 
@@ -103,7 +103,7 @@ def test_settle_time_from_the_slowest_pole():
     y = MCU5X.axes["Y"]
     t = tr.settle_time_s(y, y.gains)
     assert tr.SETTLE_RANGE_S[0] <= t <= tr.SETTLE_RANGE_S[1]
-    slow = np.min(-model.poles(model.Drive.from_axis(y), model.Gains.from_config(y.gains),
+    slow = np.min(-model.poles(model.Drive.from_axis(y), y.gains,
                                "position").real)
     assert t == pytest.approx(tr.SETTLE_DECAYS / slow)
 
