@@ -28,10 +28,11 @@ from machdr.shared.capturefile import CaptureWriter, _software_version
 from machdr.shared.chirp import Chirp, log_chirp
 from machdr.shared.driver import Driver, Recording
 from machdr.shared.errors import ConfigError, DriverError, MachdrError
-from machdr.shared.machine import Axis, Gains, Machine
+from machdr.shared.gains import Gains
+from machdr.shared.machine import Axis, Machine
 from machdr.shared.messages import SIGNALS, CaptureMeta, Excitation, Prediction
 
-from .config import AgentConfig, Limits, LoopExcitation
+from .config import AgentConfig, SafetyLimits, LoopExcitation
 from .safety import Envelope, GainGuard
 
 log = logging.getLogger("machdr.agent.capture")
@@ -99,7 +100,7 @@ def predict(axis: Axis, gains: Gains, loop: str, chirp: Chirp, fs_hz: float) -> 
 
 
 def auto_amplitude(axis: Axis, gains: Gains, loop: str, chirp: Chirp, fs_hz: float,
-                   limits: Limits) -> float:
+                   limits: SafetyLimits) -> float:
     """The largest amplitude keeping the predicted excursion, peak current and following error
     under the ``auto_*`` targets (linear model: everything scales with the amplitude)."""
     unit = predict(axis, gains, loop, replace(chirp, amplitude=1.0), fs_hz)

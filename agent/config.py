@@ -80,7 +80,7 @@ class ExcitationSection(_Strict):
     plot_rate_hz: Annotated[float, Field(ge=0, le=100_000)] = 1000.0
 
 
-class Limits(_Strict):
+class SafetyLimits(_Strict):
     """[limits]: the safety envelope, as fractions of the machine file's limits."""
 
     travel_margin_mm: Annotated[float, Field(ge=0)] = 5.0
@@ -157,7 +157,7 @@ class AgentConfig(_Strict):
     zenoh: ZenohSection = ZenohSection()
     upload: UploadSection = UploadSection()
     excitation: ExcitationSection = ExcitationSection()
-    limits: Limits = Limits()
+    limits: SafetyLimits = SafetyLimits()
     sim: SimSection = SimSection()
     replay: ReplaySection = ReplaySection()
     daemon: DaemonSection = DaemonSection()

@@ -19,7 +19,8 @@ from machdr.shared import gains as gainset
 from machdr.shared import topics
 from machdr.shared.daemon import Daemon, ZenohComponent, undeclare
 from machdr.shared.errors import ConfigError, MachdrError
-from machdr.shared.machine import Gains, Machine
+from machdr.shared.gains import Gains
+from machdr.shared.machine import Machine
 from machdr.shared.messages import MessageError
 from machdr.shared.recommendation import AgentStatus, AuditReport, Recommendation
 

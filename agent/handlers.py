@@ -12,7 +12,7 @@ import zenoh
 from machdr.shared import topics
 from machdr.shared.daemon import Daemon, undeclare
 from machdr.shared.errors import ConfigError, MachdrError
-from machdr.shared.machine import Gains
+from machdr.shared.gains import Gains
 
 from . import apply as ap
 from . import capture as cap

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 from machdr.shared.driver import AxisState, Driver
-from machdr.shared.machine import Gains
+from machdr.shared.gains import Gains
 
 log = logging.getLogger("machdr.agent")
 

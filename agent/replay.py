@@ -18,7 +18,8 @@ from machdr.shared import capturefile
 from machdr.shared import gains as gainset
 from machdr.shared.driver import AxisState, BlockCheck, Loop, Recording
 from machdr.shared.errors import DriverError
-from machdr.shared.machine import Gains, Machine
+from machdr.shared.gains import Gains
+from machdr.shared.machine import Machine
 from machdr.shared.messages import SIGNALS, Excitation
 
 

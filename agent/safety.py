@@ -15,10 +15,11 @@ import numpy as np
 
 from machdr.shared.driver import Driver, Recording
 from machdr.shared.errors import DriverError, SafetyAbort
-from machdr.shared.machine import Axis, Gains
+from machdr.shared.gains import Gains
+from machdr.shared.machine import Axis
 from machdr.shared.messages import Prediction
 
-from .config import Limits
+from .config import SafetyLimits
 
 log = logging.getLogger("machdr.agent.safety")
 
@@ -42,7 +43,7 @@ class Envelope:
     start_position: float
 
     @classmethod
-    def of(cls, name: str, axis: Axis, limits: Limits, start_position: float) -> "Envelope":
+    def of(cls, name: str, axis: Axis, limits: SafetyLimits, start_position: float) -> "Envelope":
         scale, _ = _unit(axis)
         margin = (limits.travel_margin_mm / 1e3 if axis.kind == "linear"
                   else math.radians(limits.travel_margin_deg))

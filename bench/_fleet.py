@@ -213,7 +213,7 @@ class Machine:
     def __init__(self, mid: str, spec: dict):
         import zenoh.ext as zx
         from machdr.shared import topics, zconf
-        from machdr.shared.machine import Gains
+        from machdr.shared.gains import Gains
         import zenoh
         self.mid = mid
         conf = zconf.config("client", connect=[spec["endpoint"]], connect_timeout_ms=10_000,

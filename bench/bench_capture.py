@@ -48,7 +48,7 @@ def write(path: Path, rec: Recording, block: int, **kw) -> float:
 
 
 def _meta(rec: Recording, block: int):
-    from machdr.shared.machine import Gains
+    from machdr.shared.gains import Gains
     from machdr.shared.messages import CaptureMeta, Excitation
     return CaptureMeta(capture_id="bench-Y-1", machine_id="bench", axis="Y", axis_kind="linear",
                        loops=["velocity"], gains=Gains(kpp=32, kvp=10, kvi=1000), driver="bench",

@@ -204,7 +204,7 @@ def main() -> bool:
         d = plants[n][0]
         t = m.tuning_for(n)
         box = tune.Box.of(ax, t)
-        at = tune.tune_axis(d, box, tune.Limits.from_tuning(t))
+        at = tune.tune_axis(d, box, tune.Constraints.from_tuning(t))
         evals += at.evaluations
         bests[n] = (at.best().bw_hz, brute_force(d, box, at.limits), at.relaxed)
     t_bf = time.perf_counter() - t0

@@ -149,7 +149,7 @@ def run(out: Path, duration_s: float = 10.0, say=print) -> dict:
 
 def _summary(out: Path, m, before: dict, after: dict, rec_id: str, verification) -> dict:
     """Identified models, gains and metrics before/after, and the virtual circular test."""
-    from machdr.shared.machine import Gains
+    from machdr.shared.gains import Gains
     from machdr.simulator.cli import virtual_circle
 
     from .store import Store

@@ -178,7 +178,7 @@ def tune_machine(machine: Machine, models: list[dict] | None = None, method: str
         box = tune.Box.of(machine.axes[name], t)
         if max_step_ratio:
             box = box.within_step(before, max_step_ratio)
-        return d, box, tune.tune_axis(d, box, tune.Limits.from_tuning(t)), before, info
+        return d, box, tune.tune_axis(d, box, tune.Constraints.from_tuning(t)), before, info
 
     results = dict(zip(plants, _map(one, plants)))
     groups = []

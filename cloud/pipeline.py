@@ -17,7 +17,8 @@ from machdr.shared import capturefile
 from machdr.shared import gains as gainset
 from machdr.shared import machine as machines
 from machdr.shared.errors import MachdrError
-from machdr.shared.machine import Gains, Machine
+from machdr.shared.gains import Gains
+from machdr.shared.machine import Machine
 from machdr.shared.recommendation import (AxisModel, AxisRecommendation, GroupBandwidth,
                                           LoopPrediction, Recommendation)
 

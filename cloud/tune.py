@@ -51,7 +51,7 @@ FINE_PER_DECADE = 400  # density of the polish grid (0.6 % steps; the peak is in
 
 
 @dataclass(frozen=True)
-class Limits:
+class Constraints:
     """Constraint thresholds (``machdr.shared.machine.Tuning`` without the gain range)."""
 
     vel_peak_db: float = 0.0
@@ -63,10 +63,10 @@ class Limits:
     bw_ratio: float = 3.0
 
     @classmethod
-    def from_tuning(cls, t) -> "Limits":
+    def from_tuning(cls, t) -> "Constraints":
         return cls(**{c: getattr(t, c) for c in CONSTRAINTS})
 
-    def relaxed(self, **kw) -> "Limits":
+    def relaxed(self, **kw) -> "Constraints":
         return replace(self, **kw)
 
 
@@ -144,7 +144,7 @@ class Population:
     viol: dict
 
 
-def _violations(lim: Limits, vel, pos) -> dict:
+def _violations(lim: Constraints, vel, pos) -> dict:
     with np.errstate(all="ignore"):
         ratio = np.where(pos.bw_hz > 0, vel.bw_hz / pos.bw_hz, np.inf)
     v = {"vel_peak_db": vel.peak_db - lim.vel_peak_db, "vel_gm_db": lim.vel_gm_db - vel.gm_db,
@@ -178,7 +178,7 @@ def _with_mode(d: Drive, f: np.ndarray) -> np.ndarray:
     return np.union1d(f, mode)
 
 
-def evaluate(d: Drive, box: Box, lim: Limits, kvp, kvi, bw_target_hz: float | None = None,
+def evaluate(d: Drive, box: Box, lim: Constraints, kvp, kvi, bw_target_hz: float | None = None,
              w: np.ndarray | None = None) -> Population:
     """Evaluate (Kvp, Kvi) candidates; Kpp = the largest allowed (or the one giving the target
     bandwidth), clipped to its bounds."""
@@ -271,7 +271,7 @@ def _zoom(d, box, lim, score_fn, bw_target_hz=None,
 
 # --- relaxation --------------------------------------------------------------------------------
 
-def relaxation(d: Drive, box: Box, lim: Limits) -> tuple[Limits, list[dict], int]:
+def relaxation(d: Drive, box: Box, lim: Constraints) -> tuple[Constraints, list[dict], int]:
     """The smallest relaxation making the axis feasible, and what was relaxed.
 
     For each constraint alone: the least violation among first-grid candidates meeting all the
@@ -325,7 +325,7 @@ def _why(c: str, d: Drive, box: Box) -> str:
 
 # --- the methods -------------------------------------------------------------------------------
 
-def _design(d: Drive, lim: Limits, box: Box, method: str, g: Gains, infeasible: list,
+def _design(d: Drive, lim: Constraints, box: Box, method: str, g: Gains, infeasible: list,
             w: np.ndarray | None = None) -> Design:
     """Exact metrics (with stability from the poles) of one gain set, and what binds."""
     w = 2 * math.pi * margins.grid_for(d, g.kvp) if w is None else w
@@ -354,7 +354,7 @@ def _design(d: Drive, lim: Limits, box: Box, method: str, g: Gains, infeasible: 
                   limits=asdict(lim))
 
 
-def _exact_need(entry: dict, slack: dict, lim: Limits) -> dict:
+def _exact_need(entry: dict, slack: dict, lim: Constraints) -> dict:
     """A relaxation entry, corrected to the design's exact value where the search's grid
     underestimated it (a sharp resonance peak between grid points): never report less."""
     c = entry["constraint"]
@@ -367,7 +367,7 @@ def _exact_need(entry: dict, slack: dict, lim: Limits) -> dict:
             "reason": entry["reason"] + "; the design's exact value (the search grid saw less)"}
 
 
-def constraint_slack(lim: Limits, vel: dict, pos: dict) -> dict:
+def constraint_slack(lim: Constraints, vel: dict, pos: dict) -> dict:
     """Slack of each constraint (>= 0 met), from metric dicts (None = infinite margin)."""
     inf = lambda v: math.inf if v is None else v  # noqa: E731
     ratio = (inf(vel["bw_hz"]) / pos["bw_hz"]) if pos["bw_hz"] else math.inf
@@ -397,7 +397,7 @@ def _dc(d: Drive, g: Gains | GainArray) -> np.ndarray:
     return np.abs(model.velocity_closed(d, g, np.array([1e-5]))[..., 0])
 
 
-def polish(d: Drive, box: Box, lim: Limits, g: Gains) -> Gains:
+def polish(d: Drive, box: Box, lim: Constraints, g: Gains) -> Gains:
     """The largest Kpp near g.kpp meeting the position constraints on the dense grid.
 
     The search ranks candidates on a coarse grid (46 points a decade); here 57 Kpp values from
@@ -422,14 +422,14 @@ def _pick(pop: Population, i: int) -> Gains:
     return Gains(kpp=float(pop.kpp[i]), kvp=float(pop.kvp[i]), kvi=float(pop.kvi[i]))
 
 
-def joint(d: Drive, box: Box, lim: Limits, start=None) -> tuple[Gains | None, int]:
+def joint(d: Drive, box: Box, lim: Constraints, start=None) -> tuple[Gains | None, int]:
     """Maximise BWpos over (Kvp, Kvi, Kpp) under every constraint; None if infeasible."""
     score = lambda p: _toward(p, _feasible(p), p.pos.bw_hz)  # noqa: E731
     pop, i, n = _zoom(d, box, lim, score, start=start)
     return (_pick(pop, i) if score(pop)[i] > FLOOR else None), n
 
 
-def two_step(d: Drive, box: Box, lim: Limits, start=None) -> tuple[Gains | None, int]:
+def two_step(d: Drive, box: Box, lim: Constraints, start=None) -> tuple[Gains | None, int]:
     """The paper's method: maximise BWvel under the velocity constraints, then the largest Kpp."""
     vel_c = [c for c in CONSTRAINTS if c.startswith("vel")]
     score = lambda p: _toward(p, _feasible(p, vel_c), p.vel.bw_hz, vel_c)  # noqa: E731
@@ -439,7 +439,7 @@ def two_step(d: Drive, box: Box, lim: Limits, start=None) -> tuple[Gains | None,
     return _pick(pop, i), n   # Kpp: the largest the position constraints allow (maybe none)
 
 
-def at_bandwidth(d: Drive, box: Box, lim: Limits, bw_hz: float) -> tuple[Gains | None, int]:
+def at_bandwidth(d: Drive, box: Box, lim: Constraints, bw_hz: float) -> tuple[Gains | None, int]:
     """Gains giving exactly ``bw_hz`` with the largest margins (min relative slack of GM and PM
     of both loops), under every constraint."""
     def score(p):
@@ -460,7 +460,7 @@ class AxisTuning:
     """Both methods' results for one axis, the limits they ran under and what was relaxed."""
 
     designs: dict
-    limits: Limits
+    limits: Constraints
     relaxed: list
     evaluations: int
 
@@ -477,7 +477,7 @@ def _only_relaxed(x: Design, relaxed: list) -> bool:
     return all(i["constraint"] in names for i in x.infeasible)
 
 
-def tune_axis(d: Drive, box: Box, lim: Limits, methods=("two-step", "joint")) -> AxisTuning:
+def tune_axis(d: Drive, box: Box, lim: Constraints, methods=("two-step", "joint")) -> AxisTuning:
     """Run the methods on one axis; relax the limits first if nothing meets them."""
     pop0 = first_grid(d, box, lim)
     evals = pop0.kvp.size
@@ -510,7 +510,7 @@ def tune_axis(d: Drive, box: Box, lim: Limits, methods=("two-step", "joint")) ->
     return AxisTuning(designs=designs, limits=run_lim, relaxed=relaxed, evaluations=evals)
 
 
-def redesign_at(d: Drive, box: Box, lim: Limits, bw_hz: float, method: str,
+def redesign_at(d: Drive, box: Box, lim: Constraints, bw_hz: float, method: str,
                 relaxed: list) -> tuple[Design | None, int]:
     """The design of an axis brought to the group bandwidth ``bw_hz`` (best margins)."""
     g, n = at_bandwidth(d, box, lim, bw_hz)

@@ -31,7 +31,7 @@ from mcap.writer import CompressionType, Writer
 
 from .driver import Recording
 from .errors import CaptureFileError
-from .machine import Gains
+from .gains import Gains
 from .messages import (SIGNALS, CaptureEnd, CaptureMeta, LoopEnd, MessageError, PlotSample,
                        SeriesBlock)
 

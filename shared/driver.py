@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable, Literal, Protocol, runtime_checkable
+from typing import Callable, Protocol, runtime_checkable
 
 import numpy as np
 
-from .machine import Gains, Machine
-
-Loop = Literal["velocity", "position"]
+from .gains import Gains
+from .machine import Machine
+from .model import Loop
 
 
 @dataclass(frozen=True)

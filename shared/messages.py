@@ -15,11 +15,11 @@ from typing import Annotated, ClassVar, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from .errors import MachdrError
-from .machine import Gains
+from .gains import Gains
+from .model import Loop
 
 SCHEMA_VERSION = 1
 
-Loop = Literal["velocity", "position"]
 Sha256 = Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
 Ident = Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]+$", max_length=128)]
 

@@ -10,7 +10,7 @@ from typing import ClassVar, Literal
 
 from pydantic import Field
 
-from .machine import Gains
+from .gains import Gains
 from .messages import Ident, Message
 from .model import Drive
 

@@ -16,7 +16,8 @@ import numpy as np
 import scipy.linalg
 from numba import njit
 
-from machdr.shared.machine import Axis, Gains
+from machdr.shared.gains import Gains
+from machdr.shared.machine import Axis
 
 VELOCITY, POSITION = 0, 1          # modes: speed command (position loop open) / position reference
 MODES = {"velocity": VELOCITY, "position": POSITION}
@@ -29,7 +30,7 @@ FRICTION_STEP_FRACTION = 0.1
 
 
 @dataclass(frozen=True)
-class Plant:
+class DiscretePlant:
     """Discrete plant of one axis: z[k+1] = Φ z + Γa u[k-d-1] + Γb u[k-d] + Γf f[k].
 
     ``u`` is the current command (A), ``f`` the friction force (N, on the table) or torque
@@ -86,7 +87,7 @@ class State:
 
 
 @dataclass(frozen=True)
-class Limits:
+class DriveLimits:
     """Drive limits: current clamp (A) and the trips checked every sample (inf = none)."""
 
     current_a: float = math.inf
@@ -147,7 +148,7 @@ def split_delay(delay_s: float, ts_s: float) -> tuple[int, float]:
     return d, (frac if frac > 1e-12 * ts_s else 0.0)
 
 
-def discretise(axis: Axis, ts_s: float) -> Plant:
+def discretise(axis: Axis, ts_s: float) -> DiscretePlant:
     """Exact discretisation of the axis at Ts with the delayed, sample-held current command.
 
     Inside a step the delayed command switches from u[k-d-1] to u[k-d] after ``frac`` seconds,
@@ -158,7 +159,7 @@ def discretise(axis: Axis, ts_s: float) -> Plant:
     phi, gamma_f = _zoh(a, bf, ts_s)
     phi_late, gamma_b = _zoh(a, bu, ts_s - frac)
     _, g_early = _zoh(a, bu, frac)
-    return Plant(phi=phi, gamma_a=phi_late @ g_early, gamma_b=gamma_b, gamma_f=gamma_f,
+    return DiscretePlant(phi=phi, gamma_a=phi_late @ g_early, gamma_b=gamma_b, gamma_f=gamma_f,
                  ts_s=ts_s, delay_samples=d, delay_frac_s=frac, r_m_rad=axis.r_m_rad,
                  linear=axis.kind == "linear")
 
@@ -195,16 +196,16 @@ def sensors(axis: Axis, ts_s: float, realism: bool = True) -> Sensors:
                    v_eps=friction_v_eps(axis, ts_s))
 
 
-def limits(axis: Axis) -> Limits:
+def limits(axis: Axis) -> DriveLimits:
     """Current clamp and trips from the machine file (None there = no limit)."""
     lim = lambda v: math.inf if v is None else float(v)  # noqa: E731
     travel = axis.travel_si or (-math.inf, math.inf)
-    return Limits(current_a=lim(axis.current_limit_a),
+    return DriveLimits(current_a=lim(axis.current_limit_a),
                   following_error=lim(axis.max_following_error_si),
                   travel_lo=travel[0], travel_hi=travel[1])
 
 
-def initial_state(plant: Plant, position: float = 0.0) -> State:
+def initial_state(plant: DiscretePlant, position: float = 0.0) -> State:
     """An axis at rest at ``position`` (m or rad; motor angle consistent with the screw)."""
     z = np.zeros(plant.phi.shape[0])
     z[0] = position / plant.r_m_rad
@@ -223,7 +224,7 @@ def noise(rng: np.random.Generator | None, s: Sensors, n: int) -> np.ndarray:
     return out
 
 
-def run(plant: Plant, s: Sensors, gains: Gains, lim: Limits, state: State, mode: str,
+def run(plant: DiscretePlant, s: Sensors, gains: Gains, lim: DriveLimits, state: State, mode: str,
         command: np.ndarray, rng: np.random.Generator | None = None) -> Block:
     """Run ``command`` sample by sample from ``state`` (updated in place).
 

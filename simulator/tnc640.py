@@ -31,9 +31,9 @@ class _AxisSim:
 
     name: str
     axis: Axis
-    plant: engine.Plant
+    plant: engine.DiscretePlant
     sensors: engine.Sensors
-    limits: engine.Limits
+    limits: engine.DriveLimits
     gains: Gains
     state: engine.State
     rng: np.random.Generator | None
@@ -269,7 +269,7 @@ class SimulatedTNC640:
     def _rest(self, ax: _AxisSim, ramp_from: float = 0.0, hold: float | None = None) -> None:
         """Bring the axis to rest without trips: ramp a speed command from ``ramp_from`` to
         zero, then let the position loop hold ``hold`` (None: the measured position)."""
-        lim = engine.Limits(current_a=ax.limits.current_a)
+        lim = engine.DriveLimits(current_a=ax.limits.current_a)
         if ramp_from:
             ramp = ramp_from * np.linspace(1.0, 0.0, int(REST_RAMP_S * self.sample_rate_hz) + 1)
             self._remember(ax, engine.run(ax.plant, ax.sensors, ax.gains, lim, ax.state,

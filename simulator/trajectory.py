@@ -16,7 +16,8 @@ from numba import njit
 
 from machdr.shared import model
 from machdr.shared.errors import ConfigError, UsageError
-from machdr.shared.machine import Axis, Gains, Machine
+from machdr.shared.gains import Gains
+from machdr.shared.machine import Axis, Machine
 
 # (axis name, reference relative to the start, m or rad) -> measured position relative to start
 Tracker = Callable[[str, np.ndarray], np.ndarray]

@@ -22,7 +22,7 @@ import pytest
 from machdr.agent import control
 from machdr.agent.audit import AuditLog
 from machdr.shared import machine, topics, zconf
-from machdr.shared.machine import Gains
+from machdr.shared.gains import Gains
 from machdr.shared.recommendation import AxisModel, AxisRecommendation, LoopPrediction, Recommendation
 from testkit import agent_doc, cli, cloud_doc, free_port, spawn, toml_text, wait_for
 

@@ -8,7 +8,7 @@ import numpy as np
 
 from machdr.shared.capturefile import CaptureWriter
 from machdr.shared.driver import Recording
-from machdr.shared.machine import Gains
+from machdr.shared.gains import Gains
 from machdr.shared.messages import SIGNALS, CaptureMeta, Excitation
 
 FS = 1000.0

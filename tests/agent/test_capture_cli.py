@@ -95,7 +95,7 @@ def test_deploy_example_is_valid_and_documents_every_key():
     assert cfg.agent.machine_id == "mcu5x" and cfg.zenoh.connect == ["tcp/127.0.0.1:7447"]
     text = (ROOT / "deploy" / "agent.toml").read_text()
     for section, model in [("agent", config.AgentSection), ("zenoh", config.ZenohSection),
-                           ("upload", config.UploadSection), ("limits", config.Limits),
+                           ("upload", config.UploadSection), ("limits", config.SafetyLimits),
                            ("daemon", config.DaemonSection), ("security", config.SecuritySection),
                            ("sim", config.SimSection)]:
         for key in model.model_fields:

@@ -105,7 +105,7 @@ def test_one_thread_owns_the_driver(tmp_path):
     from machdr.agent import apply as ap
     from machdr.agent import capture as cap
     from machdr.agent.config import AgentConfig
-    from machdr.shared.machine import Gains
+    from machdr.shared.gains import Gains
     from machdr.simulator.tnc640 import SimulatedTNC640
     spy = _Spy(SimulatedTNC640(MCU, realism=False))
     owner = DriverOwner(MCU.axes, lambda: spy, refresh_s=0.005)

@@ -9,7 +9,7 @@ from machdr.agent.audit import AuditLog
 from machdr.agent.policy import Policy, bounds, check
 from machdr.shared import machine
 from machdr.shared.errors import DriverError
-from machdr.shared.machine import Gains
+from machdr.shared.gains import Gains
 from machdr.shared.recommendation import AxisModel, AxisRecommendation, LoopPrediction, Recommendation
 from machdr.simulator.tnc640 import SimulatedTNC640
 

@@ -21,7 +21,7 @@ def setup(name, **lim):
     ax = M.axis(name)
     t = M.tuning_for(name)
     return (Drive.from_axis(ax), tune.Box.of(ax, t),
-            tune.Limits.from_tuning(t).relaxed(**lim))
+            tune.Constraints.from_tuning(t).relaxed(**lim))
 
 
 def test_rigid_axis_without_damping_cannot_reach_a_0db_velocity_peak():
@@ -69,7 +69,7 @@ def test_recommendation_meets_every_constraint_it_does_not_report(plant_doc):
         d = engine.drives(M)[a["axis"]][0]
         ctl = engine.check_with_control(d, GainArray(**a["after"]))
         reported = {i["constraint"] for i in a["infeasible"]}
-        base = tune.Limits.from_tuning(M.tuning_for(a["axis"])).__dict__
+        base = tune.Constraints.from_tuning(M.tuning_for(a["axis"])).__dict__
         for c, ok in limits_hold(base, ctl).items():
             assert ok or c in reported, (a["axis"], c, ctl)
         assert ctl["velocity"]["stable"] and ctl["position"]["stable"]
@@ -124,7 +124,7 @@ def test_gains_always_within_bounds(lo, hi, name):
     ax = M.axis(name)
     t = M.tuning_for(name).model_copy(update={"gain_range": (lo, hi)})
     box = tune.Box.of(ax, t)
-    at = tune.tune_axis(Drive.from_axis(ax), box, tune.Limits.from_tuning(t))
+    at = tune.tune_axis(Drive.from_axis(ax), box, tune.Constraints.from_tuning(t))
     for des in at.designs.values():
         if des.gains:
             assert box.contains(GainArray(**des.gains), rel=1e-9), des.gains

@@ -332,7 +332,7 @@ def _recommendation(seq: int, factor: float, axes=("X", "Z")):
     import datetime as dt
 
     from machdr.shared import machine
-    from machdr.shared.machine import Gains
+    from machdr.shared.gains import Gains
     from machdr.shared.recommendation import (AxisModel, AxisRecommendation, LoopPrediction,
                                               Recommendation)
     m = machine.load("mcu5x")

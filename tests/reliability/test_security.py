@@ -579,7 +579,7 @@ def _capture_metadata(tmp_path: Path, secret: str) -> str:
 
     from machdr.shared.capturefile import CaptureWriter
     from machdr.shared.driver import Recording
-    from machdr.shared.machine import Gains
+    from machdr.shared.gains import Gains
     from machdr.shared.messages import SIGNALS, CaptureMeta, Excitation
 
     exc = Excitation(loop="velocity", f0_hz=1, f1_hz=200, duration_s=0.1, amplitude=1.0,

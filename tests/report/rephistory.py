@@ -24,7 +24,7 @@ from machdr.cloud.config import default
 from machdr.cloud.pipeline import Pipeline
 from machdr.cloud.store import Store
 from machdr.shared import machine as machines
-from machdr.shared.machine import Gains
+from machdr.shared.gains import Gains
 from machdr.simulator.tnc640 import SimulatedTNC640
 
 MACHINE = "mcu5x"

@@ -15,7 +15,7 @@ import rephistory
 from machdr.agent.policy import Policy, check
 from machdr.cloud.config import default
 from machdr.cloud.pipeline import Pipeline
-from machdr.shared.machine import Gains
+from machdr.shared.gains import Gains
 from machdr.simulator.tnc640 import SimulatedTNC640
 
 

@@ -27,7 +27,7 @@ def measured(axis, loop: str, freq_hz: float, amplitude: float) -> complex:
     n_fit = int(round(max(1, round(FIT_S * freq_hz)) / freq_hz * FS_HZ))
     n = int(SETTLE_S * FS_HZ) + n_fit
     cmd = amplitude * np.sin(2 * math.pi * freq_hz * np.arange(n) * TS_S)
-    b = engine.run(plant, engine.Sensors(), axis.gains, engine.Limits(),
+    b = engine.run(plant, engine.Sensors(), axis.gains, engine.DriveLimits(),
                    engine.initial_state(plant), loop, cmd)
     y = b.speed_rad_s if loop == "velocity" else b.position
     return sine_fit(y[-n_fit:], freq_hz, start=n - n_fit) / amplitude
@@ -148,7 +148,7 @@ def test_current_limit_and_anti_windup():
     axis = with_axis(MCU5X, "C", current_limit_a=5.0).axes["C"]
     plant = engine.discretise(axis, TS_S)
     cmd = np.full(100_000, 20.0)      # 2.8 rad/s² at the limit: about 7 s to get there
-    b = engine.run(plant, engine.Sensors(), axis.gains, engine.Limits(current_a=5.0),
+    b = engine.run(plant, engine.Sensors(), axis.gains, engine.DriveLimits(current_a=5.0),
                    engine.initial_state(plant), "velocity", cmd)
     assert b.n_done == cmd.size
     assert np.max(np.abs(b.current_a)) <= 5.0 + 1e-9
@@ -165,7 +165,7 @@ def test_trips_stop_the_block():
                    "position", np.full(2000, 0.05))    # a 50 mm step: far past the 5 mm limit
     assert b.status == engine.FOLLOWING_ERROR and b.n_done == 1
     b = engine.run(plant, engine.Sensors(), axis.gains,
-                   engine.Limits(travel_lo=-1e-3, travel_hi=1e-3), state, "velocity",
+                   engine.DriveLimits(travel_lo=-1e-3, travel_hi=1e-3), state, "velocity",
                    np.full(20000, 20.0))
     assert b.status == engine.TRAVEL and 0 < b.n_done < 20000
     assert b.position[-1] > 1e-3

@@ -9,7 +9,7 @@ import pytest
 
 from machdr.shared.driver import Driver, Recording
 from machdr.shared.errors import DriverError, GainError
-from machdr.shared.machine import Gains
+from machdr.shared.gains import Gains
 from machdr.simulator.tnc640 import REST_HOLD_S, SimulatedTNC640
 from simhelp import MCU5X, with_axis
 
