@@ -84,7 +84,7 @@ def _margins(machine: Machine, rec: AxisRecommendation, policy: Policy) -> list[
     out = []
     limits = {"velocity": (t.vel_gm_db, t.vel_pm_deg, t.vel_peak_db),
               "position": (t.pos_gm_db, t.pos_pm_deg, t.pos_peak_db)}
-    infeasible = " ".join(rec.infeasible)
+    infeasible = {i.constraint for i in rec.infeasible}
     for loop, (gm_min, pm_min, peak_max) in limits.items():
         m = margins.loop_metrics(d, g, loop)   # the same grid as the cloud's tuner
         if not bool(m.stable):
@@ -95,7 +95,7 @@ def _margins(machine: Machine, rec: AxisRecommendation, policy: Policy) -> list[
         if float(m.pm_deg) < pm_min - 2 * policy.margin_slack_db:
             out.append(f"{rec.axis} {loop} PM {float(m.pm_deg):.1f} deg < {pm_min:g} deg")
         prefix = "vel" if loop == "velocity" else "pos"
-        if (policy.check_peaks and f"{prefix}_peak" not in infeasible
+        if (policy.check_peaks and f"{prefix}_peak_db" not in infeasible
                 and float(m.peak_db) > peak_max + policy.margin_slack_db):
             out.append(f"{rec.axis} {loop} peak {float(m.peak_db):.2f} dB > {peak_max:g} dB")
     return out

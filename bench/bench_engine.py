@@ -126,6 +126,7 @@ RUNS = 5
 
 def main() -> bool:
     from machdr.cloud import engine, tune
+    from machdr.cloud.identify import Identification
     ok = True
     m = machines.load("mcu5x")
     with tempfile.TemporaryDirectory() as tmp:
@@ -166,11 +167,11 @@ def main() -> bool:
         refused = []
         models = engine.identify_captures(m, caps, refused=refused)
         t1 = time.perf_counter()
-        docs = [x.as_dict() for x in models]
-        got = {d["axis"] for d in docs}
-        docs += [{"axis": n, "kind": a.kind, "params": {"jm": a.plant.jm, "bm": a.plant.bm}}
-                 for n, a in m.axes.items() if n not in got and a.kind == "rotary"]
-        doc = engine.tune_machine(m, docs, verify=False, circle=False)
+        got = {x.axis for x in models}
+        models += [Identification(axis=n, kind=a.kind, params={"jm": a.plant.jm, "bm": a.plant.bm},
+                                  stderr={}, fit_error=0.0, coherence_mean=1.0, gains=a.gains)
+                   for n, a in m.axes.items() if n not in got and a.kind == "rotary"]
+        engine.tune_machine(m, models, verify=False, circle=False)
         t2 = time.perf_counter()
         times.append((t1 - t0, t2 - t1, t2 - t0))
     ti, tt, tw = min(times, key=lambda x: x[2])
@@ -196,12 +197,12 @@ def main() -> bool:
           ", ".join(f"{k} {v:+.2f} %" for k, v in errors_pct(px.as_dict(), m.axes['X']).items()))
 
     # --- tuning optimality against a dense brute-force grid (machine plant) -------------------
-    doc = engine.tune_machine(m, None, verify=True, circle=False)
-    plants = engine.drives(m)
+    doc = engine.tune_machine(m, None, verify=True, circle=False).model_dump(mode="json")
+    plants = {n: Drive.from_axis(ax) for n, ax in m.axes.items()}
     bests, evals = {}, 0
     t0 = time.perf_counter()
     for n, ax in m.axes.items():
-        d = plants[n][0]
+        d = plants[n]
         t = m.tuning_for(n)
         box = tune.Box.of(ax, t)
         at = tune.tune_axis(d, box, tune.Constraints.from_tuning(t))
@@ -232,7 +233,7 @@ def main() -> bool:
           ", ".join(f"{n} {two[n]:.2f}/{joint[n]:.2f}" for n in two))
 
     # --- baseline: per-candidate python-control search -------------------------------------------
-    per = control_per_candidate(plants["X"][0])
+    per = control_per_candidate(plants["X"])
     print(f"python-control per candidate: {1e3 * per:.1f} ms; the engine's search evaluated "
           f"{evals} candidates for 5 axes → {per * evals:.1f} s with python-control vs "
           f"{tt:.3f} s here ({per * evals / tt:.0f}×; paper: 200–513 s per machine)")

@@ -104,7 +104,7 @@ def identify(files: Annotated[list[Path], typer.Argument(help="Capture files (.m
             typer.echo(f"     ! {w}")
 
 
-def _load_models(path: Path) -> list[dict]:
+def _load_models(path: Path) -> list:
     try:
         docs = json.loads(Path(path).read_text(encoding="utf-8"))
     except FileNotFoundError:
@@ -117,7 +117,8 @@ def _load_models(path: Path) -> list[dict]:
                                                          for d in docs):
         raise ConfigError(f"models file {str(path)!r} is not a non-empty list of axis models",
                           hint="pass the JSON that `machdr-cloud identify --json` prints")
-    return docs
+    from .identify import Identification
+    return [Identification.parse(d, f"models file {path}") for d in docs]
 
 
 @app.command()
@@ -133,7 +134,7 @@ def tune(machine: MachineOpt = "mcu5x",
     from . import engine
     m = machines.load(machine)
     doc = engine.tune_machine(m, _load_models(models) if models else None, method.value,
-                              verify=verify)
+                              verify=verify).model_dump(mode="json")
     if json_:
         emit_json(doc)
         return
@@ -154,7 +155,7 @@ def tune(machine: MachineOpt = "mcu5x",
         for i in a["infeasible"]:
             need = "" if i.get("needed") is None else f": needs {i['constraint']} = {i['needed']}"
             typer.echo(f"     ! infeasible {i['constraint']} (limit {i['limit']}){need} — {i['reason']}")
-        if "verified" in a and not a["verified"].get("agree", True):
+        if a.get("verified") and not a["verified"].get("agree", True):
             typer.echo("     ! python-control disagrees with the engine's metrics: "
                        + json.dumps(a["verified"]["diff"]))
     typer.echo("nothing was written to the machine; apply with the agent after review")

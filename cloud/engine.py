@@ -1,7 +1,7 @@
 """The engine: capture files → axis models → synchronised recommendation. Pure pipeline.
 
-    models = identify_files(["X.mcap", "Y.mcap"], machine)          # list[AxisModel]
-    doc = tune_machine(machine, [m.as_dict() for m in models])     # the `tune --json` document
+    models = identify_files(machine, ["X.mcap", "Y.mcap"])          # list[Identification]
+    design = tune_machine(machine, models)                         # a MachineDesign
 
 Capture files are read with :mod:`machdr.shared.capturefile`; everything numerical lives in
 :mod:`.identify` and :mod:`.tune`. Synchronisation (paper Section 4): per sync group the slowest
@@ -19,15 +19,19 @@ from typing import Iterable
 import numpy as np
 
 from machdr.shared import capturefile, margins, model
+from machdr.shared.axismodel import AxisModel
 from machdr.shared.driver import Recording
 from machdr.shared.errors import ModelError
-from machdr.shared.machine import Machine
 from machdr.shared.gains import Gains
+from machdr.shared.jsonsafe import plain
+from machdr.shared.machine import Machine
 from machdr.shared.model import Drive
+from machdr.shared.recommendation import Infeasible, LoopPrediction
 
 from . import identify as idf
 from . import sweeps
 from . import tune
+from .design import AxisDesign, GroupDesign, MachineDesign, MethodSummary
 
 METHODS = ("two-step", "joint")
 DISCRETE_PI = True   # the TNC (and the simulator) integrates the PI by backward Euler
@@ -63,7 +67,7 @@ def loops_of(captures: Iterable[capturefile.Capture]) -> dict[str, dict[str, Loo
 
 
 def identify_loops(machine: Machine, axis: str, loops: dict[str, LoopData],
-                   known_mt: float | None = None, solver: str = "lsq") -> idf.AxisModel:
+                   known_mt: float | None = None, solver: str = "lsq") -> idf.Identification:
     """Identify one axis from its loop recordings (Mt used only when ``known_mt`` is given)."""
     ax = machine.axis(axis)
     frfs, amps, gains = {}, {}, {}
@@ -85,7 +89,7 @@ def _amplitude(rec: Recording) -> float:
 
 def identify_captures(machine: Machine, captures: Iterable[capturefile.Capture],
                       known_mt: dict[str, float] | None = None, solver: str = "lsq",
-                      refused: list | None = None) -> list[idf.AxisModel]:
+                      refused: list | None = None) -> list[idf.Identification]:
     """One model per axis found in the captures, in machine-file axis order.
 
     ``refused``: if a list is given, axes whose data are refused are appended to it as
@@ -127,7 +131,7 @@ def _map(fn, items):
 
 def identify_files(machine: Machine, paths: Iterable[str | Path],
                    known_mt: dict[str, float] | None = None, solver: str = "lsq",
-                   refused: list | None = None) -> list[idf.AxisModel]:
+                   refused: list | None = None) -> list[idf.Identification]:
     """Read capture files and identify every axis in them (see :func:`identify_captures`)."""
     return identify_captures(machine, [capturefile.read(p) for p in paths], known_mt, solver,
                              refused)
@@ -135,112 +139,92 @@ def identify_files(machine: Machine, paths: Iterable[str | Path],
 
 # --- tuning ----------------------------------------------------------------------------------------
 
-def drives(machine: Machine, models: list[dict] | None = None) -> dict[str, tuple[Drive, dict]]:
-    """{axis: (Drive, model description)}: the identified models or the machine file's plant."""
-    out = {}
+Plants = dict[str, tuple[AxisModel, "idf.Identification | None"]]
+
+
+def plants(machine: Machine, models: "list[idf.Identification] | None" = None) -> Plants:
+    """{axis: (AxisModel, its Identification)}: the identified models, or (``models`` None) the
+    machine file's plant with no identification."""
     if models is None:
-        for name, ax in machine.axes.items():
-            out[name] = (Drive.from_axis(ax), {"source": "machine file plant"})
-        return out
-    for doc in models:
-        name = str(doc.get("axis", "")).upper()
+        return {name: (AxisModel.from_axis(name, ax), None) for name, ax in machine.axes.items()}
+    out = {}
+    for ident in models:
+        name = ident.axis.upper()
         ax = machine.axis(name)
-        kind = doc.get("kind", ax.kind)
-        if kind != ax.kind:
-            raise ModelError(f"model of axis {name} is {kind}, the machine file says {ax.kind}",
+        if ident.kind != ax.kind:
+            raise ModelError(f"model of axis {name} is {ident.kind}, the machine file says {ax.kind}",
                              hint="identify with the same machine file")
-        out[name] = (idf.drive_of(doc, idf.Known.from_axis(ax)),
-                     {"source": "identified", "params": doc.get("params"),
-                      "groups": doc.get("groups"), "gains": doc.get("gains")})
+        out[name] = (ident.axis_model(idf.Known.from_axis(ax)), ident)
     return out
 
 
-def _before(machine: Machine, name: str, info: dict) -> Gains:
-    g = info.get("gains")
-    return Gains(**g) if g else machine.axes[name].gains
+def _before(machine: Machine, name: str, ident) -> Gains:
+    """The gains the axis runs now: the identification's (followed through the agent's changes
+    by the service), else the machine file's."""
+    return ident.gains if ident is not None else machine.axes[name].gains
 
 
-def tune_machine(machine: Machine, models: list[dict] | None = None, method: str = "auto",
-                 verify: bool = True, circle: bool = True,
-                 max_step_ratio: float | None = None) -> dict:
-    """The recommendation document of ``machdr-cloud tune --json`` (see docs/tuning.md)."""
+def tune_machine(machine: Machine, models: "list[idf.Identification] | None" = None,
+                 method: str = "auto", verify: bool = True, circle: bool = True,
+                 max_step_ratio: float | None = None) -> MachineDesign:
+    """The machine's design (``machdr-cloud tune --json``; docs/tuning.md)."""
     if method not in ("auto",) + METHODS:
         raise ModelError(f"unknown method {method!r}", hint="use auto, two-step or joint")
-    plants = drives(machine, models)
-    axes_out: dict = {}
+    plant = plants(machine, models)
 
     def one(name):
-        d, info = plants[name]
+        am, ident = plant[name]
         t = machine.tuning_for(name)
-        before = _before(machine, name, info)
-        # bounds from the machine file's gains, as the agent checks them (bounds relative to
-        # the current gains would ratchet: each retune could move them another step)
+        before = _before(machine, name, ident)
         box = tune.Box.of(machine.axes[name], t)
         if max_step_ratio:
             box = box.within_step(before, max_step_ratio)
-        return d, box, tune.tune_axis(d, box, tune.Constraints.from_tuning(t)), before, info
+        d = am.drive()
+        return tune.Candidate(d, box, tune.tune_axis(d, box, tune.Constraints.from_tuning(t)), before)
 
-    results = dict(zip(plants, _map(one, plants)))
-    groups = []
+    found = dict(zip(plant, _map(one, plant)))
+    axes, groups = {}, []
     for grp in machine.groups():
-        members = [a for a in grp if a in results]
+        members = {a: found[a] for a in grp if a in found}
         if not members:
             continue
-        chosen = {a: results[a][2].best(method) for a in members}
-        bw = min(c.bw_hz for c in chosen.values())
-        for a in members:
-            d, box, at, before, info = results[a]
-            design = chosen[a]
-            if not design.gains:    # the method found nothing: keep the current gains, say so
-                design = tune._design(d, at.limits, box, design.method, before,
-                                      at.relaxed + design.infeasible)
-            if design.bw_hz > bw * (1 + 1e-3) and len(members) > 1:
-                redo, _ = tune.redesign_at(d, box, at.limits, bw, design.method, at.relaxed)
-                if redo is not None:
-                    redo = tune.Design(**{**redo.__dict__, "method": f"{design.method}, synchronised"})
-                    design = redo
-                else:
-                    design.infeasible.append({"constraint": "sync", "limit": bw, "needed": None,
-                                              "relaxed_by": None,
-                                              "reason": f"no gains reach the group bandwidth "
-                                                        f"{bw:.3g} Hz exactly; kept {design.bw_hz:.3g} Hz"})
-            axes_out[a] = _axis_doc(a, d, before, design, at, info, verify)
-        groups.append({"axes": members, "bw_hz": bw,
-                       "limited_by": min(members, key=lambda a: chosen[a].bw_hz)})
-    doc = {"machine": machine.id, "method": method, "groups": groups,
-           "axes": [axes_out[a] for a in machine.axes if a in axes_out]}
-    if circle:
-        doc["circle"] = circle_prediction(machine, plants, axes_out)
-    return doc
+        sync = tune.synchronise(members, method)
+        for a, design in sync.designs.items():
+            axes[a] = _axis_design(a, plant[a], members[a], design, verify)
+        groups.append(GroupDesign(axes=list(members), bw_hz=sync.bw_hz, limited_by=sync.limited_by))
+    out = [axes[a] for a in machine.axes if a in axes]
+    return MachineDesign(machine=machine.id, method=method, groups=groups, axes=out,
+                         circle=circle_prediction(machine, out) if circle else [])
 
 
 def _metrics(d: Drive, g: Gains) -> dict:
-    return {lp: {k: v for k, v in margins.loop_metrics(d, g, lp).as_dict().items()}
-            for lp in model.LOOPS}
+    return {lp: margins.loop_metrics(d, g, lp).as_dict() for lp in model.LOOPS}
 
 
-def _axis_doc(name, d, before, design, at, info, verify) -> dict:
-    g = Gains(**design.gains)
-    doc = {"axis": name, "before": before.as_dict(), "after": design.gains,
-           "method": design.method,
-           "predicted": {"velocity": _public(design.velocity), "position": _public(design.position)},
-           "predicted_before": {k: _public(v) for k, v in _metrics(d, before).items()},
-           "binding": design.binding, "infeasible": design.infeasible,
-           "limits": design.limits,
-           "methods": {m: {"after": x.gains, "bw_hz": x.bw_hz, "feasible": x.feasible,
-                           "infeasible": x.infeasible,
-                           "velocity_bw_hz": x.velocity.get("bw_hz")} for m, x in at.designs.items()},
-           "model": {"kind": d.kind, "jm": float(d.jm), "bm": float(d.bm),
-                     **({"mt": float(d.mt), "ct": float(d.ct), "k": float(d.k)} if d.linear else {}),
-                     "kt": float(d.kt), "r": float(d.r), "current_loop_hz": float(d.current_loop_hz),
-                     "delay_s": float(d.delay_s), **info}}
-    if verify:
-        doc["verified"] = check_with_control(d, g, design)
-    return doc
+def _prediction(m: dict) -> LoopPrediction:
+    return LoopPrediction(**{k: m.get(k) for k in ("gm_db", "pm_deg", "peak_db", "bw_hz")},
+                          stable=bool(m.get("stable", True)))
 
 
-def _public(m: dict) -> dict:
-    return {k: m.get(k) for k in ("gm_db", "pm_deg", "peak_db", "bw_hz", "stable")}
+def _summary(x: "tune.Design") -> MethodSummary:
+    return MethodSummary(after=Gains(**x.gains) if x.gains else None, bw_hz=x.bw_hz,
+                         feasible=x.feasible, infeasible=[Infeasible(**i) for i in x.infeasible],
+                         velocity_bw_hz=x.velocity.get("bw_hz"))
+
+
+def _axis_design(name: str, plant, cand: "tune.Candidate", design: "tune.Design",
+                 verify: bool) -> AxisDesign:
+    am, ident = plant
+    d, after = cand.drive, Gains(**design.gains)
+    return AxisDesign(
+        axis=name, method=design.method, before=cand.before, after=after, model=am,
+        identified=None if ident is None else {"params": ident.params, "groups": ident.groups},
+        predicted={lp: _prediction(getattr(design, lp)) for lp in model.LOOPS},
+        predicted_before={lp: _prediction(m) for lp, m in _metrics(d, cand.before).items()},
+        binding=design.binding, infeasible=[Infeasible(**i) for i in design.infeasible],
+        limits=design.limits,
+        methods={m: _summary(x) for m, x in cand.tuning.designs.items()},
+        verified=plain(check_with_control(d, after, design)) if verify else None)
 
 
 # --- python-control cross-check -------------------------------------------------------------------
@@ -335,17 +319,16 @@ def circle_error(d1: Drive, g1: Gains, d2: Drive, g2: Gains, radius_m: float,
             "tracking_error_um": [float(1e6 * v) for v in track]}
 
 
-def circle_prediction(machine: Machine, plants, axes_out) -> list[dict]:
+def circle_prediction(machine: Machine, axes: list[AxisDesign]) -> list[dict]:
     """The paper's 1 mm / 8 Hz circle in every plane of two linear axes, before and after."""
-    lin = [a for a in machine.axes if machine.axes[a].kind == "linear" and a in axes_out]
+    by = {a.axis: a for a in axes if machine.axes[a.axis].kind == "linear"}
+    lin = [a for a in machine.axes if a in by]
     out = []
     for i, a in enumerate(lin):
         for b in lin[i + 1:]:
-            da, db = plants[a][0], plants[b][0]
-            gb = {k: Gains(**axes_out[k]["before"]) for k in (a, b)}
-            ga = {k: Gains(**axes_out[k]["after"]) for k in (a, b)}
+            da, db = by[a].model.drive(), by[b].model.drive()
             out.append({"plane": a + b, "radius_mm": CIRCLE["radius_m"] * 1e3,
                         "freq_hz": CIRCLE["freq_hz"], "source": "analytic steady state",
-                        "before": circle_error(da, gb[a], db, gb[b], **CIRCLE),
-                        "after": circle_error(da, ga[a], db, ga[b], **CIRCLE)})
+                        "before": circle_error(da, by[a].before, db, by[b].before, **CIRCLE),
+                        "after": circle_error(da, by[a].after, db, by[b].after, **CIRCLE)})
     return out

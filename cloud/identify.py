@@ -19,13 +19,17 @@ PSO. Garbage in raises :class:`IdentificationRefused`; it never yields a model.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, ValidationError
 from scipy.optimize import least_squares
 
 from machdr.shared import margins, model
+from machdr.shared.axismodel import AxisModel
 from machdr.shared.errors import ModelError
+from machdr.shared.jsonsafe import plain
 from machdr.shared.frf import FRF
 from machdr.shared.gains import Gains
 from machdr.shared.model import Drive, pi_as_run
@@ -66,37 +70,62 @@ class Known:
                    delay_s=axis.delay_s, mt=mt if axis.kind == "linear" else None)
 
 
-@dataclass(frozen=True)
-class AxisModel:
-    """Identification result of one axis (SI units; see :meth:`as_dict` for the JSON)."""
+class Identification(BaseModel):
+    """The identification of one axis (SI), as ``machdr-cloud identify --json`` prints it and the
+    history stores it; :meth:`axis_model` gives the plant model the tuner designs on."""
 
+    model_config = ConfigDict(extra="forbid", frozen=True, ser_json_inf_nan="strings")
     axis: str
-    kind: str
-    params: dict
-    stderr: dict
-    effective: dict
-    groups: dict
-    mt_source: str | None
+    kind: Literal["linear", "rotary"]
+    params: dict[str, float | None]
+    stderr: dict[str, float | None]
     fit_error: float
     coherence_mean: float
-    resonance_hz: float | None
-    damping_ratio: float | None
-    bw_hz: float | None
-    margins: dict
-    gains: dict
-    loops: list
-    solver: str
+    resonance_hz: float | None = None
+    damping_ratio: float | None = None
+    bw_hz: float | None = None
+    warnings: list[str] = []
+    effective: dict[str, float] = {}
+    groups: dict[str, float] = {}
+    mt_source: Literal["given", "fitted", "unknown"] | None = None
+    margins: dict[str, dict] = {}
+    gains: Gains
+    loops: list[str] = []
+    solver: str = "lsq"
     friction: dict | None = None
-    warnings: list = field(default_factory=list)
 
     def as_dict(self) -> dict:
-        return {"axis": self.axis, "kind": self.kind, "params": self.params, "stderr": self.stderr,
-                "fit_error": self.fit_error, "coherence_mean": self.coherence_mean,
-                "resonance_hz": self.resonance_hz, "damping_ratio": self.damping_ratio,
-                "bw_hz": self.bw_hz, "warnings": self.warnings, "effective": self.effective,
-                "groups": self.groups, "mt_source": self.mt_source, "margins": self.margins,
-                "gains": self.gains, "loops": self.loops, "solver": self.solver,
-                "friction": self.friction}
+        return self.model_dump(mode="json")
+
+    @classmethod
+    def parse(cls, doc, where: str = "models file") -> "Identification":
+        """A document read from outside (a models file, the history) as an Identification, or a
+        one-line ModelError naming the field."""
+        if not isinstance(doc, dict):
+            raise ModelError(f"{where}: a model must be a JSON object, got {type(doc).__name__}",
+                             hint="pass the JSON that `machdr-cloud identify --json` prints")
+        axis = doc.get("axis")
+        if not isinstance(doc.get("params"), dict):
+            raise ModelError(f"model of axis {axis!r} has no params table",
+                             hint="pass the JSON that `machdr-cloud identify --json` prints")
+        for key in ("jm", "bm"):
+            _number(doc, "params", key, axis, key == "jm")
+        for table in ("params", "groups"):
+            for key, v in (doc.get(table) or {}).items():
+                if v is not None and not key.endswith("_stderr"):
+                    _number(doc, table, key, axis, key not in ("bm", "ct", "ct_mt"))
+        try:
+            return cls.model_validate(doc)
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
+            raise ModelError(f"model of axis {axis!r}: {loc} = {err.get('input')!r}: {err['msg']}",
+                             hint="pass the JSON that `machdr-cloud identify --json` prints") from None
+
+    def axis_model(self, known: "Known") -> AxisModel:
+        """The plant model this identification stands for (see :func:`drive_of`)."""
+        return AxisModel.from_drive(self.axis.upper(), drive_of(self.as_dict(), known),
+                                    source="identified", stderr=self.stderr)
 
 
 # --- the parametrised model ---------------------------------------------------------------------
@@ -549,7 +578,7 @@ def identify_axis(axis: str, known: Known, gains: Gains, frfs: dict[str, FRF],
     if abs(dtau) > max(0.2 * known.delay_s, 20e-6):
         warnings.append(f"the phase suggests {1e6 * dtau:+.0f} µs more dead time than the "
                         f"machine file's delay_s ({1e6 * known.delay_s:.0f} µs)")
-    return AxisModel(
+    return Identification(
         axis=axis, kind=known.kind, params=params, stderr=stderr,
         effective={"jm": der["je"], "bm": der["be"],
                    "jm_stderr": err["je"], "bm_stderr": err["be"]},
@@ -559,8 +588,7 @@ def identify_axis(axis: str, known: Known, gains: Gains, frfs: dict[str, FRF],
         resonance_hz=der["wn"] / (2 * math.pi) if table else None,
         damping_ratio=der["zeta"] if table else None,
         bw_hz=one(mets["position"]["bw_hz"]) if mets["position"]["bw_hz"] is not None else None,
-        margins=mets, gains={"kpp": float(gains.kpp), "kvp": float(gains.kvp),
-                             "kvi": float(gains.kvi)},
+        margins=plain(mets), gains=gains,
         loops=sorted(frfs), solver=solver, warnings=warnings,
         friction=({"coulomb": der["fric"], "stderr": err["fric"],
                    "unit": "N (table)" if linear else "N·m (motor)"}
@@ -579,7 +607,7 @@ def _number(doc: dict, table: str, key: str, axis, positive: bool) -> float:
 
 
 def drive_of(model_doc: dict, known: Known) -> Drive:
-    """The Drive an identified model (the dict :meth:`AxisModel.as_dict` gives) stands for.
+    """The Drive an identified model (the dict :meth:`Identification.as_dict` gives) stands for.
 
     With mt given the coupled model is rebuilt; with mt null the rigid-motor limit is used
     (Mt·R² = MU0·Je, table from the groups K/Mt and Ct/Mt), as in the fit. Every number is

@@ -112,9 +112,9 @@ def _pi_as_run(g: Gains, fs_hz: float) -> Gains:
 
 
 def _tuned_drive(doc_model: dict) -> Drive:
-    from machdr.shared.model import Drive
-    keys = ("jm", "bm", "mt", "ct", "k", "kt", "r", "current_loop_hz", "delay_s")
-    return Drive(kind=doc_model["kind"], **{k: doc_model[k] for k in keys if k in doc_model})
+    """The Drive of a design's model (an :class:`AxisModel` as the history stores it)."""
+    from machdr.shared.axismodel import AxisModel
+    return AxisModel.model_validate(doc_model).drive()
 
 
 def _gains(d: dict) -> Gains:
@@ -160,7 +160,8 @@ def _bode_figure(m: Machine, part: AxisPart, meas: dict) -> Figure | None:
     from machdr.shared import model
     from . import identify as idf
     from . import plots
-    d = idf.drive_of(part.model["model"], idf.Known.from_axis(m.axis(part.axis)))
+    d = idf.Identification.parse(part.model["model"], "history").axis_model(
+        idf.Known.from_axis(m.axis(part.axis))).drive()
     loops = {}
     for loop, (frf, g, fs, _) in meas.items():
         f = _grid(frf)

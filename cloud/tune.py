@@ -510,6 +510,50 @@ def tune_axis(d: Drive, box: Box, lim: Constraints, methods=("two-step", "joint"
     return AxisTuning(designs=designs, limits=run_lim, relaxed=relaxed, evaluations=evals)
 
 
+@dataclass(frozen=True)
+class Candidate:
+    """One axis as the synchronisation sees it: its plant, bounds, tuning and current gains."""
+
+    drive: Drive
+    box: Box
+    tuning: AxisTuning
+    before: Gains
+
+
+@dataclass(frozen=True)
+class Synchronised:
+    """A sync group's designs at its common bandwidth, and which axis set it."""
+
+    designs: dict
+    bw_hz: float
+    limited_by: str
+
+
+def synchronise(members: dict[str, Candidate], method: str = "auto") -> Synchronised:
+    """Paper Section 4: the slowest member's best position bandwidth is the group's; every other
+    member is redesigned to exactly that bandwidth with the largest margins. A member for which
+    the method found nothing keeps its current gains (reported infeasible)."""
+    chosen = {a: c.tuning.best(method) for a, c in members.items()}
+    bw = min(x.bw_hz for x in chosen.values())
+    out = {}
+    for a, c in members.items():
+        at, design = c.tuning, chosen[a]
+        if not design.gains:
+            design = _design(c.drive, at.limits, c.box, design.method, c.before,
+                             at.relaxed + design.infeasible)
+        if design.bw_hz > bw * (1 + 1e-3) and len(members) > 1:
+            redo, _ = redesign_at(c.drive, c.box, at.limits, bw, design.method, at.relaxed)
+            if redo is not None:
+                design = replace(redo, method=f"{design.method}, synchronised")
+            else:
+                design.infeasible.append({"constraint": "sync", "limit": bw, "needed": None,
+                                          "relaxed_by": None,
+                                          "reason": f"no gains reach the group bandwidth "
+                                                    f"{bw:.3g} Hz exactly; kept {design.bw_hz:.3g} Hz"})
+        out[a] = design
+    return Synchronised(designs=out, bw_hz=bw, limited_by=min(chosen, key=lambda a: chosen[a].bw_hz))
+
+
 def redesign_at(d: Drive, box: Box, lim: Constraints, bw_hz: float, method: str,
                 relaxed: list) -> tuple[Design | None, int]:
     """The design of an axis brought to the group bandwidth ``bw_hz`` (best margins)."""

@@ -10,6 +10,7 @@ from typing import Any
 import typer
 
 from .errors import MachdrError
+from .jsonsafe import plain
 
 _debug = {"on": False}
 
@@ -18,22 +19,9 @@ def set_debug(on: bool) -> None:
     _debug["on"] = on
 
 
-def _clean(obj: Any) -> Any:
-    """Make numpy scalars/arrays and non-finite floats JSON-safe (inf and nan become null)."""
-    if isinstance(obj, dict):
-        return {str(k): _clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
-    if hasattr(obj, "tolist"):
-        return _clean(obj.tolist())
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
-
-
 def emit_json(obj: Any) -> None:
     """Print one JSON document on stdout."""
-    sys.stdout.write(json.dumps(_clean(obj), indent=None) + "\n")
+    sys.stdout.write(json.dumps(plain(obj), indent=None) + "\n")
 
 
 def main_of(app: typer.Typer, prog: str):

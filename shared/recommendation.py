@@ -12,41 +12,10 @@ from pydantic import Field
 
 from .gains import Gains
 from .messages import Ident, Message
-from .model import Drive
+from .axismodel import AxisModel
 
 Action = Literal["capture", "received", "pending", "applying", "applied", "refused", "rolled_back", "restored",
                  "aborted", "verified"]
-
-
-class AxisModel(Message):
-    """Identified (or file) parameters of one axis, SI; table fields None on rotary axes."""
-
-    NAME: ClassVar[str] = "machdr.AxisModel"
-    axis: str = Field(pattern=r"^[XYZUVWABC]$")
-    kind: Literal["linear", "rotary"]
-    jm: float = Field(gt=0, allow_inf_nan=False)
-    bm: float = Field(ge=0, allow_inf_nan=False)
-    mt: float | None = Field(None, gt=0, allow_inf_nan=False)
-    ct: float | None = Field(None, ge=0, allow_inf_nan=False)
-    k: float | None = Field(None, gt=0, allow_inf_nan=False)
-    kt: float = Field(gt=0, allow_inf_nan=False)
-    r_m_rad: float = Field(gt=0, allow_inf_nan=False)
-    current_loop_hz: float = Field(gt=0, allow_inf_nan=False)
-    delay_s: float = Field(ge=0, allow_inf_nan=False)
-    source: Literal["identified", "machine-file"] = "identified"
-
-    def drive(self) -> Drive:
-        table = dict(mt=self.mt, ct=self.ct, k=self.k) if self.kind == "linear" else {}
-        return Drive(kind=self.kind, jm=self.jm, bm=self.bm, kt=self.kt, r=self.r_m_rad,
-                     current_loop_hz=self.current_loop_hz, delay_s=self.delay_s, **table)
-
-    @classmethod
-    def from_axis(cls, name: str, axis, source: str = "machine-file") -> "AxisModel":
-        """From a machine file's axis (its ``plant`` table)."""
-        p = axis.plant
-        return cls(axis=name, kind=axis.kind, jm=p.jm, bm=p.bm, mt=p.mt, ct=p.ct, k=p.k,
-                   kt=axis.kt, r_m_rad=axis.r_m_rad, current_loop_hz=axis.current_loop_hz,
-                   delay_s=axis.delay_s, source=source)
 
 
 class LoopPrediction(Message):
@@ -60,6 +29,20 @@ class LoopPrediction(Message):
     stable: bool = True
 
 
+class Infeasible(Message):
+    """A constraint the design could not meet: its limit, what the design needs, and why."""
+
+    NAME: ClassVar[str] = "machdr.Infeasible"
+    constraint: str = Field(max_length=64)
+    limit: float | None = None
+    needed: float | None = None
+    relaxed_by: float | None = None
+    reason: str = ""
+
+    def text(self) -> str:
+        return f"{self.constraint}: {self.reason}".strip()
+
+
 class AxisRecommendation(Message):
     """Recommended gains of one axis with the model and what the tuner predicts of them."""
 
@@ -70,7 +53,7 @@ class AxisRecommendation(Message):
     model: AxisModel
     predicted: dict[Literal["velocity", "position"], LoopPrediction]
     binding: list[str] = []
-    infeasible: list[str] = []
+    infeasible: list[Infeasible] = []
 
 
 class GroupBandwidth(Message):

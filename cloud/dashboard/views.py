@@ -7,25 +7,14 @@ SI units throughout (gains as the drive takes them, bandwidths in Hz as the tune
 
 from __future__ import annotations
 
-import math
-from typing import Any
+from machdr.shared.jsonsafe import plain
 
 # history event kinds, as the store names them, plus the dashboard's own requests
 KINDS = ("capture", "model", "recommendation", "pending", "applied", "refused", "rolled_back",
          "restored", "aborted", "verified", "received", "applying", "request")
 
 
-def clean(obj: Any) -> Any:
-    """JSON-safe: numpy values to Python, non-finite floats to None (JSON has no inf/nan)."""
-    if isinstance(obj, dict):
-        return {str(k): clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [clean(v) for v in obj]
-    if hasattr(obj, "tolist"):
-        return clean(obj.tolist())
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
+clean = plain   # the API modules call it views.clean
 
 
 def _last_capture(store, mid: str) -> dict | None:

@@ -65,29 +65,29 @@ def plant_doc():
 
 def test_recommendation_meets_every_constraint_it_does_not_report(plant_doc):
     """Checked independently: python-control's margins of the recommended gains."""
-    for a in plant_doc["axes"]:
-        d = engine.drives(M)[a["axis"]][0]
-        ctl = engine.check_with_control(d, GainArray(**a["after"]))
-        reported = {i["constraint"] for i in a["infeasible"]}
-        base = tune.Constraints.from_tuning(M.tuning_for(a["axis"])).__dict__
+    for a in plant_doc.axes:
+        d = Drive.from_axis(M.axes[a.axis])
+        ctl = engine.check_with_control(d, a.after)
+        reported = {i.constraint for i in a.infeasible}
+        base = tune.Constraints.from_tuning(M.tuning_for(a.axis)).__dict__
         for c, ok in limits_hold(base, ctl).items():
-            assert ok or c in reported, (a["axis"], c, ctl)
+            assert ok or c in reported, (a.axis, c, ctl)
         assert ctl["velocity"]["stable"] and ctl["position"]["stable"]
-        assert a["verified"]["agree"], a["verified"]["diff"]
+        assert a.verified["agree"], a.verified["diff"]
 
 
 def test_group_is_synchronised_at_the_slowest_axis(plant_doc):
-    g = plant_doc["groups"][0]
-    assert g["axes"] == ["X", "Y", "Z", "A", "C"]
-    for a in plant_doc["axes"]:
-        assert a["predicted"]["position"]["bw_hz"] == pytest.approx(g["bw_hz"], rel=2e-3)
-    assert plant_doc["circle"] and plant_doc["circle"][0]["plane"] == "XY"
+    g = plant_doc.groups[0]
+    assert g.axes == ["X", "Y", "Z", "A", "C"]
+    for a in plant_doc.axes:
+        assert a.predicted["position"].bw_hz == pytest.approx(g.bw_hz, rel=2e-3)
+    assert plant_doc.circle and plant_doc.circle[0]["plane"] == "XY"
 
 
 def test_joint_beats_two_step_on_the_linear_axes(plant_doc):
-    for a in plant_doc["axes"][:3]:
-        m = a["methods"]
-        assert m["joint"]["bw_hz"] > 1.5 * m["two-step"]["bw_hz"]
+    for a in plant_doc.axes[:3]:
+        m = a.methods
+        assert m["joint"].bw_hz > 1.5 * m["two-step"].bw_hz
 
 
 def test_gm_limit_binds_exactly():
@@ -160,16 +160,16 @@ kvi = 250.0
 def test_a_tiny_relaxed_region_is_found_not_the_before_gains():
     import tomllib
     m = machine.parse(tomllib.loads(TIGHT), "tight.toml")
-    doc = engine.tune_machine(m)
-    ax = doc["axes"][0]
-    assert ax["after"] != ax["before"]
-    assert doc["groups"][0]["bw_hz"] > 1.0
-    relaxed = {i["constraint"]: i for i in ax["infeasible"]}
-    assert set(relaxed) == {"vel_peak_db"} and relaxed["vel_peak_db"]["needed"] < 0.1
+    design = engine.tune_machine(m)
+    ax = design.axes[0]
+    assert not ax.after.same(ax.before)
+    assert design.groups[0].bw_hz > 1.0
+    relaxed = {i.constraint: i for i in ax.infeasible}
+    assert set(relaxed) == {"vel_peak_db"} and relaxed["vel_peak_db"].needed < 0.1
     # the design meets the relaxation it reports and every other limit (exact metrics)
-    d, g = Drive.from_axis(m.axes["Y"]), GainArray(**ax["after"])
+    d, g = Drive.from_axis(m.axes["Y"]), ax.after
     vel, pos = (margins.loop_metrics(d, g, lp) for lp in ("velocity", "position"))
-    assert float(vel.peak_db) <= relaxed["vel_peak_db"]["needed"] + 1e-3
+    assert float(vel.peak_db) <= relaxed["vel_peak_db"].needed + 1e-3
     assert float(vel.gm_db) >= 10 - 0.05 and float(vel.pm_deg) >= 45 - 0.3
     assert float(pos.gm_db) >= 15 - 0.05 and float(pos.pm_deg) >= 45 - 0.3
     assert float(pos.peak_db) <= 0.01 and float(vel.bw_hz) >= 3 * float(pos.bw_hz) * 0.999

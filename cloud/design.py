@@ -1,0 +1,91 @@
+"""The tuning result: one typed design per axis, per sync group and per machine.
+
+``engine.tune_machine`` returns a :class:`MachineDesign`; ``machdr-cloud tune --json`` prints it,
+the history stores it beside the recommendation, the report and the dashboard read it, and
+:func:`recommendation` turns it into the signed wire message. Nothing here computes: the numbers
+come from :mod:`.tune` and :mod:`machdr.shared.margins`.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import uuid
+
+from pydantic import BaseModel, ConfigDict
+
+from machdr.shared.axismodel import AxisModel
+from machdr.shared.gains import Gains
+from machdr.shared.model import Loop
+from machdr.shared.recommendation import (AxisRecommendation, GroupBandwidth, Infeasible,
+                                          LoopPrediction, Recommendation)
+
+
+class _Result(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, ser_json_inf_nan="strings")
+
+
+class MethodSummary(_Result):
+    """What one search method found for the axis alone (before synchronisation)."""
+
+    after: Gains | None
+    bw_hz: float | None
+    feasible: bool
+    infeasible: list[Infeasible] = []
+    velocity_bw_hz: float | None = None
+
+
+class AxisDesign(_Result):
+    """The settings recommended for one axis, the model they were designed on, their predicted
+    loop metrics (before and after), and the constraints that bind or could not be met."""
+
+    axis: str
+    method: str
+    before: Gains
+    after: Gains
+    model: AxisModel
+    identified: dict | None = None       # params and groups of the identification used
+    predicted: dict[Loop, LoopPrediction]
+    predicted_before: dict[Loop, LoopPrediction]
+    binding: list[str] = []
+    infeasible: list[Infeasible] = []
+    limits: dict[str, float] = {}
+    methods: dict[str, MethodSummary] = {}
+    verified: dict | None = None          # python-control's cross-check of the design
+
+
+class GroupDesign(_Result):
+    """A sync group and the common position bandwidth its axes were brought to."""
+
+    axes: list[str]
+    bw_hz: float | None
+    limited_by: str | None = None
+
+
+class MachineDesign(_Result):
+    """The whole machine's design (``machdr-cloud tune --json``)."""
+
+    machine: str
+    method: str
+    groups: list[GroupDesign] = []
+    axes: list[AxisDesign] = []
+    circle: list[dict] = []
+
+    def axis(self, name: str) -> AxisDesign | None:
+        return next((a for a in self.axes if a.axis == name), None)
+
+    def bw_hz(self) -> float | None:
+        """The first group's common bandwidth (one group per recommendation in the service)."""
+        return self.groups[0].bw_hz if self.groups else None
+
+
+def recommendation(design: MachineDesign, *, seq: int, reason: str,
+                   rec_id: str | None = None) -> Recommendation:
+    """The wire message for ``design`` (every axis it designed, with the model it used)."""
+    axes = [AxisRecommendation(axis=a.axis, before=a.before, after=a.after, model=a.model,
+                               predicted=a.predicted, binding=a.binding, infeasible=a.infeasible)
+            for a in design.axes]
+    return Recommendation(rec_id=rec_id or uuid.uuid4().hex, machine_id=design.machine, seq=seq,
+                          created_utc=dt.datetime.now(dt.timezone.utc).isoformat(),
+                          reason=reason, method=design.method,
+                          groups=[GroupBandwidth(axes=g.axes, bw_hz=g.bw_hz) for g in design.groups],
+                          axes=axes)
