@@ -10,7 +10,9 @@ from __future__ import annotations
 import datetime as dt
 import logging
 import math
+import threading
 import uuid
+from typing import Callable
 from pathlib import Path
 
 from machdr.shared import capturefile
@@ -33,6 +35,9 @@ class Pipeline:
     def __init__(self, cfg: CloudConfig, store: Store, data_dir: Path):
         self.cfg, self.store, self.data_dir = cfg, store, Path(data_dir)
         self._machines: dict[str, Machine] = {}
+        # store-then-publish in seq order: one worker allocates seq 3 and another seq 4, and 4
+        # must not reach the agent first (it would then drop 3 as a replay)
+        self._publish_order = threading.Lock()
 
     def machine(self, machine_id: str) -> Machine | None:
         """The machine description for an id (cached); None if the cloud does not know it."""
@@ -118,9 +123,15 @@ class Pipeline:
     def group_of(self, machine: Machine, axis: str) -> list[str]:
         return next(g for g in machine.groups() if axis in g)
 
-    def tune(self, machine_id: str, axis: str) -> Recommendation | None:
+    def tune(self, machine_id: str, axis: str,
+             publish: Callable[[Recommendation], None] | None = None) -> Recommendation | None:
         """Tune the sync group of ``axis`` if every member has a model newer than the last
-        recommendation; store and return the recommendation (None if nothing to do)."""
+        recommendation; store and return the recommendation (None if nothing to do).
+
+        The recommendation's seq is allocated by the store as it is written (the message is
+        built with that seq, so what is published is what is stored); ``publish`` is then
+        called with it, in seq order.
+        """
         m = self.machine(machine_id)
         if m is None:
             return None
@@ -145,12 +156,20 @@ class Pipeline:
         rec = self.recommendation(sub, doc, reason)
         payload = {**rec.model_dump(mode="json"), "_group": group, "_model_ids": ids, "_doc": doc}
         bw = doc["groups"][0]["bw_hz"] if doc.get("groups") else None
-        self.store.add_recommendation(rec.rec_id, machine_id, bw, payload)
+        with self._publish_order:
+            # same_as: a concurrent tune of this group from the same models stored first
+            seq = self.store.add_recommendation(rec.rec_id, machine_id, bw, payload,
+                                                same_as=("_group", "_model_ids"))
+            if seq is None:
+                return None
+            rec = rec.model_copy(update={"seq": seq})
+            if publish is not None:
+                publish(rec)
         return rec
 
     def recommendation(self, m: Machine, doc: dict, reason: str) -> Recommendation:
-        """Turn the tuner's document into the wire message (with the model it used)."""
-        seq = len(self.store.recommendations(m.id)) + 1
+        """Turn the tuner's document into the wire message (with the model it used); its seq
+        is 0 until :meth:`Store.add_recommendation` allocates the real one."""
         axes = []
         for a in doc["axes"]:
             md = a["model"]
@@ -166,7 +185,7 @@ class Pipeline:
                 binding=[str(b) for b in a.get("binding", [])],
                 infeasible=[_constraint_text(x) for x in a.get("infeasible", [])]))
         groups = [GroupBandwidth(axes=g["axes"], bw_hz=g.get("bw_hz")) for g in doc.get("groups", [])]
-        return Recommendation(rec_id=uuid.uuid4().hex, machine_id=m.id, seq=seq,
+        return Recommendation(rec_id=uuid.uuid4().hex, machine_id=m.id, seq=0,
                               created_utc=dt.datetime.now(dt.timezone.utc).isoformat(),
                               reason=reason, method=doc.get("method", ""), groups=groups, axes=axes)
 

@@ -109,6 +109,7 @@ class Work:
         self.daemon: Daemon | None = None
         self._key = None
         self._pubs: dict[str, object] = {}
+        self._pub_lock = threading.Lock()
         self.published: list[str] = []
 
     async def start(self, daemon: Daemon) -> None:
@@ -169,9 +170,8 @@ class Work:
             if res and "model_id" in res:
                 log.info("%s/%s: model %s stored", machine_id, axis, res["model_id"])
             if self.cfg.tuning.auto_tune:
-                rec = await self.daemon.offload(self.pipeline.tune, machine_id, axis)
-                if rec is not None:
-                    self.publish(rec)
+                # published from the worker, as soon as stored: in seq order (Pipeline.tune)
+                await self.daemon.offload(self.pipeline.tune, machine_id, axis, self.publish)
             self.store.job(jid, "identify+tune", machine_id, "done", {"axis": axis})
         except Exception as exc:
             msg = getattr(exc, "oneline", lambda: f"{type(exc).__name__}: {exc}")()
@@ -179,27 +179,31 @@ class Work:
             self.store.job(jid, "identify+tune", machine_id, "failed", {"axis": axis, "error": msg})
 
     def publish(self, rec: Recommendation) -> None:
-        """Publish with a cache, so an agent that was offline gets the latest on reconnect."""
+        """Publish with a cache, so an agent that was offline gets the latest on reconnect.
+
+        Called from a worker thread (Pipeline.tune, right after the row is stored)."""
         group = "".join(rec.axes[i].axis for i in range(len(rec.axes)))
         key = topics.recommendation(rec.machine_id, group)
-        pub = self._pubs.get(key)
-        if pub is None:
-            pub = zx.declare_advanced_publisher(
-                self.z.session, key, encoding=JSON, cache=zx.CacheConfig(max_samples=1),
-                sample_miss_detection=zx.MissDetectionConfig(heartbeat=1.0, sporadic_heartbeat=None),
-                publisher_detection=True)
-            self._pubs[key] = pub
-        data = rec.to_bytes()
-        if self._key is not None:
-            from machdr.shared import signing
-            data = signing.sign(data, self._key[0], self._key[1], self.cfg.signing.ttl_s)
-        pub.put(data)
-        self.published.append(rec.rec_id)
+        with self._pub_lock:
+            pub = self._pubs.get(key)
+            if pub is None:
+                pub = zx.declare_advanced_publisher(
+                    self.z.session, key, encoding=JSON, cache=zx.CacheConfig(max_samples=1),
+                    sample_miss_detection=zx.MissDetectionConfig(heartbeat=1.0, sporadic_heartbeat=None),
+                    publisher_detection=True)
+                self._pubs[key] = pub
+            data = rec.to_bytes()   # the seq the store allocated: signed as stored
+            if self._key is not None:
+                from machdr.shared import signing
+                data = signing.sign(data, self._key[0], self._key[1], self.cfg.signing.ttl_s)
+            pub.put(data)
+            self.published.append(rec.rec_id)
         log.info("%s: recommendation %s published on %s", rec.machine_id, rec.rec_id, key)
 
     async def close(self) -> None:
-        undeclare(*self._pubs.values())
-        self._pubs.clear()
+        with self._pub_lock:
+            undeclare(*self._pubs.values())
+            self._pubs.clear()
 
 
 class AgentWatch:

@@ -59,6 +59,22 @@ def m002_jobs(db: Database) -> None:
                        "created_at": float, "updated_at": float, "detail": str}, pk="job_id")
 
 
+@migrations()
+def m003_recommendation_seq(db: Database) -> None:
+    # A recommendation's seq (the agent refuses one not above the last it handled) becomes a
+    # column, allocated as max + 1 per machine in the transaction that inserts the row, and
+    # unique per machine. Before, it was counted outside any transaction, so two overlapping
+    # tunes could both issue the same seq; the agent dropped the later one as a replay. Such
+    # duplicates in an old history keep the seq on the first one only (NULL on the others).
+    db.execute("ALTER TABLE recommendations ADD COLUMN seq INTEGER")
+    db.execute("UPDATE recommendations SET seq = json_extract(payload, '$.seq')")
+    db.execute("UPDATE recommendations SET seq = NULL WHERE rowid IN ("
+               "SELECT r.rowid FROM recommendations r JOIN recommendations e "
+               "ON e.machine_id = r.machine_id AND e.seq = r.seq "
+               "AND (e.created_at < r.created_at OR (e.created_at = r.created_at AND e.rowid < r.rowid)))")
+    db.execute("CREATE UNIQUE INDEX recommendations_machine_seq ON recommendations (machine_id, seq)")
+
+
 def _j(obj: Any) -> str:
     return json.dumps(obj, sort_keys=True, default=str)
 
@@ -184,14 +200,35 @@ class Store:
 
     # --- recommendations --------------------------------------------------------------------
     def add_recommendation(self, rec_id: str, machine_id: str, bw_hz: float | None, payload: dict,
-                           status: str = "published") -> bool:
+                           status: str = "published", *, same_as: tuple[str, ...] = ()) -> int | None:
+        """Store a recommendation under the machine's next seq; returns that seq.
+
+        The seq (``max(seq) + 1`` of the machine) is allocated in the write transaction that
+        inserts the row and is written into the stored payload's ``seq``, so two overlapping
+        tunes (two workers, two cloud processes) never share one; the caller builds the message
+        it publishes with the returned seq. None, and nothing written, if ``rec_id`` is stored
+        already or a recommendation of this machine has the same values of the payload keys
+        ``same_as`` (e.g. one sync group tuned from the same models twice at once).
+        """
+        for key in same_as:   # spelled into a JSON path below
+            if not key.replace("_", "").isalnum():
+                raise ValueError(f"same_as key {key!r} must be a plain payload key")
+        doc = _j(payload)
         with self.tx() as db:
             if db.execute("select 1 from recommendations where rec_id = ?", [rec_id]).fetchone():
-                return False
+                return None
+            if same_as and db.execute(
+                    "select 1 from recommendations where machine_id = ? and "
+                    + " and ".join(f"json_extract(payload, '$.{k}') is json_extract(?, '$.{k}')"
+                                   for k in same_as), [machine_id] + [doc] * len(same_as)).fetchone():
+                return None
+            seq = int(db.execute("select coalesce(max(seq), 0) + 1 from recommendations "
+                                 "where machine_id = ?", [machine_id]).fetchone()[0])
             _put(db, "recommendations", row={"rec_id": rec_id, "machine_id": machine_id,
                                           "created_at": time.time(), "status": status,
-                                          "bw_hz": bw_hz, "payload": _j(payload)})
-            return True
+                                          "bw_hz": bw_hz, "payload": _j({**payload, "seq": seq}),
+                                          "seq": seq})
+            return seq
 
     def set_recommendation_status(self, rec_id: str, status: str) -> None:
         with self.tx() as db:
@@ -200,7 +237,7 @@ class Store:
     def recommendations(self, machine_id: str) -> list[dict]:
         with self._lock:
             rows = self.db["recommendations"].rows_where("machine_id = ?", [machine_id],
-                                                         order_by="created_at")
+                                                         order_by="created_at, seq")
             return [dict(r, payload=json.loads(r["payload"])) for r in rows]
 
     # --- changes reported by agents ---------------------------------------------------------

@@ -11,7 +11,7 @@ from machdr.cloud.store import Store, StoreError, migrations
 def test_migrations_are_recorded_and_reapplying_is_a_no_op(tmp_path):
     s = Store(tmp_path / "h.db")
     applied = [m.name for m in migrations.applied(s.db)]
-    assert applied == ["m001_initial", "m002_jobs"]
+    assert applied == ["m001_initial", "m002_jobs", "m003_recommendation_seq"]
     s.close()
     s2 = Store(tmp_path / "h.db")
     assert [m.name for m in migrations.applied(s2.db)] == applied
