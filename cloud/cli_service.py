@@ -113,6 +113,10 @@ def history(machine_id: Annotated[str, typer.Argument(help="Machine id, e.g. mcu
         t = dt.datetime.fromtimestamp(e["at"] or 0, dt.timezone.utc).strftime("%Y-%m-%d %H:%M:%S")
         det = e.get("detail") or {}
         extra = det.get("reason") or det.get("status") or ""
+        if e["kind"] == "capture":
+            extra = (",".join(det.get("loops") or []) + (" ABORTED" if det.get("aborted") else "")
+                     + ("" if det.get("received", True) else " (not received yet)")
+                     + (f": {det['reason']}" if det.get("reason") else ""))
         typer.echo(f"{t}  {e['kind']:14} {e.get('axis') or '-':2} {str(e['id']):{width}} {extra}")
 
 

@@ -240,7 +240,9 @@ def _history_html(events: list[dict], captures: list[dict], models: list[dict],
             c = caps.get(e["id"], {})
             text = (f"loops {', '.join(d.get('loops') or [])}; gains "
                     f"{_gains_text((c.get('meta') or {}).get('gains'))}"
-                    + ("; ABORTED" if d.get("aborted") else ""))
+                    + ("; ABORTED" if d.get("aborted") else "")
+                    + (f": {d['reason']}" if d.get("aborted") and d.get("reason") else "")
+                    + ("" if c else "; taken by the agent, not received by the cloud yet"))
         elif kind == "model":
             md = (mods.get(e["id"]) or {}).get("model") or {}
             text = (f"fit error {_n(md.get('fit_error'), '.4f')}, γ² {_n(md.get('coherence_mean'), '.3f')}"

@@ -8,6 +8,7 @@ never lose an update (``../shared/notes/stack.md`` §4).
 from __future__ import annotations
 
 import json
+import re
 import sqlite3
 import threading
 import time
@@ -291,14 +292,42 @@ class Store:
             return [dict(r, detail=json.loads(r["detail"])) for r in rows]
 
     def history(self, machine_id: str) -> list[dict]:
-        """Captures, models, recommendations and changes of a machine in time order."""
+        """Captures, models, recommendations and changes of a machine in time order.
+
+        One event per capture. The agent also reports every capture it takes (audit action
+        ``capture``, or ``aborted``, with the reason "<capture id> <loops>[: why]"); that report
+        is not a second capture: it is left out once the file has arrived, and until then it
+        stands for the capture (``detail.received`` false: there is no file to link to yet).
+        """
+        caps = self.captures(machine_id)
+        stored = {c["capture_id"] for c in caps}
         ev = [{"at": c["received_at"], "kind": "capture", "axis": c["axis"], "id": c["capture_id"],
-               "detail": {"loops": c["loops"], "aborted": c["aborted"]}} for c in self.captures(machine_id)]
+               "detail": {"loops": c["loops"], "aborted": c["aborted"], "received": True,
+                          **({"reason": c["meta"].get("reason") or ""} if c["aborted"] else {})}}
+              for c in caps]
         ev += [{"at": m["created_at"], "kind": "model", "axis": m["axis"], "id": str(m["model_id"]),
                 "detail": {"drift": m["drift"]}} for m in self.models(machine_id)]
         ev += [{"at": r["created_at"], "kind": "recommendation", "axis": None, "id": r["rec_id"],
                 "detail": {"status": r["status"], "bw_hz": r["bw_hz"]}} for r in self.recommendations(machine_id)]
-        ev += [{"at": c["at"], "kind": c["action"], "axis": c["axis"], "id": c["change_id"],
-                "detail": {"rec_id": c["rec_id"], "before": c["before"], "after": c["after"],
-                           "reason": c["reason"]}} for c in self.changes(machine_id)]
+        reported: set[str] = set()
+        for c in self.changes(machine_id):
+            cap = _CAPTURE_REPORT.fullmatch(c["reason"] or "") if c["action"] in ("capture", "aborted") else None
+            if cap is not None:
+                cid = cap["cid"]
+                if cid not in stored and cid not in reported:
+                    reported.add(cid)
+                    ev.append({"at": c["at"], "kind": "capture", "axis": c["axis"], "id": cid,
+                               "detail": {"loops": cap["loops"].split(","),
+                                          "aborted": c["action"] == "aborted", "received": False,
+                                          **({"reason": cap["why"]} if cap["why"] else {})}})
+                continue
+            ev.append({"at": c["at"], "kind": c["action"], "axis": c["axis"], "id": c["change_id"],
+                       "detail": {"rec_id": c["rec_id"], "before": c["before"], "after": c["after"],
+                                  "reason": c["reason"]}})
         return sorted(ev, key=lambda e: e["at"] or 0.0)
+
+
+# The agent's audit reason for a capture it took (agent/handlers.py): "<capture id> <loops>",
+# then ": <why>" if it was aborted.
+_CAPTURE_REPORT = re.compile(r"(?P<cid>[A-Za-z0-9_-]+) (?P<loops>(?:velocity|position)"
+                             r"(?:,(?:velocity|position))*)(?:: (?P<why>.*))?", re.S)

@@ -205,7 +205,8 @@ def history(store, mid: str, requests: list[dict], axis: str | None = None,
         elif e["kind"] == "capture":
             c = caps.get(e["id"]) or {}
             e["axes"] = [e["axis"]]
-            e["download"] = f"/api/machines/{mid}/captures/{e['id']}.mcap"
+            if c:   # a capture the agent reported but whose file has not arrived: no link
+                e["download"] = f"/api/machines/{mid}/captures/{e['id']}.mcap"
             e["detail"] = {**(e["detail"] or {}), "bytes": c.get("bytes"),
                            "gains": (c.get("meta") or {}).get("gains")}
         else:   # an agent's change; one without an axis concerns its whole recommendation

@@ -121,3 +121,31 @@ def test_cloud_start_identifies_captures_that_no_job_names(tmp_path):
     asyncio.run(go())
     assert "X" in parts["store"].latest_models("mcu5x")
     parts["store"].close()
+
+
+def _report(change_id, action, reason, at):
+    return {"change_id": change_id, "machine_id": "m1", "axis": "X", "rec_id": None,
+            "action": action, "before": None, "after": None, "reason": reason, "at": at}
+
+
+def test_history_has_one_event_per_capture_whatever_the_agent_reported(tmp_path):
+    """The agent's audit report of a capture ("<id> <loops>[: why]") is folded into the stored
+    capture; before the file arrives it stands for it, marked not received."""
+    s = Store(tmp_path / "h.db")
+    s.add_capture("m1-X-1", "m1", "X", ["velocity", "position"], "ab", "c/1.mcap", 10, False, {})
+    s.add_capture("m1-X-2", "m1", "X", ["position"], "cd", "c/2.mcap", 10, True,
+                  {"reason": "following error 5.1 mm > 5 mm"})
+    s.add_change(_report("a1", "capture", "m1-X-1 velocity,position", 1.0))
+    s.add_change(_report("a2", "aborted", "m1-X-2 position: following error 5.1 mm > 5 mm", 2.0))
+    s.add_change(_report("a3", "capture", "m1-X-3 velocity", 3.0))            # not arrived yet
+    s.add_change(_report("a4", "aborted", "capture failed: disk full; partial file removed", 4.0))
+    ev = s.history("m1")
+    assert sorted(e["id"] for e in ev if e["kind"] == "capture") == ["m1-X-1", "m1-X-2", "m1-X-3"]
+    caps = [(e["id"], e["detail"]["received"], e["detail"]["aborted"]) for e in ev
+            if e["kind"] == "capture"]
+    assert sorted(caps) == [("m1-X-1", True, False), ("m1-X-2", True, True), ("m1-X-3", False, False)]
+    assert [e["id"] for e in ev if e["kind"] == "aborted"] == ["a4"]   # not a capture: kept
+    assert next(e for e in ev if e["id"] == "m1-X-2")["detail"]["reason"].startswith("following")
+    s.add_capture("m1-X-3", "m1", "X", ["velocity"], "ef", "c/3.mcap", 10, False, {})
+    assert [e["detail"]["received"] for e in s.history("m1") if e["id"] == "m1-X-3"] == [True]
+    s.close()

@@ -97,6 +97,30 @@ def test_history_in_time_order_filtered_and_captures_download(dash):
     assert f'{cid}.mcap' in r.headers["content-disposition"]
 
 
+def test_history_lists_each_capture_once_and_every_mcap_link_resolves(dash):
+    """The agent reports each capture it takes (audit action "capture"); that report is not a
+    second capture row, whose MCAP link (a change id) answered 404."""
+    import json
+    import subprocess
+
+    from dashsys import BIN
+    stored = {c["capture_id"] for c in dash.api(M + "/captures")}
+    assert len(stored) >= 5
+    ev = dash.api(M + "/history")
+    ids = [e["id"] for e in ev if e["kind"] == "capture"]
+    assert sorted(ids) == sorted(stored), ids          # each once, and only captures
+    links = [e["download"] for e in ev if e.get("download")]
+    assert len(links) == len(stored)
+    for url in links:
+        r = dash.get(url)
+        assert r.status == 200 and r.body.startswith(b"\x89MCAP0\r\n"), (url, r)
+    r = subprocess.run([str(BIN / "machdr-cloud"), "history", "mcu5x", "--data-dir", str(dash.data),
+                        "--json"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    cli = [e["id"] for e in json.loads(r.stdout) if e["kind"] == "capture"]
+    assert sorted(cli) == sorted(stored), cli
+
+
 def _state(dash) -> dict:
     """What a bad request must not change: the agent's audit, gains and pending list, the
     cloud's history (with the dashboard's request log)."""

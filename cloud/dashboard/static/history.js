@@ -18,7 +18,8 @@ const History = {
   text(e) {
     const d = e.detail || {}, g = (x) => x ? ["kpp", "kvp", "kvi"].filter((k) => k in x).map((k) => k + "=" + num(x[k], 5)).join(" ") : "–";
     switch (e.kind) {
-      case "capture": return "loops " + (d.loops || []).join(", ") + "; gains " + g(d.gains) + (d.aborted ? "; ABORTED" : "");
+      case "capture": return "loops " + (d.loops || []).join(", ") + "; gains " + g(d.gains) + (d.aborted ? "; ABORTED" : "") +
+                             (d.aborted && d.reason ? ": " + d.reason : "") + (d.received === false ? "; not received by the cloud yet" : "");
       case "model": return d.drift && d.drift.message ? d.drift.message : "identified";
       case "recommendation": return "status " + d.status + ", BW " + num(d.bw_hz, 4, "Hz") + "; reason: " + (d.reason || "–");
       case "request": return d.action + " by " + d.who + ": " + d.outcome + (d.reason ? " — " + d.reason : "") +
