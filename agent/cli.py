@@ -11,7 +11,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from machdr.shared.clitools import debug_option, emit_json, main_of, set_debug
+from machdr.shared.clitools import debug_option, emit_json, main_of, number_option, set_debug
 from machdr.shared.errors import SafetyAbort
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, rich_markup_mode="markdown",
@@ -82,7 +82,7 @@ def capture(
     dry_run: Annotated[bool, typer.Option("--dry-run",
                        help="Predict excursion, current and duration; move nothing.")] = False,
     json_: JsonOpt = False,
-    duration_s: Annotated[Optional[float], typer.Option("--duration-s", min=0.1, max=600.0,
+    duration_s: Annotated[Optional[float], number_option("--duration-s", min=0.1, max=600.0,
                           help="Chirp duration per loop (overrides the config).")] = None,
     connect: ConnectOpt = None,
     spool: SpoolOpt = None,

@@ -10,7 +10,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from machdr.shared.clitools import emit_json
+from machdr.shared.clitools import emit_json, number_option
 from machdr.shared.errors import ConfigError, MachdrError
 
 ConfigOpt = Annotated[Optional[Path], typer.Option("--config", "-c", help="cloud.toml.")]
@@ -55,7 +55,7 @@ def _session(connect: list[str]):
 
 def monitor(machine: Annotated[Optional[str], typer.Option("--machine", help="Only this machine id.")] = None,
             connect: ConnectOpt = [],
-            duration_s: Annotated[Optional[float], typer.Option("--duration-s", min=0.1, help="Stop after this long (default: until Ctrl-C).")] = None,
+            duration_s: Annotated[Optional[float], number_option("--duration-s", min=0.1, help="Stop after this long (default: until Ctrl-C).")] = None,
             json_: Annotated[bool, typer.Option("--json", help="Print one JSON snapshot at the end (implies --duration-s 3 if not given).")] = False) -> None:
     """Live view of every machine seen: alive, following error, current, gains, captures, tuning."""
     from .monitor import Fleet, render
@@ -89,22 +89,34 @@ def history(machine_id: Annotated[str, typer.Argument(help="Machine id, e.g. mcu
             data_dir: Annotated[Optional[Path], typer.Option("--data-dir", help="Read the history database here instead of asking the cloud.")] = None,
             json_: JsonOpt = False) -> None:
     """Tuning history of one machine: captures, models, recommendations, applied changes."""
+    from machdr.shared import topics
+    topics.check_id(machine_id)   # refused as every command that names a machine refuses it
     if data_dir is not None:
         from .store import Store
         p = data_dir / "history.db"
         if not p.exists():
             raise ConfigError(f"no history database at {p}", hint="give the cloud's --data-dir")
         st = Store(p)
-        events = st.history(machine_id)
-        st.close()
+        try:
+            known = st.machine_ids()
+            events = st.history(machine_id) if machine_id in known else []
+        finally:
+            st.close()
     else:
         from .monitor import query
         with _session(connect) as s:
             try:
                 events = query(s, machine_id, "history")
+                known = [machine_id] if events else [m["machine_id"] for m in
+                                                     query(s, machine_id, "machines")]
             except LookupError as exc:
                 raise MachdrError(f"the cloud did not answer: {exc}",
                                   hint="is `machdr-cloud run` up? or pass --data-dir") from None
+    if machine_id not in known:
+        raise MachdrError(f"no machine {machine_id!r} in the history",
+                          hint=(f"known machines: {', '.join(known)}" if known else
+                                "the history has no machines yet") +
+                               " (`machdr-cloud monitor` lists the live ones)")
     if json_:
         emit_json(events)
         return
@@ -128,7 +140,7 @@ def register(app: typer.Typer) -> None:
 
 
 def demo(out: Annotated[Optional[Path], typer.Option("--out", help="Output folder (default: out/demo-<time>).")] = None,
-         duration_s: Annotated[float, typer.Option("--duration-s", min=1.0, max=60.0, help="Chirp per loop.")] = 10.0,
+         duration_s: Annotated[float, number_option("--duration-s", min=1.0, max=60.0, help="Chirp per loop.")] = 10.0,
          json_: JsonOpt = False) -> None:
     """Run the whole system on the simulated MCU-5X: capture, identify, tune, apply, verify, report."""
     from . import demo as d

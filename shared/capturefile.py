@@ -261,6 +261,9 @@ def read(path: str | Path, *, recover: bool = False) -> Capture:
     interrupted file, every loop marked aborted (``Capture.recovered`` is True).
     """
     path = Path(path)
+    if path.is_dir():
+        raise CaptureFileError(f"{path} is a folder, not a capture file",
+                               hint=f"pass the capture files in it, e.g. {path}/*.mcap")
     if not path.is_file():
         raise CaptureFileError(f"{path}: no such capture file", hint="check the path")
     size = path.stat().st_size

@@ -71,8 +71,42 @@ def main_of(app: typer.Typer, prog: str):
 def finite(value: float | None) -> float | None:
     """Typer callback: refuse inf and nan (click's ranges let them through)."""
     if value is not None and not math.isfinite(value):
-        raise typer.BadParameter(f"{value} is not a finite number")
+        raise typer.BadParameter(_not_finite(value))
     return value
+
+
+def _not_finite(value: float) -> str:
+    return "'nan' is not a number" if math.isnan(value) else f"{value} is not a finite number"
+
+
+def number(lo: float | None = None, hi: float | None = None):
+    """A typer ``parser`` for a float option: a number, finite, then within [lo, hi].
+
+    typer's own range check answers ``--duration-s nan`` with "should be less than or equal to
+    600" (nan fails every comparison); this says what is wrong. Use :func:`number_option`,
+    which also gives typer the range for the help text.
+    """
+    def parse(text) -> float:
+        if isinstance(text, (int, float)) and not isinstance(text, bool):
+            value = float(text)
+        else:
+            try:
+                value = float(str(text).strip())
+            except ValueError:
+                raise typer.BadParameter(f"{str(text)!r} is not a number") from None
+        if not math.isfinite(value):
+            raise typer.BadParameter(_not_finite(value))
+        if lo is not None and value < lo:
+            raise typer.BadParameter(f"{value:g} is below the minimum {lo:g}")
+        if hi is not None and value > hi:
+            raise typer.BadParameter(f"{value:g} is above the maximum {hi:g}")
+        return value
+    return parse
+
+
+def number_option(*decls: str, min: float | None = None, max: float | None = None, **kw) -> Any:
+    """``typer.Option`` for a finite float in [min, max] (the range shows in --help)."""
+    return typer.Option(*decls, min=min, max=max, parser=number(min, max), **kw)
 
 
 def debug_option() -> Any:

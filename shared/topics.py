@@ -34,6 +34,11 @@ def _seg(value: str, what: str) -> str:
     return value
 
 
+def check_id(value: str, what: str = "machine id") -> str:
+    """Refuse an id that cannot be a key segment (as every key built here would), in one line."""
+    return _seg(value, what)
+
+
 def _sel(value: str, what: str) -> str:
     """A segment that may also be the single-segment wildcard ``*``."""
     return value if value == "*" else _seg(value, what)

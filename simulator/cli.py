@@ -15,7 +15,7 @@ from pydantic import ValidationError
 
 from machdr.shared import machine as machines
 from machdr.shared import margins, model
-from machdr.shared.clitools import debug_option, emit_json, finite, main_of, set_debug
+from machdr.shared.clitools import debug_option, emit_json, main_of, number_option, set_debug
 from machdr.shared.errors import ConfigError, UsageError
 
 # tnc640/trajectory pull in numba; imported inside the commands that need them
@@ -50,8 +50,8 @@ def frf(machine: MachineOpt = "mcu5x",
         axis: Annotated[str, typer.Option("--axis", "-a", help="Axis name, e.g. X.")] = "X",
         loop: Annotated[LoopName, typer.Option(help="Which loop.")] = LoopName.position,
         open_: Annotated[bool, typer.Option("--open", help="Open loop instead of closed.")] = False,
-        fmin_hz: Annotated[float, typer.Option(min=1e-3, max=1e7, callback=finite)] = 1.0,
-        fmax_hz: Annotated[float, typer.Option(min=1e-3, max=1e7, callback=finite)] = 1000.0,
+        fmin_hz: Annotated[float, number_option(min=1e-3, max=1e7)] = 1.0,
+        fmax_hz: Annotated[float, number_option(min=1e-3, max=1e7)] = 1000.0,
         points: Annotated[int, typer.Option(min=2, max=100_000)] = 400,
         json_: JsonOpt = False) -> None:
     """Analytic frequency response of one loop at the machine file's gains."""
@@ -222,8 +222,8 @@ SeedOpt = Annotated[Optional[int], typer.Option(help="Noise seed (default: the m
 @app.command()
 def circle(machine: MachineOpt = "mcu5x",
            plane: Annotated[str, typer.Option(help="Two linear axes, e.g. XY.")] = "XY",
-           radius_mm: Annotated[float, typer.Option(min=1e-6, callback=finite)] = 1.0,
-           freq_hz: Annotated[float, typer.Option(min=1e-3, callback=finite)] = 8.0,
+           radius_mm: Annotated[float, number_option(min=1e-6)] = 1.0,
+           freq_hz: Annotated[float, number_option(min=1e-3)] = 8.0,
            gains: GainsOpt = None, periods: PeriodsOpt = 2, realism: RealismOpt = True,
            seed: SeedOpt = None, json_: JsonOpt = False) -> None:
     """Circular test (paper Table 8): tracking error per axis and radial contour error."""
@@ -241,9 +241,9 @@ def circle(machine: MachineOpt = "mcu5x",
 def spiral(machine: MachineOpt = "mcu5x",
            axes: Annotated[str, typer.Option(
                help="Three linear axes: circle in the first two, feed in the third.")] = "XYZ",
-           radius_mm: Annotated[float, typer.Option(min=1e-6, callback=finite)] = 2.0,
-           freq_hz: Annotated[float, typer.Option(min=1e-3, callback=finite)] = 1.0,
-           pitch_mm: Annotated[float, typer.Option(help="Rise per turn.", callback=finite)] = 2.0,
+           radius_mm: Annotated[float, number_option(min=1e-6)] = 2.0,
+           freq_hz: Annotated[float, number_option(min=1e-3)] = 1.0,
+           pitch_mm: Annotated[float, number_option(help="Rise per turn.")] = 2.0,
            gains: GainsOpt = None, periods: PeriodsOpt = 2, realism: RealismOpt = True,
            seed: SeedOpt = None, json_: JsonOpt = False) -> None:
     """Helix over three linear axes (paper Figure 12, Table 6): tracking and contour error."""
@@ -268,8 +268,8 @@ def spiral(machine: MachineOpt = "mcu5x",
 @app.command()
 def harmonic(machine: MachineOpt = "mcu5x",
              axis: Annotated[str, typer.Option("--axis", "-a", help="A rotary axis.")] = "A",
-             amplitude_deg: Annotated[float, typer.Option(min=1e-9, callback=finite)] = 10.0,
-             freq_hz: Annotated[float, typer.Option(min=1e-3, callback=finite)] = 2.0,
+             amplitude_deg: Annotated[float, number_option(min=1e-9)] = 10.0,
+             freq_hz: Annotated[float, number_option(min=1e-3)] = 2.0,
              gains: GainsOpt = None, periods: PeriodsOpt = 2, realism: RealismOpt = True,
              seed: SeedOpt = None, json_: JsonOpt = False) -> None:
     """Sine of a rotary axis (paper Table 7): tracking error RMSE and max."""

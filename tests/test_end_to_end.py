@@ -119,6 +119,15 @@ def test_capture_every_axis_leads_to_an_applied_recommendation(system):
     assert set(m["axes"]) == set(AXES)   # monitoring blocks of every axis arrived
 
 
+def test_history_of_an_unknown_or_malformed_machine_is_a_one_line_error(system):
+    r = cli("machdr-cloud", "history", "nosuch", "--connect", system.endpoint, check=False)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 1 and r.stdout == "" and len(lines) == 1, r
+    assert "no machine 'nosuch' in the history (hint: known machines: mcu5x" in lines[0]
+    r = cli("machdr-cloud", "history", "BAD ID!", "--connect", system.endpoint, check=False)
+    assert r.returncode == 1 and "machine id 'BAD ID!' cannot be used in a Zenoh key" in r.stderr
+
+
 def test_cloud_killed_mid_run_loses_nothing(system):
     system.stop("cloud", signal.SIGKILL)
     out = json.loads(cli("machdr-agent", "capture", "-c", str(system.agent_toml), "--axis", "Y",

@@ -72,7 +72,12 @@ def test_dry_run_moves_nothing(capsys, tmp_path):
     (["capture", "-a", "Y", "--machine", "nope.toml"], "machine file 'nope.toml' not found"),
     (["capture", "-a", "Y", "--loop", "speed"], "'speed' is not one of"),
     (["inspect", "missing.mcap"], "no such capture file"),
+    (["inspect", "."], "is a folder, not a capture file"),
     (["upload"], "no Zenoh endpoint"),
+    (["capture", "-a", "Y", "--duration-s", "nan", "--no-publish"], "'nan' is not a number"),
+    (["capture", "-a", "Y", "--duration-s", "inf", "--no-publish"], "inf is not a finite number"),
+    (["capture", "-a", "Y", "--duration-s", "fast", "--no-publish"], "'fast' is not a number"),
+    (["capture", "-a", "Y", "--duration-s", "700", "--no-publish"], "700 is above the maximum 600"),
 ])
 def test_bad_input_is_one_line(capsys, argv, needle):
     rc, _, err = run(capsys, *argv)

@@ -93,10 +93,14 @@ def test_tune_machine_plant_tables_and_methods():
     (["identify", "/etc/hostname"], "capture"),
     (["tune", "--machine", "nosuch"], "not found"),
     (["identify", "x.mcap", "--mass-kg", "X=heavy"], "AXIS=KG"),
+    (["identify", "/tmp"], "/tmp is a folder, not a capture file"),
+    (["demo", "--duration-s", "nan"], "'nan' is not a number"),
+    (["demo", "--duration-s", "0.5"], "0.5 is below the minimum 1"),
+    (["monitor", "--duration-s", "nan"], "'nan' is not a number"),
 ])
 def test_bad_input_is_one_line_with_a_hint(args, msg):
     r = cli(*args)
-    assert r.returncode == 1
+    assert r.returncode == (2 if "--duration-s" in args else 1), r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and msg in lines[0] and "hint:" in lines[0], r.stderr
 
@@ -134,3 +138,36 @@ def test_captures_of_an_axis_the_machine_file_lacks_are_refused(captures, tmp_pa
     m.write_text(cut)
     r = cli("identify", captures[0], "--machine", str(m), "--json")
     assert r.returncode == 1 and "axis X" in r.stderr and r.stdout == "", r.stderr
+
+
+def test_identify_a_folder_hints_at_its_files(tmp_path):
+    r = cli("identify", str(tmp_path))
+    assert r.returncode == 1 and f"hint: pass the capture files in it, e.g. {tmp_path}/*.mcap" in r.stderr
+
+
+@pytest.fixture(scope="module")
+def history_dir(tmp_path_factory):
+    from machdr.cloud.store import Store
+    d = tmp_path_factory.mktemp("hist")
+    s = Store(d / "history.db")
+    s.seen("mcu5x")
+    s.seen("m2")
+    s.close()
+    return d
+
+
+@pytest.mark.parametrize("args,msg", [
+    (["history", "nosuch"], "no machine 'nosuch' in the history (hint: known machines: m2, mcu5x"),
+    (["history", "BAD ID!"], "machine id 'BAD ID!' cannot be used in a Zenoh key (hint: use letters"),
+    (["history", "a/b"], "machine id 'a/b' cannot be used"),
+])
+def test_history_of_an_unknown_or_malformed_machine_is_an_error(history_dir, args, msg):
+    r = cli(*args, "--data-dir", str(history_dir))
+    assert r.returncode == 1 and r.stdout == ""
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and msg in lines[0], r.stderr
+
+
+def test_history_of_a_known_machine_without_events_is_empty(history_dir):
+    r = cli("history", "m2", "--data-dir", str(history_dir), "--json")
+    assert r.returncode == 0 and json.loads(r.stdout) == [], r.stderr

@@ -93,6 +93,15 @@ def test_bad_input_one_line_exit_1(capsys, args, text):
 def test_non_finite_options_are_usage_errors(capsys, args):
     rc, out, err = run(capsys, *args, "--json")
     assert rc == 2 and out == "" and err.count("\n") == 1 and "Invalid value" in err, err
+    word = "'nan' is not a number" if "nan" in args else "inf is not a finite number"
+    assert word in err, err     # not "should be >= 1e-06": nan fails every range check
+
+
+@pytest.mark.parametrize("args", [["circle", "--radius-mm", "nan"], ["circle", "--freq-hz", "nan"],
+                                  ["harmonic", "--freq-hz", "nan"]])
+def test_nan_on_a_ranged_option_says_it_is_not_a_number(capsys, args):
+    rc, out, err = run(capsys, *args, "--json")
+    assert rc == 2 and out == "" and "'nan' is not a number" in err, err
 
 
 def test_a_binary_machine_file_is_one_line(capsys, tmp_path):
