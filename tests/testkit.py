@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import asyncio
+import logging
 import socket
 import subprocess
 import sys
+import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -92,3 +96,50 @@ def cloud_doc(endpoint: str, *, summary_s: float = 1.0, **cloud) -> dict:
     return {"cloud": {"data_dir": "cloud-data", **cloud},
             "zenoh": {"listen": [], "connect": [endpoint]},
             "monitor": {"summary_s": summary_s}}
+
+
+# --- a daemon's components in this process --------------------------------------------------------
+
+class LoopThread:
+    """An asyncio loop on its own thread, standing in for the daemon's loop (no signal handlers)."""
+
+    def __init__(self):
+        self.loop = asyncio.new_event_loop()
+        self.thread = threading.Thread(target=self.loop.run_forever, name="test-loop", daemon=True)
+        self.thread.start()
+
+    def run(self, coro, timeout: float = 60.0):
+        return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout)
+
+    def stop(self) -> None:
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self.thread.join(10)
+        self.loop.close()
+
+
+async def _cancel(tasks) -> None:
+    for t in tasks:
+        t.cancel()
+    await asyncio.gather(*tasks, return_exceptions=True)
+
+
+@contextmanager
+def running(daemon):
+    """Start a Daemon's components on a LoopThread, as Daemon.run does; close them in reverse."""
+    lt = LoopThread()
+    daemon.loop = lt.loop
+    started = []
+    try:
+        for c in daemon.components:
+            lt.run(c.start(daemon))
+            started.append(c)
+        yield lt
+    finally:
+        lt.run(_cancel(list(daemon._tasks)))
+        for c in reversed(started):
+            try:
+                lt.run(c.close())
+            except Exception:  # pragma: no cover - reported by the test that caused it
+                logging.getLogger("testkit").exception("closing %s", c.name)
+        daemon.pool.shutdown(wait=True, cancel_futures=True)
+        lt.stop()

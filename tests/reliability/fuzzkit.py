@@ -1,9 +1,9 @@
 """Shared by test_fuzz_cloud.py and test_fuzz_agent.py: the batch sizes and memory bounds,
-a log-record counter, an event-loop thread for daemons, and the memory measurement."""
+a log-record counter and the memory measurement (the event-loop thread for
+daemons, `running`, is in testkit)."""
 
 from __future__ import annotations
 
-import asyncio
 import functools
 import gc
 import logging
@@ -13,11 +13,11 @@ import threading
 import time
 import tracemalloc
 from collections import Counter
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 import testkit
+from testkit import LoopThread, running  # noqa: F401  (re-exported for the fuzz tests)
 
 
 N = 10_000
@@ -40,51 +40,6 @@ def fast_dir(prefix: str) -> Path:
     refusals, not disk latency."""
     base = "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
     return Path(tempfile.mkdtemp(prefix=prefix, dir=base))
-
-
-class LoopThread:
-    """An asyncio loop on its own thread, standing in for the daemon's loop (no signal handlers)."""
-
-    def __init__(self):
-        self.loop = asyncio.new_event_loop()
-        self.thread = threading.Thread(target=self.loop.run_forever, name="fuzz-loop", daemon=True)
-        self.thread.start()
-
-    def run(self, coro, timeout: float = 60.0):
-        return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout)
-
-    def stop(self) -> None:
-        self.loop.call_soon_threadsafe(self.loop.stop)
-        self.thread.join(10)
-        self.loop.close()
-
-
-async def _cancel(tasks) -> None:
-    for t in tasks:
-        t.cancel()
-    await asyncio.gather(*tasks, return_exceptions=True)
-
-
-@contextmanager
-def running(daemon):
-    """Start a Daemon's components on a LoopThread, as Daemon.run does; close them in reverse."""
-    lt = LoopThread()
-    daemon.loop = lt.loop
-    started = []
-    try:
-        for c in daemon.components:
-            lt.run(c.start(daemon))
-            started.append(c)
-        yield lt
-    finally:
-        lt.run(_cancel(list(daemon._tasks)))
-        for c in reversed(started):
-            try:
-                lt.run(c.close())
-            except Exception:  # pragma: no cover - reported by the test that caused it
-                logging.getLogger("fuzz").exception("closing %s", c.name)
-        daemon.pool.shutdown(wait=True, cancel_futures=True)
-        lt.stop()
 
 
 class Refusals(logging.Handler):
