@@ -57,6 +57,9 @@ class TuningSection(_Strict):
         "more by default); None: jump straight to the optimum")
     drift_threshold: Annotated[float, Field(gt=0, lt=1)] = Field(
         0.05, description="relative change of an identified group that flags drift")
+    min_change: Annotated[float, Field(ge=0, lt=1)] = Field(
+        0.01, description="a recommendation whose every gain moves by less than this fraction "
+        "is recorded (status no_change) but not sent to the agent; 0: send every one")
 
 
 class MachineEntry(_Strict):

@@ -130,7 +130,9 @@ class Pipeline:
 
         The recommendation's seq is allocated by the store as it is written (the message is
         built with that seq, so what is published is what is stored); ``publish`` is then
-        called with it, in seq order.
+        called with it, in seq order, unless every gain moves by less than ``[tuning]
+        min_change``: such a near no-op is stored with status ``no_change`` and not published
+        (the agent would apply, verify and audit a change of nothing).
         """
         m = self.machine(machine_id)
         if m is None:
@@ -156,14 +158,20 @@ class Pipeline:
         rec = self.recommendation(sub, doc, reason)
         payload = {**rec.model_dump(mode="json"), "_group": group, "_model_ids": ids, "_doc": doc}
         bw = doc["groups"][0]["bw_hz"] if doc.get("groups") else None
+        moved = largest_change(rec)
+        status = "published" if moved >= self.cfg.tuning.min_change else "no_change"
         with self._publish_order:
             # same_as: a concurrent tune of this group from the same models stored first
-            seq = self.store.add_recommendation(rec.rec_id, machine_id, bw, payload,
+            seq = self.store.add_recommendation(rec.rec_id, machine_id, bw, payload, status,
                                                 same_as=("_group", "_model_ids"))
             if seq is None:
                 return None
             rec = rec.model_copy(update={"seq": seq})
-            if publish is not None:
+            if status == "no_change":
+                log.info("%s: recommendation %s (seq %d) moves no gain by [tuning] min_change = "
+                         "%g or more (at most %.2g %%): recorded as no_change, not published",
+                         machine_id, rec.rec_id, seq, self.cfg.tuning.min_change, moved * 100)
+            elif publish is not None:
                 publish(rec)
         return rec
 
@@ -188,6 +196,16 @@ class Pipeline:
         return Recommendation(rec_id=uuid.uuid4().hex, machine_id=m.id, seq=0,
                               created_utc=dt.datetime.now(dt.timezone.utc).isoformat(),
                               reason=reason, method=doc.get("method", ""), groups=groups, axes=axes)
+
+
+def largest_change(rec: Recommendation) -> float:
+    """The largest relative move of any gain of any axis, |after - before| / |before|."""
+    worst = 0.0
+    for a in rec.axes:
+        for k in ("kpp", "kvp", "kvi"):
+            b, n = float(getattr(a.before, k)), float(getattr(a.after, k))
+            worst = max(worst, abs(n - b) / abs(b) if b else (0.0 if n == b else math.inf))
+    return worst
 
 
 def current_gains(captured: dict | None, changes: list[dict]) -> dict | None:

@@ -93,8 +93,11 @@ def _machine(machine_id: str, machine: Machine | str | None) -> Machine:
 
 
 def _latest_rec(store: Store, machine_id: str, axis: str) -> tuple[dict | None, dict | None]:
-    """(recommendation row, its document's entry for ``axis``) of the newest that tuned it."""
+    """(recommendation row, its document's entry for ``axis``) of the newest that tuned it
+    (one recorded as ``no_change`` was not sent: the gains stayed those of the one before)."""
     for r in reversed(store.recommendations(machine_id)):
+        if r["status"] == "no_change":
+            continue
         for a in (r["payload"].get("_doc") or {}).get("axes", []):
             if a.get("axis") == axis:
                 return r, a

@@ -89,7 +89,10 @@ def known(store, snapshot: dict | None, mid: str) -> bool:
 
 
 def _latest_rec_of(recs: list[dict], axis: str) -> tuple[dict | None, dict | None]:
+    """The newest recommendation sent for ``axis`` (a ``no_change`` one was not sent)."""
     for r in reversed(recs):
+        if r["status"] == "no_change":
+            continue
         for a in (r["payload"].get("_doc") or {}).get("axes", []):
             if a.get("axis") == axis:
                 return r, a
@@ -170,9 +173,10 @@ def tuning(store, machine, mid: str, status: dict | None) -> dict:
             "notes": ([] if m else ["not identified yet: no model in the history"])
                      + ([] if t or not m else ["not tuned yet: no recommendation covers this axis"]),
         })
-    last = recs[-1] if recs else None
+    sent = [r for r in recs if r["status"] != "no_change"]
+    last = sent[-1] if sent else None
     doc = (last or {}).get("payload", {}).get("_doc") or {}
-    rec_c = next((r for r in reversed(recs) if (r["payload"].get("_doc") or {}).get("circle")), None)
+    rec_c = next((r for r in reversed(sent) if (r["payload"].get("_doc") or {}).get("circle")), None)
     circle = []
     for c in ((rec_c or {}).get("payload", {}).get("_doc") or {}).get("circle", []):
         circle.append({**c, "figure": {"name": f"circle_{c['plane']}.png",

@@ -35,6 +35,20 @@ def cfg(data: Path, **tuning):
                                "tuning": tuning})
 
 
+def capture(m, axis: str, out: Path, gains=None, seed: int = 7, duration_s: float = 2.5):
+    """A capture of both loops of ``axis`` on the simulated TNC640 (at ``gains`` if given)."""
+    from machdr.agent.capture import plan_capture, run
+    from machdr.agent.config import AgentConfig
+    from machdr.simulator.tnc640 import SimulatedTNC640
+    with SimulatedTNC640(m, realism=True, seed=seed) as sim:
+        if gains is not None:
+            sim.write_gains(axis, gains)
+        plan = plan_capture(m, axis, ["velocity", "position"], AgentConfig(), sim.read_gains(axis),
+                            sim.read_state(axis).position, duration_s=duration_s)
+        plan.check()
+        return run(sim, plan, out)
+
+
 def build(root: Path, axes=("X", "Z"), duration_s: float = 2.5) -> Path:
     """``root``/data with the machine file, the captures and one model per axis; returns it."""
     from machdr.agent.capture import plan_capture, run
