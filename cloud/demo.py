@@ -2,8 +2,9 @@
 
 The cloud daemon hosts the Zenoh router; the agent daemon runs the simulated TNC640 under the
 ``auto`` policy. Every axis is captured (both loops), identified and tuned with synchronisation;
-the agent checks and applies the recommendation, re-captures to verify it, and the demo prints
-the before/after tables (paper Tables 2, 5 and 8) and writes the HTML report. Everything it made
+the agent checks and applies the recommendation, re-captures to verify it, and once the cloud
+has acknowledged every capture and audit entry the demo stops both daemons, prints the
+before/after tables (paper Tables 2, 5 and 8) and writes the HTML report. Everything it made
 is in one output folder; every process it started is stopped.
 """
 
@@ -73,6 +74,36 @@ def _wait(pred, timeout_s: float, what: str):
     raise DemoError(f"timed out after {timeout_s:g} s waiting for {what}")
 
 
+SETTLE_S = 60.0   # the agent re-sends every resend_period_s (1 s here); a capture takes < 1 s
+
+
+def _drain(out: Path, state: Path, machine_id: str, timeout_s: float) -> None:
+    """Wait until the cloud has acknowledged everything the agent sent: its spool is empty (the
+    verification captures are spooled just before the "verified" entry) and so is the audit
+    outbox. Stopping the cloud earlier lost the verification captures still on their way."""
+    from machdr.agent.audit import AuditLog
+
+    def left() -> tuple[list[str], int]:
+        spooled = sorted(p.stem for p in (out / "spool" / "pending").glob("*.mcap"))
+        log = AuditLog(state / "audit.db", machine_id)
+        try:
+            return spooled, len(log.unpublished())
+        finally:
+            log.close()
+    end = time.monotonic() + timeout_s
+    while True:
+        spooled, audits = left()
+        if not spooled and not audits:
+            return
+        if time.monotonic() > end:
+            raise DemoError(f"timed out after {timeout_s:g} s waiting for the cloud to acknowledge "
+                            f"{len(spooled)} spooled capture(s) ({', '.join(spooled) or '-'}) and "
+                            f"{audits} audit entr{'y' if audits == 1 else 'ies'}; the report would "
+                            "lack them", hint="see agent.log and cloud.log in the output folder; "
+                            "the captures stay in spool/pending")
+        time.sleep(0.2)
+
+
 class Procs:
     """The processes the demo started; all stopped (SIGTERM, then SIGKILL) on exit."""
 
@@ -137,6 +168,8 @@ def run(out: Path, duration_s: float = 10.0, say=print) -> dict:
         ver = _wait(lambda: audit("verified") or audit("rolled_back"), 120, "the verification")
         say(f"[{time.monotonic() - t0:5.1f} s] verification: {ver[0].reason}")
         after = control.request(state, "status")["gains"]
+        _drain(out, state, m.id, SETTLE_S)
+        say(f"[{time.monotonic() - t0:5.1f} s] every capture and audit entry acknowledged by the cloud")
     finally:
         codes = procs.stop_all()
     summary = _summary(out, m, before, after, applied[0].rec_id, ver[0])
