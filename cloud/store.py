@@ -8,6 +8,7 @@ never lose an update (``../shared/notes/stack.md`` §4).
 from __future__ import annotations
 
 import json
+import re
 import sqlite3
 import threading
 import time
@@ -57,6 +58,22 @@ def m002_jobs(db: Database) -> None:
     # Work that must survive a crash: a tuning interrupted by SIGKILL runs again after restart.
     db["jobs"].create({"job_id": str, "kind": str, "machine_id": str, "state": str,
                        "created_at": float, "updated_at": float, "detail": str}, pk="job_id")
+
+
+@migrations()
+def m003_recommendation_seq(db: Database) -> None:
+    # A recommendation's seq (the agent refuses one not above the last it handled) becomes a
+    # column, allocated as max + 1 per machine in the transaction that inserts the row, and
+    # unique per machine. Before, it was counted outside any transaction, so two overlapping
+    # tunes could both issue the same seq; the agent dropped the later one as a replay. Such
+    # duplicates in an old history keep the seq on the first one only (NULL on the others).
+    db.execute("ALTER TABLE recommendations ADD COLUMN seq INTEGER")
+    db.execute("UPDATE recommendations SET seq = json_extract(payload, '$.seq')")
+    db.execute("UPDATE recommendations SET seq = NULL WHERE rowid IN ("
+               "SELECT r.rowid FROM recommendations r JOIN recommendations e "
+               "ON e.machine_id = r.machine_id AND e.seq = r.seq "
+               "AND (e.created_at < r.created_at OR (e.created_at = r.created_at AND e.rowid < r.rowid)))")
+    db.execute("CREATE UNIQUE INDEX recommendations_machine_seq ON recommendations (machine_id, seq)")
 
 
 def _j(obj: Any) -> str:
@@ -184,14 +201,35 @@ class Store:
 
     # --- recommendations --------------------------------------------------------------------
     def add_recommendation(self, rec_id: str, machine_id: str, bw_hz: float | None, payload: dict,
-                           status: str = "published") -> bool:
+                           status: str = "published", *, same_as: tuple[str, ...] = ()) -> int | None:
+        """Store a recommendation under the machine's next seq; returns that seq.
+
+        The seq (``max(seq) + 1`` of the machine) is allocated in the write transaction that
+        inserts the row and is written into the stored payload's ``seq``, so two overlapping
+        tunes (two workers, two cloud processes) never share one; the caller builds the message
+        it publishes with the returned seq. None, and nothing written, if ``rec_id`` is stored
+        already or a recommendation of this machine has the same values of the payload keys
+        ``same_as`` (e.g. one sync group tuned from the same models twice at once).
+        """
+        for key in same_as:   # spelled into a JSON path below
+            if not key.replace("_", "").isalnum():
+                raise ValueError(f"same_as key {key!r} must be a plain payload key")
+        doc = _j(payload)
         with self.tx() as db:
             if db.execute("select 1 from recommendations where rec_id = ?", [rec_id]).fetchone():
-                return False
+                return None
+            if same_as and db.execute(
+                    "select 1 from recommendations where machine_id = ? and "
+                    + " and ".join(f"json_extract(payload, '$.{k}') is json_extract(?, '$.{k}')"
+                                   for k in same_as), [machine_id] + [doc] * len(same_as)).fetchone():
+                return None
+            seq = int(db.execute("select coalesce(max(seq), 0) + 1 from recommendations "
+                                 "where machine_id = ?", [machine_id]).fetchone()[0])
             _put(db, "recommendations", row={"rec_id": rec_id, "machine_id": machine_id,
                                           "created_at": time.time(), "status": status,
-                                          "bw_hz": bw_hz, "payload": _j(payload)})
-            return True
+                                          "bw_hz": bw_hz, "payload": _j({**payload, "seq": seq}),
+                                          "seq": seq})
+            return seq
 
     def set_recommendation_status(self, rec_id: str, status: str) -> None:
         with self.tx() as db:
@@ -200,7 +238,7 @@ class Store:
     def recommendations(self, machine_id: str) -> list[dict]:
         with self._lock:
             rows = self.db["recommendations"].rows_where("machine_id = ?", [machine_id],
-                                                         order_by="created_at")
+                                                         order_by="created_at, seq")
             return [dict(r, payload=json.loads(r["payload"])) for r in rows]
 
     # --- changes reported by agents ---------------------------------------------------------
@@ -254,14 +292,42 @@ class Store:
             return [dict(r, detail=json.loads(r["detail"])) for r in rows]
 
     def history(self, machine_id: str) -> list[dict]:
-        """Captures, models, recommendations and changes of a machine in time order."""
+        """Captures, models, recommendations and changes of a machine in time order.
+
+        One event per capture. The agent also reports every capture it takes (audit action
+        ``capture``, or ``aborted``, with the reason "<capture id> <loops>[: why]"); that report
+        is not a second capture: it is left out once the file has arrived, and until then it
+        stands for the capture (``detail.received`` false: there is no file to link to yet).
+        """
+        caps = self.captures(machine_id)
+        stored = {c["capture_id"] for c in caps}
         ev = [{"at": c["received_at"], "kind": "capture", "axis": c["axis"], "id": c["capture_id"],
-               "detail": {"loops": c["loops"], "aborted": c["aborted"]}} for c in self.captures(machine_id)]
+               "detail": {"loops": c["loops"], "aborted": c["aborted"], "received": True,
+                          **({"reason": c["meta"].get("reason") or ""} if c["aborted"] else {})}}
+              for c in caps]
         ev += [{"at": m["created_at"], "kind": "model", "axis": m["axis"], "id": str(m["model_id"]),
                 "detail": {"drift": m["drift"]}} for m in self.models(machine_id)]
         ev += [{"at": r["created_at"], "kind": "recommendation", "axis": None, "id": r["rec_id"],
                 "detail": {"status": r["status"], "bw_hz": r["bw_hz"]}} for r in self.recommendations(machine_id)]
-        ev += [{"at": c["at"], "kind": c["action"], "axis": c["axis"], "id": c["change_id"],
-                "detail": {"rec_id": c["rec_id"], "before": c["before"], "after": c["after"],
-                           "reason": c["reason"]}} for c in self.changes(machine_id)]
+        reported: set[str] = set()
+        for c in self.changes(machine_id):
+            cap = _CAPTURE_REPORT.fullmatch(c["reason"] or "") if c["action"] in ("capture", "aborted") else None
+            if cap is not None:
+                cid = cap["cid"]
+                if cid not in stored and cid not in reported:
+                    reported.add(cid)
+                    ev.append({"at": c["at"], "kind": "capture", "axis": c["axis"], "id": cid,
+                               "detail": {"loops": cap["loops"].split(","),
+                                          "aborted": c["action"] == "aborted", "received": False,
+                                          **({"reason": cap["why"]} if cap["why"] else {})}})
+                continue
+            ev.append({"at": c["at"], "kind": c["action"], "axis": c["axis"], "id": c["change_id"],
+                       "detail": {"rec_id": c["rec_id"], "before": c["before"], "after": c["after"],
+                                  "reason": c["reason"]}})
         return sorted(ev, key=lambda e: e["at"] or 0.0)
+
+
+# The agent's audit reason for a capture it took (agent/handlers.py): "<capture id> <loops>",
+# then ": <why>" if it was aborted.
+_CAPTURE_REPORT = re.compile(r"(?P<cid>[A-Za-z0-9_-]+) (?P<loops>(?:velocity|position)"
+                             r"(?:,(?:velocity|position))*)(?:: (?P<why>.*))?", re.S)

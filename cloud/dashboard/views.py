@@ -78,7 +78,10 @@ def known(store, snapshot: dict | None, mid: str) -> bool:
 
 
 def _latest_rec_of(recs: list[dict], axis: str) -> tuple[dict | None, dict | None]:
+    """The newest recommendation sent for ``axis`` (a ``no_change`` one was not sent)."""
     for r in reversed(recs):
+        if r["status"] == "no_change":
+            continue
         for a in (r["payload"].get("_doc") or {}).get("axes", []):
             if a.get("axis") == axis:
                 return r, a
@@ -159,9 +162,10 @@ def tuning(store, machine, mid: str, status: dict | None) -> dict:
             "notes": ([] if m else ["not identified yet: no model in the history"])
                      + ([] if t or not m else ["not tuned yet: no recommendation covers this axis"]),
         })
-    last = recs[-1] if recs else None
+    sent = [r for r in recs if r["status"] != "no_change"]
+    last = sent[-1] if sent else None
     doc = (last or {}).get("payload", {}).get("_doc") or {}
-    rec_c = next((r for r in reversed(recs) if (r["payload"].get("_doc") or {}).get("circle")), None)
+    rec_c = next((r for r in reversed(sent) if (r["payload"].get("_doc") or {}).get("circle")), None)
     circle = []
     for c in ((rec_c or {}).get("payload", {}).get("_doc") or {}).get("circle", []):
         circle.append({**c, "figure": {"name": f"circle_{c['plane']}.png",
@@ -194,7 +198,8 @@ def history(store, mid: str, requests: list[dict], axis: str | None = None,
         elif e["kind"] == "capture":
             c = caps.get(e["id"]) or {}
             e["axes"] = [e["axis"]]
-            e["download"] = f"/api/machines/{mid}/captures/{e['id']}.mcap"
+            if c:   # a capture the agent reported but whose file has not arrived: no link
+                e["download"] = f"/api/machines/{mid}/captures/{e['id']}.mcap"
             e["detail"] = {**(e["detail"] or {}), "bytes": c.get("bytes"),
                            "gains": (c.get("meta") or {}).get("gains")}
         else:   # an agent's change; one without an axis concerns its whole recommendation
