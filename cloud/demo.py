@@ -192,7 +192,7 @@ def _summary(out: Path, m, before: dict, after: dict, rec_id: str, verification)
         rec = next(r for r in st.recommendations(m.id) if r["rec_id"] == rec_id)
     finally:
         st.close()
-    doc = rec["payload"]["_doc"]
+    doc = rec["design"]
     axes = {}
     for a in doc["axes"]:
         md = models.get(a["axis"], {})

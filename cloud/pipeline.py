@@ -7,11 +7,9 @@ interrupted (``jobs`` table), and a step whose inputs have not changed is skippe
 
 from __future__ import annotations
 
-import datetime as dt
 import logging
 import math
 import threading
-import uuid
 from typing import Callable
 from pathlib import Path
 
@@ -21,11 +19,11 @@ from machdr.shared import machine as machines
 from machdr.shared.errors import MachdrError
 from machdr.shared.gains import Gains
 from machdr.shared.machine import Machine
-from machdr.shared.recommendation import (AxisModel, AxisRecommendation, GroupBandwidth,
-                                          LoopPrediction, Recommendation)
+from machdr.shared.recommendation import Recommendation
 
-from . import engine
+from . import design, engine
 from .config import CloudConfig
+from .identify import Identification
 from .store import Store
 
 log = logging.getLogger("machdr.cloud.pipeline")
@@ -144,29 +142,26 @@ class Pipeline:
         if any(a not in latest for a in group):
             return None
         ids = sorted(latest[a]["model_id"] for a in group)
-        done = [r for r in self.store.recommendations(machine_id) if r["payload"].get("_group") == group]
-        if done and done[-1]["payload"].get("_model_ids") == ids:
+        done = [r for r in self.store.recommendations(machine_id) if r["group"] == group]
+        if done and done[-1]["model_ids"] == ids:
             return None   # nothing new since the last recommendation of this group
         sub = _subset(m, group)
         changes = self.store.changes(machine_id)
-        models = [{**latest[a]["model"], "gains": current_gains(latest[a]["model"].get("gains"),
-                                                                 [c for c in changes if c["axis"] == a])}
+        models = [self._model_now(latest[a]["model"], [c for c in changes if c["axis"] == a])
                   for a in group]
-        doc = engine.tune_machine(sub, models=models,
-                                  method=self.cfg.tuning.method, verify=True, circle=True,
-                                  max_step_ratio=self.cfg.tuning.max_step_ratio)
+        found = engine.tune_machine(sub, models=models, method=self.cfg.tuning.method,
+                                    verify=True, circle=True,
+                                    max_step_ratio=self.cfg.tuning.max_step_ratio)
         reason = "; ".join(f"{a}: {latest[a]['drift']['message']}" for a in group
                            if latest[a]["drift"].get("flag")) or "new identification"
-        rec = self.recommendation(sub, doc, reason)
-        payload = {**rec.model_dump(mode="json"), "_group": group, "_model_ids": ids, "_doc": doc}
-        bw = doc["groups"][0]["bw_hz"] if doc.get("groups") else None
+        rec = self.recommendation(found, reason)
         moved = largest_change(rec)
         status = "published" if moved >= self.cfg.tuning.min_change else "no_change"
         with self._publish_order:
-            # same_as: a concurrent tune of this group from the same models stored first
-            seq = self.store.add_recommendation(rec.rec_id, machine_id, bw, payload, status,
-                                                same_as=("_group", "_model_ids"))
-            if seq is None:
+            seq = self.store.add_recommendation(rec.rec_id, machine_id, found.bw_hz(),
+                                                rec.model_dump(mode="json"), status, group=group,
+                                                model_ids=ids, design=found.model_dump(mode="json"))
+            if seq is None:   # a concurrent tune of this group from the same models stored first
                 return None
             rec = rec.model_copy(update={"seq": seq})
             if status == "no_change":
@@ -177,27 +172,16 @@ class Pipeline:
                 publish(rec)
         return rec
 
-    def recommendation(self, m: Machine, doc: dict, reason: str) -> Recommendation:
-        """Turn the tuner's document into the wire message (with the model it used); its seq
-        is 0 until :meth:`Store.add_recommendation` allocates the real one."""
-        axes = []
-        for a in doc["axes"]:
-            md = a["model"]
-            model = AxisModel(axis=a["axis"], kind=md["kind"], jm=md["jm"], bm=md["bm"],
-                              mt=md.get("mt"), ct=md.get("ct"), k=md.get("k"), kt=md["kt"],
-                              r_m_rad=md["r"], current_loop_hz=md["current_loop_hz"],
-                              delay_s=md["delay_s"],
-                              source="identified" if md.get("source") == "identified" else "machine-file")
-            axes.append(AxisRecommendation(
-                axis=a["axis"], before=Gains(**a["before"]), after=Gains(**a["after"]), model=model,
-                predicted={lp: LoopPrediction(**_finite(a["predicted"][lp]))
-                           for lp in ("velocity", "position")},
-                binding=[str(b) for b in a.get("binding", [])],
-                infeasible=[_constraint_text(x) for x in a.get("infeasible", [])]))
-        groups = [GroupBandwidth(axes=g["axes"], bw_hz=g.get("bw_hz")) for g in doc.get("groups", [])]
-        return Recommendation(rec_id=uuid.uuid4().hex, machine_id=m.id, seq=0,
-                              created_utc=dt.datetime.now(dt.timezone.utc).isoformat(),
-                              reason=reason, method=doc.get("method", ""), groups=groups, axes=axes)
+    def recommendation(self, found: design.MachineDesign, reason: str) -> Recommendation:
+        """The wire message of a design; its seq is 0 until the store allocates it."""
+        return design.recommendation(found, seq=0, reason=reason)
+
+    @staticmethod
+    def _model_now(doc: dict, changes: list[dict]) -> Identification:
+        """A stored identification with the gains the axis runs now (see :func:`current_gains`)."""
+        ident = Identification.parse(doc, "history")
+        now = current_gains(ident.gains.as_dict(), changes)
+        return ident.model_copy(update={"gains": Gains(**now)}) if now else ident
 
 
 def largest_change(rec: Recommendation) -> float:
@@ -224,21 +208,6 @@ def current_gains(captured: dict | None, changes: list[dict]) -> dict | None:
                 isinstance(b, dict) and gainset.same(b, now):
             now = {k: float(a[k]) for k in gainset.GAIN_NAMES}
     return now
-
-
-def _finite(d: dict) -> dict:
-    out = {}
-    for k in ("gm_db", "pm_deg", "peak_db", "bw_hz"):
-        v = d.get(k)
-        out[k] = v if isinstance(v, (int, float)) and math.isfinite(v) else None
-    out["stable"] = bool(d.get("stable", True))
-    return out
-
-
-def _constraint_text(x) -> str:
-    if isinstance(x, dict):
-        return f"{x.get('constraint')}: {x.get('reason', '')}".strip()
-    return str(x)
 
 
 def _subset(m: Machine, axes: list[str]) -> Machine:

@@ -100,7 +100,7 @@ def _latest_rec(store: Store, machine_id: str, axis: str) -> tuple[dict | None, 
     for r in reversed(store.recommendations(machine_id)):
         if r["status"] == "no_change":
             continue
-        for a in (r["payload"].get("_doc") or {}).get("axes", []):
+        for a in (r["design"] or {}).get("axes", []):
             if a.get("axis") == axis:
                 return r, a
     return None, None
@@ -286,7 +286,7 @@ def circle_figures(m: Machine, rec: dict | None, source: CircleSource = "model"
     import numpy as np
 
     from . import plots
-    doc = (rec or {}).get("payload", {}).get("_doc") or {}
+    doc = (rec or {}).get("design") or {}
     figs, rows = [], []
     for c in doc.get("circle", []):
         plane = c["plane"]
@@ -347,7 +347,7 @@ def write_report(store: Store, data_dir: str | Path, machine_id: str, out_dir: s
         raise ReportError(f"cannot create {out}: {exc}", hint="choose a writable --out folder") from None
     parts = [axis_part(store, Path(data_dir), m, a) for a in m.axes]
     rec = next((r for r in reversed(store.recommendations(machine_id))
-                if (r["payload"].get("_doc") or {}).get("circle")), None)
+                if (r["design"] or {}).get("circle")), None)
     cfigs, crows = circle_figures(m, rec, circle)
     figs = [f for p in parts for f in p.figures] + cfigs
     for f in figs:

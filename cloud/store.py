@@ -76,6 +76,32 @@ def m003_recommendation_seq(db: Database) -> None:
     db.execute("CREATE UNIQUE INDEX recommendations_machine_seq ON recommendations (machine_id, seq)")
 
 
+@migrations()
+def m004_recommendation_design(db: Database) -> None:
+    # The tuner's result, the sync group and the model ids a recommendation was tuned from get
+    # columns of their own; before, they rode inside the stored wire payload as _doc, _group
+    # and _model_ids (and every reader dug them out again).
+    for col in ("group_axes", "model_ids", "design"):
+        db.execute(f"ALTER TABLE recommendations ADD COLUMN {col} TEXT")
+    db.execute("UPDATE recommendations SET group_axes = json_extract(payload, '$._group'), "
+               "model_ids = json_extract(payload, '$._model_ids'), "
+               "design = json_extract(payload, '$._doc'), "
+               "payload = json_remove(payload, '$._group', '$._model_ids', '$._doc')")
+    db.execute("CREATE INDEX recommendations_group ON recommendations (machine_id, group_axes)")
+
+
+def _recommendation(r: dict) -> dict:
+    """A recommendations row with its JSON columns parsed (``group`` for ``group_axes``)."""
+    load = lambda v: json.loads(v) if v is not None else None  # noqa: E731
+    return dict(r, payload=json.loads(r["payload"]), design=load(r.get("design")),
+                group=load(r.get("group_axes")), model_ids=load(r.get("model_ids")))
+
+
+def _compact(obj: Any) -> str | None:
+    """JSON as SQLite's json functions write it (compared as text: one spelling)."""
+    return None if obj is None else json.dumps(obj, separators=(",", ":"))
+
+
 def _j(obj: Any) -> str:
     return json.dumps(obj, sort_keys=True, default=str)
 
@@ -201,34 +227,34 @@ class Store:
 
     # --- recommendations --------------------------------------------------------------------
     def add_recommendation(self, rec_id: str, machine_id: str, bw_hz: float | None, payload: dict,
-                           status: str = "published", *, same_as: tuple[str, ...] = ()) -> int | None:
+                           status: str = "published", *, group: list[str] | None = None,
+                           model_ids: list | None = None, design: dict | None = None) -> int | None:
         """Store a recommendation under the machine's next seq; returns that seq.
 
-        The seq (``max(seq) + 1`` of the machine) is allocated in the write transaction that
-        inserts the row and is written into the stored payload's ``seq``, so two overlapping
-        tunes (two workers, two cloud processes) never share one; the caller builds the message
-        it publishes with the returned seq. None, and nothing written, if ``rec_id`` is stored
-        already or a recommendation of this machine has the same values of the payload keys
-        ``same_as`` (e.g. one sync group tuned from the same models twice at once).
+        ``payload`` is the wire message; ``design`` the tuner's result it was built from,
+        ``group`` and ``model_ids`` the sync group and the models it was tuned from (columns of
+        their own, not inside the message). The seq (``max(seq) + 1`` of the machine) is
+        allocated in the write transaction that inserts the row and is written into the stored
+        payload's ``seq``, so two overlapping tunes (two workers, two cloud processes) never share
+        one; the caller builds the message it publishes with the returned seq. None, and nothing
+        written, if ``rec_id`` is stored already or a recommendation of this machine was tuned
+        for the same group from the same models (one group tuned twice at once).
         """
-        for key in same_as:   # spelled into a JSON path below
-            if not key.replace("_", "").isalnum():
-                raise ValueError(f"same_as key {key!r} must be a plain payload key")
-        doc = _j(payload)
+        g, ids = _compact(group), _compact(model_ids)
         with self.tx() as db:
             if db.execute("select 1 from recommendations where rec_id = ?", [rec_id]).fetchone():
                 return None
-            if same_as and db.execute(
-                    "select 1 from recommendations where machine_id = ? and "
-                    + " and ".join(f"json_extract(payload, '$.{k}') is json_extract(?, '$.{k}')"
-                                   for k in same_as), [machine_id] + [doc] * len(same_as)).fetchone():
+            if g is not None and ids is not None and db.execute(
+                    "select 1 from recommendations where machine_id = ? and group_axes = ? and "
+                    "model_ids = ?", [machine_id, g, ids]).fetchone():
                 return None
             seq = int(db.execute("select coalesce(max(seq), 0) + 1 from recommendations "
                                  "where machine_id = ?", [machine_id]).fetchone()[0])
             _put(db, "recommendations", row={"rec_id": rec_id, "machine_id": machine_id,
                                           "created_at": time.time(), "status": status,
                                           "bw_hz": bw_hz, "payload": _j({**payload, "seq": seq}),
-                                          "seq": seq})
+                                          "seq": seq, "group_axes": g, "model_ids": ids,
+                                          "design": _j(design) if design is not None else None})
             return seq
 
     def set_recommendation_status(self, rec_id: str, status: str) -> None:
@@ -239,7 +265,7 @@ class Store:
         with self._lock:
             rows = self.db["recommendations"].rows_where("machine_id = ?", [machine_id],
                                                          order_by="created_at, seq")
-            return [dict(r, payload=json.loads(r["payload"])) for r in rows]
+            return [_recommendation(r) for r in rows]
 
     # --- changes reported by agents ---------------------------------------------------------
     def add_change(self, change: dict) -> bool:

@@ -61,7 +61,7 @@ class Figures:
             return {}
         if what == "circle":
             rec = next((r for r in reversed(self.store.recommendations(mid))
-                        if (r["payload"].get("_doc") or {}).get("circle")), None)
+                        if (r["design"] or {}).get("circle")), None)
             figs, _ = report.circle_figures(machine, rec)
         else:
             if what not in machine.axes:

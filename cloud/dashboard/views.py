@@ -82,7 +82,7 @@ def _latest_rec_of(recs: list[dict], axis: str) -> tuple[dict | None, dict | Non
     for r in reversed(recs):
         if r["status"] == "no_change":
             continue
-        for a in (r["payload"].get("_doc") or {}).get("axes", []):
+        for a in (r["design"] or {}).get("axes", []):
             if a.get("axis") == axis:
                 return r, a
     return None, None
@@ -164,10 +164,10 @@ def tuning(store, machine, mid: str, status: dict | None) -> dict:
         })
     sent = [r for r in recs if r["status"] != "no_change"]
     last = sent[-1] if sent else None
-    doc = (last or {}).get("payload", {}).get("_doc") or {}
-    rec_c = next((r for r in reversed(sent) if (r["payload"].get("_doc") or {}).get("circle")), None)
+    doc = (last or {}).get("design") or {}
+    rec_c = next((r for r in reversed(sent) if (r["design"] or {}).get("circle")), None)
     circle = []
-    for c in ((rec_c or {}).get("payload", {}).get("_doc") or {}).get("circle", []):
+    for c in ((rec_c or {}).get("design") or {}).get("circle", []):
         circle.append({**c, "figure": {"name": f"circle_{c['plane']}.png",
                                        "url": f"/api/machines/{mid}/figures/circle_{c['plane']}.png"
                                               f"?v={rec_c['rec_id'][:12]}"}})

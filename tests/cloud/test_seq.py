@@ -124,10 +124,11 @@ def test_an_old_history_gets_its_seqs_and_keeps_one_per_machine(tmp_path):
 
 def test_the_same_group_tuned_from_the_same_models_twice_at_once_is_stored_once(tmp_path):
     s = Store(tmp_path / "h.db")
-    p = {"axes": [], "_group": ["X"], "_model_ids": [1]}
-    assert s.add_recommendation("a", "m1", 8.0, p, same_as=("_group", "_model_ids")) == 1
-    assert s.add_recommendation("b", "m1", 8.0, p, same_as=("_group", "_model_ids")) is None
-    q = {**p, "_model_ids": [2]}
-    assert s.add_recommendation("c", "m1", 8.0, q, same_as=("_group", "_model_ids")) == 2
-    assert [r["rec_id"] for r in s.recommendations("m1")] == ["a", "c"]
+    p = {"axes": []}
+    assert s.add_recommendation("a", "m1", 8.0, p, group=["X"], model_ids=[1]) == 1
+    assert s.add_recommendation("b", "m1", 8.0, p, group=["X"], model_ids=[1]) is None
+    assert s.add_recommendation("c", "m1", 8.0, p, group=["X"], model_ids=[2]) == 2
+    rows = s.recommendations("m1")
+    assert [r["rec_id"] for r in rows] == ["a", "c"] and rows[1]["model_ids"] == [2]
+    assert all("_group" not in r["payload"] and r["group"] == ["X"] for r in rows)
     s.close()

@@ -1,5 +1,6 @@
 """Cloud history: migrations recorded, idempotent ingest, no lost updates across processes."""
 
+import json
 import multiprocessing as mp
 import sqlite3
 
@@ -11,11 +12,37 @@ from machdr.cloud.store import Store, StoreError, migrations
 def test_migrations_are_recorded_and_reapplying_is_a_no_op(tmp_path):
     s = Store(tmp_path / "h.db")
     applied = [m.name for m in migrations.applied(s.db)]
-    assert applied == ["m001_initial", "m002_jobs", "m003_recommendation_seq"]
+    assert applied == ["m001_initial", "m002_jobs", "m003_recommendation_seq",
+                       "m004_recommendation_design"]
     s.close()
     s2 = Store(tmp_path / "h.db")
     assert [m.name for m in migrations.applied(s2.db)] == applied
     assert s2.integrity_ok()
+
+
+def test_an_old_history_moves_the_design_out_of_the_wire_payload(tmp_path):
+    """m004: _doc, _group and _model_ids inside a stored payload become the design, group_axes
+    and model_ids columns; the payload keeps only the message; new rows find the old group."""
+    from sqlite_utils import Database
+    path = tmp_path / "h.db"
+    db = Database(sqlite3.connect(str(path), isolation_level=None))
+    migrations.apply(db, stop_before="m004_recommendation_design")
+    old = {"seq": 1, "axes": [], "_group": ["X", "Y"], "_model_ids": [3, 4],
+           "_doc": {"machine": "m1", "axes": [], "circle": [{"plane": "XY"}]}}
+    db.execute("INSERT INTO recommendations (rec_id, machine_id, created_at, status, bw_hz, "
+               "payload, seq) VALUES ('r1', 'm1', 1.0, 'published', 8.0, ?, 1)", [json.dumps(old)])
+    db.conn.close()
+    s = Store(path)
+    r = s.recommendations("m1")[0]
+    assert r["payload"] == {"seq": 1, "axes": []}
+    assert r["group"] == ["X", "Y"] and r["model_ids"] == [3, 4]
+    assert r["design"]["circle"] == [{"plane": "XY"}]
+    # the same group from the same models is recognised across the migration
+    assert s.add_recommendation("r2", "m1", 8.0, {"axes": []}, group=["X", "Y"],
+                                model_ids=[3, 4]) is None
+    assert s.add_recommendation("r3", "m1", 8.0, {"axes": []}, group=["X", "Y"],
+                                model_ids=[3, 5]) == 2
+    s.close()
 
 
 def test_capture_ingest_is_idempotent(tmp_path):

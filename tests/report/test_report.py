@@ -95,7 +95,7 @@ def _esc(s: str) -> str:
 
 def test_gains_and_bandwidths_are_the_recommendation(report, tuned):
     page = _html(report)
-    doc = tuned["store"].recommendations("mcu5x")[-1]["payload"]["_doc"]
+    doc = tuned["store"].recommendations("mcu5x")[-1]["design"]
     for a in doc["axes"]:
         sec = page.split(f'id="axis-{a["axis"]}"', 1)[1].split("<h2", 1)[0]
         assert f"{a['after']['kpp']:.5g}" in sec and f"{a['after']['kvi']:.5g}" in sec
