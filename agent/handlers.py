@@ -22,7 +22,8 @@ log = logging.getLogger("machdr.agent")
 JSON = zenoh.Encoding.APPLICATION_JSON
 
 if TYPE_CHECKING:
-    from .daemon import Agent, Presence, Uploads
+    from .components import Presence, Uploads
+    from .state import Agent
     from .recommendations import Recommendations
 
 

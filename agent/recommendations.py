@@ -24,7 +24,8 @@ log = logging.getLogger("machdr.agent")
 HANDLED_KEPT = 16   # digests of handled recommendations remembered across restarts
 
 if TYPE_CHECKING:
-    from .daemon import Agent, Presence
+    from .components import Presence
+    from .state import Agent
 
 
 class Recommendations:

@@ -226,7 +226,7 @@ class Machine:
         self.tok = self.s.liveliness().declare_token(topics.alive(mid))
         self.status_pub = self.s.declare_publisher(topics.status(mid),
                                                    encoding=zenoh.Encoding.APPLICATION_JSON)
-        self.pubs = {ax: zx.declare_advanced_publisher(   # as agent.daemon.Monitor declares them
+        self.pubs = {ax: zx.declare_advanced_publisher(   # as agent.monitoring.Monitor declares them
             self.s, topics.monitor(mid, ax), encoding=zenoh.Encoding.APPLICATION_JSON,
             cache=zx.CacheConfig(max_samples=50),
             sample_miss_detection=zx.MissDetectionConfig(heartbeat=0.5, sporadic_heartbeat=None),

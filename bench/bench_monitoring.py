@@ -5,7 +5,7 @@
 Real processes on 127.0.0.1: a Zenoh router in this process, the cloud daemon
 (``cloud.service.build``) as a client of it in a child process, and the machines as Zenoh client
 sessions (one per machine, as one agent each) spread over 4 child processes. Each machine
-publishes, like ``agent.daemon.Monitor``, one MonitorBlock of 100 samples per axis every 0.1 s
+publishes, like ``agent.monitoring.Monitor``, one MonitorBlock of 100 samples per axis every 0.1 s
 (1 kHz per axis) through an advanced publisher, paced against the wall clock, plus a liveliness
 token and a status every 2 s. Everything is measured in the cloud process, on the blocks its
 ``AgentWatch`` parsed: loss (missing seq per (machine, axis), and sent − received), latency from

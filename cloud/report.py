@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Literal, Optional
@@ -27,6 +26,7 @@ from machdr.shared import gains as gainset
 from machdr.shared.errors import MachdrError
 
 from . import reportpage
+from .reportpage import AxisPart, Figure
 
 if TYPE_CHECKING:
     import numpy as np
@@ -58,26 +58,6 @@ class ReportError(MachdrError, RuntimeError):
     """The report cannot be made (unknown machine, no history, output not writable)."""
 
     hint = "check the machine id and --data-dir; `machdr-cloud report --help`"
-
-
-@dataclass
-class Figure:
-    """One plot: its PNG file name, caption and bytes."""
-
-    name: str
-    caption: str
-    data: bytes
-
-
-@dataclass
-class AxisPart:
-    axis: str
-    kind: str
-    model: dict | None = None            # the latest model row of the history
-    tuned: dict | None = None            # this axis in the latest recommendation's document
-    rec: dict | None = None              # that recommendation row
-    figures: list[Figure] = field(default_factory=list)
-    notes: list[str] = field(default_factory=list)
 
 
 # --- data ------------------------------------------------------------------------------------

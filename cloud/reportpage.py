@@ -8,12 +8,33 @@ import base64
 import datetime as dt
 import html
 import math
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from machdr.shared.machine import Machine
 
-    from .report import AxisPart, Figure
+
+@dataclass
+class Figure:
+    """One plot: its PNG file name, caption and bytes."""
+
+    name: str
+    caption: str
+    data: bytes
+
+
+@dataclass
+class AxisPart:
+    """One axis's section of the report: what the history says of it, and its figures."""
+
+    axis: str
+    kind: str
+    model: dict | None = None            # the latest model row of the history
+    tuned: dict | None = None            # this axis in the latest recommendation's document
+    rec: dict | None = None              # that recommendation row
+    figures: list[Figure] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
 
 
 def data_uri(png: bytes) -> str:
