@@ -302,16 +302,23 @@ def check_with_control(d: Drive, g: Gains, design=None, pade_order: int = 3) -> 
 
 # --- circular test prediction ------------------------------------------------------------------
 
+def circle_path(d1: Drive, g1: Gains, d2: Drive, g2: Gains, radius_m: float,
+                freq_hz: float, points: int = 721) -> tuple[np.ndarray, np.ndarray, complex, complex]:
+    """Steady-state path (x, y) about the centre of a circle x = R cos ωt, y = R sin ωt followed
+    by two axes with closed position loops G1, G2 (over one period), and G1, G2 at ω."""
+    w = np.array([2 * math.pi * freq_hz])
+    G1 = complex(model.position_closed(d1, g1, w)[0])
+    G2 = complex(model.position_closed(d2, g2, w)[0])
+    t = np.linspace(0, 2 * math.pi, points)
+    return (radius_m * np.real(G1 * np.exp(1j * t)), radius_m * np.real(-1j * G2 * np.exp(1j * t)),
+            G1, G2)
+
+
 def circle_error(d1: Drive, g1: Gains, d2: Drive, g2: Gains, radius_m: float,
                  freq_hz: float) -> dict:
-    """Steady-state radial (contour) error of a circle x = R cos ωt, y = R sin ωt followed by
-    two axes with closed position loops G1, G2: r(t) − R over one period, in µm."""
-    w = np.array([2 * math.pi * freq_hz])
-    G1 = model.position_closed(d1, g1, w)[0]
-    G2 = model.position_closed(d2, g2, w)[0]
-    t = np.linspace(0, 2 * math.pi, 721)
-    x = radius_m * np.real(G1 * np.exp(1j * t))
-    y = radius_m * np.real(-1j * G2 * np.exp(1j * t))
+    """Steady-state radial (contour) error r(t) − R of :func:`circle_path`, and each axis's
+    tracking error R·|1 − G|, in µm."""
+    x, y, G1, G2 = circle_path(d1, g1, d2, g2, radius_m, freq_hz)
     e = np.hypot(x, y) - radius_m
     track = radius_m * np.array([abs(1 - G1), abs(1 - G2)])
     return {"radial_error_um_mean": float(1e6 * e.mean()),

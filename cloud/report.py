@@ -227,17 +227,15 @@ def axis_part(store: Store, data_dir: Path, m: Machine, axis: str) -> AxisPart:
 
 def _circle_model(doc: dict, a: str, b: str, which: str, radius_m: float, freq_hz: float
                   ) -> np.ndarray:
-    """Steady-state path (n, 2) about the centre, from the tuner's models (as engine.circle_error)."""
+    """Steady-state path (n, 2) about the centre, from the tuner's models (engine.circle_path)."""
     import numpy as np
 
-    from machdr.shared import model
+    from . import engine
     axes = {x["axis"]: x for x in doc["axes"]}
-    w = np.array([2 * math.pi * freq_hz])
-    g1 = model.position_closed(_tuned_drive(axes[a]["model"]), _gains(axes[a][which]), w)[0]
-    g2 = model.position_closed(_tuned_drive(axes[b]["model"]), _gains(axes[b][which]), w)[0]
-    t = np.linspace(0, 2 * math.pi, 721)
-    return radius_m * np.column_stack([np.real(g1 * np.exp(1j * t)),
-                                       np.real(-1j * g2 * np.exp(1j * t))])
+    x, y, _, _ = engine.circle_path(_tuned_drive(axes[a]["model"]), _gains(axes[a][which]),
+                                    _tuned_drive(axes[b]["model"]), _gains(axes[b][which]),
+                                    radius_m, freq_hz)
+    return np.column_stack([x, y])
 
 
 def _circle_sim(m: Machine, doc: dict, a: str, b: str, which: str, radius_m: float,

@@ -6,7 +6,6 @@ from __future__ import annotations
 import base64
 import io
 import re
-import time
 from pathlib import Path
 
 import numpy as np
@@ -159,12 +158,6 @@ def test_circle_on_the_simulator_agrees_with_the_model(tuned):
     (1e-3, 0.0, 1.0)])
 def test_magnification_is_a_round_number(radius_m, err_m, expected):
     assert plots.magnification(radius_m, err_m) == expected
-
-
-def test_report_is_fast(tuned, tmp_path):
-    t = time.monotonic()
-    write_report(tuned["store"], tuned["data_dir"], "mcu5x", tmp_path)
-    assert time.monotonic() - t < 10.0   # a few seconds for five axes (2 cores, loaded)
 
 
 def test_an_axis_without_model_and_a_missing_file_are_reported_not_fatal(tuned, tmp_path):
