@@ -11,6 +11,18 @@ from machdr.shared.model import Drive, Gains
 
 MCU = machine.load("mcu5x")
 W = 2 * math.pi * np.geomspace(0.5, 4000, 300)
+# Below a millionth of a response's largest magnitude (-120 dB) an error changes no margin,
+# bandwidth or fit, and no capture resolves it. There the comparison is absolute: the linear axes'
+# position loops fall to |L| ~ 1e-9 at kHz, where python-control's state-space evaluation of the
+# stiff two-mass model keeps only ~1e-3 relative precision, and which digits it keeps depends on
+# the numpy/LAPACK build (control 0.10.2 + numpy 2.4.6 missed rtol=1e-3 on Y at 3.3-4 kHz).
+FLOOR = 1e-6
+
+
+def assert_frf_close(actual, desired, rtol=1e-3, floor=FLOOR):
+    """``actual`` within ``rtol`` of ``desired``, or within ``floor`` times the largest |desired|."""
+    desired = np.asarray(desired)
+    np.testing.assert_allclose(actual, desired, rtol=rtol, atol=floor * np.max(np.abs(desired)))
 
 
 def ct_plant(ax):
@@ -44,15 +56,42 @@ def ct_loops(ax, gains, delay=True):
     return lv, lp
 
 
+def assert_loops_match(d, g, lv, lp):
+    assert_frf_close(model.velocity_open(d, g, W), lv)
+    assert_frf_close(model.position_open(d, g, W), lp)
+    assert_frf_close(model.velocity_closed(d, g, W), lv / (1 + lv))
+    assert_frf_close(model.position_closed(d, g, W), lp / (1 + lp))
+
+
 @pytest.mark.parametrize("name", list(MCU.axes))
 def test_open_and_closed_loops_match_python_control(name):
     ax = MCU.axes[name]
-    d, g = Drive.from_axis(ax), Gains.from_config(ax.gains)
     lv, lp = ct_loops(ax, ax.gains)
-    np.testing.assert_allclose(model.velocity_open(d, g, W), lv, rtol=1e-3)
-    np.testing.assert_allclose(model.position_open(d, g, W), lp, rtol=1e-3)
-    np.testing.assert_allclose(model.velocity_closed(d, g, W), lv / (1 + lv), rtol=1e-3)
-    np.testing.assert_allclose(model.position_closed(d, g, W), lp / (1 + lp), rtol=1e-3)
+    assert_loops_match(Drive.from_axis(ax), Gains.from_config(ax.gains), lv, lp)
+
+
+# Each a few times the smallest change the comparison detects on these axes (0.1 % in inertia or
+# gain, 0.02 % in stiffness or table mass, 0.04 % in dead time, 0.2 % in current-loop bandwidth).
+PERTURBED = {
+    "jm +0.3%": lambda d: d.replace(jm=d.jm * 1.003),
+    "kt -0.3%": lambda d: d.replace(kt=d.kt * 0.997),
+    "delay +0.1%": lambda d: d.replace(delay_s=d.delay_s * 1.001),
+    "current loop +0.5%": lambda d: d.replace(current_loop_hz=d.current_loop_hz * 1.005),
+    "k +0.1%": lambda d: d.replace(k=d.k * 1.001),
+    "mt +0.1%": lambda d: d.replace(mt=d.mt * 1.001),
+}
+TABLE_ONLY = {"k +0.1%", "mt +0.1%"}   # a rotary axis has no table
+
+
+@pytest.mark.parametrize("name,change", [(n, c) for n in ("Y", "A") for c in PERTURBED
+                                         if MCU.axes[n].kind == "linear" or c not in TABLE_ONLY])
+def test_the_loop_comparison_catches_a_slightly_wrong_model(name, change):
+    """The absolute floor hides nothing physical: a model off by a fraction of a percent fails."""
+    ax = MCU.axes[name]
+    lv, lp = ct_loops(ax, ax.gains)
+    wrong = PERTURBED[change](Drive.from_axis(ax))
+    with pytest.raises(AssertionError, match="Not equal to tolerance"):
+        assert_loops_match(wrong, Gains.from_config(ax.gains), lv, lp)
 
 
 def test_population_broadcasts_like_single_evaluations():
@@ -62,7 +101,7 @@ def test_population_broadcasts_like_single_evaluations():
     h = model.position_closed(d, g, W)
     assert h.shape == (2, 3, W.size)
     single = model.position_closed(Drive.from_axis(ax).replace(k=9e7), Gains(40.0, 10.0, 1000.0), W)
-    np.testing.assert_allclose(h[1, 2], single, rtol=1e-12)
+    assert_frf_close(h[1, 2], single, rtol=1e-12, floor=1e-12)   # rounding only
 
 
 def test_rigid_p_velocity_loop_has_first_order_bandwidth():
