@@ -1,27 +1,54 @@
 # Two commands do all set-up on a fresh machine: `make demo` and `make test`.
+# Both install .venv from requirements.lock, which pins every version; `make lock` refreshes the
+# lock from pyproject.toml's ranges.
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+LOCK := requirements.lock
+# The lock tool, pinned like everything else, in its own venv (it is not part of the project's).
+UV_VERSION := 0.13.15
+TOOLS := .venv-tools
 
-.PHONY: demo test bench clean
+.PHONY: demo test bench lock clean
 
-# `make .venv` only sets up: creates the environment and installs the project with test extras.
+# `make .venv` only sets up: a new .venv with exactly the lock (runtime and test extras), then the
+# project itself, editable, built by the lock's setuptools (no build isolation, nothing unpinned).
+# Quiet unless it fails: the output goes to .venv.log, printed only on failure.
 .venv: $(STAMP)
-$(STAMP): pyproject.toml
-	test -x $(BIN)/python || $(PY) -m venv $(VENV)
-	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e '.[test]'
-	touch $(STAMP)
+$(STAMP): pyproject.toml $(LOCK)
+	@echo "make .venv: installing $(LOCK) into $(VENV) (log: $(VENV).log)"
+	@rm -rf $(VENV)
+	@( set -ex; \
+	   $(PY) -m venv $(VENV); \
+	   $(BIN)/python -m pip install --require-hashes -r $(LOCK); \
+	   $(BIN)/python -m pip install --no-deps --no-build-isolation -e .; \
+	   $(BIN)/python -m pip check; \
+	 ) > $(VENV).log 2>&1 || { cat $(VENV).log; rm -rf $(VENV); \
+	                           echo "make .venv failed (log: $(VENV).log)"; exit 1; }
+	@touch $(STAMP)
 
 demo: .venv
 	$(BIN)/machdr-cloud demo
 
 test: .venv
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -p no:randomly
 
 bench: .venv
 	$(BIN)/python -m bench
 
+# Newest versions pyproject.toml allows, for every platform and Python >= 3.11, with hashes.
+lock: $(TOOLS)/bin/uv
+	$(PY) -c 'import tomllib; print(*tomllib.load(open("pyproject.toml", "rb"))["build-system"]["requires"], sep="\n")' \
+	  | $(TOOLS)/bin/uv pip compile --quiet pyproject.toml - --extra test --upgrade \
+	      --universal --fork-strategy fewest --python-version 3.11 --generate-hashes \
+	      --custom-compile-command "make lock" -o $(LOCK)
+	@echo "wrote $(LOCK); make test installs it"
+
+$(TOOLS)/bin/uv:
+	@echo "make lock: installing uv $(UV_VERSION) into $(TOOLS)"
+	@( set -ex; $(PY) -m venv $(TOOLS); $(TOOLS)/bin/python -m pip install uv==$(UV_VERSION) ) \
+	  > $(TOOLS).log 2>&1 || { cat $(TOOLS).log; rm -rf $(TOOLS); exit 1; }
+
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) $(TOOLS) $(VENV).log $(TOOLS).log build *.egg-info
