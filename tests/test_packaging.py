@@ -1,5 +1,7 @@
-"""A fresh install puts everything under the machdr namespace, and the console scripts exist."""
+"""A fresh install puts everything under the machdr namespace, and the console scripts exist;
+the build (with the environment's setuptools, pinned in requirements.lock) warns of nothing."""
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -9,8 +11,12 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_fresh_install_has_only_the_machdr_namespace(tmp_path):
     target = tmp_path / "site"
-    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps",
-                    "--target", str(target), str(ROOT)], check=True, capture_output=True)
+    r = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps",
+                        "--no-build-isolation", "--target", str(target), str(ROOT)],
+                       check=True, capture_output=True, text=True)
+    # setuptools' deprecations (a license table, data folders that look like packages) scroll
+    # pages past `make .venv`; pip's own "WARNING:" lines come from the machine's pip config
+    assert not re.findall(r"\w+Warning\b.*", r.stderr), r.stderr
     top = {p.name for p in target.iterdir() if not p.name.endswith((".dist-info", ".egg-info"))}
     assert "machdr" in top
     assert not top & {"agent", "cloud", "shared", "simulator", "tests", "bench"}, top - {"machdr"}

@@ -71,8 +71,9 @@ def test_a_fresh_install_carries_the_pages(tmp_path):
     if "machdr.cloud.dashboard" not in text:
         pytest.skip("pyproject.toml does not list machdr.cloud.dashboard and its static files yet")
     target = tmp_path / "site"
-    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target",
-                    str(target), str(ROOT)], check=True, capture_output=True)
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps",
+                    "--no-build-isolation", "--target", str(target), str(ROOT)],
+                   check=True, capture_output=True)
     static = target / "machdr" / "cloud" / "dashboard" / "static"
     for name in ("index.html", "machine.html", "api.html", "common.js", "style.css"):
         assert (static / name).is_file(), name
