@@ -1,16 +1,18 @@
 # Two commands do all set-up on a fresh machine: `make demo` and `make test`.
 # Both install .venv from requirements.lock, which pins every version; `make lock` refreshes the
-# lock from pyproject.toml's ranges.
+# lock from pyproject.toml's ranges and `make test-latest` runs the suite on the newest versions.
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 LOCK := requirements.lock
+PYTEST_ARGS ?= -p no:randomly
 # The lock tool, pinned like everything else, in its own venv (it is not part of the project's).
 UV_VERSION := 0.13.15
 TOOLS := .venv-tools
+LATEST := .venv-latest
 
-.PHONY: demo test bench lock clean
+.PHONY: demo test test-latest bench lock clean
 
 # `make .venv` only sets up: a new .venv with exactly the lock (runtime and test extras), then the
 # project itself, editable, built by the lock's setuptools (no build isolation, nothing unpinned).
@@ -32,7 +34,7 @@ demo: .venv
 	$(BIN)/machdr-cloud demo
 
 test: .venv
-	$(BIN)/python -m pytest -q -p no:randomly
+	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
 
 bench: .venv
 	$(BIN)/python -m bench
@@ -50,5 +52,18 @@ $(TOOLS)/bin/uv:
 	@( set -ex; $(PY) -m venv $(TOOLS); $(TOOLS)/bin/python -m pip install uv==$(UV_VERSION) ) \
 	  > $(TOOLS).log 2>&1 || { cat $(TOOLS).log; rm -rf $(TOOLS); exit 1; }
 
+# The suite on the newest versions (a separate .venv-latest, made anew), so drift shows on purpose.
+test-latest:
+	@echo "make test-latest: installing the newest versions into $(LATEST) (log: $(LATEST).log)"
+	@rm -rf $(LATEST)
+	@( set -ex; \
+	   $(PY) -m venv $(LATEST); \
+	   $(LATEST)/bin/python -m pip install --upgrade pip setuptools; \
+	   $(LATEST)/bin/python -m pip install --upgrade -e '.[test]'; \
+	 ) > $(LATEST).log 2>&1 || { cat $(LATEST).log; echo "make test-latest: install failed"; exit 1; }
+	@echo "differences from $(LOCK):"
+	@$(LATEST)/bin/python tests/lockfile.py $(LOCK) | sed 's/^/  /'
+	$(LATEST)/bin/python -m pytest -q $(PYTEST_ARGS)
+
 clean:
-	rm -rf $(VENV) $(TOOLS) $(VENV).log $(TOOLS).log build *.egg-info
+	rm -rf $(VENV) $(LATEST) $(TOOLS) $(VENV).log $(LATEST).log $(TOOLS).log build *.egg-info
