@@ -1,6 +1,7 @@
 """One running system for the folder (session scope): router, cloud with dashboard, manual-policy
-agent, every axis captured and a recommendation pending. Screenshots go to one folder, named at
-the end of the run."""
+agent, every axis captured. A test that needs a recommendation pending asks for ``pending``, which
+makes a new one if an earlier test approved it, so the tests pass in any order. Screenshots go to
+one folder, named at the end of the run."""
 
 from __future__ import annotations
 
@@ -32,6 +33,12 @@ def dash(tmp_path_factory):
                         s.procs.get(name) and s.procs[name].kill()
                         codes[name] = "killed"
                 assert all(c == 0 for c in codes.values()), (codes, s.log("cloud")[-3000:])
+
+
+@pytest.fixture
+def pending(dash) -> str:
+    """The id of the recommendation pending on the agent (and shown on the dashboard)."""
+    return dash.ensure_pending()
 
 
 @pytest.fixture(scope="session")

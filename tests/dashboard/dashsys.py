@@ -23,6 +23,7 @@ BIN = Path(sys.executable).parent
 HERE = Path(__file__).parent
 TOKEN = "dashboard-test-token-0123456789"
 MAX_BODY = 4096
+AXES = ("X", "Y", "Z", "A", "C")
 
 
 def wait_for(pred, timeout_s: float, what: str, every_s: float = 0.2):
@@ -119,6 +120,28 @@ class System:
     def pending(self) -> list[str]:
         return control.request(self.state, "status").get("pending") or []
 
+    def capture(self, axis: str, who: str) -> None:
+        """Capture one axis through the dashboard's API (the agent publishes it to the cloud)."""
+        r = self.post("/api/machines/mcu5x/capture", {"axis": axis, "who": who}, token=TOKEN)
+        assert r.status == 200, r
+        assert r.json()["agent"]["published"], r.json()
+
+    def ensure_pending(self) -> str:
+        """The id of a recommendation pending on the agent and shown as pending on the dashboard:
+        the one waiting, or, when a test has approved it, a new one, so that no test depends on
+        running before the one that approves. One axis captured again gives one new model, and
+        the cloud tunes the sync group (every axis) once more: exactly one new recommendation."""
+        if not self.pending():
+            self.capture("X", "fixture")
+        return self.wait_pending()
+
+    def wait_pending(self) -> str:
+        """Wait until a recommendation is pending on the agent and the dashboard shows it."""
+        want = wait_for(lambda: self.pending(), 90, "a pending recommendation on the agent")
+        wait_for(lambda: self.api("/api/machines/mcu5x")["pending"] == want, 30,
+                 f"the dashboard to show {want} pending")
+        return want[-1]
+
 
 def bring_up(root: Path, endpoint: str) -> System:
     """Start both daemons, capture every axis through the dashboard's API, and wait until the
@@ -130,10 +153,7 @@ def bring_up(root: Path, endpoint: str) -> System:
     wait_for(lambda: control.daemon_running(s.state), 30, "the agent's control socket")
     wait_for(lambda: any(m["machine_id"] == "mcu5x" and m["alive"] and m["alive_source"] == "live"
                          for m in s.api("/api/machines")), 30, "mcu5x alive on the fleet page")
-    for axis in ("X", "Y", "Z", "A", "C"):
-        r = s.post("/api/machines/mcu5x/capture", {"axis": axis, "who": "setup"}, token=TOKEN)
-        assert r.status == 200, r
-        assert r.json()["agent"]["published"], r.json()
-    wait_for(lambda: s.pending(), 90, "a pending recommendation on the agent")
-    wait_for(lambda: s.api("/api/machines/mcu5x")["pending"], 30, "the pending id on the dashboard")
+    for axis in AXES:   # the group is tuned once, when its last axis has a model
+        s.capture(axis, "setup")
+    s.wait_pending()
     return s

@@ -39,17 +39,17 @@ def test_pages_fetch_nothing_from_elsewhere(dash):
         assert r.status == 200 and b"https://" not in r.body and b"http://" not in r.body, name
 
 
-def test_fleet_lists_the_machine_with_its_pending_recommendation(dash):
+def test_fleet_lists_the_machine_with_its_pending_recommendation(dash, pending):
     (m,) = [x for x in dash.api("/api/machines") if x["machine_id"] == "mcu5x"]
     assert m["alive"] and m["alive_source"] == "live" and m["policy"] == "manual"
     assert m["pending"] == dash.pending()
     assert m["last_capture"]["axis"] in AXES
-    assert m["last_recommendation"]["rec_id"] == m["pending"][-1]
+    assert m["last_recommendation"]["rec_id"] == m["pending"][-1] == pending
     assert m["last_recommendation"]["status"] == "pending" and not m["last_recommendation"]["applied"]
     assert set(m["axes"]) == set(AXES)
 
 
-def test_tuning_has_every_axis_with_model_gains_and_figures(dash):
+def test_tuning_has_every_axis_with_model_gains_and_figures(dash, pending):
     t = dash.api(M + "/tuning")
     assert t["pending"] == dash.pending()
     assert [a["axis"] for a in t["axes"]] == AXES
@@ -59,7 +59,7 @@ def test_tuning_has_every_axis_with_model_gains_and_figures(dash):
         assert all(p["value"] is not None for p in a["model"]["params"])
         assert any(p["stderr"] is not None for p in a["model"]["params"])
         rec = a["recommended"]
-        assert rec["rec_id"] == t["pending"][-1] and rec["status"] == "pending"
+        assert rec["rec_id"] == t["pending"][-1] == pending and rec["status"] == "pending"
         assert set(rec["after"]) == {"kpp", "kvp", "kvi"}
         assert rec["predicted"]["position"]["bw_hz"] > 0
         assert rec["predicted_before"]["velocity"]["pm_deg"] is not None
@@ -105,10 +105,6 @@ def _state(dash) -> dict:
             "requests": [r["request_id"] for r in dash.api(M + "/requests")]}
 
 
-def _pending_id(dash) -> str:
-    return dash.pending()[-1]
-
-
 BIG = b'{"rec_id": "' + b"a" * (MAX_BODY + 100) + b'"}'
 
 # (method, path, body, token, extra, expected status)
@@ -149,17 +145,17 @@ BAD = [
 ]
 
 
-def test_bad_input_is_refused_and_changes_nothing(dash):
+def test_bad_input_is_refused_and_changes_nothing(dash, pending):
+    """Among them approvals of the pending recommendation without a valid token or body."""
     before = _state(dash)
-    pend = _pending_id(dash)
     got = []
     for method, path, body, token, extra, want in BAD:
         extra = dict(extra)
         chunked = extra.pop("chunked", False)
         if body == "PENDING":
-            body = {"rec_id": pend}
+            body = {"rec_id": pending}
         elif isinstance(body, dict) and body.get("rec_id") == "PENDING":
-            body = {**body, "rec_id": pend}
+            body = {**body, "rec_id": pending}
         r = dash.request(method, path, body, headers=extra, token=token, chunked=chunked)
         got.append((method, path, r.status, want))
         assert r.status == want, (method, path, extra, r)

@@ -33,7 +33,7 @@ def page(browser):
     p.close()
 
 
-def test_fleet_page_lists_the_machine_alive(dash, page, shots):
+def test_fleet_page_lists_the_machine_alive(dash, pending, page, shots):
     page.goto(dash.base + "/")
     page.wait("window.__machdr.ready", 15, "the fleet table")
     page.wait("window.__machdr.events.hello >= 1", 10, "the live stream")
@@ -47,7 +47,7 @@ def test_fleet_page_lists_the_machine_alive(dash, page, shots):
     page.screenshot(shots / "fleet.png", full=False)
 
 
-def test_tuning_view_shows_every_axis_gains_and_its_plots(dash, page, shots):
+def test_tuning_view_shows_every_axis_gains_and_its_plots(dash, pending, page, shots):
     api = dash.api("/api/machines/mcu5x/tuning")
     page.goto(dash.base + "/machines/mcu5x#tuning")
     page.wait("window.__machdr.tuning", 15, "the tuning view")
@@ -99,8 +99,9 @@ def test_monitoring_plot_receives_updates(dash, page, shots):
     page.screenshot(shots / "monitoring.png", full=False)
 
 
-def test_approve_refused_without_token_then_applied_with_it(dash, page, shots):
-    rec_id = dash.pending()[-1]
+def test_approve_refused_without_token_then_applied_with_it(dash, pending, page, shots):
+    """Approving uses up the pending recommendation: later tests that need one get a new one."""
+    rec_id = pending
     before = dash.gains()
     page.goto(dash.base + "/machines/mcu5x#tuning")
     page.wait("!!document.querySelector('button.approve')", 15, "the approve button")
