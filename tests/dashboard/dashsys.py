@@ -122,7 +122,14 @@ class System:
 
     def capture(self, axis: str, who: str) -> None:
         """Capture one axis through the dashboard's API (the agent publishes it to the cloud)."""
-        r = self.post("/api/machines/mcu5x/capture", {"axis": axis, "who": who}, token=TOKEN)
+        def post():
+            r = self.post("/api/machines/mcu5x/capture", {"axis": axis, "who": who}, token=TOKEN)
+            # No reply at all: just after start the agent's liveliness token can reach the cloud
+            # before its request queryables do. Nothing was done, so asking again is safe.
+            if r.status == 504 and "no running agent" in r.json()["detail"]:
+                return None
+            return r
+        r = wait_for(post, 20, f"the agent to take a capture of {axis}")
         assert r.status == 200, r
         assert r.json()["agent"]["published"], r.json()
 
