@@ -4,7 +4,9 @@
 capture every axis → stored recommendation → auto-policy agent applies it → the simulator's gains
 change → the change is in the agent's log and the cloud's history → the monitor sees it. Then the
 cloud is killed and restarted (nothing lost, nothing twice), and an unsafe recommendation is
-refused with its reason and changes nothing.
+refused with its reason and changes nothing. The processes are started once for the module; each
+test gets them running (``running``) and leaves nothing behind that another test depends on, so
+the tests pass in any order.
 """
 
 from __future__ import annotations
@@ -87,7 +89,18 @@ def system(tmp_path_factory):
                     s.procs.get(name) and s.procs[name].kill()
 
 
-def test_capture_every_axis_leads_to_an_applied_recommendation(system):
+@pytest.fixture
+def running(system):
+    """The module's system with both daemons up: started again if an earlier test stopped one."""
+    for name in ("cloud", "agent"):
+        if name not in system.procs:
+            system.start(name)
+    wait_for(lambda: control.daemon_running(system.state), 30, "the agent's control socket")
+    return system
+
+
+def test_capture_every_axis_leads_to_an_applied_recommendation(running):
+    system = running
     before = system.gains()
     for ax in AXES:
         out = json.loads(cli("machdr-agent", "capture", "-c", str(system.agent_toml), "--axis", ax,
@@ -119,7 +132,8 @@ def test_capture_every_axis_leads_to_an_applied_recommendation(system):
     assert set(m["axes"]) == set(AXES)   # monitoring blocks of every axis arrived
 
 
-def test_cloud_killed_mid_run_loses_nothing(system):
+def test_cloud_killed_mid_run_loses_nothing(running):
+    system = running
     system.stop("cloud", signal.SIGKILL)
     out = json.loads(cli("machdr-agent", "capture", "-c", str(system.agent_toml), "--axis", "Y",
                          "--loop", "velocity", "--json").stdout)
@@ -144,17 +158,30 @@ def _unsafe(system) -> Recommendation:
                           created_utc=dt.datetime.now(dt.timezone.utc).isoformat(), axes=axes)
 
 
-def test_unsafe_recommendation_is_refused_logged_and_changes_nothing(system):
+def test_unsafe_recommendation_is_refused_logged_and_changes_nothing(running):
+    system = running
     before = system.gains()
-    with zconf.session("client", connect=[system.endpoint], connect_timeout_ms=5000) as s:
-        s.put(topics.recommendation("mcu5x", "XYZAC"), _unsafe(system).to_bytes())
-        refused = wait_for(lambda: [e for e in system.audit() if e.action == "refused"
-                                    and e.rec_id == "forged0001"], 20, "the refusal")
+    # The agent remembers the highest seq it has handled, refused or not, and takes later ones
+    # only; the forged seq 10000 would make the cloud's next recommendations (seq 1, 2, ...)
+    # duplicates for every test after this one. Put back what it remembered before.
+    seen = system.state / "last_seq.json"
+    kept = seen.read_bytes() if seen.exists() else None
+    try:
+        with zconf.session("client", connect=[system.endpoint], connect_timeout_ms=5000) as s:
+            s.put(topics.recommendation("mcu5x", "XYZAC"), _unsafe(system).to_bytes())
+            refused = wait_for(lambda: [e for e in system.audit() if e.action == "refused"
+                                        and e.rec_id == "forged0001"], 20, "the refusal")
+    finally:
+        if kept is None:
+            seen.unlink(missing_ok=True)
+        else:
+            seen.write_bytes(kept)
     assert "outside the allowed" in refused[0].reason or "more than" in refused[0].reason
     assert system.gains() == before
 
 
-def test_sigterm_stops_both_daemons_cleanly(system):
+def test_sigterm_stops_both_daemons_cleanly(running):
+    system = running
     assert system.stop("agent") == 0
     assert not control.daemon_running(system.state)
     assert system.stop("cloud") == 0
