@@ -6,7 +6,10 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 LOCK := requirements.lock
-PYTEST_ARGS ?= -p no:randomly
+# pytest-randomly shuffles the order (the last line before the counts names its seed); repeat one
+# with `make test PYTEST_ARGS="-p randomly --randomly-seed=N"`, or keep the file order with
+# PYTEST_ARGS="-p no:randomly".
+PYTEST_ARGS ?= -p randomly
 # The lock tool, pinned like everything else, in its own venv (it is not part of the project's).
 UV_VERSION := 0.13.15
 TOOLS := .venv-tools

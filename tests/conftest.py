@@ -9,6 +9,15 @@ import pytest
 from testkit import free_port
 
 
+def pytest_terminal_summary(terminalreporter, config):
+    """The order's seed at the end too, beside any failure (``-q`` hides pytest-randomly's header):
+    every test sets up what it needs, so any order must pass."""
+    seed = getattr(config.option, "randomly_seed", None)
+    if config.pluginmanager.hasplugin("randomly") and isinstance(seed, int):
+        terminalreporter.write_line(f"random test order; repeat it with "
+                                    f"-p randomly --randomly-seed={seed}")
+
+
 @pytest.fixture
 def zenoh_router():
     """Endpoint (``tcp/127.0.0.1:PORT``) of a router running in this process for one test."""
