@@ -19,16 +19,17 @@ LATEST := .venv-latest
 
 # `make .venv` only sets up: a new .venv with exactly the lock (runtime and test extras), then the
 # project itself, editable, built by the lock's setuptools (no build isolation, nothing unpinned).
-# Quiet unless it fails: the output goes to .venv.log, printed only on failure.
+# Quiet unless it fails: the output goes to .venv.log, printed only on failure. The steps are
+# chained with && because set -e does not act inside the left side of ||.
 .venv: $(STAMP)
 $(STAMP): pyproject.toml $(LOCK)
 	@echo "make .venv: installing $(LOCK) into $(VENV) (log: $(VENV).log)"
 	@rm -rf $(VENV)
-	@( set -ex; \
-	   $(PY) -m venv $(VENV); \
-	   $(BIN)/python -m pip install --require-hashes -r $(LOCK); \
-	   $(BIN)/python -m pip install --no-deps --no-build-isolation -e .; \
-	   $(BIN)/python -m pip check; \
+	@( set -x && \
+	   $(PY) -m venv $(VENV) && \
+	   $(BIN)/python -m pip install --require-hashes -r $(LOCK) && \
+	   $(BIN)/python -m pip install --no-deps --no-build-isolation -e . && \
+	   $(BIN)/python -m pip check \
 	 ) > $(VENV).log 2>&1 || { cat $(VENV).log; rm -rf $(VENV); \
 	                           echo "make .venv failed (log: $(VENV).log)"; exit 1; }
 	@touch $(STAMP)
@@ -52,17 +53,17 @@ lock: $(TOOLS)/bin/uv
 
 $(TOOLS)/bin/uv:
 	@echo "make lock: installing uv $(UV_VERSION) into $(TOOLS)"
-	@( set -ex; $(PY) -m venv $(TOOLS); $(TOOLS)/bin/python -m pip install uv==$(UV_VERSION) ) \
+	@( set -x && $(PY) -m venv $(TOOLS) && $(TOOLS)/bin/python -m pip install uv==$(UV_VERSION) ) \
 	  > $(TOOLS).log 2>&1 || { cat $(TOOLS).log; rm -rf $(TOOLS); exit 1; }
 
 # The suite on the newest versions (a separate .venv-latest, made anew), so drift shows on purpose.
 test-latest:
 	@echo "make test-latest: installing the newest versions into $(LATEST) (log: $(LATEST).log)"
 	@rm -rf $(LATEST)
-	@( set -ex; \
-	   $(PY) -m venv $(LATEST); \
-	   $(LATEST)/bin/python -m pip install --upgrade pip setuptools; \
-	   $(LATEST)/bin/python -m pip install --upgrade -e '.[test]'; \
+	@( set -x && \
+	   $(PY) -m venv $(LATEST) && \
+	   $(LATEST)/bin/python -m pip install --upgrade pip setuptools && \
+	   $(LATEST)/bin/python -m pip install --upgrade -e '.[test]' \
 	 ) > $(LATEST).log 2>&1 || { cat $(LATEST).log; echo "make test-latest: install failed"; exit 1; }
 	@echo "differences from $(LOCK):"
 	@$(LATEST)/bin/python tests/lockfile.py $(LOCK) | sed 's/^/  /'
