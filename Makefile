@@ -13,6 +13,7 @@ PYTEST_ARGS ?= -p randomly
 # The lock tool, pinned like everything else, in its own venv (it is not part of the project's).
 UV_VERSION := 0.13.15
 TOOLS := .venv-tools
+UV_STAMP := $(TOOLS)/.uv-$(UV_VERSION)
 LATEST := .venv-latest
 
 .PHONY: demo test test-latest bench lock clean
@@ -44,17 +45,20 @@ bench: .venv
 	$(BIN)/python -m bench
 
 # Newest versions pyproject.toml allows, for every platform and Python >= 3.11, with hashes.
-lock: $(TOOLS)/bin/uv
+lock: $(UV_STAMP)
 	$(PY) -c 'import tomllib; print(*tomllib.load(open("pyproject.toml", "rb"))["build-system"]["requires"], sep="\n")' \
 	  | $(TOOLS)/bin/uv pip compile --quiet pyproject.toml - --extra test --upgrade \
 	      --universal --fork-strategy fewest --python-version 3.11 --generate-hashes \
-	      --custom-compile-command "make lock" -o $(LOCK)
-	@echo "wrote $(LOCK); make test installs it"
+	      --custom-compile-command "make lock" -o $(LOCK).new
+	@if cmp -s $(LOCK).new $(LOCK); then rm $(LOCK).new; echo "$(LOCK) is up to date"; \
+	 else mv $(LOCK).new $(LOCK); echo "wrote $(LOCK): make test installs it; commit it"; fi
 
-$(TOOLS)/bin/uv:
+$(UV_STAMP):
 	@echo "make lock: installing uv $(UV_VERSION) into $(TOOLS)"
+	@rm -rf $(TOOLS)
 	@( set -x && $(PY) -m venv $(TOOLS) && $(TOOLS)/bin/python -m pip install uv==$(UV_VERSION) ) \
 	  > $(TOOLS).log 2>&1 || { cat $(TOOLS).log; rm -rf $(TOOLS); exit 1; }
+	@touch $@
 
 # The suite on the newest versions (a separate .venv-latest, made anew), so drift shows on purpose.
 test-latest:
