@@ -112,9 +112,26 @@ OPTIONAL = {"schema_version", "machine_name", "reason", "method", "groups", "bin
             "rec_id", "before", "after", "predicted", "start_position", "units", "host", "aborted",
             "amplitude_source", "stored_as", "mt", "ct", "k", "source", "gm_db", "pm_deg",
             "peak_db", "bw_hz", "stable", "f1_hz", "amplitude", "periods", "fade_s"}
+
+
+def _defaulted() -> set[str]:
+    """Field names that have a default in some message model (deleting one may leave a valid
+    payload), found from the models so a new optional field is never a 'missing' one."""
+    import inspect
+
+    from machdr.shared import axismodel, messages, recommendation
+    out = set()
+    for mod in (messages, recommendation, axismodel):
+        for _, cls in inspect.getmembers(mod, inspect.isclass):
+            if issubclass(cls, messages.Message):
+                out |= {n for n, f in cls.model_fields.items() if not f.is_required()}
+    return out
+
+
+OPTIONAL |= _defaulted()
 # Dict-valued fields whose keys are data (``gains`` per axis, ``excitation`` per loop): adding a
 # key there is not an "extra field" and deleting one is not a missing field.
-MAPS = {"gains", "excitation", "predicted", "loops"}
+MAPS = {"gains", "excitation", "predicted", "loops", "stderr"}
 # Free-form strings (any value of the right type is valid): no constraint to break with length.
 # Ident-typed fields (pattern + max 128 chars) are the ones a huge string must be refused in.
 IDENTS = {"machine_id", "capture_id", "change_id", "rec_id"}
