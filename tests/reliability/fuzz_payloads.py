@@ -111,10 +111,11 @@ OPTIONAL = {"schema_version", "machine_name", "reason", "method", "groups", "bin
             "pending", "spooled", "last_capture", "last_recommendation", "last_applied", "axis",
             "rec_id", "before", "after", "predicted", "start_position", "units", "host", "aborted",
             "amplitude_source", "stored_as", "mt", "ct", "k", "source", "gm_db", "pm_deg",
-            "peak_db", "bw_hz", "stable", "f1_hz", "amplitude", "periods", "fade_s"}
+            "peak_db", "bw_hz", "stable", "f1_hz", "amplitude", "periods", "fade_s", "activity",
+            "stderr"}
 # Dict-valued fields whose keys are data (``gains`` per axis, ``excitation`` per loop): adding a
 # key there is not an "extra field" and deleting one is not a missing field.
-MAPS = {"gains", "excitation", "predicted", "loops"}
+MAPS = {"gains", "excitation", "predicted", "loops", "stderr"}
 # Free-form strings (any value of the right type is valid): no constraint to break with length.
 # Ident-typed fields (pattern + max 128 chars) are the ones a huge string must be refused in.
 IDENTS = {"machine_id", "capture_id", "change_id", "rec_id"}
