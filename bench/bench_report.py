@@ -16,10 +16,8 @@ TARGET_S = 10.0
 
 
 def main() -> bool:
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "report"))
-    import rephistory
-
     from machdr.cloud.report import write_report
+    from tests.report import rephistory   # `python -m bench` runs from the checkout's root
     with tempfile.TemporaryDirectory() as d:
         h = rephistory.build(Path(d) / "history")
         try:

@@ -6,7 +6,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from testkit import free_port
+
+from tests.testkit import free_port
 
 
 def pytest_terminal_summary(terminalreporter, config):

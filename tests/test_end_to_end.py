@@ -26,7 +26,8 @@ from machdr.agent.audit import AuditLog
 from machdr.shared import machine, topics, zconf
 from machdr.shared.gains import Gains
 from machdr.shared.recommendation import AxisModel, AxisRecommendation, LoopPrediction, Recommendation
-from testkit import agent_doc, cli, cloud_doc, free_port, spawn, toml_text, wait_for
+
+from tests.testkit import agent_doc, cli, cloud_doc, free_port, spawn, toml_text, wait_for
 
 BIN = Path(sys.executable).parent
 MCU = machine.load("mcu5x")

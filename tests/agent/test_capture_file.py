@@ -13,7 +13,7 @@ from machdr.shared import capturefile
 from machdr.shared.errors import CaptureFileError
 from machdr.shared.messages import SIGNALS, SeriesBlock
 
-from caphelp import recording, write
+from tests.agent.caphelp import recording, write
 
 
 @pytest.fixture
@@ -154,7 +154,7 @@ def test_error_is_one_line_with_a_hint(good, tmp_path):
 
 def test_unfinished_writer_leaves_part_file_only(tmp_path):
     from machdr.shared.capturefile import CaptureWriter
-    from caphelp import meta, block_slices
+    from tests.agent.caphelp import meta, block_slices
     w = CaptureWriter(tmp_path / "c.mcap", meta(loops=["velocity"]))
     for b in block_slices(recording("velocity", 3000), 1000):
         w.add_block(b)

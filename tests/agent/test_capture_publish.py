@@ -12,8 +12,8 @@ from machdr.agent.spool import Spool, SpoolEntry, manifest_for
 from machdr.cloud.ingest import DirStore, Ingest
 from machdr.shared import capturefile
 
-from caphelp import recording, write
-from testkit import free_port
+from tests.agent.caphelp import recording, write
+from tests.testkit import free_port
 
 FAST = config.UploadSection(match_timeout_s=1.0, ack_timeout_s=3.0, attempts=2)
 

@@ -19,7 +19,8 @@ from machdr.agent import control
 from machdr.agent.owner import DriverOwner, WrongThread
 from machdr.shared import machine, topics
 from machdr.shared.recommendation import MonitorBlock
-from testkit import agent_doc, cli, spawn, toml_text, wait_for
+
+from tests.testkit import agent_doc, cli, spawn, toml_text, wait_for
 
 MCU = machine.load("mcu5x")
 

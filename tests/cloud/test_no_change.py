@@ -13,8 +13,6 @@ import time
 import uuid
 
 import pytest
-import tunekit   # beside this file
-from testkit import free_port, running, wait_for
 
 from machdr.agent.config import AgentConfig
 from machdr.agent.publish import flush
@@ -24,6 +22,9 @@ from machdr.cloud import service
 from machdr.shared import machine as machines
 from machdr.shared import topics, zconf
 from machdr.shared.recommendation import AuditReport, Recommendation
+
+from tests.cloud import tunekit
+from tests.testkit import free_port, running, wait_for
 
 
 @pytest.fixture(scope="module")

@@ -8,10 +8,11 @@ import multiprocessing as mp
 import threading
 
 import pytest
-import tunekit   # beside this file
 
 from machdr.cloud.pipeline import Pipeline
 from machdr.cloud.store import Store
+
+from tests.cloud import tunekit
 
 
 @pytest.fixture(scope="module")

@@ -16,8 +16,9 @@ from pathlib import Path
 
 from machdr.agent import control
 from machdr.agent.audit import AuditLog
-import testkit
-from testkit import free_port
+
+from tests import testkit
+from tests.testkit import free_port
 
 BIN = Path(sys.executable).parent
 HERE = Path(__file__).parent

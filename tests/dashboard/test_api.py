@@ -6,7 +6,8 @@ from __future__ import annotations
 import hashlib
 
 import pytest
-from dashsys import MAX_BODY, TOKEN
+
+from tests.dashboard.dashsys import MAX_BODY, TOKEN
 
 M = "/api/machines/mcu5x"
 AXES = ["X", "Y", "Z", "A", "C"]
@@ -103,7 +104,7 @@ def test_history_lists_each_capture_once_and_every_mcap_link_resolves(dash):
     import json
     import subprocess
 
-    from dashsys import BIN
+    from tests.dashboard.dashsys import BIN
     stored = {c["capture_id"] for c in dash.api(M + "/captures")}
     assert len(stored) >= 5
     ev = dash.api(M + "/history")

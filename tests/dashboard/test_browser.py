@@ -7,8 +7,9 @@ from __future__ import annotations
 import json
 
 import pytest
-from dashcdp import CHROMIUM, Browser
-from dashsys import TOKEN, wait_for
+
+from tests.dashboard.dashcdp import CHROMIUM, Browser
+from tests.dashboard.dashsys import TOKEN, wait_for
 
 pytestmark = pytest.mark.skipif(not CHROMIUM.exists(),
                                 reason="/usr/bin/chromium is not installed "

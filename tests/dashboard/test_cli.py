@@ -9,7 +9,8 @@ import sys
 from pathlib import Path
 
 import pytest
-from dashsys import BIN, Response, free_port, wait_for
+
+from tests.dashboard.dashsys import BIN, Response, free_port, wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 

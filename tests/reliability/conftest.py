@@ -3,13 +3,10 @@
 from __future__ import annotations
 
 import logging
-import sys
-from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).parent))
-from fuzzkit import Refusals  # noqa: E402
+from tests.reliability.fuzzkit import Refusals
 
 
 @pytest.fixture

@@ -16,8 +16,8 @@ from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
-import testkit
-from testkit import LoopThread, running  # noqa: F401  (re-exported for the fuzz tests)
+from tests import testkit
+from tests.testkit import LoopThread, running  # noqa: F401  (re-exported for the fuzz tests)
 
 
 N = 10_000

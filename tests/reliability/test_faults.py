@@ -21,7 +21,8 @@ import time
 from pathlib import Path
 
 import pytest
-from testkit import agent_doc, cloud_doc, free_port, spawn, toml_text, wait_for
+
+from tests.testkit import agent_doc, cloud_doc, free_port, spawn, toml_text, wait_for
 
 BIN = Path(sys.executable).parent
 MACHINES = Path(__file__).resolve().parents[2] / "shared" / "machines"

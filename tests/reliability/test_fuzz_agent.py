@@ -8,23 +8,19 @@ import asyncio
 import json
 import random
 import re
-import sys
 import time
 from collections import Counter
 from dataclasses import dataclass
-from pathlib import Path
 
 import pytest
 import zenoh
 
-sys.path.insert(0, str(Path(__file__).parent))
-import fuzz_payloads as fp  # noqa: E402
+from machdr.shared import topics
+from machdr.shared.recommendation import Recommendation
 
-from fuzzkit import (TRACED, WARMUP, LoopThread, N, assert_bounded, fast_dir,  # noqa: E402
-                     measure, report, running, wait_until)
-
-from machdr.shared import topics  # noqa: E402
-from machdr.shared.recommendation import Recommendation  # noqa: E402
+from tests.reliability import fuzz_payloads as fp
+from tests.reliability.fuzzkit import (TRACED, WARMUP, LoopThread, N, assert_bounded, fast_dir, measure,
+                                       report, running, wait_until)
 
 
 

@@ -19,23 +19,19 @@ from __future__ import annotations
 
 import json
 import random
-import sys
 import time
 from collections import Counter
-from pathlib import Path
 
 import pytest
 import zenoh
 
-sys.path.insert(0, str(Path(__file__).parent))
-import fuzz_payloads as fp  # noqa: E402
+from machdr.shared import topics, zconf
+from machdr.shared.messages import CaptureChunk, CaptureManifest, MessageError
+from machdr.shared.recommendation import AgentStatus, AuditReport, MonitorBlock, Recommendation
 
-from machdr.shared import topics, zconf  # noqa: E402
-from machdr.shared.messages import CaptureChunk, CaptureManifest, MessageError  # noqa: E402
-from machdr.shared.recommendation import (AgentStatus, AuditReport, MonitorBlock,  # noqa: E402
-                                          Recommendation)
-from fuzzkit import WARMUP, N, assert_bounded, measure, report, running, wait_until  # noqa: E402
-from testkit import free_port  # noqa: E402
+from tests.reliability import fuzz_payloads as fp
+from tests.reliability.fuzzkit import WARMUP, N, assert_bounded, measure, report, running, wait_until
+from tests.testkit import free_port
 
 MODELS = {"machdr.AgentStatus": AgentStatus, "machdr.AuditReport": AuditReport,
           "machdr.MonitorBlock": MonitorBlock, "machdr.CaptureManifest": CaptureManifest,

@@ -25,7 +25,8 @@ from hypothesis import strategies as st
 
 from machdr.shared import signing, zconf, zsecurity
 from machdr.shared.errors import MachdrError
-from testkit import free_port
+
+from tests.testkit import free_port
 
 ROUTE_S = 0.4  # time for declarations and data to cross the router
 FLEET = {"upstream": [], "machine": ["m1", "m2"], "monitor": ["ops"], "router": ["site1"]}

@@ -17,7 +17,8 @@ from machdr.agent import control
 from machdr.agent.audit import AuditLog
 from machdr.cloud.store import Store
 from machdr.shared import zconf
-from testkit import free_port, wait_for
+
+from tests.testkit import free_port, wait_for
 
 BIN = Path(sys.executable).parent
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy" / "zenoh"

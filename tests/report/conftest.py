@@ -6,7 +6,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-import rephistory   # beside this file (pytest puts the folder on sys.path)
+
+from tests.report import rephistory
 
 
 @pytest.fixture(scope="session")

@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import math
 
-import rephistory
 from machdr.agent.policy import Policy, check
 from machdr.cloud.config import default
 from machdr.cloud.pipeline import Pipeline
 from machdr.shared.gains import Gains
 from machdr.simulator.tnc640 import SimulatedTNC640
+
+from tests.report import rephistory
 
 
 def test_the_retune_before_gains_are_the_applied_ones(tmp_path):

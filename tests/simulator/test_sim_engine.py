@@ -9,7 +9,8 @@ import pytest
 
 from machdr.shared import model
 from machdr.simulator import engine
-from simhelp import FS_HZ, MCU5X, TS_S, only_realism, sine_fit, with_axis
+
+from tests.simulator.simhelp import FS_HZ, MCU5X, TS_S, only_realism, sine_fit, with_axis
 
 # Up to fs/20 the sampled loop differs from the continuous model only by what sampling adds
 # beyond the Ts/2 hold delay already in delay_s: the hold's sinc magnitude (< 0.5 % of the loop

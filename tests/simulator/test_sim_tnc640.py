@@ -11,7 +11,8 @@ from machdr.shared.driver import Driver, Recording
 from machdr.shared.errors import DriverError, GainError
 from machdr.shared.gains import Gains
 from machdr.simulator.tnc640 import REST_HOLD_S, SimulatedTNC640
-from simhelp import MCU5X, with_axis
+
+from tests.simulator.simhelp import MCU5X, with_axis
 
 
 @pytest.fixture

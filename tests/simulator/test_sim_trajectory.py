@@ -12,7 +12,8 @@ from machdr.shared.errors import MachdrError, UsageError
 from machdr.shared.machine import Machine
 from machdr.simulator import trajectory as tr
 from machdr.simulator.tnc640 import SimulatedTNC640
-from simhelp import FS_HZ, MCU5X, with_axis
+
+from tests.simulator.simhelp import FS_HZ, MCU5X, with_axis
 
 
 def twin_x() -> Machine:
