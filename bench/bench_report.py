@@ -1,6 +1,6 @@
 """The report of a real tuned mcu5x history (five axes, plots included): wall time.
 
-The history is built like the report tests' (tests/report/rephistory.py: captures on the
+The history is built like the report tests' (tests/cloud/report/rephistory.py: captures on the
 simulator, identified, tuned, applied, two axes re-captured); the report is then written
 three times and the least time is compared with the target of a few seconds on 2 cores.
 """
@@ -17,7 +17,7 @@ TARGET_S = 10.0
 
 def main() -> bool:
     from machdr.cloud.report import write_report
-    from tests.report import rephistory   # `python -m bench` runs from the checkout's root
+    from tests.cloud.report import rephistory   # `python -m bench` runs from the checkout's root
     with tempfile.TemporaryDirectory() as d:
         h = rephistory.build(Path(d) / "history")
         try:

@@ -7,7 +7,7 @@ import hashlib
 
 import pytest
 
-from tests.dashboard.dashsys import MAX_BODY, TOKEN
+from tests.cloud.dashboard.dashsys import MAX_BODY, TOKEN
 
 M = "/api/machines/mcu5x"
 AXES = ["X", "Y", "Z", "A", "C"]
@@ -104,7 +104,7 @@ def test_history_lists_each_capture_once_and_every_mcap_link_resolves(dash):
     import json
     import subprocess
 
-    from tests.dashboard.dashsys import BIN
+    from tests.cloud.dashboard.dashsys import BIN
     stored = {c["capture_id"] for c in dash.api(M + "/captures")}
     assert len(stored) >= 5
     ev = dash.api(M + "/history")

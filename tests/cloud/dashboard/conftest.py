@@ -14,7 +14,7 @@ SHOTS: dict[str, Path] = {}
 
 @pytest.fixture(scope="session")
 def dash(tmp_path_factory):
-    from tests.dashboard import dashsys
+    from tests.cloud.dashboard import dashsys
     from machdr.shared import zconf
     root = tmp_path_factory.mktemp("dashboard")
     endpoint = f"tcp/127.0.0.1:{dashsys.free_port()}"

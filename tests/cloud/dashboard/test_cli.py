@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 
-from tests.dashboard.dashsys import BIN, Response, free_port, wait_for
+from tests.cloud.dashboard.dashsys import BIN, Response, free_port, wait_for
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def _cmd() -> list[str]:

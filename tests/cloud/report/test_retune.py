@@ -17,7 +17,7 @@ from machdr.cloud.pipeline import Pipeline
 from machdr.shared.gains import Gains
 from machdr.simulator.tnc640 import SimulatedTNC640
 
-from tests.report import rephistory
+from tests.cloud.report import rephistory
 
 
 def test_the_retune_before_gains_are_the_applied_ones(tmp_path):

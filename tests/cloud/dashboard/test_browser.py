@@ -8,8 +8,8 @@ import json
 
 import pytest
 
-from tests.dashboard.dashcdp import CHROMIUM, Browser
-from tests.dashboard.dashsys import TOKEN, wait_for
+from tests.cloud.dashboard.dashcdp import CHROMIUM, Browser
+from tests.cloud.dashboard.dashsys import TOKEN, wait_for
 
 pytestmark = pytest.mark.skipif(not CHROMIUM.exists(),
                                 reason="/usr/bin/chromium is not installed "

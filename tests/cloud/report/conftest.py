@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.report import rephistory
+from tests.cloud.report import rephistory
 
 
 @pytest.fixture(scope="session")
