@@ -81,6 +81,7 @@ RUNNABLE = [l for _, l in LINES if l.startswith(("machdr-sim margins", "machdr-s
                                                   "machdr-sim circle", "machdr-cloud tune"))]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("line", RUNNABLE)
 def test_runnable_command_lines_run(line):
     args = _concrete(line)

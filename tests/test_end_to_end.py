@@ -29,6 +29,8 @@ from machdr.shared.recommendation import AxisModel, AxisRecommendation, LoopPred
 
 from tests.testkit import agent_doc, cli, cloud_doc, free_port, spawn, toml_text, wait_for
 
+pytestmark = pytest.mark.slow
+
 BIN = Path(sys.executable).parent
 MCU = machine.load("mcu5x")
 AXES = list(MCU.axes)

@@ -21,6 +21,8 @@ from machdr.shared.recommendation import AxisModel, AxisRecommendation, LoopPred
 
 from tests.testkit import free_port, wait_for
 
+pytestmark = pytest.mark.slow
+
 BIN = Path(sys.executable).parent
 MCU = machine.load("mcu5x")
 

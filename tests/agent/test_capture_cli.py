@@ -122,6 +122,7 @@ def test_inspect_reports_and_recovers(capsys, tmp_path):
     assert rc == 0 and doc["recovered"] and 0 < doc["loops"]["velocity"]["samples"] < 10000
 
 
+@pytest.mark.slow
 def test_sigkill_mid_capture_leaves_a_recoverable_or_rejected_file(tmp_path):
     out = tmp_path / "out"
     argv = AGENT + ["capture", "-a", "Y", "--loop", "velocity", "--duration-s", "40",

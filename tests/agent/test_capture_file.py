@@ -78,6 +78,7 @@ def test_nan_survives_and_json_stays_standard(tmp_path):
             json.loads(msg.data, parse_constant=lambda c: pytest.fail(f"non-standard {c}"))
 
 
+@pytest.mark.slow
 def test_truncation_anywhere_is_rejected_or_recovers_a_true_prefix(good, tmp_path):
     path, recs = good
     data = path.read_bytes()

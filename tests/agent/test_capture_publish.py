@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import time
 
+import pytest
 
 from machdr.agent import config, publish
 from machdr.agent.cli import main
@@ -14,6 +15,8 @@ from machdr.shared import capturefile
 
 from tests.agent.caphelp import recording, write
 from tests.testkit import free_port
+
+pytestmark = pytest.mark.slow
 
 FAST = config.UploadSection(match_timeout_s=1.0, ack_timeout_s=3.0, attempts=2)
 

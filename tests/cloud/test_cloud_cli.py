@@ -10,6 +10,8 @@ import pytest
 
 from machdr.shared import machine
 
+pytestmark = pytest.mark.slow
+
 M = machine.load("mcu5x")
 KEYS = {"axis", "kind", "params", "stderr", "fit_error", "coherence_mean", "resonance_hz",
         "damping_ratio", "bw_hz", "warnings"}

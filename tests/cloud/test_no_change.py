@@ -26,6 +26,8 @@ from machdr.shared.recommendation import AuditReport, Recommendation
 from tests.cloud import tunekit
 from tests.testkit import free_port, running, wait_for
 
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def modelled(tmp_path_factory):

@@ -76,6 +76,7 @@ def _tune_in_process(data, axis, barrier, out):
     store.close()
 
 
+@pytest.mark.slow
 def test_two_cloud_processes_on_one_history_get_distinct_consecutive_seqs(modelled, tmp_path):
     from machdr.shared.recommendation import Recommendation
     data = tunekit.copy(modelled, tmp_path / "data")

@@ -76,6 +76,7 @@ def _bump(path, n):
     s.close()
 
 
+@pytest.mark.slow
 def test_two_processes_never_lose_an_update(tmp_path):
     path = tmp_path / "h.db"
     Store(path).close()

@@ -28,6 +28,8 @@ from machdr.shared import capturefile, machine
 from machdr.shared.errors import CaptureFileError
 from machdr.shared.messages import SIGNALS
 
+pytestmark = pytest.mark.slow
+
 M = machine.load("mcu5x")
 AXIS = "Y"
 

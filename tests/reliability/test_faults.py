@@ -24,6 +24,8 @@ import pytest
 
 from tests.testkit import agent_doc, cloud_doc, free_port, spawn, toml_text, wait_for
 
+pytestmark = pytest.mark.slow
+
 BIN = Path(sys.executable).parent
 MACHINES = Path(__file__).resolve().parents[2] / "shared" / "machines"
 

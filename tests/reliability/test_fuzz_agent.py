@@ -22,6 +22,7 @@ from tests.reliability import fuzz_payloads as fp
 from tests.reliability.fuzzkit import (TRACED, WARMUP, LoopThread, N, assert_bounded, fast_dir, measure,
                                        report, running, wait_until)
 
+pytestmark = pytest.mark.slow
 
 
 

@@ -33,6 +33,8 @@ from tests.reliability import fuzz_payloads as fp
 from tests.reliability.fuzzkit import WARMUP, N, assert_bounded, measure, report, running, wait_until
 from tests.testkit import free_port
 
+pytestmark = pytest.mark.slow
+
 MODELS = {"machdr.AgentStatus": AgentStatus, "machdr.AuditReport": AuditReport,
           "machdr.MonitorBlock": MonitorBlock, "machdr.CaptureManifest": CaptureManifest,
           "machdr.CaptureChunk": CaptureChunk, "machdr.Recommendation": Recommendation}

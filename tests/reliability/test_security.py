@@ -28,6 +28,8 @@ from machdr.shared.errors import MachdrError
 
 from tests.testkit import free_port
 
+pytestmark = pytest.mark.slow
+
 ROUTE_S = 0.4  # time for declarations and data to cross the router
 FLEET = {"upstream": [], "machine": ["m1", "m2"], "monitor": ["ops"], "router": ["site1"]}
 

@@ -22,7 +22,8 @@ from tests.testkit import free_port, wait_for
 
 BIN = Path(sys.executable).parent
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy" / "zenoh"
-pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed")
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed")]
 
 
 def _openssl(*args: str, cwd: Path) -> None:

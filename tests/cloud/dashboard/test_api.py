@@ -9,6 +9,8 @@ import pytest
 
 from tests.cloud.dashboard.dashsys import MAX_BODY, TOKEN
 
+pytestmark = pytest.mark.slow
+
 M = "/api/machines/mcu5x"
 AXES = ["X", "Y", "Z", "A", "C"]
 

@@ -11,9 +11,10 @@ import pytest
 from tests.cloud.dashboard.dashcdp import CHROMIUM, Browser
 from tests.cloud.dashboard.dashsys import TOKEN, wait_for
 
-pytestmark = pytest.mark.skipif(not CHROMIUM.exists(),
-                                reason="/usr/bin/chromium is not installed "
-                                       "(apt-get install -y chromium)")
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(not CHROMIUM.exists(),
+                                 reason="/usr/bin/chromium is not installed "
+                                        "(apt-get install -y chromium)")]
 AXES = ["X", "Y", "Z", "A", "C"]
 
 

@@ -12,6 +12,8 @@ import pytest
 
 from tests.cloud.dashboard.dashsys import BIN, Response, free_port, wait_for
 
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parents[3]
 
 

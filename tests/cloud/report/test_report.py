@@ -16,6 +16,8 @@ from machdr.cloud import plots
 from machdr.cloud.report import ReportError, circle_figures, write_report
 from machdr.cloud.store import Store
 
+pytestmark = pytest.mark.slow
+
 AXES = ["X", "Y", "Z", "A", "C"]
 PLANES = ["XY", "XZ", "YZ"]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

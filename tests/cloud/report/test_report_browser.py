@@ -13,9 +13,10 @@ import pytest
 from matplotlib import image as mpimg
 
 CHROMIUM = Path("/usr/bin/chromium")
-pytestmark = pytest.mark.skipif(not CHROMIUM.exists(),
-                                reason="/usr/bin/chromium is not installed "
-                                       "(apt-get install -y chromium)")
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(not CHROMIUM.exists(),
+                                 reason="/usr/bin/chromium is not installed "
+                                        "(apt-get install -y chromium)")]
 
 # Writes what the browser made of every <img> into the DOM once the page has loaded.
 PROBE = """<script>window.addEventListener('load', function () {

@@ -11,6 +11,8 @@ import typer
 from machdr.cloud import report
 from machdr.shared.clitools import main_of
 
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture
 def cli():

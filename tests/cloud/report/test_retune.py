@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import math
 
+import pytest
+
 from machdr.agent.policy import Policy, check
 from machdr.cloud.config import default
 from machdr.cloud.pipeline import Pipeline
@@ -18,6 +20,8 @@ from machdr.shared.gains import Gains
 from machdr.simulator.tnc640 import SimulatedTNC640
 
 from tests.cloud.report import rephistory
+
+pytestmark = pytest.mark.slow
 
 
 def test_the_retune_before_gains_are_the_applied_ones(tmp_path):
