@@ -114,7 +114,8 @@ def apply_cmd(rec_id: Annotated[str, typer.Argument(help="Id from `machdr-agent 
     emit_json(out) if json_ else typer.echo(f"{rec_id}: {out.get('status')} {out.get('reason', '')}")
 
 
-def rollback(to: Annotated[Optional[str], typer.Option("--to", help="Restore the gains from before this change id.")] = None,
+def rollback(to: Annotated[Optional[str], typer.Option(
+                 "--to", help="Restore the gains from before this change id.")] = None,
              config_: ConfigOpt = None, state_dir: StateOpt = None, json_: JsonOpt = False) -> None:
     """Undo the last applied recommendation (or one change with --to); read back, logged."""
     from . import control

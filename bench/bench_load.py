@@ -202,7 +202,8 @@ def analyse(results, recs, arr, side, smp, t0, windows, rc, rss_end, cloud) -> b
         if i == len(windows) - 1:   # the issue's target is every capture tuned; this is the
             # saturation finding: where one cloud process starts dropping monitoring
             frac = st["lost_by_count"] / max(sched, 1)
-            print(f"      saturation: one cloud process {'keeps up' if frac == 0 else f'drops {frac:.0%} of the monitoring'} "
+            verdict = "keeps up" if frac == 0 else f"drops {frac:.0%} of the monitoring"
+            print(f"      saturation: one cloud process {verdict} "
                   "while it ingests and tunes (docs/performance.md: next steps)")
     rss = [r[1] for r in smp.rows]
     anon = [r[2] for r in smp.rows]

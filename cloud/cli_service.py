@@ -14,7 +14,7 @@ from machdr.shared.clitools import emit_json, number_option
 from machdr.shared.errors import ConfigError, MachdrError
 
 ConfigOpt = Annotated[Optional[Path], typer.Option("--config", "-c", help="cloud.toml.")]
-ConnectOpt = Annotated[list[str], typer.Option("--connect", help="Router endpoint (repeatable).")]
+ConnectOpt = Annotated[Optional[list[str]], typer.Option("--connect", help="Router endpoint (repeatable).")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON document.")]
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 
@@ -25,8 +25,10 @@ def _cfg(path: Path | None):
 
 
 def run(config_: ConfigOpt = None,
-        listen: Annotated[Optional[list[str]], typer.Option("--listen", help="Host the router on this endpoint (repeatable).")] = None,
-        connect: Annotated[Optional[list[str]], typer.Option("--connect", help="Join an existing router instead.")] = None,
+        listen: Annotated[Optional[list[str]],
+                          typer.Option("--listen", help="Host the router on this endpoint (repeatable).")] = None,
+        connect: Annotated[Optional[list[str]],
+                           typer.Option("--connect", help="Join an existing router instead.")] = None,
         data_dir: Annotated[Optional[Path], typer.Option("--data-dir", help="Overrides [cloud] data_dir.")] = None,
         log_level: Annotated[Optional[str], typer.Option("--log-level")] = None) -> None:
     """Run the cloud daemon until SIGTERM: ingest, identify, tune, recommend, keep history."""
@@ -48,15 +50,18 @@ def run(config_: ConfigOpt = None,
     raise SystemExit(d.run())
 
 
-def _session(connect: list[str]):
+def _session(connect: list[str] | None):
     from machdr.shared import zconf
     return zconf.session("client", connect=connect or [DEFAULT_ROUTER], connect_timeout_ms=5000)
 
 
 def monitor(machine: Annotated[Optional[str], typer.Option("--machine", help="Only this machine id.")] = None,
-            connect: ConnectOpt = [],
-            duration_s: Annotated[Optional[float], number_option("--duration-s", min=0.1, help="Stop after this long (default: until Ctrl-C).")] = None,
-            json_: Annotated[bool, typer.Option("--json", help="Print one JSON snapshot at the end (implies --duration-s 3 if not given).")] = False) -> None:
+            connect: ConnectOpt = None,
+            duration_s: Annotated[Optional[float], number_option(
+                "--duration-s", min=0.1, help="Stop after this long (default: until Ctrl-C).")] = None,
+            json_: Annotated[bool, typer.Option(
+                "--json", help="Print one JSON snapshot at the end (implies --duration-s 3 if not given).")] = False,
+            ) -> None:
     """Live view of every machine seen: alive, following error, current, gains, captures, tuning."""
     from .monitor import Fleet, render
     if json_ and duration_s is None:
@@ -85,8 +90,9 @@ def monitor(machine: Annotated[Optional[str], typer.Option("--machine", help="On
 
 
 def history(machine_id: Annotated[str, typer.Argument(help="Machine id, e.g. mcu5x.")],
-            connect: ConnectOpt = [],
-            data_dir: Annotated[Optional[Path], typer.Option("--data-dir", help="Read the history database here instead of asking the cloud.")] = None,
+            connect: ConnectOpt = None,
+            data_dir: Annotated[Optional[Path], typer.Option(
+                "--data-dir", help="Read the history database here instead of asking the cloud.")] = None,
             json_: JsonOpt = False) -> None:
     """Tuning history of one machine: captures, models, recommendations, applied changes."""
     from machdr.shared import topics

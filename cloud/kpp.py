@@ -128,7 +128,8 @@ class GridMetrics:
 def grid_metrics(L: np.ndarray, T: np.ndarray, w: np.ndarray, dc=None) -> GridMetrics:
     """GM (largest |L| at a -180° crossing), PM (smallest at a 0 dB crossing), peak |T|
     (parabola through the grid maximum in log ω) and first -3 dB point of |T| re ``dc`` (the
-    closed loop near ω = 0, as margins.bandwidth; default: its first grid value). Transcendental functions are evaluated only at the crossing segments."""
+    closed loop near ω = 0, as margins.bandwidth; default: its first grid value). Transcendental
+    functions are evaluated only at the crossing segments."""
     shape = L.shape[:-1]
     rows, mag = _phase_cross(L)
     with np.errstate(all="ignore"):

@@ -110,7 +110,7 @@ def de(cost: Cost, lo, hi, *, population: int = 30, generations: int = 200, seed
     c = _eval(cost, x)
     evals, since, gen = n, 0, 0
     best = float(np.min(c))
-    for gen in range(1, generations + 1):
+    for gen in range(1, generations + 1):  # noqa: B007 (gen, after the loop, is the count run)
         idx = np.argsort(rng.random((n, n)), axis=1)
         idx = np.array([row[row != i][:3] for i, row in enumerate(idx)])
         mutant = x[idx[:, 0]] + f * (x[idx[:, 1]] - x[idx[:, 2]])

@@ -195,6 +195,13 @@ def _axis_html(part: AxisPart) -> str:
     return "\n".join(out)
 
 
+def _change(tuned: dict, gain: str) -> str:
+    """``before → after`` of one gain of a tuned axis ("–" if the axis was not tuned)."""
+    if not tuned:
+        return "–"
+    return f"{_n(tuned['before'][gain], '.5g')} → {_n(tuned['after'][gain], '.5g')}"
+
+
 def _summary(parts: list[AxisPart]) -> str:
     rows = []
     for p in parts:
@@ -202,12 +209,10 @@ def _summary(parts: list[AxisPart]) -> str:
         t = p.tuned or {}
         bw0 = _pred(t.get("predicted_before"), "position", "bw_hz", ".2f") if t else "–"
         bw1 = _pred(t.get("predicted"), "position", "bw_hz", ".2f") if t else "–"
-        gain = lambda k: (f"{_n(t['before'][k], '.5g')} → {_n(t['after'][k], '.5g')}"  # noqa: E731
-                          if t else "–")
         rows.append([f'<a href="#axis-{esc(p.axis)}">{esc(p.axis)}</a>', esc(p.kind),
                      "identified" if p.model else "no model",
                      _n(md.get("fit_error"), ".4f"), _n(md.get("coherence_mean"), ".3f"),
-                     _n(md.get("resonance_hz"), ".1f"), gain("kpp"), gain("kvp"), gain("kvi"),
+                     _n(md.get("resonance_hz"), ".1f"), _change(t, "kpp"), _change(t, "kvp"), _change(t, "kvi"),
                      f"{bw0} → {bw1}", str(len(md.get("warnings") or []))])
     head = ["axis", "kind", "state", "fit error", "γ² mean", "f_res [Hz]", "Kpp [1/s]",
             "Kvp [A·s/rad]", "Kvi [A/rad]", "BW pos [Hz]", "warnings"]

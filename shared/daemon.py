@@ -65,7 +65,7 @@ class Daemon:
             log.info("%s: running", self.name)
             await self._stop.wait()
         except Exception as exc:  # a component that cannot start stops the daemon, cleanly
-            log.error("%s: %s", self.name, getattr(exc, "oneline", lambda: str(exc))())
+            log.error("%s: %s", self.name, exc.oneline() if hasattr(exc, "oneline") else exc)
             code = 1
         finally:
             for t in self._tasks:

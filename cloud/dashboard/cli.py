@@ -15,11 +15,16 @@ import typer
 from machdr.shared.errors import ConfigError
 
 
-def dashboard(config_: Annotated[Optional[Path], typer.Option("--config", "-c", help="cloud.toml ([http], [cloud] data_dir, machines).")] = None,
-              data_dir: Annotated[Optional[Path], typer.Option("--data-dir", help="The cloud's data folder (history.db); overrides [cloud] data_dir.")] = None,
-              connect: Annotated[Optional[list[str]], typer.Option("--connect", help="Router endpoint for live updates and actions (repeatable).")] = None,
-              host: Annotated[Optional[str], typer.Option("--host", help="Overrides [http] host (default 127.0.0.1).")] = None,
-              port: Annotated[Optional[int], typer.Option("--port", min=1, max=65535, help="Overrides [http] port.")] = None,
+def dashboard(config_: Annotated[Optional[Path], typer.Option(
+                  "--config", "-c", help="cloud.toml ([http], [cloud] data_dir, machines).")] = None,
+              data_dir: Annotated[Optional[Path], typer.Option(
+                  "--data-dir", help="The cloud's data folder (history.db); overrides [cloud] data_dir.")] = None,
+              connect: Annotated[Optional[list[str]], typer.Option(
+                  "--connect", help="Router endpoint for live updates and actions (repeatable).")] = None,
+              host: Annotated[Optional[str], typer.Option(
+                  "--host", help="Overrides [http] host (default 127.0.0.1).")] = None,
+              port: Annotated[Optional[int], typer.Option(
+                  "--port", min=1, max=65535, help="Overrides [http] port.")] = None,
               log_level: Annotated[Optional[str], typer.Option("--log-level")] = None) -> None:
     """Serve the web dashboard until SIGTERM (read-only unless [http] token is set)."""
     from machdr.cloud import config as cconf
