@@ -21,7 +21,7 @@ def test_demo_runs_the_whole_flow_and_leaves_everything_in_one_folder(tmp_path):
     assert s["exit_codes"] == {"agent": 0, "cloud": 0}          # every process stopped cleanly
     assert set(s["axes"]) == {"X", "Y", "Z", "A", "C"}
     bw = s["groups"][0]["bw_hz"]
-    for a, v in s["axes"].items():
+    for v in s["axes"].values():
         assert v["identified"]["jm"] > 0
         assert abs(v["predicted"]["position"]["bw_hz"] - bw) / bw < 0.02   # synchronised
         assert v["after"] != v["before"]                                   # applied on the machine

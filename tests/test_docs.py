@@ -62,7 +62,7 @@ def _synopsis(line: str) -> bool:
     return any(t in line for t in ("[", "|", "..."))
 
 
-@pytest.mark.parametrize("doc,line", LINES, ids=[f"{d}:{l[:60]}" for d, l in LINES])
+@pytest.mark.parametrize("doc,line", LINES, ids=[f"{d}:{ln[:60]}" for d, ln in LINES])
 def test_command_line_parses(doc, line):
     args = _concrete(line) if not _synopsis(line) else line.split()
     cmd = typer.main.get_command(_apps()[args[0]])
@@ -77,8 +77,8 @@ def test_command_line_parses(doc, line):
     sub.make_context(args[1], args[2:], parent=ctx, resilient_parsing=False)
 
 
-RUNNABLE = [l for _, l in LINES if l.startswith(("machdr-sim margins", "machdr-sim frf",
-                                                  "machdr-sim circle", "machdr-cloud tune"))]
+RUNNABLE = [ln for _, ln in LINES if ln.startswith(("machdr-sim margins", "machdr-sim frf",
+                                                     "machdr-sim circle", "machdr-cloud tune"))]
 
 
 @pytest.mark.slow

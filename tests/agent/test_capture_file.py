@@ -49,7 +49,7 @@ def test_mcap_library_reads_it_with_json_schemas(good):
         assert summary.chunk_indexes and all(ci.compression == "zstd"
                                              for ci in summary.chunk_indexes)
         n = 0
-        for schema, channel, msg in reader.iter_messages(topics=["/axis/Y/velocity/series"]):
+        for schema, _channel, msg in reader.iter_messages(topics=["/axis/Y/velocity/series"]):
             blk = SeriesBlock.model_validate_json(msg.data)
             assert json.loads(schema.data)["title"] == "machdr.SeriesBlock"
             assert len(blk.command) <= 1000

@@ -76,7 +76,8 @@ def test_every_other_axis_streams_during_a_capture(tmp_path, zenoh_router, zenoh
         gaps = [(a1 - b0, round(b0 - c0, 2)) for (_, b0), (a1, _) in zip(span, span[1:])]
         assert max(gaps)[0] < 0.5, f"{ax}: monitoring gap (s, at) {max(gaps)} during the capture of X"
         covered = sum(min(b, c1) - max(a, c0) for a, b in span if b > c0 and a < c1)
-        assert covered > 0.8 * (c1 - c0), f"{ax}: {covered:.2f} s of {c1 - c0:.2f} s covered {[g for g in gaps if g[0] > 0.02]}"
+        assert covered > 0.8 * (c1 - c0), \
+            f"{ax}: {covered:.2f} s of {c1 - c0:.2f} s covered {[g for g in gaps if g[0] > 0.02]}"
         inside = [b for b in bs if c0 < b.t0_s < c1]
         assert inside and all(b.state != "exciting" and b.activity == "" for b in inside)
 

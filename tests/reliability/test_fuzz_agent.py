@@ -133,7 +133,7 @@ def _envelopes(rig: AgentRig, n: int, seed: int) -> list[tuple[str, bytes]]:
         elif kind in ("expired", "future"):
             payload = json.dumps(fp.recommendation_doc(seq=3 * 10**6 + i)).encode()
             shift = -7200 if kind == "expired" else 7200
-            out.append((kind, rig.signed(payload, ttl_s=60, clock=lambda: time.time() + shift)))
+            out.append((kind, rig.signed(payload, ttl_s=60, clock=lambda shift=shift: time.time() + shift)))
         elif kind == "other_machine":
             payload = json.dumps(fp.recommendation_doc(seq=4 * 10**6 + i, machine_id="m2")).encode()
             out.append((kind, rig.signed(payload)))
@@ -447,9 +447,10 @@ def test_a_malformed_ack_does_not_clear_the_outbox(agent_rig, zenoh_client):
 
 def test_agent_queryables_answer_every_malformed_request_once(agent_rig, zenoh_client):
     """The agent's remote requests (``machdr/<m>/agent/<op>``, the control handlers over Zenoh):
-    >= 10,000 malformed request payloads (the control-socket corpus without its deep nesting) spread over its ops, 250 in flight; each gets exactly one
-    reply (an error, or ``ok: false`` with a reason, or a read-only answer for pending/status),
-    nothing is captured, audited or written."""
+    >= 10,000 malformed request payloads (the control-socket corpus without its deep nesting)
+    spread over its ops, 250 in flight; each gets exactly one reply (an error, or ``ok: false``
+    with a reason, or a read-only answer for pending/status), nothing is captured, audited or
+    written."""
     rig = agent_rig
     s = zenoh_client()
     time.sleep(0.3)

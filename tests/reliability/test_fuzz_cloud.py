@@ -1,7 +1,8 @@
-"""Bad input refused, the cloud (the agent: test_fuzz_agent.py): every subscriber and queryable of the cloud and the agent gets >= 10,000
-generated malformed payloads over real Zenoh sessions (or, for the agent's recommendation handler
-and control socket, through their real entry points) and must not crash, must log (or reply) a
-reason for each refusal, must change nothing, and must not grow in memory.
+"""Bad input refused, the cloud (the agent: test_fuzz_agent.py): every subscriber and queryable
+of the cloud and the agent gets >= 10,000 generated malformed payloads over real Zenoh sessions
+(or, for the agent's recommendation handler and control socket, through their real entry points)
+and must not crash, must log (or reply) a reason for each refusal, must change nothing, and must
+not grow in memory.
 
 Payloads come from ``fuzz_payloads.py`` (seeded: a failure is reproducible from its seed); the
 recommendation handler also gets hypothesis-generated perturbations of a valid recommendation.

@@ -54,13 +54,23 @@ data_dir = "cloud-data"
 [zenoh]
 listen = []
 role_file = "{DEPLOY / 'router.json5'}"
-role_values = {{ LISTEN_HOST = "127.0.0.1", LISTEN_PORT = "{port}", CA_CERT = "{pki}/ca.pem", ROUTER_CERT = "{pki}/router-cloud.pem", ROUTER_KEY = "{pki}/router-cloud.key" }}
 role_each = {{ machine = ["mcu5x"], monitor = [], router = [], upstream = [] }}
+[zenoh.role_values]
+LISTEN_HOST = "127.0.0.1"
+LISTEN_PORT = "{port}"
+CA_CERT = "{pki}/ca.pem"
+ROUTER_CERT = "{pki}/router-cloud.pem"
+ROUTER_KEY = "{pki}/router-cloud.key"
 """)
     (tmp_path / "agent.toml").write_text(f"""
 [zenoh]
 role_file = "{DEPLOY / 'agent.json5'}"
-role_values = {{ ROUTER_HOST = "localhost", ROUTER_PORT = "{port}", CA_CERT = "{pki}/ca.pem", AGENT_CERT = "{pki}/agent-mcu5x.pem", AGENT_KEY = "{pki}/agent-mcu5x.key" }}
+[zenoh.role_values]
+ROUTER_HOST = "localhost"
+ROUTER_PORT = "{port}"
+CA_CERT = "{pki}/ca.pem"
+AGENT_CERT = "{pki}/agent-mcu5x.pem"
+AGENT_KEY = "{pki}/agent-mcu5x.key"
 [daemon]
 state_dir = "state"
 policy = "auto"

@@ -138,7 +138,8 @@ class Page:
         r = self.send("Runtime.evaluate", {"expression": expr, "returnByValue": True,
                                            "awaitPromise": True}, timeout_s)
         if "exceptionDetails" in r:
-            raise CDPError(f"{expr[:80]}: {r['exceptionDetails'].get('exception', {}).get('description') or r['exceptionDetails']}")
+            details = r["exceptionDetails"]
+            raise CDPError(f"{expr[:80]}: {details.get('exception', {}).get('description') or details}")
         return r.get("result", {}).get("value")
 
     def wait(self, expr: str, timeout_s: float, what: str, every_s: float = 0.1):
