@@ -13,7 +13,7 @@ from machdr.shared import capturefile
 from machdr.shared.errors import CaptureFileError
 from machdr.shared.messages import SIGNALS, SeriesBlock
 
-from caphelp import recording, write
+from tests.agent.caphelp import recording, write
 
 
 @pytest.fixture
@@ -49,7 +49,7 @@ def test_mcap_library_reads_it_with_json_schemas(good):
         assert summary.chunk_indexes and all(ci.compression == "zstd"
                                              for ci in summary.chunk_indexes)
         n = 0
-        for schema, channel, msg in reader.iter_messages(topics=["/axis/Y/velocity/series"]):
+        for schema, _channel, msg in reader.iter_messages(topics=["/axis/Y/velocity/series"]):
             blk = SeriesBlock.model_validate_json(msg.data)
             assert json.loads(schema.data)["title"] == "machdr.SeriesBlock"
             assert len(blk.command) <= 1000
@@ -78,6 +78,7 @@ def test_nan_survives_and_json_stays_standard(tmp_path):
             json.loads(msg.data, parse_constant=lambda c: pytest.fail(f"non-standard {c}"))
 
 
+@pytest.mark.slow
 def test_truncation_anywhere_is_rejected_or_recovers_a_true_prefix(good, tmp_path):
     path, recs = good
     data = path.read_bytes()
@@ -154,7 +155,7 @@ def test_error_is_one_line_with_a_hint(good, tmp_path):
 
 def test_unfinished_writer_leaves_part_file_only(tmp_path):
     from machdr.shared.capturefile import CaptureWriter
-    from caphelp import meta, block_slices
+    from tests.agent.caphelp import meta, block_slices
     w = CaptureWriter(tmp_path / "c.mcap", meta(loops=["velocity"]))
     for b in block_slices(recording("velocity", 3000), 1000):
         w.add_block(b)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import time
 
+import pytest
 
 from machdr.agent import config, publish
 from machdr.agent.cli import main
@@ -12,8 +13,10 @@ from machdr.agent.spool import Spool, SpoolEntry, manifest_for
 from machdr.cloud.ingest import DirStore, Ingest
 from machdr.shared import capturefile
 
-from caphelp import recording, write
-from testkit import free_port
+from tests.agent.caphelp import recording, write
+from tests.testkit import free_port
+
+pytestmark = pytest.mark.slow
 
 FAST = config.UploadSection(match_timeout_s=1.0, ack_timeout_s=3.0, attempts=2)
 

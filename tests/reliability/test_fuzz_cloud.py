@@ -1,7 +1,8 @@
-"""Bad input refused, the cloud (the agent: test_fuzz_agent.py): every subscriber and queryable of the cloud and the agent gets >= 10,000
-generated malformed payloads over real Zenoh sessions (or, for the agent's recommendation handler
-and control socket, through their real entry points) and must not crash, must log (or reply) a
-reason for each refusal, must change nothing, and must not grow in memory.
+"""Bad input refused, the cloud (the agent: test_fuzz_agent.py): every subscriber and queryable
+of the cloud and the agent gets >= 10,000 generated malformed payloads over real Zenoh sessions
+(or, for the agent's recommendation handler and control socket, through their real entry points)
+and must not crash, must log (or reply) a reason for each refusal, must change nothing, and must
+not grow in memory.
 
 Payloads come from ``fuzz_payloads.py`` (seeded: a failure is reproducible from its seed); the
 recommendation handler also gets hypothesis-generated perturbations of a valid recommendation.
@@ -19,23 +20,21 @@ from __future__ import annotations
 
 import json
 import random
-import sys
 import time
 from collections import Counter
-from pathlib import Path
 
 import pytest
 import zenoh
 
-sys.path.insert(0, str(Path(__file__).parent))
-import fuzz_payloads as fp  # noqa: E402
+from machdr.shared import topics, zconf
+from machdr.shared.messages import CaptureChunk, CaptureManifest, MessageError
+from machdr.shared.recommendation import AgentStatus, AuditReport, MonitorBlock, Recommendation
 
-from machdr.shared import topics, zconf  # noqa: E402
-from machdr.shared.messages import CaptureChunk, CaptureManifest, MessageError  # noqa: E402
-from machdr.shared.recommendation import (AgentStatus, AuditReport, MonitorBlock,  # noqa: E402
-                                          Recommendation)
-from fuzzkit import WARMUP, N, assert_bounded, measure, report, running, wait_until  # noqa: E402
-from testkit import free_port  # noqa: E402
+from tests.reliability import fuzz_payloads as fp
+from tests.reliability.fuzzkit import WARMUP, N, assert_bounded, measure, report, running, wait_until
+from tests.testkit import free_port
+
+pytestmark = pytest.mark.slow
 
 MODELS = {"machdr.AgentStatus": AgentStatus, "machdr.AuditReport": AuditReport,
           "machdr.MonitorBlock": MonitorBlock, "machdr.CaptureManifest": CaptureManifest,

@@ -9,9 +9,12 @@ import sys
 from pathlib import Path
 
 import pytest
-from dashsys import BIN, Response, free_port, wait_for
 
-ROOT = Path(__file__).resolve().parents[2]
+from tests.cloud.dashboard.dashsys import BIN, Response, free_port, wait_for
+
+pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def _cmd() -> list[str]:
