@@ -13,6 +13,7 @@ import zenoh.ext as zx
 from machdr.shared import topics
 from machdr.shared.daemon import Daemon, undeclare
 from machdr.shared.errors import MachdrError
+from machdr.shared.files import write_atomic
 from machdr.shared.messages import MessageError
 from machdr.shared.recommendation import Recommendation
 
@@ -99,9 +100,7 @@ class Recommendations:
         """The newest seq taken, and the digests of the last messages handled (the cloud's
         publisher cache re-sends its last one to every agent that (re)connects)."""
         handled = (self._seen()["handled"] + [digest])[-HANDLED_KEPT:]
-        tmp = self._seen_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"seq": seq, "handled": handled}))
-        tmp.replace(self._seen_path)
+        write_atomic(self._seen_path, json.dumps({"seq": seq, "handled": handled}).encode())
 
     async def handle(self, data: bytes, key: str) -> dict:
         async with self._one:
@@ -142,7 +141,7 @@ class Recommendations:
             log.warning("recommendation %s refused: %s", rec.rec_id, why)
             return {"status": "refused", "reason": why}
         if a.policy.mode == "manual":
-            (a.pending_dir / f"{rec.rec_id}.json").write_bytes(rec.to_bytes())
+            write_atomic(a.pending_dir / f"{rec.rec_id}.json", rec.to_bytes())
             a.record("pending", rec_id=rec.rec_id, reason="manual policy: `machdr-agent apply "
                      f"{rec.rec_id}` to apply")
             self.presence.publish()

@@ -19,6 +19,7 @@ from pathlib import Path
 
 from machdr.shared import capturefile
 from machdr.shared.errors import CaptureFileError
+from machdr.shared.files import write_atomic
 from machdr.shared.messages import CaptureAck, CaptureManifest, MessageError
 
 log = logging.getLogger("machdr.agent.spool")
@@ -46,15 +47,6 @@ def manifest_for(path: str | Path, chunk_size: int = 1 << 20) -> CaptureManifest
                            aborted=cap.meta.aborted, meta=cap.meta)
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 class Spool:
     def __init__(self, root: str | Path, chunk_size: int = 1 << 20):
         self.root = Path(root)
@@ -79,7 +71,7 @@ class Spool:
         if capturefile.sha256_file(dst) != man.sha256:
             raise CaptureFileError(f"{dst}: spooled copy differs from {src}",
                                    hint="remove the stale spool entry and spool again")
-        _atomic_write(self.pending_dir / f"{man.capture_id}.json", man.to_bytes())
+        write_atomic(self.pending_dir / f"{man.capture_id}.json", man.to_bytes())
         return SpoolEntry(man, dst)
 
     def pending(self) -> list[SpoolEntry]:
@@ -93,7 +85,7 @@ class Spool:
                 else:
                     log.warning("adopting spooled capture %s without manifest", mcap.name)
                     man = manifest_for(mcap, self.chunk_size)
-                    _atomic_write(js, man.to_bytes())
+                    write_atomic(js, man.to_bytes())
             except (CaptureFileError, MessageError, OSError) as exc:
                 log.error("spool entry %s is unusable, moving it to rejected/: %s", mcap.name, exc)
                 self._move_rejected(mcap.stem, f"unusable in spool: {exc}")

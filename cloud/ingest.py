@@ -18,7 +18,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
 import queue
 import tempfile
 import threading
@@ -31,6 +30,7 @@ import zenoh
 
 from machdr.shared import capturefile, topics
 from machdr.shared.errors import CaptureFileError, MachdrError
+from machdr.shared.files import write_atomic
 from machdr.shared.messages import CaptureAck, CaptureChunk, CaptureManifest, MessageError
 
 log = logging.getLogger("machdr.cloud.ingest")
@@ -81,12 +81,7 @@ class DirStore:
         rel = Path(manifest.machine_id) / manifest.axis / f"{manifest.capture_id}.mcap"
         dst = self.root / rel
         dst.parent.mkdir(parents=True, exist_ok=True)
-        tmp = dst.with_name(dst.name + ".tmp")
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, dst)
+        write_atomic(dst, data)
         row = StoredCapture(capture_id=manifest.capture_id, sha256=manifest.sha256,
                             machine_id=manifest.machine_id, axis=manifest.axis, path=str(rel),
                             size_bytes=len(data), aborted=manifest.aborted,
@@ -94,10 +89,8 @@ class DirStore:
                             stored_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
         with self._lock:
             self._index[row.capture_id] = row.__dict__
-            text = json.dumps(self._index, indent=1, sort_keys=True)
-            itmp = self._index_path.with_name("index.json.tmp")
-            itmp.write_text(text, "utf-8")
-            os.replace(itmp, self._index_path)
+            write_atomic(self._index_path,
+                         json.dumps(self._index, indent=1, sort_keys=True).encode("utf-8"))
         return row
 
 

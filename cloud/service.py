@@ -21,6 +21,7 @@ import zenoh.ext as zx
 
 from machdr.shared import topics
 from machdr.shared.daemon import Daemon, ZenohComponent, undeclare
+from machdr.shared.files import write_atomic
 from machdr.shared.messages import CaptureManifest, MessageError
 from machdr.shared.recommendation import AgentStatus, AuditReport, MonitorBlock, Recommendation
 
@@ -56,21 +57,14 @@ class SqlCaptureStore:
         return [self._row(c) for m in self.store.machines() for c in self.store.captures(m["machine_id"])]
 
     def put(self, manifest: CaptureManifest, data: bytes) -> StoredCapture:
-        import os
         rel = Path("captures") / manifest.machine_id / manifest.axis / f"{manifest.capture_id}.mcap"
         dst = self.data_dir / rel
         dst.parent.mkdir(parents=True, exist_ok=True)
-        tmp = dst.with_name(dst.name + ".tmp")
-        try:
-            with open(tmp, "wb") as f:   # file first, then the row: a crash leaves no row without file
-                f.write(data)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, dst)
+        try:   # file first, then the row: a crash leaves no row without file
+            write_atomic(dst, data)
         except OSError as exc:
-            # A full or read-only data dir: leave no half-written .tmp behind (it would also keep
-            # the space), and say so in one line; ingest does not ack, so the agent re-sends.
-            tmp.unlink(missing_ok=True)
+            # A full or read-only data dir (write_atomic leaves no half-written file to keep the
+            # space): say so in one line; ingest does not ack, so the agent re-sends.
             raise StoreError(f"cannot store capture {manifest.capture_id} under {self.data_dir}: "
                              f"{exc.strerror or exc}") from None
         self.store.seen(manifest.machine_id, alive=True)

@@ -31,6 +31,7 @@ from mcap.writer import CompressionType, Writer
 
 from .driver import Recording
 from .errors import CaptureFileError
+from .files import fsync_dir
 from .gains import Gains
 from .messages import (SIGNALS, CaptureEnd, CaptureMeta, LoopEnd, MessageError, PlotSample,
                        SeriesBlock)
@@ -204,7 +205,7 @@ class CaptureWriter:
         os.fsync(self._f.fileno())
         self._f.close()
         os.replace(self.part, self.path)
-        _fsync_dir(self.path.parent)
+        fsync_dir(self.path.parent)
         self.finished = True
         return self.path
 
@@ -218,19 +219,6 @@ class CaptureWriter:
 def time_ns() -> int:
     import time
     return time.time_ns()
-
-
-def _fsync_dir(d: Path) -> None:
-    try:
-        fd = os.open(d, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 # --- reading ---------------------------------------------------------------------------------

@@ -25,7 +25,6 @@ import binascii
 import hashlib
 import json
 import logging
-import os
 import secrets
 import threading
 import time
@@ -39,6 +38,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey,
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from .errors import MachdrError
+from .files import write_atomic
 from .messages import Ident
 
 log = logging.getLogger("machdr.signing")
@@ -118,38 +118,18 @@ def key_id(public_key: Ed25519PublicKey) -> str:
     return "ed25519-" + hashlib.sha256(raw).hexdigest()[:16]
 
 
-def _write_atomic(path: Path, data: bytes, mode: int) -> None:
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    dfd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dfd)
-    finally:
-        os.close(dfd)
-
-
 def save_private_key(key: Ed25519PrivateKey, path: str | Path, password: bytes | None = None) -> None:
     """Write the private key as PKCS#8 PEM (encrypted if ``password``), mode 0600."""
     enc = (serialization.BestAvailableEncryption(password) if password
            else serialization.NoEncryption())
     pem = key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, enc)
-    _write_atomic(Path(path), pem, 0o600)
+    write_atomic(path, pem, mode=0o600)
 
 
 def save_public_key(key: Ed25519PublicKey | Ed25519PrivateKey, path: str | Path) -> None:
     pub = key.public_key() if isinstance(key, Ed25519PrivateKey) else key
     pem = pub.public_bytes(serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo)
-    _write_atomic(Path(path), pem, 0o644)
+    write_atomic(path, pem, mode=0o644)
 
 
 def _read(path: str | Path, what: str) -> bytes:
@@ -259,7 +239,7 @@ class Verifier:
             return
         data = json.dumps({"version": 1, "last_seq": self._last_seq, "nonces": self._nonces},
                           sort_keys=True).encode()
-        _write_atomic(self.state_path, data, 0o600)
+        write_atomic(self.state_path, data, mode=0o600)
 
     def last_seq(self, machine_id: str) -> int | None:
         return self._last_seq.get(machine_id)

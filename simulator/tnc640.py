@@ -5,7 +5,6 @@ from __future__ import annotations
 import copy
 import json
 import math
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -14,6 +13,7 @@ import numpy as np
 
 from machdr.shared.driver import AxisState, BlockCheck, Loop, Recording
 from machdr.shared.errors import DriverError, SafetyAbort
+from machdr.shared.files import write_atomic
 from machdr.shared import gains as gainset
 from machdr.shared.gains import Gains
 from machdr.shared.machine import Axis, Machine
@@ -110,12 +110,8 @@ class SimulatedTNC640:
         gains = {n: a.gains.model_dump() for n, a in self._axes.items()}
         gains.update({n: g.model_dump() for n, g in override.items()})
         self.memory_file.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.memory_file.with_name(self.memory_file.name + ".tmp")
-        with open(tmp, "w") as f:
-            json.dump({"machine": self.machine.id, "gains": gains}, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.memory_file)
+        write_atomic(self.memory_file,
+                     json.dumps({"machine": self.machine.id, "gains": gains}).encode())
 
     def _make_axis(self, index: int, name: str, axis: Axis, realism: bool,
                    seed: int | None) -> _AxisSim:
