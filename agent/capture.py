@@ -27,7 +27,7 @@ from machdr.shared import model
 from machdr.shared.capturefile import CaptureWriter, _software_version
 from machdr.shared.chirp import Chirp, log_chirp
 from machdr.shared.driver import Driver, Recording
-from machdr.shared.errors import ConfigError, DriverError, MachdrError
+from machdr.shared.errors import ConfigError, DriverError, MachdrError, describe
 from machdr.shared.gains import Gains
 from machdr.shared.machine import Axis, Machine
 from machdr.shared.messages import SIGNALS, CaptureMeta, Excitation, Prediction
@@ -321,8 +321,7 @@ def _excite(driver: Driver, plan: Plan, lp: LoopPlan, writer: CaptureWriter,
         writer.end_loop(lp.loop, True, "interrupted by the user (Ctrl-C)")
         raise
     except Exception as exc:
-        why = exc.oneline() if isinstance(exc, MachdrError) else f"{type(exc).__name__}: {exc}"
-        writer.end_loop(lp.loop, True, f"driver error: {why}")
+        writer.end_loop(lp.loop, True, f"driver error: {describe(exc)}")
         raise
     done = writer.samples(lp.loop)
     if len(rec) > done:  # samples the driver did not pass to check (e.g. a block that tripped)

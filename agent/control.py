@@ -14,7 +14,7 @@ import socket
 from pathlib import Path
 from typing import Any, Awaitable, Callable
 
-from machdr.shared.errors import MachdrError
+from machdr.shared.errors import MachdrError, describe
 
 Handler = Callable[[dict], Awaitable[dict]]
 MAX_REQUEST = 1 << 20
@@ -55,7 +55,7 @@ class ControlServer:
                 return
             reply = await self._handle(line)
         except Exception as exc:  # never let a bad client take the daemon down
-            reply = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
+            reply = {"ok": False, "error": describe(exc)}
         try:
             writer.write(json.dumps(reply, default=str).encode() + b"\n")
             await writer.drain()

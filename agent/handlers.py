@@ -11,7 +11,7 @@ import zenoh
 
 from machdr.shared import topics
 from machdr.shared.daemon import Daemon, undeclare
-from machdr.shared.errors import ConfigError, MachdrError
+from machdr.shared.errors import ConfigError, MachdrError, describe
 from machdr.shared.gains import Gains
 
 from . import apply as ap
@@ -190,7 +190,7 @@ class RemoteRequests:
                 reply = fut.result(timeout=600)
                 q.reply(q.key_expr, json.dumps(reply, default=str).encode(), encoding=JSON)
             except Exception as exc:
-                q.reply_err(f"{type(exc).__name__}: {exc}".encode())
+                q.reply_err(describe(exc).encode())
         return cb
 
     async def _answer(self, op: str, req: dict) -> dict:

@@ -29,7 +29,7 @@ from typing import Protocol
 import zenoh
 
 from machdr.shared import capturefile, topics
-from machdr.shared.errors import CaptureFileError, MachdrError
+from machdr.shared.errors import CaptureFileError, MachdrError, describe
 from machdr.shared.files import write_atomic
 from machdr.shared.messages import CaptureAck, CaptureChunk, CaptureManifest, MessageError
 
@@ -284,7 +284,7 @@ class Ingest:
             # The store cannot write now (disk full, read-only): one line, no ack, so the agent
             # keeps the capture spooled and sends it again; a traceback per re-send says nothing.
             log.error("capture %s not stored, not acknowledged (the agent re-sends it): %s",
-                      man.capture_id, getattr(exc, "oneline", lambda: str(exc))())
+                      man.capture_id, describe(exc))
             return
         self._ack(asm, "stored", "", row.path)
 

@@ -21,6 +21,7 @@ import zenoh.ext as zx
 
 from machdr.shared import topics
 from machdr.shared.daemon import Daemon, ZenohComponent, undeclare
+from machdr.shared.errors import describe
 from machdr.shared.files import write_atomic
 from machdr.shared.messages import CaptureManifest, MessageError
 from machdr.shared.recommendation import AgentStatus, AuditReport, MonitorBlock, Recommendation
@@ -135,7 +136,7 @@ class Work:
             try:
                 machine = self.pipeline.machine(mid)
             except Exception as exc:   # an unknown or broken machine file: say so, go on
-                log.warning("%s: %s", mid, getattr(exc, "oneline", lambda: exc)())
+                log.warning("%s: %s", mid, describe(exc))
                 continue
             models = self.store.latest_models(mid)
             for axis in (machine.axes if machine else ()):
@@ -168,7 +169,7 @@ class Work:
                 await self.daemon.offload(self.pipeline.tune, machine_id, axis, self.publish)
             self.store.job(jid, "identify+tune", machine_id, "done", {"axis": axis})
         except Exception as exc:
-            msg = getattr(exc, "oneline", lambda: f"{type(exc).__name__}: {exc}")()
+            msg = describe(exc)
             log.error("%s/%s: %s", machine_id, axis, msg)
             self.store.job(jid, "identify+tune", machine_id, "failed", {"axis": axis, "error": msg})
 
@@ -324,7 +325,7 @@ class AgentWatch:
             self._failed_writes += 1
             if self._failed_writes == 1:
                 log.error("history write failed: %s (further failures are counted, not logged)",
-                          getattr(exc, "oneline", lambda: exc)())
+                          describe(exc))
             return None
         if self._failed_writes:
             log.warning("history writes work again (%d failed meanwhile)", self._failed_writes)
@@ -386,7 +387,7 @@ class Queries:
             doc = self.answer(parts[2], parts[3])
             q.reply(q.key_expr, json.dumps(doc, default=str).encode(), encoding=JSON)
         except Exception as exc:
-            q.reply_err(f"{type(exc).__name__}: {exc}".encode())
+            q.reply_err(describe(exc).encode())
 
     async def close(self) -> None:
         undeclare(*self._qs)

@@ -17,6 +17,7 @@ from typing import Any, Awaitable, Callable, Protocol, Sequence
 
 import zenoh
 
+from .errors import describe
 from .zconf import config as zconfig
 
 log = logging.getLogger("machdr")
@@ -65,7 +66,7 @@ class Daemon:
             log.info("%s: running", self.name)
             await self._stop.wait()
         except Exception as exc:  # a component that cannot start stops the daemon, cleanly
-            log.error("%s: %s", self.name, getattr(exc, "oneline", lambda: str(exc))())
+            log.error("%s: %s", self.name, describe(exc))
             code = 1
         finally:
             for t in self._tasks:

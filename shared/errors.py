@@ -19,6 +19,15 @@ class MachdrError(Exception):
         return f"{msg} (hint: {self.hint})" if self.hint else msg
 
 
+def describe(exc: BaseException) -> str:
+    """Any exception as one line: a Machine Dr. error's message and hint (:meth:`MachdrError.oneline`),
+    anything else its type and message (``OSError: [Errno 28] No space left on device``)."""
+    if isinstance(exc, MachdrError):
+        return exc.oneline()
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
 class ConfigError(MachdrError, ValueError):
     """A machine or configuration file is missing, does not parse or has an invalid value."""
 

@@ -28,7 +28,7 @@ from pathlib import Path
 import zenoh
 from pydantic import BaseModel, Field
 
-from .errors import ConfigError
+from .errors import ConfigError, describe
 from .topics import _seg
 
 DEPLOY_DIR = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
@@ -228,7 +228,7 @@ if __name__ == "__main__":  # render a role for zenohd or review: python -m mach
         p = role_path(a.role) if a.role in ROLES else Path(a.role)
         sys.stdout.write(render_role(p, vals, lists))
     except (SecurityConfigError, ValueError) as exc:
-        print(getattr(exc, "oneline", lambda: str(exc))(), file=sys.stderr)
+        print(describe(exc), file=sys.stderr)
         sys.exit(1)
 
 
