@@ -9,20 +9,17 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
 from machdr.shared import tomlconfig
+from machdr.shared.tomlconfig import Strict
 from machdr.shared.zsecurity import RoleFile
 
 Pos = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 Frac = Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)]
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)  # nan, inf: errors
-
-
-class AgentSection(_Strict):
+class AgentSection(Strict):
     """[agent]"""
 
     machine: str = Field("mcu5x", description="machine file path or built-in name")
@@ -33,7 +30,7 @@ class AgentSection(_Strict):
     spool_dir: str = "spool"
 
 
-class ZenohSection(RoleFile, _Strict):
+class ZenohSection(RoleFile, Strict):
     """[zenoh]: explicit endpoints only (multicast scouting is always off)."""
 
     mode: Literal["client", "peer"] = "client"
@@ -50,7 +47,7 @@ class ZenohSection(RoleFile, _Strict):
         return self
 
 
-class UploadSection(_Strict):
+class UploadSection(Strict):
     """[upload]: how a capture is sent and how long to wait for the cloud's ack."""
 
     chunk_size_bytes: int = Field(1 << 20, ge=4096, le=64 << 20)
@@ -59,7 +56,7 @@ class UploadSection(_Strict):
     attempts: int = Field(2, ge=1, le=10)
 
 
-class LoopExcitation(_Strict):
+class LoopExcitation(Strict):
     """[excitation.velocity] / [excitation.position]: one loop's chirp."""
 
     f0_hz: Pos = 1.0
@@ -71,7 +68,7 @@ class LoopExcitation(_Strict):
     periods: Annotated[int, Field(ge=1, le=20)] = 1
 
 
-class ExcitationSection(_Strict):
+class ExcitationSection(Strict):
     """[excitation]"""
 
     velocity: LoopExcitation = LoopExcitation()
@@ -80,7 +77,7 @@ class ExcitationSection(_Strict):
     plot_rate_hz: Annotated[float, Field(ge=0, le=100_000)] = 1000.0
 
 
-class SafetyLimits(_Strict):
+class SafetyLimits(Strict):
     """[limits]: the safety envelope, as fractions of the machine file's limits."""
 
     travel_margin_mm: Annotated[float, Field(ge=0)] = 5.0
@@ -94,7 +91,7 @@ class SafetyLimits(_Strict):
     min_fade_s: Annotated[float, Field(ge=0)] = 0.02
 
 
-class SimSection(_Strict):
+class SimSection(Strict):
     """[sim]: options of the simulated TNC640 driver."""
 
     realism: bool = True
@@ -109,13 +106,13 @@ class SimSection(_Strict):
             cfg.path(cfg.daemon.state_dir) / "sim-nc-memory.json")
 
 
-class ReplaySection(_Strict):
+class ReplaySection(Strict):
     """[replay]: the capture file the replay driver plays back."""
 
     file: str | None = None
 
 
-class DaemonSection(_Strict):
+class DaemonSection(Strict):
     """[daemon]: the long-running agent (``machdr-agent run``)."""
 
     state_dir: str = Field("state", description="audit log, pending recommendations, socket")
@@ -136,7 +133,7 @@ class DaemonSection(_Strict):
                                                            "of every axis (0: off)")
 
 
-class SecuritySection(_Strict):
+class SecuritySection(Strict):
     """[security]: which cloud keys may sign recommendations."""
 
     public_keys: list[str] = Field([], description="PEM files of the cloud's Ed25519 public keys")
@@ -150,7 +147,7 @@ class SecuritySection(_Strict):
         return self
 
 
-class AgentConfig(_Strict):
+class AgentConfig(Strict):
     """A whole agent.toml."""
 
     agent: AgentSection = AgentSection()

@@ -9,20 +9,17 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
 from machdr.shared import tomlconfig
+from machdr.shared.tomlconfig import Strict
 from machdr.shared.zsecurity import RoleFile
 from machdr.shared.machine import BUILTIN
 
 Pos = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)  # nan, inf: errors
-
-
-class CloudSection(_Strict):
+class CloudSection(Strict):
     """[cloud]"""
 
     data_dir: str = "machdr-data"
@@ -30,7 +27,7 @@ class CloudSection(_Strict):
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
 
 
-class ZenohSection(RoleFile, _Strict):
+class ZenohSection(RoleFile, Strict):
     """[zenoh]: host a router in-process (``listen``) or join an existing one (``connect``)."""
 
     listen: list[str] = ["tcp/127.0.0.1:7447"]
@@ -47,7 +44,7 @@ class ZenohSection(RoleFile, _Strict):
         return self
 
 
-class TuningSection(_Strict):
+class TuningSection(Strict):
     """[tuning]"""
 
     method: Literal["auto", "two-step", "joint"] = "auto"
@@ -62,20 +59,20 @@ class TuningSection(_Strict):
         "is recorded (status no_change) but not sent to the agent; 0: send every one")
 
 
-class MachineEntry(_Strict):
+class MachineEntry(Strict):
     """[machines.<id>]: where the cloud finds a machine's description."""
 
     file: str
     mass_kg: dict[str, Pos] = Field({}, description="known table masses per linear axis")
 
 
-class MonitorSection(_Strict):
+class MonitorSection(Strict):
     """[monitor]: how monitoring streams are summarised into the history."""
 
     summary_s: Pos = 10.0
 
 
-class HttpSection(_Strict):
+class HttpSection(Strict):
     """[http]: the web dashboard served by ``machdr-cloud run`` (read-only without the token)."""
 
     enabled: bool = False
@@ -86,14 +83,14 @@ class HttpSection(_Strict):
     max_request_bytes: Annotated[int, Field(ge=1024, le=10 << 20)] = 65536
 
 
-class SigningSection(_Strict):
+class SigningSection(Strict):
     """[signing]: the cloud's Ed25519 key; recommendations are signed when it is set."""
 
     private_key: str | None = Field(None, description="PEM file (mode 0600)")
     ttl_s: Pos = Field(3600.0, description="a recommendation expires this long after signing")
 
 
-class CloudConfig(_Strict):
+class CloudConfig(Strict):
     cloud: CloudSection = CloudSection()
     signing: SigningSection = SigningSection()
     http: HttpSection = HttpSection()

@@ -5,17 +5,16 @@ Display units live in the file (mm, deg, mm/min); everything a component gets fr
 
 from __future__ import annotations
 
-import json
 import math
-import tomllib
 from importlib import resources
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import Field, model_validator
 
 from .errors import ConfigError
 from .gains import Gains
+from .tomlconfig import Strict, loads, read_text, validate
 
 AXIS_NAMES = ("X", "Y", "Z", "U", "V", "W", "A", "B", "C")
 BUILTIN = ("mcu5x",)
@@ -24,11 +23,7 @@ Pos = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNeg = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)  # nan, inf: errors
-
-
-class Plant(_Strict):
+class Plant(Strict):
     """The simulator's truth for one axis, SI units (linear-only fields None on rotary axes)."""
 
     jm: Pos = Field(description="motor-side inertia, kg·m²")
@@ -38,7 +33,7 @@ class Plant(_Strict):
     k: Pos | None = Field(None, description="axial stiffness of screw/nut/bearings, N/m")
 
 
-class GainBounds(_Strict):
+class GainBounds(Strict):
     """Absolute bounds on the gains a tuner may recommend and a driver may write."""
 
     kpp: tuple[Pos, Pos] | None = None
@@ -54,7 +49,7 @@ class GainBounds(_Strict):
         return self
 
 
-class Tuning(_Strict):
+class Tuning(Strict):
     """Tuning constraints (paper Section 4), configurable per machine and per axis."""
 
     vel_peak_db: float = 0.0
@@ -67,7 +62,7 @@ class Tuning(_Strict):
     gain_range: tuple[Pos, Pos] = Field((0.2, 5.0), description="default bounds, x current gain")
 
 
-class Realism(_Strict):
+class Realism(Strict):
     """What a measurement sees on a real drive; each effect can be switched off."""
 
     enabled: bool = True
@@ -81,7 +76,7 @@ class Realism(_Strict):
     seed: int = 0
 
 
-class Axis(_Strict):
+class Axis(Strict):
     """One feed-drive axis as written in the machine file."""
 
     kind: Literal["linear", "rotary"]
@@ -141,7 +136,7 @@ class Axis(_Strict):
         return None
 
 
-class MachineInfo(_Strict):
+class MachineInfo(Strict):
     """The [machine] table."""
 
     id: str = Field(pattern=r"^[a-z0-9_-]+$", max_length=64)
@@ -151,7 +146,7 @@ class MachineInfo(_Strict):
     sync_groups: list[list[str]] = []
 
 
-class Machine(_Strict):
+class Machine(Strict):
     """A whole machine file."""
 
     machine: MachineInfo
@@ -202,60 +197,15 @@ class Machine(_Strict):
         return self.model_copy(update={"axes": axes})
 
 
-def _loc(err: dict) -> str:
-    return ".".join(str(p) for p in err["loc"]) or "(top level)"
-
-
-def describe(exc: ValidationError, source: str) -> str:
-    """One line naming file, key, value and what is allowed, for the most telling error.
-
-    Unknown keys come first: a typo (``ktt = 1``) also makes the real key look missing.
-    """
-    errs = sorted(exc.errors(), key=lambda e: {"extra_forbidden": 0, "missing": 2}.get(e["type"], 1))
-    err, more = errs[0], len(errs) - 1
-    tail = f" (and {more} more)" if more else ""
-    if err["type"] == "extra_forbidden":
-        return f"{source}: {_loc(err)}: unknown key (a typo?){tail}"
-    if err["type"] == "missing":
-        return f"{source}: {_loc(err)}: required key is missing{tail}"
-    if err["type"] == "value_error":   # a cross-key rule of a table: its message names the keys
-        where = f"{_loc(err)}: " if err["loc"] else ""
-        return f"{source}: {where}{err['msg'].removeprefix('Value error, ')}{tail}"
-    value = err.get("input")
-    shown = repr(value) if not isinstance(value, dict) else "{...}"
-    return f"{source}: {_loc(err)} = {shown}: {err['msg']}{tail}"
-
-
-def validate_strict(model: type[BaseModel], data: dict):
-    """Validate a decoded TOML table strictly: a quoted number (``kt = "0.5"``) is a mistake.
-
-    Through JSON so that arrays may fill tuple fields and strings path fields, as in a file.
-    """
-    return model.model_validate_json(json.dumps(data, default=_no_dates), strict=True)
-
-
-def _no_dates(obj):
-    """json.dumps default: a TOML date or time is no value of any of our keys."""
-    return {"<a TOML date/time, not allowed here>": str(obj)}
-
-
 def parse(data: dict, source: str = "<machine>") -> Machine:
     """Validate a decoded machine table."""
-    try:
-        return validate_strict(Machine, data)
-    except ValidationError as exc:
-        raise ConfigError(describe(exc, source)) from None
+    return validate(Machine, data, source)
 
 
 def load(spec: str | Path) -> Machine:
     """Load a machine by file path or built-in name (e.g. ``mcu5x``)."""
     text, source = _read(spec)
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{source}: not valid TOML: {exc}",
-                          hint="check quoting and brackets at the position given") from None
-    return parse(data, source)
+    return parse(loads(text, source), source)
 
 
 def _read(spec: str | Path) -> tuple[str, str]:
@@ -267,15 +217,3 @@ def _read(spec: str | Path) -> tuple[str, str]:
         raise ConfigError(f"machine file {name!r} not found",
                           hint=f"give a TOML file path or a built-in name ({', '.join(BUILTIN)})")
     return read_text(path, "machine file"), str(path)
-
-
-def read_text(path: Path, what: str) -> str:
-    """A UTF-8 text file's contents; unreadable or binary files are ConfigErrors."""
-    try:
-        return path.read_text(encoding="utf-8")
-    except UnicodeDecodeError:
-        raise ConfigError(f"{what} {str(path)!r} is not UTF-8 text",
-                          hint="give the TOML file itself, saved as UTF-8") from None
-    except OSError as exc:
-        raise ConfigError(f"{what} {str(path)!r} cannot be read: {exc.strerror}",
-                          hint="check the path and its permissions") from None

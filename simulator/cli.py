@@ -11,10 +11,9 @@ from typing import Annotated, Optional
 
 import numpy as np
 import typer
-from pydantic import ValidationError
 
 from machdr.shared import machine as machines
-from machdr.shared import margins, model
+from machdr.shared import margins, model, tomlconfig
 from machdr.shared.clitools import debug_option, emit_json, main_of, number_option, set_debug
 from machdr.shared.errors import ConfigError, UsageError
 
@@ -104,7 +103,7 @@ GAIN_KEYS = ("kpp", "kvp", "kvi")
 
 def _decode(path: Path) -> dict:
     """A gains file as a dict: JSON by suffix .json, TOML by .toml, else whichever parses."""
-    text = machines.read_text(path, "gains file")
+    text = tomlconfig.read_text(path, "gains file")
     parsers = {".json": (json.loads,), ".toml": (tomllib.loads,)}.get(
         path.suffix.lower(), (json.loads, tomllib.loads))
     for parse in parsers:
@@ -143,11 +142,8 @@ def load_gains(path: Path, m: machines.Machine) -> dict[str, machines.Gains]:
             raise ConfigError(f"{where}: axis {key} has unknown entries {extra!r}",
                               hint="use only kpp, kvp and kvi")
         merged = {**m.axes[key].gains.model_dump(), **g}
-        try:
-            out[key] = machines.validate_strict(machines.Gains, merged)
-        except ValidationError as exc:   # a non-number or negative gain
-            raise ConfigError(machines.describe(exc, f"{where}: axis {key}"),
-                              hint="give kpp, kvp, kvi as positive numbers") from None
+        out[key] = tomlconfig.validate(machines.Gains, merged, f"{where}: axis {key}",
+                                       hint="give kpp, kvp, kvi as positive numbers")
     return out
 
 
