@@ -14,15 +14,15 @@ import time
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
+from typing import get_args
 
 from sqlite_utils import Database, Migrations
 
 from machdr.shared.errors import MachdrError
+from machdr.shared.recommendation import Action
 from machdr.shared.sqlitedb import open_db
 
 migrations = Migrations("machdr.agent.audit")
-ACTIONS = ("capture", "received", "pending", "applying", "applied", "refused", "rolled_back", "restored",
-           "aborted", "verified")
 
 
 class AuditError(MachdrError, RuntimeError):
@@ -53,7 +53,7 @@ class Entry:
     at: float
     machine_id: str
     axis: str | None
-    action: str
+    action: Action
     rec_id: str | None
     before: dict | None
     after: dict | None
@@ -75,11 +75,11 @@ class AuditLog:
         with self._lock:
             self.db.conn.close()
 
-    def append(self, action: str, *, axis: str | None = None, rec_id: str | None = None,
+    def append(self, action: Action, *, axis: str | None = None, rec_id: str | None = None,
                before: dict | None = None, after: dict | None = None, reason: str = "",
                change_id: str | None = None) -> Entry:
         """Write one entry durably (and queue it for publishing); returns it."""
-        if action not in ACTIONS:
+        if action not in get_args(Action):
             raise ValueError(f"unknown audit action {action!r}")
         cid = change_id or uuid.uuid4().hex
         row = [cid, time.time(), self.machine_id, axis, action, rec_id,
@@ -99,7 +99,7 @@ class AuditLog:
         return Entry(cur.lastrowid, cid, row[1], self.machine_id, axis, action, rec_id, before,
                      after, reason)
 
-    def entries(self, *, axis: str | None = None, action: str | None = None,
+    def entries(self, *, axis: str | None = None, action: Action | None = None,
                 limit: int | None = None) -> list[Entry]:
         where, args = [], []
         if axis:

@@ -12,7 +12,7 @@ from machdr.shared import topics
 from machdr.shared.daemon import Daemon, ZenohComponent
 from machdr.shared.machine import Machine
 from machdr.shared.messages import MessageError
-from machdr.shared.recommendation import AuditReport, Recommendation
+from machdr.shared.recommendation import Action, AuditReport, Recommendation
 
 from .audit import AuditLog
 from .config import AgentConfig
@@ -58,7 +58,7 @@ class Agent:
         self.daemon: Daemon | None = None
 
     # --- helpers used by several components -----------------------------------------------
-    def record(self, action: str, **kw):
+    def record(self, action: Action, **kw):
         """Write an audit entry (durably, first) and publish it; the outbox re-sends later."""
         e = self.audit.append(action, **kw)
         _log_entry(e)

@@ -14,7 +14,8 @@ from .gains import Gains
 from .messages import Ident, Message
 from .axismodel import AxisModel
 
-Action = Literal["capture", "received", "pending", "applying", "applied", "refused", "rolled_back", "restored",
+# What an audit entry records (agent/audit.py writes them, AuditReport carries them)
+Action = Literal["capture", "received", "pending", "applying", "applied", "refused", "rolled_back",
                  "aborted", "verified"]
 
 

@@ -34,9 +34,13 @@ OWNERS = {
     "Constraints": "machdr.cloud.tune",            # tuning thresholds
     "SafetyLimits": "machdr.agent.config",         # [limits]: the capture envelope's settings
     "DriveLimits": "machdr.simulator.engine",      # the simulated drive's clamp and trips
+    "Strict": "machdr.shared.tomlconfig",          # a configuration file's table
 }
-# names that once meant several things and must not come back
-RETIRED = ("Limits", "DriverComponent")
+# type aliases (``Loop = Literal[...]``) -> the one module that defines them
+ALIASES = {"Loop": "machdr.shared.model", "Action": "machdr.shared.recommendation"}
+# names that once meant several things and must not come back (_Strict: one per config module;
+# ACTIONS: the audit log's own copy of the Action literal)
+RETIRED = ("Limits", "DriverComponent", "_Strict", "ACTIONS")
 
 
 def _modules() -> dict[str, Path]:
@@ -57,7 +61,7 @@ def _tree(path: Path) -> ast.Module:
 
 
 def _definitions() -> dict[str, list[str]]:
-    """Top-level class and type-alias names -> modules defining them."""
+    """Top-level class, type-alias and retired names -> modules defining them."""
     out: dict[str, list[str]] = defaultdict(list)
     for mod, path in MODULES.items():
         for node in _tree(path).body:
@@ -65,8 +69,8 @@ def _definitions() -> dict[str, list[str]]:
                 out[node.name].append(mod)
             elif isinstance(node, ast.Assign):
                 for t in node.targets:
-                    if isinstance(t, ast.Name) and t.id == "Loop":
-                        out["Loop"].append(mod)
+                    if isinstance(t, ast.Name) and (t.id in ALIASES or t.id in RETIRED):
+                        out[t.id].append(mod)
     return out
 
 
@@ -96,8 +100,9 @@ def test_each_concept_is_defined_once_where_it_belongs(name):
     assert _definitions().get(name) == [OWNERS[name]]
 
 
-def test_loop_is_one_literal():
-    assert _definitions().get("Loop") == ["machdr.shared.model"]
+@pytest.mark.parametrize("name", sorted(ALIASES))
+def test_each_alias_is_one_literal(name):
+    assert _definitions().get(name) == [ALIASES[name]]
 
 
 @pytest.mark.parametrize("name", RETIRED)

@@ -7,11 +7,15 @@ SI units throughout (gains as the drive takes them, bandwidths in Hz as the tune
 
 from __future__ import annotations
 
-from machdr.shared.jsonsafe import plain
+from typing import get_args
 
-# history event kinds, as the store names them, plus the dashboard's own requests
-KINDS = ("capture", "model", "recommendation", "pending", "applied", "refused", "rolled_back",
-         "restored", "aborted", "verified", "received", "applying", "request")
+from machdr.shared.jsonsafe import plain
+from machdr.shared.recommendation import Action
+
+# history event kinds, as the store names them: captures, models, recommendations, every audit
+# action the agents report, and the dashboard's own requests
+KINDS = ("capture", "model", "recommendation", *(a for a in get_args(Action) if a != "capture"),
+         "request")
 
 
 clean = plain   # the API modules call it views.clean
