@@ -18,6 +18,7 @@ every loop marked aborted.
 from __future__ import annotations
 
 import hashlib
+import io
 import os
 import re
 from dataclasses import dataclass
@@ -86,9 +87,46 @@ class _LoopState:
         self.parts: dict[str, list[np.ndarray]] = {s: [] for s in SIGNALS}
         self.end: LoopEnd | None = None
 
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Every sample so far, one array per signal (the blocks joined once, kept joined)."""
+        out = {s: np.concatenate(p) if p else np.zeros(0) for s, p in self.parts.items()}
+        self.parts = {s: [a] for s, a in out.items()}
+        return out
+
+
+class _HashedStream:
+    """The part file as the MCAP writer sees it: every byte written is hashed on its way, so the
+    finished file's sha256 and size are known without reading it back."""
+
+    def __init__(self, f):
+        self._f, self._h, self.size = f, hashlib.sha256(), 0
+
+    def write(self, data) -> int:
+        self._h.update(data)
+        self.size += memoryview(data).nbytes
+        return self._f.write(data)
+
+    def tell(self) -> int:
+        return self._f.tell()
+
+    def flush(self) -> None:
+        self._f.flush()
+
+    def hexdigest(self) -> str:
+        return self._h.hexdigest()
+
 
 class CaptureWriter:
     """Streams one capture into ``path`` (via ``path.part``); call :meth:`finish` exactly once.
+
+        with CaptureWriter(path, meta) as w:
+            w.add_block(block) ...; w.end_loop(loop, aborted, reason)
+            w.finish(aborted, reason)            # -> path; w.written: size, sha256, the Capture
+
+    As a context manager the file is closed on every path: a block that leaves without
+    :meth:`finish` (an exception, a full disk in ``finish`` itself) closes it incomplete, leaving
+    the ``.part`` that ``read(..., recover=True)`` reads. A constructor that fails (a full disk
+    at the first flush) closes its file before raising.
 
     ``plot_rate_hz`` sets the decimated plot channel's rate (0 turns it off); ``flush_blocks``
     closes a chunk after every block (recoverability over a few percent of file size).
@@ -100,20 +138,36 @@ class CaptureWriter:
         self.path = Path(path)
         self.part = self.path.with_name(self.path.name + ".part")
         self.meta = meta
+        self.finished = False
+        self.written: Written | None = None
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._f = open(self.part, "wb")
-        self._w = Writer(self._f, chunk_size=chunk_size, compression=compression,
-                         enable_data_crcs=True)
-        self._w.start(profile=PROFILE, library=f"machdr {_software_version()}")
-        self._flush = flush_blocks
-        self._step = max(1, int(round(meta.sample_rate_hz / plot_rate_hz))) if plot_rate_hz > 0 else 0
-        self._schemas: dict[str, int] = {}
-        self._channels: dict[str, int] = {}
-        self._loops: dict[str, _LoopState] = {}
-        self.finished = False
-        self._w.add_metadata("machdr.capture", _flat_meta(meta))
-        self._put(META_TOPIC, CaptureMeta, meta, time_ns(), 0)
-        self._w.flush()
+        try:
+            self._out = _HashedStream(self._f)
+            self._w = Writer(self._out, chunk_size=chunk_size, compression=compression,
+                             enable_data_crcs=True)
+            self._w.start(profile=PROFILE, library=f"machdr {_software_version()}")
+            self._flush = flush_blocks
+            self._step = (max(1, int(round(meta.sample_rate_hz / plot_rate_hz)))
+                          if plot_rate_hz > 0 else 0)
+            self._schemas: dict[str, int] = {}
+            self._channels: dict[str, int] = {}
+            self._loops: dict[str, _LoopState] = {}
+            self._w.add_metadata("machdr.capture", _flat_meta(meta))
+            self._put(META_TOPIC, CaptureMeta, meta, time_ns(), 0)
+            self._w.flush()
+        except BaseException:
+            # nobody holds this writer yet: an open file here would stay open (holding a full
+            # disk's space) for as long as the exception's traceback lives
+            self.close_incomplete()
+            raise
+
+    def __enter__(self) -> "CaptureWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if not self.finished:
+            self.close_incomplete()
 
     def _channel(self, topic: str, model) -> int:
         if topic not in self._channels:
@@ -178,9 +232,8 @@ class CaptureWriter:
         if loop not in self._loops:
             self.begin_loop(loop)
         st = self._loops[loop]
-        arrays = {s: np.concatenate(st.parts[s]) if st.parts[s] else np.zeros(0) for s in SIGNALS}
         st.end = LoopEnd(loop=loop, n_samples=st.n, n_blocks=st.seq, aborted=aborted,
-                         reason=reason, digest=digest(arrays))
+                         reason=reason, digest=digest(st.arrays()))
         return st.end
 
     def samples(self, loop: str) -> int:
@@ -188,7 +241,11 @@ class CaptureWriter:
 
     def finish(self, aborted: bool, reason: str = "", gains_after: Gains | None = None,
                gains_restored: bool = False) -> Path:
-        """Write the end record, close, fsync and rename to the final name; returns the path."""
+        """Write the end record, close, fsync and rename to the final name; returns the path.
+
+        Then :attr:`written` holds the file's size and sha256 (hashed as it was written) and
+        the :class:`Capture` that :func:`read` would return, made from the samples in hand.
+        """
         for loop, st in self._loops.items():
             if st.end is None:
                 self.end_loop(loop, aborted=True, reason=reason or "not ended")
@@ -207,12 +264,30 @@ class CaptureWriter:
         os.replace(self.part, self.path)
         fsync_dir(self.path.parent)
         self.finished = True
+        self.written = Written(self.path, self._out.size, self._out.hexdigest(), self._capture(end))
         return self.path
 
+    def _capture(self, end: CaptureEnd) -> Capture:
+        """What :func:`read` returns for the finished file (the loops with blocks, in order)."""
+        m = self.meta
+        recordings = {
+            loop: Recording(axis=m.axis, loop=loop, sample_rate_hz=m.sample_rate_hz,
+                            aborted=st.end.aborted, reason=st.end.reason,
+                            extra={"capture_id": m.capture_id, "t0_ns": st.t0_ns}, **st.arrays())
+            for loop, st in self._loops.items() if st.seq}
+        return Capture(meta=m.model_copy(update={"aborted": end.aborted, "reason": end.reason}),
+                       recordings=recordings, end=end, path=self.path)
+
     def close_incomplete(self) -> Path:
-        """Close without an end record (only when finish itself failed); leaves ``.part``."""
+        """Close without an end record (only when finish itself failed); leaves ``.part``.
+
+        A close that fails too (the buffer cannot be flushed to a full disk) still releases
+        the file; that second error is not raised over the first."""
         if not self._f.closed:
-            self._f.close()
+            try:
+                self._f.close()
+            except OSError:
+                pass
         return self.part
 
 
@@ -232,6 +307,18 @@ class Capture:
     end: CaptureEnd | None
     path: Path
     recovered: bool = False
+
+
+@dataclass(frozen=True)
+class Written:
+    """A capture file just finished, as its writer knows it: size and sha256 hashed while writing,
+    and its content as :func:`read` would decode it. Whoever has this (the spool, the agent's
+    verification) needs neither to read the file back nor to hash it again."""
+
+    path: Path
+    size_bytes: int
+    sha256: str
+    capture: Capture
 
 
 class _Blocks:
@@ -254,7 +341,18 @@ def read(path: str | Path, *, recover: bool = False) -> Capture:
                                hint=f"pass the capture files in it, e.g. {path}/*.mcap")
     if not path.is_file():
         raise CaptureFileError(f"{path}: no such capture file", hint="check the path")
-    size = path.stat().st_size
+    with open(path, "rb") as f:
+        return _decode(f, path, path.stat().st_size, recover)
+
+
+def decode(data: bytes, name: str | Path, *, recover: bool = False) -> Capture:
+    """A capture file's bytes (an upload, before it is stored) decoded as :func:`read` decodes
+    the file; ``name`` stands for the file in errors and in ``Capture.path``."""
+    return _decode(io.BytesIO(data), Path(name), len(data), recover)
+
+
+def _decode(f, path: Path, size: int, recover: bool) -> Capture:
+    """The one decoder of a capture (every full read goes through here, once per file)."""
     meta: CaptureMeta | None = None
     end: CaptureEnd | None = None
     series: dict[str, _Blocks] = {}
@@ -262,33 +360,32 @@ def read(path: str | Path, *, recover: bool = False) -> Capture:
     channels: dict[int, Channel] = {}
     footer = False
     problem = ""
-    with open(path, "rb") as f:
-        reader = StreamReader(f, validate_crcs=True, record_size_limit=_RECORD_LIMIT)
-        try:
-            for rec in reader.records:
-                if isinstance(rec, Header):
-                    if rec.profile != PROFILE:
-                        raise CaptureFileError(
-                            f"{path}: an MCAP file but not a Machine Dr. capture "
-                            f"(profile {rec.profile!r}, library {rec.library!r})",
-                            hint="give a file written by `machdr-agent capture`")
-                elif isinstance(rec, Schema):
-                    schemas[rec.id] = rec
-                elif isinstance(rec, Channel):
-                    channels[rec.id] = rec
-                elif isinstance(rec, Message):
-                    meta, end = _message(path, rec, channels, schemas, meta, end, series)
-                elif isinstance(rec, Footer):
-                    footer = True
-        except CaptureFileError:
-            raise
-        except MessageError as exc:
-            raise CaptureFileError(f"{path}: {exc}") from None
-        except Exception as exc:  # the mcap reader raises many types on damaged input
-            if meta is None and (size < 8 or isinstance(exc, InvalidMagic)):
-                raise CaptureFileError(f"{path}: not an MCAP file ({_why(exc)})",
-                                       hint="give a file written by `machdr-agent capture`") from None
-            problem = f"truncated or corrupt near byte {f.tell()} of {size} ({_why(exc)})"
+    reader = StreamReader(f, validate_crcs=True, record_size_limit=_RECORD_LIMIT)
+    try:
+        for rec in reader.records:
+            if isinstance(rec, Header):
+                if rec.profile != PROFILE:
+                    raise CaptureFileError(
+                        f"{path}: an MCAP file but not a Machine Dr. capture "
+                        f"(profile {rec.profile!r}, library {rec.library!r})",
+                        hint="give a file written by `machdr-agent capture`")
+            elif isinstance(rec, Schema):
+                schemas[rec.id] = rec
+            elif isinstance(rec, Channel):
+                channels[rec.id] = rec
+            elif isinstance(rec, Message):
+                meta, end = _message(path, rec, channels, schemas, meta, end, series)
+            elif isinstance(rec, Footer):
+                footer = True
+    except CaptureFileError:
+        raise
+    except MessageError as exc:
+        raise CaptureFileError(f"{path}: {exc}") from None
+    except Exception as exc:  # the mcap reader raises many types on damaged input
+        if meta is None and (size < 8 or isinstance(exc, InvalidMagic)):
+            raise CaptureFileError(f"{path}: not an MCAP file ({_why(exc)})",
+                                   hint="give a file written by `machdr-agent capture`") from None
+        problem = f"truncated or corrupt near byte {f.tell()} of {size} ({_why(exc)})"
     if meta is None:
         raise CaptureFileError(f"{path}: not a Machine Dr. capture: no capture metadata"
                                + (f"; {problem}" if problem else ""),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -165,3 +166,91 @@ def test_unfinished_writer_leaves_part_file_only(tmp_path):
     cap = capturefile.read(w.part, recover=True)
     assert len(cap.recordings["velocity"]) == 3000 and cap.recordings["velocity"].aborted
     w.close_incomplete()
+
+
+# --- the writer as a context manager, and what it knows of the file it finished -------------
+
+def _same_capture(a: capturefile.Capture, b: capturefile.Capture) -> None:
+    assert a.meta == b.meta and a.end == b.end and a.path == b.path
+    assert a.recovered == b.recovered and list(a.recordings) == list(b.recordings)
+    for loop, ra in a.recordings.items():
+        rb = b.recordings[loop]
+        assert (ra.axis, ra.loop, ra.sample_rate_hz, ra.aborted, ra.reason, ra.extra) == \
+            (rb.axis, rb.loop, rb.sample_rate_hz, rb.aborted, rb.reason, rb.extra)
+        for s in SIGNALS:
+            np.testing.assert_array_equal(getattr(ra, s), getattr(rb, s))   # NaN == NaN here
+
+
+def test_the_writer_knows_size_sha256_and_content_of_what_it_wrote(tmp_path):
+    from caphelp import block_slices, meta
+    odd = recording("velocity", 2500, 4)
+    odd.current_a[[3, 1500]] = [np.nan, np.inf]     # non-finite values survive the round trip
+    odd.position[7] = -0.0
+    with capturefile.CaptureWriter(tmp_path / "c.mcap", meta(loops=["velocity", "position"])) as w:
+        for b in block_slices(odd, 1000):
+            w.add_block(b)
+        w.end_loop("velocity", True, "stopped early")
+        w.begin_loop("position")                    # begun, never a block: not a recording
+        path = w.finish(True, "stopped early")
+    done = w.written
+    assert done.path == path and done.size_bytes == path.stat().st_size
+    assert done.sha256 == capturefile.sha256_file(path)
+    _same_capture(done.capture, capturefile.read(path))
+    assert list(done.capture.recordings) == ["velocity"] and done.capture.meta.aborted
+
+
+def test_decoding_bytes_is_reading_the_file(good):
+    path, _ = good
+    _same_capture(capturefile.decode(path.read_bytes(), path), capturefile.read(path))
+    with pytest.raises(CaptureFileError, match=r"^upload\.mcap: truncated"):
+        capturefile.decode(path.read_bytes()[:-300], "upload.mcap")
+
+
+def test_leaving_the_with_block_early_closes_the_file_and_keeps_the_part(tmp_path):
+    from caphelp import block_slices, meta
+    with pytest.raises(RuntimeError):
+        with capturefile.CaptureWriter(tmp_path / "c.mcap", meta(loops=["velocity"])) as w:
+            for b in block_slices(recording("velocity", 3000), 1000):
+                w.add_block(b)
+            raise RuntimeError("the driver failed")
+    assert w._f.closed and not w.finished and w.written is None
+    assert not (tmp_path / "c.mcap").exists()
+    assert len(capturefile.read(w.part, recover=True).recordings["velocity"]) == 3000
+
+
+def test_a_finish_that_fails_closes_the_file(tmp_path, monkeypatch):
+    from caphelp import meta
+
+    def full(fd):
+        raise OSError(28, "No space left on device")
+    with pytest.raises(OSError, match="No space left"):
+        with capturefile.CaptureWriter(tmp_path / "c.mcap", meta(loops=["velocity"])) as w:
+            w.add_block(recording("velocity", 1000))
+            monkeypatch.setattr(capturefile.os, "fsync", full)
+            w.finish(False)
+    assert w._f.closed and w.part.exists() and not (tmp_path / "c.mcap").exists()
+
+
+def _open_fds_on(target: str) -> list[str]:
+    out = []
+    for fd in os.listdir("/proc/self/fd"):
+        try:
+            if os.readlink(f"/proc/self/fd/{fd}") == target:
+                out.append(fd)
+        except OSError:
+            pass
+    return out
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full") or not os.path.isdir("/proc/self/fd"),
+                    reason="needs Linux's /dev/full and /proc")
+def test_a_constructor_that_cannot_write_closes_its_file(tmp_path):
+    """A full disk at the first flush: before, the open file stayed referenced by the failed
+    constructor's traceback (and held the disk's space) until a garbage collection."""
+    from caphelp import meta
+    (tmp_path / "c.mcap.part").symlink_to("/dev/full")   # every write: No space left on device
+    before = _open_fds_on("/dev/full")
+    with pytest.raises(OSError, match="No space left") as e:
+        capturefile.CaptureWriter(tmp_path / "c.mcap", meta(loops=["velocity"]))
+    assert e.value.__traceback__ is not None            # the traceback alive, the file closed
+    assert _open_fds_on("/dev/full") == before
