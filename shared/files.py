@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import os
-import secrets
+import threading
 from pathlib import Path
 
 
@@ -34,20 +34,27 @@ def write_atomic(path: str | Path, data: bytes, mode: int | None = None) -> None
         default ``0o666`` less the umask, as :func:`open` creates files.
     """
     path = Path(path)
-    # unique per writer: two threads replacing one file must not share (and unlink) a temp file
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666 if mode is None else mode)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            tmp.unlink(missing_ok=True)
-        raise
+    # One temporary name per file, so that one a killed process left (SIGKILL, power cut) is
+    # removed by the next write instead of piling up; writers of one file in this process take
+    # turns, so none removes or renames another's temporary file.
+    tmp = path.with_name(path.name + ".tmp")
+    with _LOCKS[hash(str(path)) % len(_LOCKS)]:
+        tmp.unlink(missing_ok=True)
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666 if mode is None else mode)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                tmp.unlink(missing_ok=True)
+            raise
     fsync_dir(path.parent)
+
+
+_LOCKS = tuple(threading.Lock() for _ in range(64))   # striped by path: bounded, rarely shared
 
 
 def fsync_dir(folder: str | Path) -> None:

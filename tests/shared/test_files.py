@@ -17,6 +17,15 @@ def _litter(folder):
     return [p.name for p in folder.iterdir() if p.suffix == ".tmp"]
 
 
+def test_a_temporary_file_left_by_a_killed_writer_goes_with_the_next_write(tmp_path):
+    p = tmp_path / "key"
+    (tmp_path / "key.tmp").write_bytes(b"half a write")   # SIGKILL between write and rename
+    os.chmod(tmp_path / "key.tmp", 0o644)
+    write_atomic(p, b"secret", mode=0o600)
+    assert p.read_bytes() == b"secret" and _litter(tmp_path) == []
+    assert stat.S_IMODE(p.stat().st_mode) == 0o600       # not the stale file's mode
+
+
 def test_replaces_the_content_and_leaves_nothing_else(tmp_path):
     p = tmp_path / "state.json"
     write_atomic(p, b"one")
