@@ -47,8 +47,11 @@ class Uploader:
     def send(self, entry: SpoolEntry) -> UploadResult:
         man = entry.manifest
         data = entry.path.read_bytes()
-        if len(data) != man.size_bytes or hashlib.sha256(data).hexdigest() != man.sha256:
+        # The file's sha256 was computed once, as it was written (the manifest's); the cloud
+        # checks the bytes it receives against it, so it is not computed again here.
+        if len(data) != man.size_bytes:
             return UploadResult(man.capture_id, None, "spooled file does not match its manifest")
+        chunks = self._chunks(man, data)
         key = topics.capture_manifest(self.machine_id, man.axis, man.capture_id)
         pub = self.session.declare_publisher(key, encoding=zenoh.Encoding.APPLICATION_JSON,
                                              congestion_control=zenoh.CongestionControl.BLOCK)
@@ -58,7 +61,7 @@ class Uploader:
                 return UploadResult(man.capture_id, None, f"no cloud subscriber on {key}")
             per_try = self.settings.ack_timeout_s / self.settings.attempts
             for attempt in range(self.settings.attempts):
-                self._put_all(pub, man, data)
+                self._put_all(pub, man, chunks)
                 ack = self._wait_ack(acks, man.capture_id, man.sha256, per_try)
                 if ack is not None:
                     return UploadResult(man.capture_id, ack, ack.reason)
@@ -77,18 +80,25 @@ class Uploader:
             time.sleep(0.02)
         return True
 
-    def _put_all(self, pub, man, data: bytes) -> None:
-        pub.put(man.to_bytes())
+    @staticmethod
+    def _chunks(man, data: bytes) -> list[tuple[bytes, bytes]]:
+        """(bytes, CaptureChunk header) of every chunk, hashed once per send, not per attempt."""
         size = man.chunk_size
+        out = []
         for i in range(man.n_chunks):
             part = data[i * size:(i + 1) * size]
             head = CaptureChunk(capture_id=man.capture_id, sha256=man.sha256, index=i,
                                 n_chunks=man.n_chunks, offset=i * size,
                                 chunk_sha256=hashlib.sha256(part).hexdigest())
+            out.append((part, head.to_bytes()))
+        return out
+
+    def _put_all(self, pub, man, chunks: list[tuple[bytes, bytes]]) -> None:
+        pub.put(man.to_bytes())
+        for i, (part, head) in enumerate(chunks):
             self.session.put(topics.capture_chunk(self.machine_id, man.axis, man.capture_id, i),
                              part, encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM,
-                             congestion_control=zenoh.CongestionControl.BLOCK,
-                             attachment=head.to_bytes())
+                             congestion_control=zenoh.CongestionControl.BLOCK, attachment=head)
 
     @staticmethod
     def _wait_ack(acks, cid: str, sha: str, timeout_s: float) -> CaptureAck | None:

@@ -5,8 +5,10 @@
     <spool>/rejected/<cid>.*      files the cloud refused (kept for a human; never re-sent)
     <spool>/acked.jsonl           one CaptureAck per line, append-only
 
-An ack only removes an entry when its capture id *and* sha256 match the manifest. A ``.mcap``
-without its ``.json`` (the process died between the two writes) is adopted on the next look.
+An ack only removes an entry when its capture id *and* sha256 match the manifest. A capture the
+agent just made is spooled from what its writer knows (size, sha256, metadata: the file is not
+read or hashed again); a ``.mcap`` without its ``.json`` (the process died between the two
+writes) is adopted on the next look, reading and hashing it then.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from machdr.shared import capturefile
+from machdr.shared.capturefile import Written
 from machdr.shared.errors import CaptureFileError
 from machdr.shared.files import write_atomic
 from machdr.shared.messages import CaptureAck, CaptureManifest, MessageError
@@ -35,14 +38,18 @@ class SpoolEntry:
         return self.manifest.capture_id
 
 
-def manifest_for(path: str | Path, chunk_size: int = 1 << 20) -> CaptureManifest:
-    """The manifest of a complete capture file (reads it strictly: a bad file is not spooled)."""
-    path = Path(path)
-    cap = capturefile.read(path)
-    size = path.stat().st_size
+def manifest_for(src: str | Path | Written, chunk_size: int = 1 << 20) -> CaptureManifest:
+    """The manifest of a complete capture file: from what its writer knows of it (``Written``:
+    nothing is read or hashed), or by reading it strictly (a bad file is not spooled) and
+    hashing it (a file of unknown origin, or adopted without its manifest)."""
+    if isinstance(src, Written):
+        path, cap, size, sha = src.path, src.capture, src.size_bytes, src.sha256
+    else:
+        path = Path(src)
+        cap, size, sha = capturefile.read(path), path.stat().st_size, capturefile.sha256_file(path)
     return CaptureManifest(capture_id=cap.meta.capture_id, machine_id=cap.meta.machine_id,
                            axis=cap.meta.axis, loops=list(cap.recordings), filename=path.name,
-                           size_bytes=size, sha256=capturefile.sha256_file(path),
+                           size_bytes=size, sha256=sha,
                            chunk_size=chunk_size, n_chunks=max(1, -(-size // chunk_size)),
                            aborted=cap.meta.aborted, meta=cap.meta)
 
@@ -55,10 +62,11 @@ class Spool:
         self.chunk_size = chunk_size
         self.pending_dir.mkdir(parents=True, exist_ok=True)
 
-    def add(self, path: str | Path) -> SpoolEntry:
-        """Spool a finished capture file; idempotent for the same file."""
-        src = Path(path)
-        man = manifest_for(src, self.chunk_size)
+    def add(self, capture: str | Path | Written) -> SpoolEntry:
+        """Spool a finished capture file (``Written``, as the capture just made it, or a path);
+        idempotent for the same file."""
+        src = capture.path if isinstance(capture, Written) else Path(capture)
+        man = manifest_for(capture, self.chunk_size)
         dst = self.pending_dir / f"{man.capture_id}.mcap"
         if not dst.exists():
             tmp = dst.with_name(dst.name + ".tmp")
@@ -68,7 +76,7 @@ class Spool:
             except OSError:  # another file system, or links not allowed
                 shutil.copyfile(src, tmp)
             os.replace(tmp, dst)
-        if capturefile.sha256_file(dst) != man.sha256:
+        elif not os.path.samefile(src, dst) and capturefile.sha256_file(dst) != man.sha256:
             raise CaptureFileError(f"{dst}: spooled copy differs from {src}",
                                    hint="remove the stale spool entry and spool again")
         write_atomic(self.pending_dir / f"{man.capture_id}.json", man.to_bytes())
