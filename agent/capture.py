@@ -1,7 +1,11 @@
 """A capture: plan a safe chirp per loop, excite through the driver, record to one MCAP file.
 
-    plan = plan_capture(machine, "Y", ["velocity", "position"], cfg, gains, start_position)
-    result = run(driver, plan, out_dir)        # -> CaptureResult(path, aborted, reason, ...)
+    job = AxisCapture(machine, "Y", ["velocity", "position"], cfg, spool=spool)
+    result = job.run(driver, out_dir)          # -> CaptureResult(path, aborted, reason, ...)
+
+:class:`AxisCapture` is the one workflow (start, plan and check, excite and record, spool) that
+the command line, the daemon and the after-apply verification use; it is made of
+:func:`plan_capture` and :func:`run`.
 
 Planning uses the analytic model (:mod:`machdr.shared.model`) to predict the excursion, peak
 current and following error of each loop's chirp and, when no amplitude is configured, to choose
@@ -24,7 +28,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from machdr.shared import model
-from machdr.shared.capturefile import CaptureWriter, _software_version
+from machdr.shared.capturefile import CaptureWriter, Written, _software_version
 from machdr.shared.chirp import Chirp, log_chirp
 from machdr.shared.driver import Driver, Recording
 from machdr.shared.errors import ConfigError, DriverError, MachdrError, describe
@@ -34,6 +38,7 @@ from machdr.shared.messages import SIGNALS, CaptureMeta, Excitation, Prediction
 
 from .config import AgentConfig, SafetyLimits, LoopExcitation
 from .safety import Envelope, GainGuard
+from .spool import Spool, SpoolEntry
 
 log = logging.getLogger("machdr.agent.capture")
 
@@ -217,11 +222,15 @@ def plan_capture(machine: Machine, axis: str, loops: Sequence[str], cfg: AgentCo
 
 @dataclass
 class CaptureResult:
+    """What :func:`run` did: the file (``written``: its size, sha256 and decoded content, so no
+    caller reads or hashes it again), whether it was aborted and why."""
+
     capture_id: str
     path: Path
     meta: CaptureMeta
     aborted: bool
     reason: str
+    written: Written
     interrupted: bool = False            # Ctrl-C
     gains_restored: bool = False
     samples: dict[str, int] = field(default_factory=dict)
@@ -261,43 +270,42 @@ def run(driver: Driver, plan: Plan, out_dir: str | Path, *, capture_id: str | No
         predicted={lp.loop: lp.prediction for lp in plan.loops},
         start_position=plan.start_position, units=units(ax), software_version=_software_version(),
         created_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), host=socket.gethostname())
-    writer = CaptureWriter(Path(out_dir) / f"{cid}.mcap", meta, plot_rate_hz=plan.plot_rate_hz)
-    aborted, reason, interrupted, pending = False, "", False, None
-    try:
-        for lp in plan.loops:
-            loop_aborted, loop_reason = _excite(driver, plan, lp, writer, progress)
-            aborted, reason = loop_aborted, loop_reason
+    # the with closes the file on every path: a finish that fails (disk full, read-only) leaves
+    # the .part closed, so it holds no space once the caller removes it
+    with CaptureWriter(Path(out_dir) / f"{cid}.mcap", meta, plot_rate_hz=plan.plot_rate_hz) as writer:
+        aborted, reason, interrupted, pending = False, "", False, None
+        try:
+            for lp in plan.loops:
+                loop_aborted, loop_reason = _excite(driver, plan, lp, writer, progress)
+                aborted, reason = loop_aborted, loop_reason
+                if aborted:
+                    break
+        except KeyboardInterrupt:
+            aborted, reason, interrupted = True, "interrupted by the user (Ctrl-C)", True
+        except MachdrError as exc:
+            aborted, reason = True, f"{type(exc).__name__}: {exc.oneline()}"
+        except BaseException as exc:  # a bug or SystemExit: finish the file, then re-raise
+            aborted, reason, pending = True, f"{type(exc).__name__}: {exc}", exc
+        finally:
             if aborted:
-                break
-    except KeyboardInterrupt:
-        aborted, reason, interrupted = True, "interrupted by the user (Ctrl-C)", True
-    except MachdrError as exc:
-        aborted, reason = True, f"{type(exc).__name__}: {exc.oneline()}"
-    except BaseException as exc:  # a bug or SystemExit: finish the file, then re-raise
-        aborted, reason, pending = True, f"{type(exc).__name__}: {exc}", exc
-    finally:
-        if aborted:
-            _rest(driver, axis)
-        restore_error = None
-        try:
-            guard.restore()
-        except Exception as exc:
-            restore_error = exc
-            reason = (reason + "; " if reason else "") + f"gains not restored: {exc}"
-            aborted = True
-        try:
+                _rest(driver, axis)
+            restore_error = None
+            try:
+                guard.restore()
+            except Exception as exc:
+                restore_error = exc
+                reason = (reason + "; " if reason else "") + f"gains not restored: {exc}"
+                aborted = True
             path = writer.finish(aborted, reason, gains_after=guard.after,
                                  gains_restored=guard.restored)
-        except BaseException:   # disk full, read-only...: release the file, keep the .part
-            writer.close_incomplete()
-            raise
     if restore_error is not None:
         raise restore_error
     if pending is not None:
         raise pending
     log.info("capture %s written to %s (aborted=%s %s)", cid, path, aborted, reason)
     return CaptureResult(capture_id=cid, path=path, meta=meta, aborted=aborted, reason=reason,
-                         interrupted=interrupted, gains_restored=guard.restored,
+                         written=writer.written, interrupted=interrupted,
+                         gains_restored=guard.restored,
                          samples={lp.loop: writer.samples(lp.loop) for lp in plan.loops})
 
 
@@ -343,3 +351,84 @@ def _rest(driver: Driver, axis: str) -> None:
         driver.stop(axis)
     except Exception as exc:  # keep going: gains must still be restored and the file finished
         log.error("axis %s: stop failed: %s", axis, exc)
+
+
+# --- the workflow ------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Start:
+    """Where the axis is before a capture: its gains and position (read on the driver's thread)."""
+
+    gains: Gains
+    position: float
+
+
+@dataclass(frozen=True)
+class AxisCapture:
+    """One capture of one axis, the same for the command line, the daemon and the verification
+    after an apply: where the axis is → plan (model prediction) and safety pre-check → excite and
+    record → spool.
+
+    All on one thread (the command line; the verification, on the daemon's driver thread)::
+
+        result = AxisCapture(machine, "Y", ["velocity", "position"], cfg, spool=sp).run(driver, out)
+
+    Split, so that the planning stays off the daemon's driver thread and the excitation on it::
+
+        start = await owner.call(job.start, owner.driver)
+        plan = await asyncio.to_thread(job.plan, start)
+        result = await owner.exclusive("capture", axis, job.excite, owner.driver, plan, out)
+        job.spool_result(result)
+
+    The capture refuses to run if the gains changed between ``start`` and ``excite``.
+
+    Parameters
+    ----------
+    machine, axis, loops, cfg : what to capture, with the agent's [excitation] and [limits].
+    machine_id : the agent's id for the machine (default: the machine file's).
+    duration_s : the chirp duration per loop, overriding the config.
+    fixed : per-loop excitation settings to use as they are (the replay driver's recording).
+    driver_name : recorded in the file (default: the driver's ``name``).
+    spool : where the finished file is spooled for upload (None: not spooled).
+    """
+
+    machine: Machine
+    axis: str
+    loops: Sequence[str]
+    cfg: AgentConfig
+    machine_id: str | None = None
+    duration_s: float | None = None
+    fixed: dict[str, Excitation] | None = None
+    driver_name: str | None = None
+    spool: Spool | None = None
+
+    def start(self, driver: Driver) -> Start:
+        """The axis's gains and position now (on the driver's thread)."""
+        return Start(driver.read_gains(self.axis), driver.read_state(self.axis).position)
+
+    def plan(self, start: Start, *, check: bool = True) -> Plan:
+        """The chirps and their predictions from ``start``; SafetyAbort if a prediction leaves the
+        envelope (``check=False``: the dry run, which reports that instead). Any thread."""
+        p = plan_capture(self.machine, self.axis, self.loops, self.cfg, start.gains,
+                         start.position, duration_s=self.duration_s, fixed=self.fixed,
+                         machine_id=self.machine_id)
+        if check:
+            p.check()
+        return p
+
+    def excite(self, driver: Driver, plan: Plan, out_dir: str | Path,
+               progress: Progress | None = None) -> CaptureResult:
+        """Excite and record (:func:`run`), on the driver's thread."""
+        return run(driver, plan, out_dir, progress=progress, driver_name=self.driver_name)
+
+    def spool_result(self, result: CaptureResult) -> SpoolEntry | None:
+        """Spool the finished file for upload (aborted ones too: the cloud keeps them as
+        history), from what the writer knows of it: the file is not read or hashed again."""
+        return self.spool.add(result.written) if self.spool is not None else None
+
+    def run(self, driver: Driver, out_dir: str | Path, *, plan: Plan | None = None,
+            progress: Progress | None = None) -> CaptureResult:
+        """Every step on this thread; ``plan``: one made (and checked) beforehand."""
+        result = self.excite(driver, plan or self.plan(self.start(driver)), out_dir, progress)
+        self.spool_result(result)
+        return result

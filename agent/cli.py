@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import math
 import sys
+from dataclasses import replace
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
@@ -112,25 +113,26 @@ def capture(
     fixed = None
     if drv_name == "replay":
         fixed = excitation_of(replay or cfg.path(cfg.replay.file)) if (replay or cfg.replay.file) else None
+    endpoints = list(connect or cfg.zenoh.connect)
+    job = cap.AxisCapture(m, name, loops, cfg, machine_id=machine_id, duration_s=duration_s,
+                          fixed=fixed, driver_name=drv_name)
     drv = open_driver(drv_name, m, cfg, file=replay, seed=seed)
     try:
-        state = drv.read_state(name)
-        plan = cap.plan_capture(m, name, loops, cfg, drv.read_gains(name), state.position,
-                                duration_s=duration_s, fixed=fixed, machine_id=machine_id)
+        start = job.start(drv)
         if dry_run:
-            return _dry_run(plan, json_)
-        plan.check()
-        result = _run_with_progress(cap, drv, plan, out or cfg.path(cfg.agent.out_dir), drv_name,
+            return _dry_run(job.plan(start, check=False), json_)
+        plan = job.plan(start)
+        if not no_publish and endpoints:   # spooled as soon as written, then uploaded below
+            job = replace(job, spool=_spool(cfg, spool))
+        result = _run_with_progress(job, drv, plan, out or cfg.path(cfg.agent.out_dir),
                                     show=not json_)
     finally:
         drv.close()
+    sp = job.spool
     published, upload = False, "not published (--no-publish)" if no_publish else ""
-    endpoints = list(connect or cfg.zenoh.connect)
     if not no_publish and not endpoints:
         upload = "not published (no Zenoh endpoint: give --connect or [zenoh] connect)"
-    elif not no_publish:
-        sp = _spool(cfg, spool)
-        sp.add(result.path)
+    elif sp is not None:
         results = _upload(cfg, sp, machine_id, endpoints)
         mine = results.get(result.capture_id)
         published = bool(mine and mine.delivered)
@@ -180,16 +182,17 @@ def _via_daemon(cfg, axis: str, loop: str, duration_s, no_publish: bool, json_: 
     return True
 
 
-def _run_with_progress(cap, drv, plan, out_dir: Path, drv_name: str, show: bool):
+def _run_with_progress(job, drv, plan, out_dir: Path, show: bool):
+    """The capture workflow's excitation, recording and spooling, with a progress bar."""
     if not show:
-        return cap.run(drv, plan, out_dir, driver_name=drv_name)
+        return job.run(drv, out_dir, plan=plan)
     total = sum(lp.chirp.samples(plan.sample_rate_hz) for lp in plan.loops)
     seen = {lp.loop: 0 for lp in plan.loops}
     with typer.progressbar(length=total, label=f"exciting {plan.axis}", file=sys.stderr) as bar:
         def progress(loop: str, done: int, _n: int) -> None:
             bar.update(done - seen[loop])
             seen[loop] = done
-        return cap.run(drv, plan, out_dir, progress=progress, driver_name=drv_name)
+        return job.run(drv, out_dir, plan=plan, progress=progress)
 
 
 def _dry_run(plan, json_: bool) -> None:

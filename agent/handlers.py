@@ -38,43 +38,42 @@ class Control:
                 "rollback": self.rollback, "status": self.status}
 
     async def capture(self, req: dict) -> dict:
+        """The capture workflow (:class:`~machdr.agent.capture.AxisCapture`) split over the
+        threads: the gains and position read on the driver's thread, the plan (a model
+        prediction) computed off it, which meanwhile keeps the monitoring fed, the excitation on
+        it again (refused if the gains changed in between), then spooled and sent."""
         a = self.a
         axis = str(req.get("axis", "")).upper()
         a.machine.axis(axis)
-        loops = cap.loop_names(req.get("loop", "both"))
+        publish = req.get("publish", True)
+        job = cap.AxisCapture(a.machine, axis, cap.loop_names(req.get("loop", "both")), a.cfg,
+                              machine_id=a.machine_id, duration_s=req.get("duration_s"),
+                              driver_name=a.drv_name, spool=a.spool if publish else None)
         parts = set(a.out_dir.glob("*.part"))
-        failed = None
-        plan = await self._plan(axis, loops, req.get("duration_s"))
+        start = await a.drv.call(job.start, a.drv.driver)
+        plan = await asyncio.to_thread(job.plan, start)
         try:
-            result = await a.drv.exclusive("capture", axis, cap.run, a.drv.driver, plan,
-                                           a.out_dir, driver_name=a.drv_name)
+            result = await a.drv.exclusive("capture", axis, job.excite, a.drv.driver, plan,
+                                           a.out_dir)
         except OSError as exc:   # out_dir full or read-only
-            failed = exc.strerror or str(exc)
-        if failed is not None:   # outside the except block: the exception is released
-            raise await self._write_failed(axis, failed, parts)
+            raise self._write_failed(axis, exc.strerror or str(exc), parts) from None
         a.last["capture"] = result.capture_id
         a.record("capture" if not result.aborted else "aborted", axis=axis,
-                 reason=f"{result.capture_id} {','.join(loops)}" + (f": {result.reason}" if result.aborted else ""))
+                 reason=f"{result.capture_id} {','.join(job.loops)}" + (f": {result.reason}" if result.aborted else ""))
         published = False
-        if req.get("publish", True):
-            a.spool.add(result.path)
+        if publish:
+            job.spool_result(result)
             res = await self.uploads.flush()
             published = any(r.capture_id == result.capture_id and r.delivered for r in res)
         return {"capture_id": result.capture_id, "files": [str(result.path.resolve())],
                 "published": published, "aborted": result.aborted, "reason": result.reason,
                 "upload": "published and acknowledged" if published else "upload pending (spooled)"}
 
-    async def _write_failed(self, axis: str, error: str, parts: set) -> MachdrError:
+    def _write_failed(self, axis: str, error: str, parts: set) -> MachdrError:
         """A capture that could not be written (disk full, read-only out_dir): before this the
         daemon logged nothing, wrote no audit entry and left the half-written ``.part`` in
-        out_dir (holding the space of a full disk). Remove that file, log and audit one line."""
-        import gc
-        # The failed writer's open file sits in a reference cycle (frame -> exception ->
-        # traceback -> frame) and would hold the disk space (and keep a remount busy) until
-        # some later collection: collect now, on the driver thread (after the failed work item
-        # has let go of the exception) and after this task has yielded (asyncio's step holds
-        # the exception while it runs).
-        await self.a.drv.call(gc.collect)
+        out_dir (holding the space of a full disk). Remove that file (its writer has closed it,
+        so the space is free at once), log and audit one line."""
         for p in set(self.a.out_dir.glob("*.part")) - parts:
             p.unlink(missing_ok=True)
         why = f"cannot write the capture file in {self.a.out_dir}: {error}"
@@ -85,21 +84,6 @@ class Control:
             log.error("%s", err.oneline())
         return MachdrError(f"capture of {axis} failed: {why}",
                            hint=f"free space in or make {self.a.out_dir} writable, then capture again")
-
-    async def _plan(self, axis, loops, duration_s) -> cap.Plan:
-        """The capture's plan from the axis's gains and position now. The planning (a model
-        prediction) runs off the driver thread, which meanwhile keeps the monitoring fed; the
-        capture refuses to run if the gains changed in between."""
-        a = self.a
-        d = a.drv.driver
-        gains, position = await a.drv.call(lambda: (d.read_gains(axis), d.read_state(axis).position))
-
-        def plan() -> cap.Plan:
-            p = cap.plan_capture(a.machine, axis, loops, a.cfg, gains, position,
-                                 duration_s=duration_s, machine_id=a.machine_id)
-            p.check()
-            return p
-        return await asyncio.to_thread(plan)
 
     async def pending(self, req: dict) -> dict:
         return {"pending": [r.model_dump(mode="json") for r in self.a.pending()]}

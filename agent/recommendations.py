@@ -169,9 +169,7 @@ class Recommendations:
         a = self.a
         axes = [x.axis for x in rec.axes]
         report = await a.drv.exclusive("verify", axes, verify_applied, a.drv.driver, a.machine,
-                                       a.cfg, rec, a.out_dir, a.machine_id)
-        for path in report.get("files", []):
-            a.spool.add(path)
+                                       a.cfg, rec, a.out_dir, a.machine_id, a.spool)
         if report["ok"]:
             a.record("verified", rec_id=rec.rec_id, reason=report["summary"])
             return report

@@ -12,10 +12,11 @@ import math
 
 import numpy as np
 
-from machdr.shared import capturefile, frf, model
+from machdr.shared import frf, model
 from machdr.shared.recommendation import Recommendation
 
 from . import capture as cap
+from .spool import Spool
 
 
 def compare(rec_axis, recording, start: float, tol_db: float, min_coherence: float = 0.9,
@@ -48,21 +49,25 @@ def model_bw(rec_axis) -> float:
     return float(bw) if bw else 10.0
 
 
-def verify_applied(driver, machine, cfg, rec: Recommendation, out_dir, machine_id: str) -> dict:
-    """Capture each applied axis's position loop and compare; runs on the driver's thread."""
+def verify_applied(driver, machine, cfg, rec: Recommendation, out_dir, machine_id: str,
+                   spool: Spool | None = None) -> dict:
+    """Capture each applied axis's position loop and compare; runs on the driver's thread.
+
+    Each capture is compared as recorded (the file is not read back) and spooled for the cloud
+    as soon as it is written when ``spool`` is given.
+    """
     d = cfg.daemon
     results, files = [], []
     for ra in rec.axes:
-        state = driver.read_state(ra.axis)
-        plan = cap.plan_capture(machine, ra.axis, ["position"], cfg, driver.read_gains(ra.axis),
-                                state.position, duration_s=d.verify_duration_s, machine_id=machine_id)
-        plan.check()
-        res = cap.run(driver, plan, out_dir, driver_name=getattr(driver, "name", "driver"))
+        job = cap.AxisCapture(machine, ra.axis, ["position"], cfg, machine_id=machine_id,
+                              duration_s=d.verify_duration_s,
+                              driver_name=getattr(driver, "name", "driver"), spool=spool)
+        res = job.run(driver, out_dir)
         files.append(str(res.path))
         if res.aborted:
             results.append({"axis": ra.axis, "ok": False, "reason": f"capture aborted: {res.reason}"})
             continue
-        c = capturefile.read(res.path)
+        c = res.written.capture
         ex = c.meta.excitation["position"]
         results.append(compare(ra, c.recordings["position"], c.meta.start_position,
                                d.verify_tolerance_db, f0_hz=ex.f0_hz, f1_hz=ex.f1_hz))
