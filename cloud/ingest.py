@@ -4,8 +4,9 @@
 
 Subscribes to every machine's capture keys (``topics.captures()``). The Zenoh callback only collects
 bytes; a worker thread verifies a complete upload (sizes, per-chunk and whole-file sha256, the strict
-capture reader, ids in the file = ids in the key and manifest), stores it, and publishes a
-CaptureAck on the machine's ack key. The same capture id with the same hash is acknowledged as
+capture reader over the bytes in memory, ids in the file = ids in the key and manifest), stores it
+with the capture it decoded (which identification then uses: decoded once on the cloud), and
+publishes a CaptureAck on the machine's ack key. The same capture id with the same hash is acknowledged as
 ``duplicate`` and stored once; the same id with another hash is ``rejected``. A transfer that fails
 its hash check is dropped without an ack, so the agent sends it again.
 
@@ -19,7 +20,6 @@ import hashlib
 import json
 import logging
 import queue
-import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
@@ -52,8 +52,12 @@ class StoredCapture:
 
 
 class CaptureStore(Protocol):
+    """Where ingest keeps verified captures. ``put`` gets the file's bytes and the capture they
+    decode to (ingest has decoded them once to check them), to pass on to what identifies it."""
+
     def lookup(self, capture_id: str) -> StoredCapture | None: ...
-    def put(self, manifest: CaptureManifest, data: bytes) -> StoredCapture: ...
+    def put(self, manifest: CaptureManifest, data: bytes,
+            capture: capturefile.Capture | None = None) -> StoredCapture: ...
     def list(self) -> list[StoredCapture]: ...
 
 
@@ -77,7 +81,8 @@ class DirStore:
         with self._lock:
             return [StoredCapture(**r) for r in self._index.values()]
 
-    def put(self, manifest: CaptureManifest, data: bytes) -> StoredCapture:
+    def put(self, manifest: CaptureManifest, data: bytes,
+            capture: capturefile.Capture | None = None) -> StoredCapture:
         rel = Path(manifest.machine_id) / manifest.axis / f"{manifest.capture_id}.mcap"
         dst = self.root / rel
         dst.parent.mkdir(parents=True, exist_ok=True)
@@ -264,6 +269,9 @@ class Ingest:
                 self._jobs.task_done()
 
     def _verify_store(self, asm: _Assembly) -> None:
+        """The one hash and the one decode of an upload on the cloud: the whole file's sha256
+        against the manifest, then the strict reader over the bytes in memory; the decoded
+        capture goes with the file to the store (and so to identification)."""
         man = asm.manifest
         data = b"".join(asm.chunks[i] for i in range(man.n_chunks))
         if len(data) != man.size_bytes or hashlib.sha256(data).hexdigest() != man.sha256:
@@ -275,11 +283,11 @@ class Ingest:
             if row.sha256 == man.sha256:
                 return self._ack(asm, "duplicate", "already stored", row.path)
             return self._ack(asm, "rejected", f"capture id already stored with hash {row.sha256}")
-        problem = self._check_file(asm, man, data)
+        cap, problem = self._check_file(asm, man, data)
         if problem:
             return self._ack(asm, "rejected", problem)
         try:
-            row = self.store.put(man, data)
+            row = self.store.put(man, data, cap)
         except (MachdrError, OSError) as exc:
             # The store cannot write now (disk full, read-only): one line, no ack, so the agent
             # keeps the capture spooled and sends it again; a traceback per re-send says nothing.
@@ -289,20 +297,19 @@ class Ingest:
         self._ack(asm, "stored", "", row.path)
 
     @staticmethod
-    def _check_file(asm: _Assembly, man: CaptureManifest, data: bytes) -> str:
+    def _check_file(asm: _Assembly, man: CaptureManifest,
+                    data: bytes) -> tuple[capturefile.Capture | None, str]:
+        """(the decoded capture, "") or (None, why it is rejected)."""
         if (man.machine_id, man.axis) != (asm.machine, asm.axis):
-            return f"manifest names {man.machine_id}/{man.axis}, key {asm.machine}/{asm.axis}"
-        with tempfile.TemporaryDirectory(prefix="machdr-ingest-") as d:
-            p = Path(d) / man.filename
-            p.write_bytes(data)
-            try:
-                cap = capturefile.read(p)
-            except CaptureFileError as exc:
-                return exc.oneline()
+            return None, f"manifest names {man.machine_id}/{man.axis}, key {asm.machine}/{asm.axis}"
+        try:
+            cap = capturefile.decode(data, man.filename)
+        except CaptureFileError as exc:
+            return None, exc.oneline()
         m = cap.meta
         if (m.capture_id, m.machine_id, m.axis) != (man.capture_id, man.machine_id, man.axis):
-            return "the file's capture id, machine or axis differ from the manifest"
-        return ""
+            return None, "the file's capture id, machine or axis differ from the manifest"
+        return cap, ""
 
     def _ack(self, asm: _Assembly, status: str, reason: str = "", stored_as: str = "") -> None:
         setattr(self.stats, status, getattr(self.stats, status) + 1)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
-from typing import Callable
+from typing import Callable, Mapping
 from pathlib import Path
 
 from machdr.shared import capturefile
@@ -68,13 +68,20 @@ class Pipeline:
             return None
         return chosen
 
-    def identify(self, machine_id: str, axis: str) -> dict | None:
-        """Identify ``axis`` from its freshest captures and store the model; None if nothing new."""
+    def identify(self, machine_id: str, axis: str,
+                 decoded: Mapping[str, capturefile.Capture] | None = None) -> dict | None:
+        """Identify ``axis`` from its freshest captures and store the model; None if nothing new.
+
+        ``decoded``: captures at hand by id (as ingest decoded them); the other inputs are read
+        from their files, each once.
+        """
         m = self.machine(machine_id)
         inputs = self.fresh_inputs(machine_id, axis) if m else None
         if not inputs:
             return None
-        caps = [capturefile.read(self.data_dir / c["path"]) for c in inputs]
+        decoded = decoded or {}
+        caps = [decoded.get(c["capture_id"]) or capturefile.read(self.data_dir / c["path"])
+                for c in inputs]
         masses = self.cfg.machines[machine_id].mass_kg if machine_id in self.cfg.machines else {}
         refused: list = []
         models = engine.identify_captures(m, caps, known_mt=masses, refused=refused)

@@ -7,6 +7,7 @@ status, audit reports, monitoring summaries); queryables answer remote clients.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import re
@@ -19,7 +20,7 @@ import numpy as np
 import zenoh
 import zenoh.ext as zx
 
-from machdr.shared import topics
+from machdr.shared import capturefile, topics
 from machdr.shared.daemon import Daemon, ZenohComponent, undeclare
 from machdr.shared.errors import describe
 from machdr.shared.files import write_atomic
@@ -38,7 +39,11 @@ JSON = zenoh.Encoding.APPLICATION_JSON
 
 
 class SqlCaptureStore:
-    """Ingest's capture store over the SQLite history: files under data_dir/captures."""
+    """Ingest's capture store over the SQLite history: files under data_dir/captures.
+
+    ``on_new(row, capture)`` is called with each stored capture's row and the capture ingest
+    decoded (its path the stored file), so that identification need not read it again.
+    """
 
     def __init__(self, store: Store, data_dir: Path, on_new):
         self.store, self.data_dir, self.on_new = store, Path(data_dir), on_new
@@ -57,7 +62,8 @@ class SqlCaptureStore:
     def list(self) -> list[StoredCapture]:
         return [self._row(c) for m in self.store.machines() for c in self.store.captures(m["machine_id"])]
 
-    def put(self, manifest: CaptureManifest, data: bytes) -> StoredCapture:
+    def put(self, manifest: CaptureManifest, data: bytes,
+            capture: capturefile.Capture | None = None) -> StoredCapture:
         rel = Path("captures") / manifest.machine_id / manifest.axis / f"{manifest.capture_id}.mcap"
         dst = self.data_dir / rel
         dst.parent.mkdir(parents=True, exist_ok=True)
@@ -73,7 +79,7 @@ class SqlCaptureStore:
                                list(manifest.loops), manifest.sha256, str(rel), len(data),
                                manifest.aborted, manifest.meta.model_dump(mode="json"))
         row = self.lookup(manifest.capture_id)
-        self.on_new(row)
+        self.on_new(row, None if capture is None else dataclasses.replace(capture, path=dst))
         return row
 
 
@@ -86,7 +92,7 @@ class IngestComponent:
 
     async def start(self, daemon: Daemon) -> None:
         cs = SqlCaptureStore(self.store, self.data_dir,
-                             lambda row: daemon.post(self.work.capture_stored, row))
+                             lambda row, cap: daemon.post(self.work.capture_stored, row, cap))
         self.z.on_ready(lambda: setattr(self, "ingest", Ingest(self.z.session, cs).start()))
 
     async def close(self) -> None:
@@ -148,7 +154,9 @@ class Work:
                     out.add((mid, axis))
         return out
 
-    def capture_stored(self, row: StoredCapture) -> None:
+    def capture_stored(self, row: StoredCapture, capture: capturefile.Capture | None = None) -> None:
+        """A new capture in the history; ``capture``: as ingest decoded it (handed to the
+        identification, which then does not read the file again)."""
         # Only a full capture (both loops) starts identification and tuning: a position-only
         # capture (e.g. the agent's after-apply verification) is history, not a new model,
         # which would otherwise retune after every verification.
@@ -156,12 +164,14 @@ class Work:
             return
         jid = f"axis:{row.machine_id}:{row.axis}:{row.capture_id}"
         self.store.job(jid, "identify+tune", row.machine_id, "queued", {"axis": row.axis})
-        self.daemon.spawn(self._run(row.machine_id, row.axis, jid), jid)
+        decoded = {row.capture_id: capture} if capture is not None else None
+        self.daemon.spawn(self._run(row.machine_id, row.axis, jid, decoded), jid)
 
-    async def _run(self, machine_id: str, axis: str, jid: str) -> None:
+    async def _run(self, machine_id: str, axis: str, jid: str,
+                   decoded: dict[str, capturefile.Capture] | None = None) -> None:
         self.store.job(jid, "identify+tune", machine_id, "running", {"axis": axis})
         try:
-            res = await self.daemon.offload(self.pipeline.identify, machine_id, axis)
+            res = await self.daemon.offload(self.pipeline.identify, machine_id, axis, decoded)
             if res and "model_id" in res:
                 log.info("%s/%s: model %s stored", machine_id, axis, res["model_id"])
             if self.cfg.tuning.auto_tune:
