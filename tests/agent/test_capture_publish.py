@@ -120,3 +120,19 @@ def test_no_subscriber_returns_quickly(zenoh_client, dirs, tmp_path):
     assert time.monotonic() - t0 < 2.5
     assert res[0].ack is None and "no cloud subscriber" in res[0].note
     assert len(spool.pending()) == 1
+
+
+def test_a_capture_just_written_is_spooled_as_if_read_back(dirs, tmp_path):
+    """The manifest made from what the writer knows equals the one made by reading and hashing
+    the file; the spooled copy is the same file (nothing copied or hashed again)."""
+    from caphelp import block_slices, meta
+    with capturefile.CaptureWriter(tmp_path / "w.mcap", meta(loops=["velocity"])) as w:
+        for b in block_slices(recording("velocity", 5000, 3), 1000):
+            w.add_block(b)
+        w.end_loop("velocity", False)
+        path = w.finish(False)
+    spool = Spool(dirs["spool"], chunk_size=4096)
+    entry = spool.add(w.written)
+    assert entry.manifest == manifest_for(path, 4096)
+    assert entry.path.samefile(path)
+    assert spool.add(w.written) == entry                 # idempotent
