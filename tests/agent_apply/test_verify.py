@@ -48,3 +48,22 @@ def test_wrong_model_is_a_mismatch(tmp_path, cfg, wrong):
     out = verify_applied(drv, MCU, cfg, rec(wrong), tmp_path, "mcu5x")
     assert not out["ok"] and out["summary"].startswith("MISMATCH")
     assert out["axes"][0]["max_error_db"] > 3.0
+
+
+def test_verified_on_the_recording_just_made_as_on_the_file(tmp_path, cfg):
+    """The comparison uses the capture as recorded (not read back from its file): the same
+    figures either way, and the file is spooled once, with its writer's sha256."""
+    from machdr.agent.spool import Spool
+    from machdr.agent.verify import compare
+    from machdr.shared import capturefile
+    drv = SimulatedTNC640(MCU, realism=True, seed=3)
+    spool = Spool(tmp_path / "spool")
+    out = verify_applied(drv, MCU, cfg, rec(), tmp_path, "mcu5x", spool)
+    path = out["files"][0]
+    c = capturefile.read(path)
+    ex = c.meta.excitation["position"]
+    again = compare(rec().axes[0], c.recordings["position"], c.meta.start_position,
+                    cfg.daemon.verify_tolerance_db, f0_hz=ex.f0_hz, f1_hz=ex.f1_hz)
+    assert out["axes"][0] == again
+    [entry] = spool.pending()
+    assert entry.manifest.sha256 == capturefile.sha256_file(path)
