@@ -1,14 +1,15 @@
 """Store-and-forward spool: a capture stays on disk here until the cloud acknowledges it.
 
     <spool>/pending/<cid>.mcap    the capture (hard link to the output file, or a copy)
-    <spool>/pending/<cid>.json    its CaptureManifest, written last: an entry exists once this does
+    <spool>/pending/<cid>.json    its CaptureManifest, written just before the .mcap gets its name
     <spool>/rejected/<cid>.*      files the cloud refused (kept for a human; never re-sent)
     <spool>/acked.jsonl           one CaptureAck per line, append-only
 
 An ack only removes an entry when its capture id *and* sha256 match the manifest. A capture the
 agent just made is spooled from what its writer knows (size, sha256, metadata: the file is not
-read or hashed again); a ``.mcap`` without its ``.json`` (the process died between the two
-writes) is adopted on the next look, reading and hashing it then.
+read or hashed again). The ``.json`` is written before the ``.mcap`` gets its name, so the
+uploader never sees a capture without its manifest; a ``.mcap`` without one (put there by an
+older agent or by hand) is adopted on the next look, reading and hashing it then.
 """
 
 from __future__ import annotations
@@ -68,18 +69,24 @@ class Spool:
         src = capture.path if isinstance(capture, Written) else Path(capture)
         man = manifest_for(capture, self.chunk_size)
         dst = self.pending_dir / f"{man.capture_id}.mcap"
-        if not dst.exists():
-            tmp = dst.with_name(dst.name + ".tmp")
-            tmp.unlink(missing_ok=True)
-            try:
-                os.link(src, tmp)
-            except OSError:  # another file system, or links not allowed
-                shutil.copyfile(src, tmp)
-            os.replace(tmp, dst)
-        elif not os.path.samefile(src, dst) and capturefile.sha256_file(dst) != man.sha256:
-            raise CaptureFileError(f"{dst}: spooled copy differs from {src}",
-                                   hint="remove the stale spool entry and spool again")
-        write_atomic(self.pending_dir / f"{man.capture_id}.json", man.to_bytes())
+        js = self.pending_dir / f"{man.capture_id}.json"
+        if dst.exists():
+            if not os.path.samefile(src, dst) and capturefile.sha256_file(dst) != man.sha256:
+                raise CaptureFileError(f"{dst}: spooled copy differs from {src}",
+                                       hint="remove the stale spool entry and spool again")
+            write_atomic(js, man.to_bytes())
+            return SpoolEntry(man, dst)
+        tmp = dst.with_name(dst.name + ".tmp")
+        tmp.unlink(missing_ok=True)
+        try:
+            os.link(src, tmp)
+        except OSError:  # another file system, or links not allowed
+            shutil.copyfile(src, tmp)
+        # The manifest before the file's final name: the uploader, looking at the spool from
+        # another thread in between, never finds a capture without its manifest (which it would
+        # adopt: read and hash the file again).
+        write_atomic(js, man.to_bytes())
+        os.replace(tmp, dst)
         return SpoolEntry(man, dst)
 
     def pending(self) -> list[SpoolEntry]:
