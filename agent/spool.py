@@ -1,12 +1,15 @@
 """Store-and-forward spool: a capture stays on disk here until the cloud acknowledges it.
 
     <spool>/pending/<cid>.mcap    the capture (hard link to the output file, or a copy)
-    <spool>/pending/<cid>.json    its CaptureManifest, written last: an entry exists once this does
+    <spool>/pending/<cid>.json    its CaptureManifest, written just before the .mcap gets its name
     <spool>/rejected/<cid>.*      files the cloud refused (kept for a human; never re-sent)
     <spool>/acked.jsonl           one CaptureAck per line, append-only
 
-An ack only removes an entry when its capture id *and* sha256 match the manifest. A ``.mcap``
-without its ``.json`` (the process died between the two writes) is adopted on the next look.
+An ack only removes an entry when its capture id *and* sha256 match the manifest. A capture the
+agent just made is spooled from what its writer knows (size, sha256, metadata: the file is not
+read or hashed again). The ``.json`` is written before the ``.mcap`` gets its name, so the
+uploader never sees a capture without its manifest; a ``.mcap`` without one (put there by an
+older agent or by hand) is adopted on the next look, reading and hashing it then.
 """
 
 from __future__ import annotations
@@ -18,7 +21,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from machdr.shared import capturefile
+from machdr.shared.capturefile import Written
 from machdr.shared.errors import CaptureFileError
+from machdr.shared.files import write_atomic
 from machdr.shared.messages import CaptureAck, CaptureManifest, MessageError
 
 log = logging.getLogger("machdr.agent.spool")
@@ -34,25 +39,20 @@ class SpoolEntry:
         return self.manifest.capture_id
 
 
-def manifest_for(path: str | Path, chunk_size: int = 1 << 20) -> CaptureManifest:
-    """The manifest of a complete capture file (reads it strictly: a bad file is not spooled)."""
-    path = Path(path)
-    cap = capturefile.read(path)
-    size = path.stat().st_size
+def manifest_for(src: str | Path | Written, chunk_size: int = 1 << 20) -> CaptureManifest:
+    """The manifest of a complete capture file: from what its writer knows of it (``Written``:
+    nothing is read or hashed), or by reading it strictly (a bad file is not spooled) and
+    hashing it (a file of unknown origin, or adopted without its manifest)."""
+    if isinstance(src, Written):
+        path, cap, size, sha = src.path, src.capture, src.size_bytes, src.sha256
+    else:
+        path = Path(src)
+        cap, size, sha = capturefile.read(path), path.stat().st_size, capturefile.sha256_file(path)
     return CaptureManifest(capture_id=cap.meta.capture_id, machine_id=cap.meta.machine_id,
                            axis=cap.meta.axis, loops=list(cap.recordings), filename=path.name,
-                           size_bytes=size, sha256=capturefile.sha256_file(path),
+                           size_bytes=size, sha256=sha,
                            chunk_size=chunk_size, n_chunks=max(1, -(-size // chunk_size)),
                            aborted=cap.meta.aborted, meta=cap.meta)
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 class Spool:
@@ -63,23 +63,30 @@ class Spool:
         self.chunk_size = chunk_size
         self.pending_dir.mkdir(parents=True, exist_ok=True)
 
-    def add(self, path: str | Path) -> SpoolEntry:
-        """Spool a finished capture file; idempotent for the same file."""
-        src = Path(path)
-        man = manifest_for(src, self.chunk_size)
+    def add(self, capture: str | Path | Written) -> SpoolEntry:
+        """Spool a finished capture file (``Written``, as the capture just made it, or a path);
+        idempotent for the same file."""
+        src = capture.path if isinstance(capture, Written) else Path(capture)
+        man = manifest_for(capture, self.chunk_size)
         dst = self.pending_dir / f"{man.capture_id}.mcap"
-        if not dst.exists():
-            tmp = dst.with_name(dst.name + ".tmp")
-            tmp.unlink(missing_ok=True)
-            try:
-                os.link(src, tmp)
-            except OSError:  # another file system, or links not allowed
-                shutil.copyfile(src, tmp)
-            os.replace(tmp, dst)
-        if capturefile.sha256_file(dst) != man.sha256:
-            raise CaptureFileError(f"{dst}: spooled copy differs from {src}",
-                                   hint="remove the stale spool entry and spool again")
-        _atomic_write(self.pending_dir / f"{man.capture_id}.json", man.to_bytes())
+        js = self.pending_dir / f"{man.capture_id}.json"
+        if dst.exists():
+            if not os.path.samefile(src, dst) and capturefile.sha256_file(dst) != man.sha256:
+                raise CaptureFileError(f"{dst}: spooled copy differs from {src}",
+                                       hint="remove the stale spool entry and spool again")
+            write_atomic(js, man.to_bytes())
+            return SpoolEntry(man, dst)
+        tmp = dst.with_name(dst.name + ".tmp")
+        tmp.unlink(missing_ok=True)
+        try:
+            os.link(src, tmp)
+        except OSError:  # another file system, or links not allowed
+            shutil.copyfile(src, tmp)
+        # The manifest before the file's final name: the uploader, looking at the spool from
+        # another thread in between, never finds a capture without its manifest (which it would
+        # adopt: read and hash the file again).
+        write_atomic(js, man.to_bytes())
+        os.replace(tmp, dst)
         return SpoolEntry(man, dst)
 
     def pending(self) -> list[SpoolEntry]:
@@ -93,7 +100,7 @@ class Spool:
                 else:
                     log.warning("adopting spooled capture %s without manifest", mcap.name)
                     man = manifest_for(mcap, self.chunk_size)
-                    _atomic_write(js, man.to_bytes())
+                    write_atomic(js, man.to_bytes())
             except (CaptureFileError, MessageError, OSError) as exc:
                 log.error("spool entry %s is unusable, moving it to rejected/: %s", mcap.name, exc)
                 self._move_rejected(mcap.stem, f"unusable in spool: {exc}")

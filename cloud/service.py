@@ -7,6 +7,7 @@ status, audit reports, monitoring summaries); queryables answer remote clients.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import re
@@ -19,8 +20,10 @@ import numpy as np
 import zenoh
 import zenoh.ext as zx
 
-from machdr.shared import topics
+from machdr.shared import capturefile, topics
 from machdr.shared.daemon import Daemon, ZenohComponent, undeclare
+from machdr.shared.errors import describe
+from machdr.shared.files import write_atomic
 from machdr.shared.messages import CaptureManifest, MessageError
 from machdr.shared.recommendation import AgentStatus, AuditReport, MonitorBlock, Recommendation
 
@@ -36,7 +39,11 @@ JSON = zenoh.Encoding.APPLICATION_JSON
 
 
 class SqlCaptureStore:
-    """Ingest's capture store over the SQLite history: files under data_dir/captures."""
+    """Ingest's capture store over the SQLite history: files under data_dir/captures.
+
+    ``on_new(row, capture)`` is called with each stored capture's row and the capture ingest
+    decoded (its path the stored file), so that identification need not read it again.
+    """
 
     def __init__(self, store: Store, data_dir: Path, on_new):
         self.store, self.data_dir, self.on_new = store, Path(data_dir), on_new
@@ -55,22 +62,16 @@ class SqlCaptureStore:
     def list(self) -> list[StoredCapture]:
         return [self._row(c) for m in self.store.machines() for c in self.store.captures(m["machine_id"])]
 
-    def put(self, manifest: CaptureManifest, data: bytes) -> StoredCapture:
-        import os
+    def put(self, manifest: CaptureManifest, data: bytes,
+            capture: capturefile.Capture | None = None) -> StoredCapture:
         rel = Path("captures") / manifest.machine_id / manifest.axis / f"{manifest.capture_id}.mcap"
         dst = self.data_dir / rel
         dst.parent.mkdir(parents=True, exist_ok=True)
-        tmp = dst.with_name(dst.name + ".tmp")
-        try:
-            with open(tmp, "wb") as f:   # file first, then the row: a crash leaves no row without file
-                f.write(data)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, dst)
+        try:   # file first, then the row: a crash leaves no row without file
+            write_atomic(dst, data)
         except OSError as exc:
-            # A full or read-only data dir: leave no half-written .tmp behind (it would also keep
-            # the space), and say so in one line; ingest does not ack, so the agent re-sends.
-            tmp.unlink(missing_ok=True)
+            # A full or read-only data dir (write_atomic leaves no half-written file to keep the
+            # space): say so in one line; ingest does not ack, so the agent re-sends.
             raise StoreError(f"cannot store capture {manifest.capture_id} under {self.data_dir}: "
                              f"{exc.strerror or exc}") from None
         self.store.seen(manifest.machine_id, alive=True)
@@ -78,7 +79,7 @@ class SqlCaptureStore:
                                list(manifest.loops), manifest.sha256, str(rel), len(data),
                                manifest.aborted, manifest.meta.model_dump(mode="json"))
         row = self.lookup(manifest.capture_id)
-        self.on_new(row)
+        self.on_new(row, None if capture is None else dataclasses.replace(capture, path=dst))
         return row
 
 
@@ -91,7 +92,7 @@ class IngestComponent:
 
     async def start(self, daemon: Daemon) -> None:
         cs = SqlCaptureStore(self.store, self.data_dir,
-                             lambda row: daemon.post(self.work.capture_stored, row))
+                             lambda row, cap: daemon.post(self.work.capture_stored, row, cap))
         self.z.on_ready(lambda: setattr(self, "ingest", Ingest(self.z.session, cs).start()))
 
     async def close(self) -> None:
@@ -141,7 +142,7 @@ class Work:
             try:
                 machine = self.pipeline.machine(mid)
             except Exception as exc:   # an unknown or broken machine file: say so, go on
-                log.warning("%s: %s", mid, getattr(exc, "oneline", lambda: exc)())
+                log.warning("%s: %s", mid, describe(exc))
                 continue
             models = self.store.latest_models(mid)
             for axis in (machine.axes if machine else ()):
@@ -153,7 +154,9 @@ class Work:
                     out.add((mid, axis))
         return out
 
-    def capture_stored(self, row: StoredCapture) -> None:
+    def capture_stored(self, row: StoredCapture, capture: capturefile.Capture | None = None) -> None:
+        """A new capture in the history; ``capture``: as ingest decoded it (handed to the
+        identification, which then does not read the file again)."""
         # Only a full capture (both loops) starts identification and tuning: a position-only
         # capture (e.g. the agent's after-apply verification) is history, not a new model,
         # which would otherwise retune after every verification.
@@ -161,12 +164,14 @@ class Work:
             return
         jid = f"axis:{row.machine_id}:{row.axis}:{row.capture_id}"
         self.store.job(jid, "identify+tune", row.machine_id, "queued", {"axis": row.axis})
-        self.daemon.spawn(self._run(row.machine_id, row.axis, jid), jid)
+        decoded = {row.capture_id: capture} if capture is not None else None
+        self.daemon.spawn(self._run(row.machine_id, row.axis, jid, decoded), jid)
 
-    async def _run(self, machine_id: str, axis: str, jid: str) -> None:
+    async def _run(self, machine_id: str, axis: str, jid: str,
+                   decoded: dict[str, capturefile.Capture] | None = None) -> None:
         self.store.job(jid, "identify+tune", machine_id, "running", {"axis": axis})
         try:
-            res = await self.daemon.offload(self.pipeline.identify, machine_id, axis)
+            res = await self.daemon.offload(self.pipeline.identify, machine_id, axis, decoded)
             if res and "model_id" in res:
                 log.info("%s/%s: model %s stored", machine_id, axis, res["model_id"])
             if self.cfg.tuning.auto_tune:
@@ -174,7 +179,7 @@ class Work:
                 await self.daemon.offload(self.pipeline.tune, machine_id, axis, self.publish)
             self.store.job(jid, "identify+tune", machine_id, "done", {"axis": axis})
         except Exception as exc:
-            msg = getattr(exc, "oneline", lambda: f"{type(exc).__name__}: {exc}")()
+            msg = describe(exc)
             log.error("%s/%s: %s", machine_id, axis, msg)
             self.store.job(jid, "identify+tune", machine_id, "failed", {"axis": axis, "error": msg})
 
@@ -330,7 +335,7 @@ class AgentWatch:
             self._failed_writes += 1
             if self._failed_writes == 1:
                 log.error("history write failed: %s (further failures are counted, not logged)",
-                          getattr(exc, "oneline", lambda: exc)())
+                          describe(exc))
             return None
         if self._failed_writes:
             log.warning("history writes work again (%d failed meanwhile)", self._failed_writes)
@@ -392,7 +397,7 @@ class Queries:
             doc = self.answer(parts[2], parts[3])
             q.reply(q.key_expr, json.dumps(doc, default=str).encode(), encoding=JSON)
         except Exception as exc:
-            q.reply_err(f"{type(exc).__name__}: {exc}".encode())
+            q.reply_err(describe(exc).encode())
 
     async def close(self) -> None:
         undeclare(*self._qs)
