@@ -97,8 +97,9 @@ class Recommendations:
         return self._seen()["seq"]
 
     def _remember(self, seq: int, digest: str) -> None:
-        """The newest seq taken, and the digests of the last messages handled (the cloud's
-        publisher cache re-sends its last one to every agent that (re)connects)."""
+        """The newest seq taken (unsigned mode; with signatures the verifier keeps it), and the
+        digests of the last messages handled (the cloud's publisher cache re-sends its last one
+        to every agent that (re)connects)."""
         handled = (self._seen()["handled"] + [digest])[-HANDLED_KEPT:]
         write_atomic(self._seen_path, json.dumps({"seq": seq, "handled": handled}).encode())
 
@@ -125,10 +126,11 @@ class Recommendations:
         if rec.machine_id != a.machine_id:
             a.record("refused", rec_id=rec.rec_id, reason=f"for machine {rec.machine_id}")
             return {"status": "refused"}
-        if rec.seq <= self._last_seq():
+        if self.verifier is None and rec.seq <= self._last_seq():
             log.info("recommendation %s (seq %d) already handled", rec.rec_id, rec.seq)
             return {"status": "duplicate"}
-        self._remember(rec.seq, digest)
+        # one replay state: with signatures the verifier's (it refused a stale seq above)
+        self._remember(rec.seq if self.verifier is None else 0, digest)
         a.last["recommendation"] = rec.rec_id
         a.record("received", rec_id=rec.rec_id, reason=f"seq {rec.seq}: {rec.reason}")
         current = await a.drv.call(a.drv.gains)
