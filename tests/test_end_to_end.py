@@ -22,12 +22,11 @@ from pathlib import Path
 import pytest
 
 from machdr.agent import control
-from machdr.agent.audit import AuditLog
 from machdr.shared import machine, topics, zconf
 from machdr.shared.gains import Gains
 from machdr.shared.recommendation import AxisModel, AxisRecommendation, LoopPrediction, Recommendation
 
-from tests.testkit import agent_doc, cli, cloud_doc, free_port, spawn, toml_text, wait_for
+from tests.testkit import agent_doc, audit_entries, cli, cloud_doc, free_port, spawn, toml_text, wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -59,11 +58,7 @@ class System:
         return (self.root / f"{name}.log").read_text(errors="replace")
 
     def audit(self) -> list:
-        a = AuditLog(self.state / "audit.db", "mcu5x")
-        try:
-            return a.entries()
-        finally:
-            a.close()
+        return audit_entries(self.state)
 
     def history(self) -> list:
         r = cli("machdr-cloud", "history", "mcu5x", "--connect", self.endpoint, "--json", check=False)

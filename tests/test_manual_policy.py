@@ -14,12 +14,11 @@ from pathlib import Path
 import pytest
 
 from machdr.agent import control
-from machdr.agent.audit import AuditLog
 from machdr.shared import machine, topics, zconf
 from machdr.shared.gains import Gains
 from machdr.shared.recommendation import AxisModel, AxisRecommendation, LoopPrediction, Recommendation
 
-from tests.testkit import free_port, wait_for
+from tests.testkit import audit_entries, free_port, wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -80,11 +79,7 @@ def agent(request, tmp_path, keys):
 
 
 def audit(state):
-    a = AuditLog(state / "audit.db", "mcu5x")
-    try:
-        return a.entries()
-    finally:
-        a.close()
+    return audit_entries(state)
 
 
 def ask(session, what, **req):

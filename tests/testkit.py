@@ -143,3 +143,13 @@ def running(daemon):
                 logging.getLogger("testkit").exception("closing %s", c.name)
         daemon.pool.shutdown(wait=True, cancel_futures=True)
         lt.stop()
+
+
+def audit_entries(state: Path, machine_id: str = "mcu5x") -> list:
+    """Every entry of an agent's audit log (``<state>/audit.db``), opened and closed again."""
+    from machdr.agent.audit import AuditLog
+    log = AuditLog(Path(state) / "audit.db", machine_id)
+    try:
+        return log.entries()
+    finally:
+        log.close()

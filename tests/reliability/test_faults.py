@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.testkit import agent_doc, cloud_doc, free_port, spawn, toml_text, wait_for
+from tests.testkit import agent_doc, audit_entries, cloud_doc, free_port, spawn, toml_text, wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -141,12 +141,7 @@ class Rig:
         return p.read_text(errors="replace") if p.exists() else ""
 
     def audit(self) -> list:
-        from machdr.agent.audit import AuditLog
-        a = AuditLog(self.state / "audit.db", "mcu5x")
-        try:
-            return a.entries()
-        finally:
-            a.close()
+        return audit_entries(self.state)
 
     def sql(self, query: str, *args) -> list[tuple]:
         """Read the cloud's history directly (a WAL reader never blocks the daemon)."""

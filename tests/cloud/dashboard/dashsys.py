@@ -15,7 +15,6 @@ import sys
 from pathlib import Path
 
 from machdr.agent import control
-from machdr.agent.audit import AuditLog
 
 from tests import testkit
 from tests.testkit import free_port
@@ -109,11 +108,7 @@ class System:
 
     # --- the agent's side -------------------------------------------------------------------------
     def audit(self) -> list:
-        a = AuditLog(self.state / "audit.db", "mcu5x")
-        try:
-            return a.entries()
-        finally:
-            a.close()
+        return testkit.audit_entries(self.state)
 
     def gains(self) -> dict:
         return control.request(self.state, "status")["gains"]
