@@ -46,8 +46,13 @@ class OwnedDriver:
         self._raw, self._owner = raw, owner
         self.machine, self.name = raw.machine, raw.name
 
-    def __getattr__(self, name):   # sample_rate_hz and other plain attributes
-        return getattr(self._raw, name)
+    def __getattr__(self, name):
+        """Plain attributes (``sample_rate_hz``); a method not wrapped here is not offered, so
+        nothing reaches the control around the thread check."""
+        value = getattr(self._raw, name)
+        if callable(value):
+            raise AttributeError(f"driver method {name!r} is not offered through its owner")
+        return value
 
     def _guard(self) -> None:
         if threading.current_thread() is not self._owner.thread:
@@ -79,15 +84,6 @@ class OwnedDriver:
         self._guard()
         return self._raw.excite(axis, loop, command, check=self._wrap(check), block=block)
 
-    def track(self, axis, reference, relative: bool = True, check=None, block: int = 10_000):
-        self._guard()
-        return self._raw.track(axis, reference, relative=relative, check=self._wrap(check),
-                               block=block)
-
-    def follow(self, axis, reference):
-        self._guard()
-        return self._raw.follow(axis, reference)
-
     def stop(self, axis: str) -> None:
         self._guard()
         self._raw.stop(axis)
@@ -118,7 +114,7 @@ class DriverOwner:
         self.thread: threading.Thread | None = None
         self._ex = ThreadPoolExecutor(max_workers=1, thread_name_prefix="driver")
         self._lock = threading.Lock()
-        self._snap: dict[str, Snapshot] = {}
+        self._snap: dict[str, tuple[float, AxisState]] = {}   # axis -> (read at, state)
         self._activity: dict[str, str] = {}
         self._queued = False       # a refresh is waiting in the executor
         self._running = 0          # calls on the driver thread now (0 or 1) plus queued ones
@@ -180,7 +176,7 @@ class DriverOwner:
                 log.debug("read_state(%s) failed: %s", ax, exc)
         with self._lock:
             for ax, st in states.items():
-                self._snap[ax] = Snapshot(at_s=now, state=st, activity=self._activity.get(ax, ""))
+                self._snap[ax] = (now, st)
 
     def _queued_tick(self) -> None:
         with self._lock:
@@ -202,9 +198,8 @@ class DriverOwner:
     def snapshot(self) -> dict[str, Snapshot]:
         """The latest read of every axis (any thread)."""
         with self._lock:
-            return {ax: s if s.activity == self._activity.get(ax, "") else
-                    Snapshot(s.at_s, s.state, self._activity.get(ax, ""))
-                    for ax, s in self._snap.items()}
+            return {ax: Snapshot(at, st, self._activity.get(ax, ""))
+                    for ax, (at, st) in self._snap.items()}
 
     def last_gains(self) -> dict[str, Gains]:
         """The gains of the latest snapshot (for the status: no driver call)."""

@@ -126,7 +126,7 @@ RUNS = 5
 
 def main() -> bool:
     from machdr.cloud import engine, tune
-    from machdr.cloud.identify import Identification
+    from machdr.cloud.identification import Identification
     ok = True
     m = machines.load("mcu5x")
     with tempfile.TemporaryDirectory() as tmp:

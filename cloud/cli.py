@@ -117,7 +117,7 @@ def _load_models(path: Path) -> list:
                                                          for d in docs):
         raise ConfigError(f"models file {str(path)!r} is not a non-empty list of axis models",
                           hint="pass the JSON that `machdr-cloud identify --json` prints")
-    from .identify import Identification
+    from .identification import Identification
     return [Identification.parse(d, f"models file {path}") for d in docs]
 
 

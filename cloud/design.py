@@ -70,21 +70,17 @@ class MachineDesign(_Result):
     axes: list[AxisDesign] = []
     circle: list[dict] = []
 
-    def axis(self, name: str) -> AxisDesign | None:
-        return next((a for a in self.axes if a.axis == name), None)
-
     def bw_hz(self) -> float | None:
         """The first group's common bandwidth (one group per recommendation in the service)."""
         return self.groups[0].bw_hz if self.groups else None
 
 
-def recommendation(design: MachineDesign, *, seq: int, reason: str,
-                   rec_id: str | None = None) -> Recommendation:
+def recommendation(design: MachineDesign, *, seq: int, reason: str) -> Recommendation:
     """The wire message for ``design`` (every axis it designed, with the model it used)."""
     axes = [AxisRecommendation(axis=a.axis, before=a.before, after=a.after, model=a.model,
                                predicted=a.predicted, binding=a.binding, infeasible=a.infeasible)
             for a in design.axes]
-    return Recommendation(rec_id=rec_id or uuid.uuid4().hex, machine_id=design.machine, seq=seq,
+    return Recommendation(rec_id=uuid.uuid4().hex, machine_id=design.machine, seq=seq,
                           created_utc=dt.datetime.now(dt.timezone.utc).isoformat(),
                           reason=reason, method=design.method,
                           groups=[GroupBandwidth(axes=g.axes, bw_hz=g.bw_hz) for g in design.groups],

@@ -29,6 +29,7 @@ from machdr.shared.model import Drive
 from machdr.shared.recommendation import Infeasible, LoopPrediction
 
 from . import identify as idf
+from .identification import Identification, Known
 from . import sweeps
 from . import tune
 from .design import AxisDesign, GroupDesign, MachineDesign, MethodSummary
@@ -67,7 +68,7 @@ def loops_of(captures: Iterable[capturefile.Capture]) -> dict[str, dict[str, Loo
 
 
 def identify_loops(machine: Machine, axis: str, loops: dict[str, LoopData],
-                   known_mt: float | None = None, solver: str = "lsq") -> idf.Identification:
+                   known_mt: float | None = None, solver: str = "lsq") -> Identification:
     """Identify one axis from its loop recordings (Mt used only when ``known_mt`` is given)."""
     ax = machine.axis(axis)
     frfs, amps, gains = {}, {}, {}
@@ -77,7 +78,7 @@ def identify_loops(machine: Machine, axis: str, loops: dict[str, LoopData],
         amps[loop] = ld.amplitude if ld.amplitude else _amplitude(ld.recording)
         gains[loop] = ld.gains
     ts = 1.0 / next(iter(loops.values())).recording.sample_rate_hz
-    return idf.identify_axis(axis.upper(), idf.Known.from_axis(ax, known_mt), gains, frfs,
+    return idf.identify_axis(axis.upper(), Known.from_axis(ax, known_mt), gains, frfs,
                              solver=solver, amplitudes=amps,
                              integrator_ts_s=ts if DISCRETE_PI else None)
 
@@ -89,7 +90,7 @@ def _amplitude(rec: Recording) -> float:
 
 def identify_captures(machine: Machine, captures: Iterable[capturefile.Capture],
                       known_mt: dict[str, float] | None = None, solver: str = "lsq",
-                      refused: list | None = None) -> list[idf.Identification]:
+                      refused: list | None = None) -> list[Identification]:
     """One model per axis found in the captures, in machine-file axis order.
 
     ``refused``: if a list is given, axes whose data are refused are appended to it as
@@ -131,7 +132,7 @@ def _map(fn, items):
 
 def identify_files(machine: Machine, paths: Iterable[str | Path],
                    known_mt: dict[str, float] | None = None, solver: str = "lsq",
-                   refused: list | None = None) -> list[idf.Identification]:
+                   refused: list | None = None) -> list[Identification]:
     """Read capture files and identify every axis in them (see :func:`identify_captures`)."""
     return identify_captures(machine, [capturefile.read(p) for p in paths], known_mt, solver,
                              refused)
@@ -139,10 +140,10 @@ def identify_files(machine: Machine, paths: Iterable[str | Path],
 
 # --- tuning ----------------------------------------------------------------------------------------
 
-Plants = dict[str, tuple[AxisModel, "idf.Identification | None"]]
+Plants = dict[str, tuple[AxisModel, "Identification | None"]]
 
 
-def plants(machine: Machine, models: "list[idf.Identification] | None" = None) -> Plants:
+def plants(machine: Machine, models: "list[Identification] | None" = None) -> Plants:
     """{axis: (AxisModel, its Identification)}: the identified models, or (``models`` None) the
     machine file's plant with no identification."""
     if models is None:
@@ -154,7 +155,7 @@ def plants(machine: Machine, models: "list[idf.Identification] | None" = None) -
         if ident.kind != ax.kind:
             raise ModelError(f"model of axis {name} is {ident.kind}, the machine file says {ax.kind}",
                              hint="identify with the same machine file")
-        out[name] = (ident.axis_model(idf.Known.from_axis(ax)), ident)
+        out[name] = (ident.axis_model(Known.from_axis(ax)), ident)
     return out
 
 
@@ -164,7 +165,7 @@ def _before(machine: Machine, name: str, ident) -> Gains:
     return ident.gains if ident is not None else machine.axes[name].gains
 
 
-def tune_machine(machine: Machine, models: "list[idf.Identification] | None" = None,
+def tune_machine(machine: Machine, models: "list[Identification] | None" = None,
                  method: str = "auto", verify: bool = True, circle: bool = True,
                  max_step_ratio: float | None = None) -> MachineDesign:
     """The machine's design (``machdr-cloud tune --json``; docs/tuning.md)."""

@@ -23,7 +23,7 @@ from machdr.shared.recommendation import Recommendation
 
 from . import design, engine
 from .config import CloudConfig
-from .identify import Identification
+from .identification import Identification
 from .store import Store
 
 log = logging.getLogger("machdr.cloud.pipeline")
@@ -149,8 +149,7 @@ class Pipeline:
         if any(a not in latest for a in group):
             return None
         ids = sorted(latest[a]["model_id"] for a in group)
-        done = [r for r in self.store.recommendations(machine_id) if r["group"] == group]
-        if done and done[-1]["model_ids"] == ids:
+        if self.store.tuned_from(machine_id, group) == ids:
             return None   # nothing new since the last recommendation of this group
         sub = _subset(m, group)
         changes = self.store.changes(machine_id)
@@ -195,7 +194,7 @@ def largest_change(rec: Recommendation) -> float:
     """The largest relative move of any gain of any axis, |after - before| / |before|."""
     worst = 0.0
     for a in rec.axes:
-        for k in ("kpp", "kvp", "kvi"):
+        for k in gainset.GAIN_NAMES:
             b, n = float(getattr(a.before, k)), float(getattr(a.after, k))
             worst = max(worst, abs(n - b) / abs(b) if b else (0.0 if n == b else math.inf))
     return worst

@@ -141,10 +141,10 @@ def _grid(frf: FRF) -> np.ndarray:
 
 def _bode_figure(m: Machine, part: AxisPart, meas: dict) -> Figure | None:
     from machdr.shared import model
-    from . import identify as idf
+    from .identification import Identification, Known
     from . import plots
-    d = idf.Identification.parse(part.model["model"], "history").axis_model(
-        idf.Known.from_axis(m.axis(part.axis))).drive()
+    d = Identification.parse(part.model["model"], "history").axis_model(
+        Known.from_axis(m.axis(part.axis))).drive()
     loops = {}
     for loop, (frf, g, fs, _) in meas.items():
         f = _grid(frf)

@@ -257,6 +257,15 @@ class Store:
                                           "design": _j(design) if design is not None else None})
             return seq
 
+    def tuned_from(self, machine_id: str, group: list[str]) -> list | None:
+        """The model ids the newest recommendation of this sync group was tuned from (None if the
+        group has none); reads one row, not every stored design."""
+        with self._lock:
+            row = self.db.execute("select model_ids from recommendations where machine_id = ? and "
+                                  "group_axes = ? order by created_at desc, seq desc limit 1",
+                                  [machine_id, _compact(group)]).fetchone()
+        return json.loads(row[0]) if row and row[0] is not None else None
+
     def set_recommendation_status(self, rec_id: str, status: str) -> None:
         with self.tx() as db:
             db.execute("update recommendations set status = ? where rec_id = ?", [status, rec_id])

@@ -24,7 +24,7 @@ OWNERS = {
     "GainArray": "machdr.shared.gains",
     "AxisModel": "machdr.shared.axismodel",
     "Drive": "machdr.shared.model",
-    "Identification": "machdr.cloud.identify",
+    "Identification": "machdr.cloud.identification",
     "MachineDesign": "machdr.cloud.design",
     "AxisDesign": "machdr.cloud.design",
     "Recommendation": "machdr.shared.recommendation",

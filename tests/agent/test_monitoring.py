@@ -32,7 +32,7 @@ def _timeline(blocks: list[MonitorBlock]) -> list[tuple[float, float]]:
 
 @pytest.mark.slow
 def test_every_other_axis_streams_during_a_capture(tmp_path, zenoh_router, zenoh_client):
-    doc = agent_doc(zenoh_router, duration_s=6.0, monitor_rate_hz=100.0, policy="manual")
+    doc = agent_doc(zenoh_router, duration_s=20.0, monitor_rate_hz=100.0, policy="manual")
     (tmp_path / "agent.toml").write_text(toml_text(doc))
     got: dict[str, list[MonitorBlock]] = defaultdict(list)
     lock = threading.Lock()

@@ -63,7 +63,7 @@ def _nested(model: type[BaseModel]) -> set[type[BaseModel]]:
 def boundary_models() -> list[type[BaseModel]]:
     """Message subclasses defined in machdr, the other wire/history models, and their parts."""
     from machdr.cloud.design import MachineDesign
-    from machdr.cloud.identify import Identification
+    from machdr.cloud.identification import Identification
     from machdr.shared.gains import Gains
     from machdr.shared.signing import SignedEnvelope
     _import_all()
