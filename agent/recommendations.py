@@ -54,20 +54,29 @@ class Recommendations:
 
     def _unwrap(self, data: bytes) -> bytes:
         """The recommendation bytes, the signature verified first (before anything parses the
-        payload). Unsigned bytes pass only when no key is configured and none is required."""
+        payload). Unsigned bytes pass only when no key is configured and none is required; then
+        the refusal says whether they were no JSON at all (malformed) or a JSON object that is
+        no signed envelope (unsigned)."""
         from machdr.shared import signing
         try:
             doc = json.loads(data)
-        except (ValueError, RecursionError):   # deeply nested JSON: the model parse refuses it
-            doc = None
+        except ValueError:
+            doc, why = None, f"the recommendation payload is not JSON ({len(data)} bytes)"
+        except RecursionError:   # deeply nested JSON: the model parse refuses it too
+            doc, why = None, f"the recommendation payload is nested too deeply ({len(data)} bytes)"
+        else:
+            why = f"the recommendation payload is JSON but not an object ({len(data)} bytes)"
         signed = isinstance(doc, dict) and "signature_b64" in doc
         if signed and self.verifier is None:
             raise signing.SignatureError("unknown_key", "signed recommendation, but no cloud "
                                          "public key is configured", hint="set [security] public_keys")
         if signed:
-            return self.verifier.verify(data, self.a.machine_id)
+            return self.verifier.verify(data, self.a.machine_id, kind="recommendation")
         if self.verifier is not None or self.a.cfg.security.require_signature:
-            raise signing.SignatureError("malformed", "unsigned recommendation refused",
+            if not isinstance(doc, dict):
+                raise signing.SignatureError("malformed", why, hint="the cloud publishes a "
+                                             "SignedEnvelope's JSON on this key; nothing else is read")
+            raise signing.SignatureError("unsigned", "unsigned recommendation refused",
                                          hint="the cloud needs [signing] private_key")
         return data
 
