@@ -1,4 +1,4 @@
-"""`machdr-cloud`: the cloud service command line (identify, tune)."""
+"""`machdr-cloud`: the cloud service command line (identify, tune, new-epoch)."""
 
 from __future__ import annotations
 
@@ -159,6 +159,40 @@ def tune(machine: MachineOpt = "mcu5x",
             typer.echo("     ! python-control disagrees with the engine's metrics: "
                        + json.dumps(a["verified"]["diff"]))
     typer.echo("nothing was written to the machine; apply with the agent after review")
+
+
+@app.command("new-epoch")
+def new_epoch(config_: Annotated[Optional[Path], typer.Option("--config", "-c", help="cloud.toml.")] = None,
+              data_dir: Annotated[Optional[Path], typer.Option(
+                  "--data-dir", help="Overrides [cloud] data_dir.")] = None,
+              json_: JsonOpt = False) -> None:
+    """Start a new history epoch: every agent then accepts the next signed recommendation
+    whatever its seq.
+
+    Run it on the cloud after restoring its history from an older backup, when agents refuse
+    its recommendations as stale_seq or stale_epoch (a cloud with a new, empty data directory
+    starts a new epoch by itself). Safe while `machdr-cloud run` is running: the next
+    recommendation carries the new epoch. Prints the epoch (unix microseconds)."""
+    import datetime as dt
+
+    from . import config
+    from .store import Store
+    cfg = config.load(config_) if config_ else config.default()
+    path = (data_dir if data_dir is not None else cfg.path(cfg.cloud.data_dir)) / "history.db"
+    if not path.exists():
+        raise ConfigError(f"no history database at {path}",
+                          hint="give the cloud's --config or --data-dir")
+    st = Store(path)
+    try:
+        old, new = st.epoch(), st.new_epoch()
+    finally:
+        st.close()
+    when = dt.datetime.fromtimestamp(new / 1e6, dt.timezone.utc).isoformat(timespec="microseconds")
+    if json_:
+        emit_json({"epoch": new, "previous": old, "utc": when, "database": str(path)})
+        return
+    typer.echo(f"history epoch {new} ({when}), was {old}: {path}")
+    typer.echo("agents accept the next signed recommendation whatever its seq")
 
 
 from .cli_service import register  # noqa: E402  (daemon and remote views: run, monitor, history)

@@ -200,7 +200,8 @@ class Work:
             data = rec.to_bytes()   # the seq the store allocated: signed as stored
             if self._key is not None:
                 from machdr.shared import signing
-                data = signing.sign(data, self._key[0], self._key[1], self.cfg.signing.ttl_s)
+                data = signing.sign(data, self._key[0], self._key[1], self.cfg.signing.ttl_s,
+                                    epoch=self.store.epoch())
             pub.put(data)
             self.published.append(rec.rec_id)
         log.info("%s: recommendation %s published on %s", rec.machine_id, rec.rec_id, key)

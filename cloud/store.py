@@ -1,7 +1,8 @@
 """Cloud history in SQLite (sqlite-utils): versioned migrations, WAL, idempotent writes.
 
-Tables: machines, captures, models, recommendations, changes (as reported back by agents) and
-monitoring summaries. Every read-modify-write runs inside ``BEGIN IMMEDIATE`` so two writers can
+Tables: machines, captures, models, recommendations, changes (as reported back by agents),
+monitoring summaries, refusals (captures refused by ingest) and meta (the history epoch). Every
+read-modify-write runs inside ``BEGIN IMMEDIATE`` so two writers can
 never lose an update (``../shared/notes/stack.md`` §4).
 """
 
@@ -90,6 +91,26 @@ def m004_recommendation_design(db: Database) -> None:
     db.execute("CREATE INDEX recommendations_group ON recommendations (machine_id, group_axes)")
 
 
+def now_us() -> int:
+    """Unix time in whole microseconds (a history epoch)."""
+    return time.time_ns() // 1000
+
+
+@migrations()
+def m005_epoch_refusals(db: Database) -> None:
+    # The history epoch (unix us when this history began) is signed into every recommendation:
+    # an agent accepts a newer epoch whatever its seq, so a cloud that lost its history (a new
+    # data dir) is followed again, while an older epoch is refused (docs/security.md). A history
+    # migrated to it gets now as well: no agent has seen an epoch from it yet.
+    db["meta"].create({"key": str, "value": str}, pk="key")
+    db.execute("INSERT INTO meta (key, value) VALUES ('epoch', ?)", [str(now_us())])
+    # Captures ingest refused (unsigned, forged, another machine's key): who, why, on which key.
+    db["refusals"].create({"refusal_id": int, "machine_id": str, "axis": str, "item_id": str,
+                           "what": str, "at": float, "reason": str, "message": str,
+                           "key_expr": str, "key_id": str}, pk="refusal_id")
+    db["refusals"].create_index(["machine_id"])
+
+
 def _recommendation(r: dict) -> dict:
     """A recommendations row with its JSON columns parsed (``group`` for ``group_axes``)."""
     load = lambda v: json.loads(v) if v is not None else None  # noqa: E731
@@ -145,6 +166,21 @@ class Store:
     def integrity_ok(self) -> bool:
         with self._lock:
             return self.db.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+
+    # --- history epoch --------------------------------------------------------------------
+    def epoch(self) -> int:
+        """The history epoch recommendations are signed with (unix us when it began)."""
+        with self._lock:
+            return int(self.db.execute("select value from meta where key = 'epoch'").fetchone()[0])
+
+    def new_epoch(self) -> int:
+        """Start a new epoch (now, and always above the current one); returns it. Agents then
+        accept the next recommendation whatever its seq (after restoring an older backup)."""
+        with self.tx() as db:
+            old = int(db.execute("select value from meta where key = 'epoch'").fetchone()[0])
+            new = max(now_us(), old + 1)
+            db.execute("update meta set value = ? where key = 'epoch'", [str(new)])
+            return new
 
     # --- machines ---------------------------------------------------------------------------
     def seen(self, machine_id: str, *, alive: bool = True, name: str = "", info: dict | None = None) -> None:
@@ -296,6 +332,21 @@ class Store:
             rows = self.db["changes"].rows_where("machine_id = ?", [machine_id], order_by="at")
             return [dict(r, before=json.loads(r["before"]), after=json.loads(r["after"])) for r in rows]
 
+    # --- refusals ---------------------------------------------------------------------------
+    def add_refusal(self, machine_id: str, axis: str, item_id: str, reason: str, message: str,
+                    key_expr: str, key_id: str = "", what: str = "capture") -> int:
+        """Record something refused on a machine's keys (a capture: unsigned, forged, another
+        machine's key); shown by ``history``."""
+        with self.tx() as db:
+            _put(db, "refusals", row={"machine_id": machine_id, "axis": axis, "item_id": item_id,
+                                      "what": what, "at": time.time(), "reason": reason,
+                                      "message": message, "key_expr": key_expr, "key_id": key_id})
+            return int(db.execute("select last_insert_rowid()").fetchone()[0])
+
+    def refusals(self, machine_id: str) -> list[dict]:
+        with self._lock:
+            return list(self.db["refusals"].rows_where("machine_id = ?", [machine_id], order_by="at"))
+
     # --- monitoring summaries ---------------------------------------------------------------
     def add_monitoring(self, machine_id: str, axis: str, t0: float, t1: float, n: int,
                        fe_rms: float, fe_max: float, current_rms: float) -> None:
@@ -327,7 +378,7 @@ class Store:
             return [dict(r, detail=json.loads(r["detail"])) for r in rows]
 
     def history(self, machine_id: str) -> list[dict]:
-        """Captures, models, recommendations and changes of a machine in time order.
+        """Captures, models, recommendations, changes and refusals of a machine in time order.
 
         One event per capture. The agent also reports every capture it takes (audit action
         ``capture``, or ``aborted``, with the reason "<capture id> <loops>[: why]"); that report
@@ -344,6 +395,12 @@ class Store:
                 "detail": {"drift": m["drift"]}} for m in self.models(machine_id)]
         ev += [{"at": r["created_at"], "kind": "recommendation", "axis": None, "id": r["rec_id"],
                 "detail": {"status": r["status"], "bw_hz": r["bw_hz"]}} for r in self.recommendations(machine_id)]
+        ev += [{"at": r["at"], "kind": f"{r['what']}_refused", "axis": r["axis"] or None,
+                "id": r["item_id"], "detail": {
+                    "reason": f"{r['reason']}: {r['message']} (signed by "
+                              f"{r['key_id'] or 'no key'}, on {r['key_expr']})",
+                    "code": r["reason"], "key_id": r["key_id"], "key_expr": r["key_expr"]}}
+               for r in self.refusals(machine_id)]
         reported: set[str] = set()
         for c in self.changes(machine_id):
             cap = _CAPTURE_REPORT.fullmatch(c["reason"] or "") if c["action"] in ("capture", "aborted") else None

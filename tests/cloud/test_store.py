@@ -13,7 +13,7 @@ def test_migrations_are_recorded_and_reapplying_is_a_no_op(tmp_path):
     s = Store(tmp_path / "h.db")
     applied = [m.name for m in migrations.applied(s.db)]
     assert applied == ["m001_initial", "m002_jobs", "m003_recommendation_seq",
-                       "m004_recommendation_design"]
+                       "m004_recommendation_design", "m005_epoch_refusals"]
     s.close()
     s2 = Store(tmp_path / "h.db")
     assert [m.name for m in migrations.applied(s2.db)] == applied
