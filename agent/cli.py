@@ -59,12 +59,13 @@ def _spool(cfg, spool: Path | None):
 def _upload(cfg, spool, machine_id: str, endpoints: list[str], only: set[str] | None = None):
     """Send pending captures; returns {capture_id: UploadResult-or-note}."""
     from machdr.shared import zconf
-    from .publish import UploadResult, flush
+    from .publish import UploadResult, capture_signer, flush
     try:
         with zconf.session(cfg.zenoh.mode, connect=endpoints, listen=cfg.zenoh.listen,
                            connect_timeout_ms=cfg.zenoh.connect_timeout_ms,
                            lease_ms=cfg.zenoh.lease_ms) as s:
-            return {r.capture_id: r for r in flush(spool, s, machine_id, cfg.upload, only)}
+            return {r.capture_id: r for r in flush(spool, s, machine_id, cfg.upload, only,
+                                                   capture_signer(cfg))}
     except zconf.ZenohError as exc:
         note = f"router unreachable ({exc.oneline()})"
         return {e.capture_id: UploadResult(e.capture_id, None, note) for e in spool.pending()
@@ -140,7 +141,7 @@ def capture(
         if published:
             upload = f"published and acknowledged ({mine.ack.status})"
         elif mine and mine.ack is not None:
-            upload = f"rejected by the cloud: {mine.ack.reason}"
+            upload = f"{mine.ack.status} by the cloud: {mine.ack.reason}"
         else:
             upload = f"upload pending: {mine.note if mine else 'not sent'}"
         if left:

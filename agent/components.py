@@ -159,7 +159,7 @@ class Uploads:
             return []
         async with self._lock:
             res = await self.daemon.offload(flush, self.a.spool, self.a.z.session, self.a.machine_id,
-                                            self.a.cfg.upload)
+                                            self.a.cfg.upload, None, self.a.capture_signer)
         for r in res:
             if r.ack is not None:
                 log.info("capture %s: %s by the cloud", r.capture_id, r.ack.status)

@@ -134,11 +134,15 @@ class DaemonSection(Strict):
 
 
 class SecuritySection(Strict):
-    """[security]: which cloud keys may sign recommendations."""
+    """[security]: which cloud keys may sign recommendations; the key this machine signs its
+    captures with."""
 
     public_keys: list[str] = Field([], description="PEM files of the cloud's Ed25519 public keys")
     require_signature: bool = Field(False, description="refuse unsigned recommendations "
                                     "(true in production; see docs/security.md)")
+    capture_key: str | None = Field(None, description="PEM file of this machine's Ed25519 private "
+                                    "key (mode 0600); set: every capture manifest is sent signed "
+                                    "(the cloud lists the public key in [machines.<id>] capture_keys)")
 
     @model_validator(mode="after")
     def _keys(self) -> "SecuritySection":

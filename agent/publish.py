@@ -6,6 +6,11 @@ chunks (congestion control BLOCK: nothing dropped), and waits for a CaptureAck c
 capture id and sha256. No subscriber or no ack → the entry stays in the spool ("upload pending")
 and is sent again later; the cloud is idempotent, so a repeat costs bandwidth, never a duplicate.
 Only channel subscribers are used (no callbacks), so a process can always exit.
+
+With ``[security] capture_key`` the manifest goes inside a SignedEnvelope of kind ``capture``
+(machine key, epoch 0, seq 0), signed anew at every put so that a capture spooled for days is
+still fresh (``CAPTURE_TTL_S``); the manifest names the file's sha256, so the chunks are
+authenticated through it (docs/security.md, "Signed captures").
 """
 
 from __future__ import annotations
@@ -17,13 +22,20 @@ from dataclasses import dataclass
 
 import zenoh
 
-from machdr.shared import topics
-from machdr.shared.messages import CaptureAck, CaptureChunk, MessageError
+from machdr.shared import signing, topics
+from machdr.shared.messages import CaptureAck, CaptureChunk, CaptureManifest, MessageError
 
-from .config import UploadSection
+from .config import AgentConfig, UploadSection
 from .spool import Spool, SpoolEntry
 
 log = logging.getLogger("machdr.agent.publish")
+CAPTURE_TTL_S = 600.0   # a signed manifest is valid this long after its put (transit + skew)
+
+
+def capture_signer(cfg: AgentConfig) -> signing.Signer | None:
+    """The signer of this machine's capture manifests (``[security] capture_key``), or None."""
+    p = cfg.security.capture_key
+    return None if p is None else signing.Signer.load(cfg.path(p), "capture", CAPTURE_TTL_S)
 
 
 @dataclass(frozen=True)
@@ -41,9 +53,10 @@ class Uploader:
     """Sends spooled captures of one machine through an open session."""
 
     def __init__(self, session: zenoh.Session, machine_id: str,
-                 settings: UploadSection | None = None):
+                 settings: UploadSection | None = None, signer: signing.Signer | None = None):
         self.session, self.machine_id = session, machine_id
         self.settings = settings if settings is not None else UploadSection()
+        self.signer = signer
 
     def send(self, entry: SpoolEntry) -> UploadResult:
         man = entry.manifest
@@ -94,8 +107,12 @@ class Uploader:
             out.append((part, head.to_bytes()))
         return out
 
+    def _manifest_bytes(self, man: CaptureManifest) -> bytes:
+        """The manifest as put: plain, or signed now (a fresh nonce and lifetime per put)."""
+        return man.to_bytes() if self.signer is None else self.signer.sign(man.to_bytes())
+
     def _put_all(self, pub, man, chunks: list[tuple[bytes, bytes]]) -> None:
-        pub.put(man.to_bytes())
+        pub.put(self._manifest_bytes(man))
         for i, (part, head) in enumerate(chunks):
             self.session.put(topics.capture_chunk(self.machine_id, man.axis, man.capture_id, i),
                              part, encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM,
@@ -120,10 +137,11 @@ class Uploader:
 
 
 def flush(spool: Spool, session: zenoh.Session, machine_id: str,
-          settings: UploadSection | None = None, only: set[str] | None = None
-          ) -> list[UploadResult]:
-    """Send every pending entry (or those in ``only``); acknowledged ones leave the spool."""
-    up = Uploader(session, machine_id, settings)
+          settings: UploadSection | None = None, only: set[str] | None = None,
+          signer: signing.Signer | None = None) -> list[UploadResult]:
+    """Send every pending entry (or those in ``only``); acknowledged ones leave the spool.
+    ``signer``: sign the manifests (:func:`capture_signer`)."""
+    up = Uploader(session, machine_id, settings, signer)
     results = []
     for entry in spool.pending():
         if only is not None and entry.capture_id not in only:
@@ -136,9 +154,12 @@ def flush(spool: Spool, session: zenoh.Session, machine_id: str,
         if res.ack is not None:
             spool.acknowledge(res.ack)
         results.append(res)
-        if res.ack is None and res.note.startswith("no cloud subscriber"):
-            # nobody is listening: the rest would wait just as long for nothing
-            results.extend(UploadResult(e.capture_id, None, res.note) for e in spool.pending()
+        refused = res.ack is not None and res.ack.status == "refused"
+        if refused or (res.ack is None and res.note.startswith("no cloud subscriber")):
+            # nobody is listening, or the cloud refuses this machine's captures (a key not
+            # configured, a clock far off): the rest would fare no better until the next round
+            note = f"not sent: the cloud refused {entry.capture_id}" if refused else res.note
+            results.extend(UploadResult(e.capture_id, None, note) for e in spool.pending()
                            if e.capture_id != entry.capture_id
                            and (only is None or e.capture_id in only)
                            and e.capture_id not in {r.capture_id for r in results})

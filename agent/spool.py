@@ -2,7 +2,7 @@
 
     <spool>/pending/<cid>.mcap    the capture (hard link to the output file, or a copy)
     <spool>/pending/<cid>.json    its CaptureManifest, written just before the .mcap gets its name
-    <spool>/rejected/<cid>.*      files the cloud refused (kept for a human; never re-sent)
+    <spool>/rejected/<cid>.*      files the cloud rejected (kept for a human; never re-sent)
     <spool>/acked.jsonl           one CaptureAck per line, append-only
 
 An ack only removes an entry when its capture id *and* sha256 match the manifest. A capture the
@@ -112,8 +112,9 @@ class Spool:
         return next((e for e in self.pending() if e.capture_id == capture_id), None)
 
     def acknowledge(self, ack: CaptureAck) -> bool:
-        """Apply a cloud ack: accepted → unspool, rejected → move aside. False if it matches
-        no pending entry (unknown id or a different hash: the entry stays)."""
+        """Apply a cloud ack: accepted → unspool, rejected → move aside, refused → kept (sent
+        again: the refusal may be a configuration fixed later, or a third party's copy). False
+        if it matches no pending entry (unknown id or a different hash: the entry stays)."""
         js = self.pending_dir / f"{ack.capture_id}.json"
         if not js.exists():
             return False
@@ -122,6 +123,10 @@ class Spool:
             log.warning("ack for %s carries hash %s, spooled file has %s; kept",
                         ack.capture_id, ack.sha256[:12], man.sha256[:12])
             return False
+        if ack.status == "refused":
+            log.warning("capture %s refused by the cloud, kept in the spool: %s", ack.capture_id,
+                        ack.reason)
+            return True
         with open(self.root / "acked.jsonl", "ab") as f:
             f.write(ack.to_bytes() + b"\n")
         if ack.accepted:

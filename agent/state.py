@@ -19,6 +19,7 @@ from .config import AgentConfig
 from .drivers import open_driver
 from .owner import DriverOwner
 from .policy import Policy
+from .publish import capture_signer
 from .spool import Spool
 
 log = logging.getLogger("machdr.agent")
@@ -43,6 +44,7 @@ class Agent:
         self.state_dir = cfg.path(d.state_dir)
         self.state_dir.mkdir(parents=True, exist_ok=True)
         self.policy = Policy(mode=d.policy, max_step_ratio=d.max_step_ratio)
+        self.capture_signer = capture_signer(cfg)   # [security] capture_key, or None
         self.z = ZenohComponent(connect=cfg.zenoh.connect, lease_ms=d.lease_ms,
                                 config=cfg.zenoh.role_config(cfg.path), hosts_router=False)
         self.drv_name = drv_name

@@ -64,6 +64,8 @@ class MachineEntry(Strict):
 
     file: str
     mass_kg: dict[str, Pos] = Field({}, description="known table masses per linear axis")
+    capture_keys: list[str] = Field([], description="PEM files of the machine's Ed25519 public "
+                                    "keys; set: its captures must be signed by one of them")
 
 
 class MonitorSection(Strict):
@@ -83,6 +85,14 @@ class HttpSection(Strict):
     max_request_bytes: Annotated[int, Field(ge=1024, le=10 << 20)] = 65536
 
 
+class IngestSection(Strict):
+    """[ingest]: which captures are admitted."""
+
+    require_signed_captures: bool = Field(False, description="refuse unsigned captures of every "
+                                          "machine, also of those without capture_keys (which "
+                                          "then have none stored)")
+
+
 class SigningSection(Strict):
     """[signing]: the cloud's Ed25519 key; recommendations are signed when it is set."""
 
@@ -93,6 +103,7 @@ class SigningSection(Strict):
 class CloudConfig(Strict):
     cloud: CloudSection = CloudSection()
     signing: SigningSection = SigningSection()
+    ingest: IngestSection = IngestSection()
     http: HttpSection = HttpSection()
     zenoh: ZenohSection = ZenohSection()
     tuning: TuningSection = TuningSection()

@@ -10,6 +10,11 @@ publishes a CaptureAck on the machine's ack key. The same capture id with the sa
 ``duplicate`` and stored once; the same id with another hash is ``rejected``. A transfer that fails
 its hash check is dropped without an ack, so the agent sends it again.
 
+A manifest is admitted by :class:`~machdr.cloud.capturekeys.CaptureKeys` as it is parsed: where
+a machine must sign its captures, an unsigned, forged or other machine's manifest is refused
+before it touches any upload in flight, logged once, recorded (``CaptureStore.refused``) and
+acknowledged ``refused`` (the agent keeps it spooled).
+
 The store is an interface (:class:`CaptureStore`); :class:`DirStore` keeps files under a folder
 with an ``index.json``. The cloud daemon will replace it with its SQLite history.
 """
@@ -32,6 +37,8 @@ from machdr.shared import capturefile, topics
 from machdr.shared.errors import CaptureFileError, MachdrError, describe
 from machdr.shared.files import write_atomic
 from machdr.shared.messages import CaptureAck, CaptureChunk, CaptureManifest, MessageError
+
+from .capturekeys import CaptureKeys, CaptureRefused, Refusal
 
 log = logging.getLogger("machdr.cloud.ingest")
 
@@ -59,6 +66,7 @@ class CaptureStore(Protocol):
     def put(self, manifest: CaptureManifest, data: bytes,
             capture: capturefile.Capture | None = None) -> StoredCapture: ...
     def list(self) -> list[StoredCapture]: ...
+    def refused(self, refusal: Refusal) -> None: ...
 
 
 class DirStore:
@@ -98,6 +106,12 @@ class DirStore:
                          json.dumps(self._index, indent=1, sort_keys=True).encode("utf-8"))
         return row
 
+    def refused(self, refusal: Refusal) -> None:
+        """One JSON line per refusal in ``<root>/refusals.jsonl``."""
+        line = json.dumps({**refusal.__dict__, "at": time.time()}, sort_keys=True)
+        with self._lock, open(self.root / "refusals.jsonl", "a", encoding="utf-8") as f:
+            f.write(line + "\n")
+
 
 # --- ingest ------------------------------------------------------------------------------------
 
@@ -121,6 +135,7 @@ class IngestStats:
     stored: int = 0
     duplicate: int = 0
     rejected: int = 0
+    refused: int = 0        # manifests refused by the signing policy (not stored)
     dropped: int = 0        # transfers that failed verification in transit (no ack: resend)
 
 
@@ -129,8 +144,9 @@ class Ingest:
 
     def __init__(self, session: zenoh.Session, store: CaptureStore, *, machine: str = "*",
                  stale_s: float = 120.0, max_uploads_per_machine: int = 4,
-                 max_inflight_bytes: int = 512 << 20):
+                 max_inflight_bytes: int = 512 << 20, keys: CaptureKeys | None = None):
         self.session, self.store, self.machine = session, store, machine
+        self.keys = keys if keys is not None else CaptureKeys()
         self.stale_s = stale_s
         # Bounded memory: an agent uploads one capture at a time, so a few in flight per machine
         # is plenty; anything beyond is refused (logged) and re-sent later by a well-behaved agent.
@@ -191,7 +207,7 @@ class Ingest:
             return
         payload = sample.payload.to_bytes()
         if key.part == "manifest":
-            man = CaptureManifest.from_bytes(payload, str(sample.key_expr))
+            man = self._manifest(payload, key, str(sample.key_expr))
             ident = (man.capture_id, man.sha256)
         else:
             if sample.attachment is None:
@@ -235,6 +251,15 @@ class Ingest:
         if done is not None:
             self._jobs.put(("verify", done))
 
+    def _manifest(self, payload: bytes, key: topics.CaptureKey, key_expr: str) -> CaptureManifest:
+        """The manifest as the signing policy admits it; a refused one goes to the worker (record,
+        ack) and raises, so that the callback logs it once and keeps nothing of it."""
+        try:
+            return self.keys.manifest(payload, key, key_expr)
+        except CaptureRefused as exc:
+            self._jobs.put(("refused", exc.refusal))
+            raise
+
     def _known(self, man: CaptureManifest) -> bool:
         row = self.store.lookup(man.capture_id)
         return row is not None and row.sha256 == man.sha256
@@ -261,6 +286,8 @@ class Ingest:
                 kind, asm = job
                 if kind == "duplicate":
                     self._ack(asm, "duplicate", "already stored")
+                elif kind == "refused":
+                    self._refused(asm)
                 else:
                     self._verify_store(asm)
             except Exception as exc:
@@ -295,6 +322,22 @@ class Ingest:
                       man.capture_id, describe(exc))
             return
         self._ack(asm, "stored", "", row.path)
+
+    def _refused(self, r: Refusal) -> None:
+        """Record a refused manifest in the history and say so on its ack key (when the sender
+        named a hash to address it by)."""
+        try:
+            self.store.refused(r)
+        except (MachdrError, OSError) as exc:
+            log.error("refusal of capture %s not recorded: %s", r.capture_id, describe(exc))
+        if r.sha256 is None:
+            self.stats.refused += 1
+            return
+        try:   # (_ack counts it)
+            self._ack(_Assembly(r.machine_id, r.axis, r.capture_id, r.sha256), "refused",
+                      f"{r.reason}: {r.message}")
+        except ValueError as exc:   # ids no ack can carry: nobody waits for one
+            log.info("capture %s: refused, no ack (%s)", r.capture_id, describe(exc))
 
     @staticmethod
     def _check_file(asm: _Assembly, man: CaptureManifest,

@@ -27,6 +27,7 @@ from machdr.shared.files import write_atomic
 from machdr.shared.messages import CaptureManifest, MessageError
 from machdr.shared.recommendation import AgentStatus, AuditReport, MonitorBlock, Recommendation
 
+from .capturekeys import CaptureKeys, Refusal
 from .config import CloudConfig
 from .dashboard.component import DashboardComponent
 from .ingest import Ingest, StoredCapture
@@ -82,18 +83,26 @@ class SqlCaptureStore:
         self.on_new(row, None if capture is None else dataclasses.replace(capture, path=dst))
         return row
 
+    def refused(self, r: Refusal) -> None:
+        self.store.add_refusal(r.machine_id, r.axis, r.capture_id, r.reason, r.message,
+                               r.key_expr, r.key_id)
+
 
 class IngestComponent:
     name = "ingest"
 
-    def __init__(self, z: ZenohComponent, store: Store, data_dir: Path, work: "Work"):
+    def __init__(self, z: ZenohComponent, store: Store, data_dir: Path, work: "Work",
+                 keys: CaptureKeys | None = None):
         self.z, self.store, self.data_dir, self.work = z, store, data_dir, work
+        self.keys = keys if keys is not None else CaptureKeys()
         self.ingest: Ingest | None = None
 
     async def start(self, daemon: Daemon) -> None:
         cs = SqlCaptureStore(self.store, self.data_dir,
                              lambda row, cap: daemon.post(self.work.capture_stored, row, cap))
-        self.z.on_ready(lambda: setattr(self, "ingest", Ingest(self.z.session, cs).start()))
+        log.info("%s", self.keys.summary())
+        self.z.on_ready(lambda: setattr(self, "ingest",
+                                        Ingest(self.z.session, cs, keys=self.keys).start()))
 
     async def close(self) -> None:
         if self.ingest:
@@ -407,6 +416,7 @@ class Queries:
 
 def build(cfg: CloudConfig) -> tuple[Daemon, dict]:
     """The daemon and its components (returned for tests and the CLI)."""
+    keys = CaptureKeys.from_config(cfg)   # a bad key file: refused before anything opens
     data = cfg.path(cfg.cloud.data_dir)
     store = Store(data / "history.db")
     role = cfg.zenoh.role_config(cfg.path)
@@ -417,7 +427,8 @@ def build(cfg: CloudConfig) -> tuple[Daemon, dict]:
     pipeline = Pipeline(cfg, store, data)
     work = Work(z, store, pipeline, cfg)
     watch = AgentWatch(z, store, cfg)
-    parts = {"zenoh": z, "ingest": IngestComponent(z, store, data, work), "pipeline": work,
+    ingest = IngestComponent(z, store, data, work, keys)
+    parts = {"zenoh": z, "ingest": ingest, "pipeline": work,
              "agents": watch, "queries": Queries(z, store, watch), "store": store}
 
     class StoreComponent:

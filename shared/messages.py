@@ -203,13 +203,15 @@ class CaptureChunk(Message):
 
 
 class CaptureAck(Message):
-    """The cloud's answer to an upload; ``stored``/``duplicate`` both mean: safe to unspool."""
+    """The cloud's answer to an upload; ``stored``/``duplicate`` both mean: safe to unspool;
+    ``rejected``: never storable (kept aside); ``refused``: not admitted now (unsigned where
+    signing is required, a bad signature, a clock far off): kept spooled and sent again."""
 
     NAME: ClassVar[str] = "machdr.CaptureAck"
     capture_id: Ident
     sha256: Sha256
     machine_id: Ident
-    status: Literal["stored", "duplicate", "rejected"]
+    status: Literal["stored", "duplicate", "rejected", "refused"]
     reason: str = ""
     stored_as: str = ""
 

@@ -356,14 +356,15 @@ class Verifier:
                                  hint)
         owner = self.owners.get(env.key_id)
         if owner is not None and owner != env.machine_id:
-            raise SignatureError("wrong_machine", f"key {env.key_id} is machine {owner!r}'s, the "
-                                 f"envelope is for {env.machine_id!r}", hint)
+            raise SignatureError("wrong_machine", f"key {env.key_id} belongs to machine {owner!r}, "
+                                 f"the envelope is for {env.machine_id!r}", hint)
         if not _bound(env, payload) or (seq is not None and seq != env.seq):
             raise SignatureError("payload_mismatch", "payload machine_id/seq differ from the signed header",
                                  hint)
         with self._lock:
             if env.nonce in self._nonces:
-                raise SignatureError("replayed_nonce", f"nonce already used (seq {env.seq})", hint)
+                seen = f" (seq {env.seq})" if kind == "recommendation" else ""
+                raise SignatureError("replayed_nonce", f"nonce already used{seen}", hint)
             last = self._last.get(env.machine_id) if kind == "recommendation" else None
             if last is not None and env.epoch < last[0]:
                 raise SignatureError("stale_epoch", f"epoch {env.epoch} is older than the last "
