@@ -278,6 +278,8 @@ def _history_html(events: list[dict], captures: list[dict], models: list[dict],
             p = (rs.get(e["id"]) or {}).get("payload") or {}
             text = (f"status {d.get('status')}, group bandwidth {_n(d.get('bw_hz'), '.2f', 'Hz')}; "
                     f"reason: {p.get('reason', '–')}")
+        elif kind == "capture_refused":   # by ingest: unsigned, forged, another machine's key
+            text = f"not stored: {d.get('reason') or '–'}"
         else:   # changes reported by the agent: applied, refused, rolled_back, ...
             text = (f"{_gains_text(d.get('before'))} → {_gains_text(d.get('after'))}; "
                     f"reason: {d.get('reason') or '–'}"

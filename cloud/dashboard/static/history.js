@@ -7,7 +7,7 @@ const History = {
     this.root = root;
     this.axis = el("select", { id: "hist-axis", onchange: () => this.refresh() }, el("option", { value: "" }, "all axes"));
     this.kind = el("select", { id: "hist-kind", onchange: () => this.refresh() }, el("option", { value: "" }, "all events"),
-      ["capture", "model", "recommendation", "pending", "applied", "refused", "rolled_back", "verified", "request"]
+      ["capture", "capture_refused", "model", "recommendation", "pending", "applied", "refused", "rolled_back", "verified", "request"]
         .map((k) => el("option", { value: k }, k)));
     this.table = el("table", { id: "history-table" });
     root.append(el("h2", {}, "Operation history"), el("p", { class: "muted" }, "newest first; refusals carry the agent's reason; captures download as MCAP"), el("div", { class: "panel" }, el("label", {}, "axis ", this.axis),
@@ -41,10 +41,10 @@ const History = {
       if (!this.axis.querySelector('option[value="' + a + '"]')) this.axis.append(el("option", { value: a }, a));
     }
     const head = el("thead", {}, el("tr", {}, ...["time (UTC)", "event", "axis", "id", "detail", ""].map((h) => el("th", { class: "l" }, h))));
-    const rows = ev.slice().reverse().map((e) => el("tr", { "data-kind": e.kind, class: e.kind === "refused" ? "refused" : "" },
+    const rows = ev.slice().reverse().map((e) => el("tr", { "data-kind": e.kind, class: e.kind.endsWith("refused") ? "refused" : "" },
       el("td", { class: "l" }, when(e.at)), el("td", { class: "l" }, el("span", { class: "badge " + e.kind }, e.kind)),
       el("td", { class: "l" }, e.axis || (e.axes || []).join("") || "all"), el("td", { class: "l" }, el("code", {}, String(e.id).slice(0, 32))),
-      el("td", { class: "l" + (e.kind === "refused" ? " bad" : "") }, this.text(e)),
+      el("td", { class: "l" + (e.kind.endsWith("refused") ? " bad" : "") }, this.text(e)),
       el("td", { class: "l" }, e.download ? el("a", { href: e.download, download: e.id + ".mcap", class: "mcap" }, "MCAP") : "")));
     this.table.replaceChildren(head, el("tbody", {}, rows));
     window.__machdr.history = ev.map((e) => ({ kind: e.kind, id: e.id, axis: e.axis, detail: e.detail }));
