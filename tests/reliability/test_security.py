@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import base64
 import datetime as dt
+import hashlib
 import json
 import logging
 import os
+import re
 import subprocess
 import sys
 import time
@@ -20,6 +22,8 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from cryptography.hazmat.primitives import serialization
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -527,6 +531,28 @@ def test_envelope_v2_signs_exactly_the_documented_bytes(keys):
     assert reason(v.verify, json.dumps({**v1, "schema_version": 1}).encode(), "m1") == "malformed"
     assert reason(v.verify, json.dumps(v1).encode(), "m1") == "malformed"
     assert json.loads(v.verify(json.dumps(env).encode(), "m1", kind=REC))["seq"] == 7
+
+
+def test_the_worked_example_in_the_docs_verifies():
+    """docs/security.md's example envelope, key and signed bytes are what the code produces and
+    accepts (so the doc cannot drift from the implementation)."""
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "security.md").read_text()
+    blocks = dict(re.findall(r"<!-- example:(\w+) -->\n```[a-z]*\n(.*?)```", doc, re.S))
+    assert {"public_pem", "signed_bytes", "envelope"} <= set(blocks), sorted(blocks)
+    pub = serialization.load_pem_public_key(blocks["public_pem"].encode())
+    env_bytes = blocks["envelope"].strip().encode()
+    env = signing.SignedEnvelope.model_validate_json(env_bytes)
+    assert env.signed_bytes() == blocks["signed_bytes"].rstrip("\n").replace("\\n", "\n", 1).encode()
+    pub.verify(base64.b64decode(env.signature_b64), env.signed_bytes())
+    # the key is the one the doc says (seed 00 01 .. 1f), with the raw bytes, id and hash it names
+    seed = Ed25519PrivateKey.from_private_bytes(bytes(range(32)))
+    assert seed.public_key().public_bytes_raw() == pub.public_bytes_raw()
+    for named in (pub.public_bytes_raw().hex(), signing.key_id(pub), env.key_id,
+                  hashlib.sha256(env.signed_bytes()).hexdigest()):
+        assert named in doc
+    assert seed.sign(env.signed_bytes()) == base64.b64decode(env.signature_b64)   # deterministic
+    v = signing.Verifier({signing.key_id(pub): pub}, clock=Clock(env.issued_s))
+    assert json.loads(v.verify(env_bytes, "m1", kind=REC)) == {"machine_id": "m1", "seq": 4}
 
 
 def test_a_newer_epoch_restarts_the_sequence_and_an_older_one_is_refused(keys, tmp_path, caplog):
