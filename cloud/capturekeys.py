@@ -18,7 +18,6 @@ from __future__ import annotations
 import base64
 import binascii
 import json
-import logging
 import re
 import time
 from collections.abc import Callable, Mapping
@@ -31,7 +30,6 @@ from machdr.shared import signing, topics
 from machdr.shared.errors import ConfigError, MachdrError
 from machdr.shared.messages import CaptureManifest
 
-log = logging.getLogger("machdr.cloud.ingest")
 SHA256 = re.compile(r"^[0-9a-f]{64}$")
 
 

@@ -128,7 +128,8 @@ class Work:
             from machdr.shared import signing
             key = signing.load_private_key(self.cfg.path(self.cfg.signing.private_key))
             self._key = (key, signing.key_id(key.public_key()))
-            log.info("recommendations are signed with key %s", self._key[1])
+            log.info("recommendations are signed with key %s, history epoch %d", self._key[1],
+                     self.store.epoch())
         else:
             log.warning("no [signing] private_key: recommendations are sent unsigned; agents "
                         "that require signatures will refuse them")
