@@ -56,15 +56,24 @@ def _spool(cfg, spool: Path | None):
     return Spool(spool or cfg.path(cfg.agent.spool_dir), cfg.upload.chunk_size_bytes)
 
 
-def _upload(cfg, spool, machine_id: str, endpoints: list[str], only: set[str] | None = None):
+def _zenoh(cfg, connect: list[str] | None):
+    """The [zenoh] section to publish with (``--connect`` replaces its endpoints and role
+    file), or None when it names no router at all."""
+    z = cfg.zenoh
+    if connect:
+        z = z.model_copy(update={"connect": list(connect), "role_file": None})
+    return z if (z.connect or z.role_file) else None
+
+
+def _upload(cfg, zenoh_section, spool, machine_id: str, only: set[str] | None = None):
     """Send pending captures; returns {capture_id: UploadResult-or-note}."""
     from machdr.shared import zconf
     from .publish import UploadResult, flush
+    config = zenoh_section.checked_config(cfg.path, "machdr-agent", may_listen=False)
     try:
-        with zconf.session(cfg.zenoh.mode, connect=endpoints, listen=cfg.zenoh.listen,
-                           connect_timeout_ms=cfg.zenoh.connect_timeout_ms,
-                           lease_ms=cfg.zenoh.lease_ms) as s:
-            return {r.capture_id: r for r in flush(spool, s, machine_id, cfg.upload, only)}
+        with zconf.opened(config, f"session to {zenoh_section.described()}") as s:
+            return {r.capture_id: r for r in flush(spool, s, machine_id, cfg.upload, only,
+                                                     zenoh_section.max_payload_bytes)}
     except zconf.ZenohError as exc:
         note = f"router unreachable ({exc.oneline()})"
         return {e.capture_id: UploadResult(e.capture_id, None, note) for e in spool.pending()
@@ -113,7 +122,7 @@ def capture(
     fixed = None
     if drv_name == "replay":
         fixed = excitation_of(replay or cfg.path(cfg.replay.file)) if (replay or cfg.replay.file) else None
-    endpoints = list(connect or cfg.zenoh.connect)
+    zsec = _zenoh(cfg, connect)
     job = cap.AxisCapture(m, name, loops, cfg, machine_id=machine_id, duration_s=duration_s,
                           fixed=fixed, driver_name=drv_name)
     drv = open_driver(drv_name, m, cfg, file=replay, seed=seed)
@@ -122,7 +131,7 @@ def capture(
         if dry_run:
             return _dry_run(job.plan(start, check=False), json_)
         plan = job.plan(start)
-        if not no_publish and endpoints:   # spooled as soon as written, then uploaded below
+        if not no_publish and zsec is not None:   # spooled as soon as written, then uploaded below
             job = replace(job, spool=_spool(cfg, spool))
         result = _run_with_progress(job, drv, plan, out or cfg.path(cfg.agent.out_dir),
                                     show=not json_)
@@ -130,10 +139,10 @@ def capture(
         drv.close()
     sp = job.spool
     published, upload = False, "not published (--no-publish)" if no_publish else ""
-    if not no_publish and not endpoints:
-        upload = "not published (no Zenoh endpoint: give --connect or [zenoh] connect)"
+    if not no_publish and zsec is None:
+        upload = "not published (no Zenoh endpoint: give --connect, [zenoh] connect or role_file)"
     elif sp is not None:
-        results = _upload(cfg, sp, machine_id, endpoints)
+        results = _upload(cfg, zsec, sp, machine_id)
         mine = results.get(result.capture_id)
         published = bool(mine and mine.delivered)
         left = len(sp.pending())
@@ -228,13 +237,13 @@ def upload(config_: ConfigOpt = None, connect: ConnectOpt = None, spool: SpoolOp
     from machdr.shared import machine as machines
     from machdr.shared.errors import ConfigError
     cfg = _config(config_)
-    endpoints = list(connect or cfg.zenoh.connect)
-    if not endpoints:
+    zsec = _zenoh(cfg, connect)
+    if zsec is None:
         raise ConfigError("no Zenoh endpoint to upload to",
-                          hint="give --connect tcp/HOST:PORT or [zenoh] connect in agent.toml")
+                          hint="give --connect tcp/HOST:PORT, or [zenoh] connect or role_file in agent.toml")
     machine_id = cfg.agent.machine_id or machines.load(cfg.machine_spec()).id
     sp = _spool(cfg, spool)
-    results = _upload(cfg, sp, machine_id, endpoints)
+    results = _upload(cfg, zsec, sp, machine_id)
     rows = [{"capture_id": cid, "published": r.delivered,
              "status": r.ack.status if r.ack else "pending", "note": r.note}
             for cid, r in results.items()]

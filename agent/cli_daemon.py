@@ -43,7 +43,8 @@ def run(config_: ConfigOpt = None,
         raise ConfigError(f"--policy {policy!r} is not manual or auto")
     cfg = _cfg(config_, state_dir, policy=policy)
     if connect:
-        cfg = cfg.model_copy(update={"zenoh": cfg.zenoh.model_copy(update={"connect": list(connect)})})
+        cfg = cfg.model_copy(update={"zenoh": cfg.zenoh.model_copy(update={"connect": list(connect),
+                                                                         "role_file": None})})
     setup_logging(log_level)
     d, _ = agentd.build(cfg)
     raise SystemExit(d.run())

@@ -11,7 +11,9 @@ from machdr.shared import topics
 from machdr.shared.daemon import Daemon, undeclare
 from machdr.shared.errors import MachdrError
 from machdr.shared.gains import Gains
+from machdr.shared.messages import MessageError
 from machdr.shared.recommendation import AgentStatus
+from machdr.shared.zconf import payload_bytes
 
 from . import apply as ap
 from .control import ControlServer
@@ -90,7 +92,12 @@ class AuditComponent:
     def _ack(self, smp) -> None:
         """Only the cloud's ack (payload ``ok`` on the entry's own key) clears the outbox."""
         cid = str(smp.key_expr).rsplit("/", 1)[-1]
-        if smp.payload.to_bytes() != b"ok" or self.a.audit.get(cid) is None:
+        try:
+            data = payload_bytes(smp, "ack", self.a.z.caps)
+        except MessageError as exc:
+            log.warning("%s", exc)
+            return
+        if data != b"ok" or self.a.audit.get(cid) is None:
             log.warning("ignoring a malformed audit ack on %s", smp.key_expr)
             return
         self.a.audit.mark_published(cid)
@@ -159,7 +166,7 @@ class Uploads:
             return []
         async with self._lock:
             res = await self.daemon.offload(flush, self.a.spool, self.a.z.session, self.a.machine_id,
-                                            self.a.cfg.upload)
+                                            self.a.cfg.upload, None, self.a.z.caps)
         for r in res:
             if r.ack is not None:
                 log.info("capture %s: %s by the cloud", r.capture_id, r.ack.status)

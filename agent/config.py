@@ -11,9 +11,8 @@ from typing import Annotated, Literal
 
 from pydantic import Field, model_validator
 
-from machdr.shared import tomlconfig
+from machdr.shared import tomlconfig, zconf
 from machdr.shared.tomlconfig import Strict
-from machdr.shared.zsecurity import RoleFile
 
 Pos = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 Frac = Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)]
@@ -30,27 +29,18 @@ class AgentSection(Strict):
     spool_dir: str = "spool"
 
 
-class ZenohSection(RoleFile, Strict):
-    """[zenoh]: explicit endpoints only (multicast scouting is always off)."""
+class AgentZenoh(zconf.ZenohSection):
+    """[zenoh] of agent.toml: a client (or peer) of one router; it needs no listener, and takes
+    small messages only (recommendations, acks, requests)."""
 
-    mode: Literal["client", "peer"] = "client"
-    connect: list[str] = []
-    listen: list[str] = []
-    connect_timeout_ms: int = Field(5000, ge=-1, description="-1 waits for the router forever")
-    lease_ms: int | None = Field(None, gt=0)
-
-    @model_validator(mode="after")
-    def _endpoints(self) -> "ZenohSection":
-        for e in self.connect + self.listen:
-            if "/" not in e or e.split("/", 1)[0] not in ("tcp", "udp", "tls", "quic", "unixsock-stream"):
-                raise ValueError(f"endpoint {e!r} must look like tcp/127.0.0.1:7447")
-        return self
+    max_message_bytes: Annotated[int, Field(ge=4 * zconf.KiB, le=1 << 30)] = 1 * zconf.MiB + 64 * zconf.KiB
 
 
 class UploadSection(Strict):
     """[upload]: how a capture is sent and how long to wait for the cloud's ack."""
 
-    chunk_size_bytes: int = Field(1 << 20, ge=4096, le=64 << 20)
+    chunk_size_bytes: int = Field(1 << 20, ge=4096, le=16 << 20, description="at most the "
+                                  "cloud's [zenoh.max_payload_bytes] chunk (16 MiB by default)")
     match_timeout_s: Pos = Field(2.0, description="wait this long for a cloud subscriber")
     ack_timeout_s: Pos = Field(5.0, description="wait this long for the ack (all attempts)")
     attempts: int = Field(2, ge=1, le=10)
@@ -151,7 +141,7 @@ class AgentConfig(Strict):
     """A whole agent.toml."""
 
     agent: AgentSection = AgentSection()
-    zenoh: ZenohSection = ZenohSection()
+    zenoh: AgentZenoh = AgentZenoh()
     upload: UploadSection = UploadSection()
     excitation: ExcitationSection = ExcitationSection()
     limits: SafetyLimits = SafetyLimits()

@@ -9,7 +9,10 @@ and the dashboard (``handlers.py``).
 
 from __future__ import annotations
 
+import logging
+
 from machdr.shared import machine as machines
+from machdr.shared import zconf
 from machdr.shared.daemon import Daemon
 from machdr.shared.errors import ConfigError
 
@@ -22,6 +25,7 @@ from .recommendations import Recommendations
 from .state import Agent
 
 __all__ = ["Agent", "build"]
+log = logging.getLogger("machdr.agent")
 
 
 def build(cfg: AgentConfig, machine_spec: str | None = None, driver: str | None = None):
@@ -31,6 +35,10 @@ def build(cfg: AgentConfig, machine_spec: str | None = None, driver: str | None 
         raise ConfigError("the agent daemon needs a Zenoh endpoint",
                           hint="set [zenoh] connect in agent.toml or pass --connect")
     agent = Agent(cfg, m, driver or cfg.agent.driver)
+    if not cfg.security.require_signature and (far := zconf.off_host(agent.z.config)):
+        log.warning("INSECURE machdr-agent: recommendations are accepted unsigned over %s; set "
+                    "[security] require_signature = true with the cloud's public_keys "
+                    "(docs/security.md)", ", ".join(far))
     presence = Presence(agent)
     uploads = Uploads(agent)
     recs = Recommendations(agent, presence)

@@ -13,6 +13,7 @@ from machdr.shared import topics
 from machdr.shared.daemon import Daemon, undeclare
 from machdr.shared.errors import ConfigError, MachdrError, describe
 from machdr.shared.gains import Gains
+from machdr.shared.zconf import PayloadTooLarge, payload_bytes
 
 from . import apply as ap
 from . import capture as cap
@@ -161,9 +162,14 @@ class RemoteRequests:
     def _on_query(self, op: str):
         def cb(q: zenoh.Query) -> None:
             try:
-                req = json.loads(q.payload.to_bytes()) if q.payload is not None else {}
+                data = payload_bytes(q, "request", self.a.z.caps)
+                req = json.loads(data) if data else {}
                 if not isinstance(req, dict):
                     raise ValueError("request must be a JSON object")
+            except PayloadTooLarge as exc:
+                log.warning("agent request refused: %s", exc)
+                q.reply_err(str(exc).encode())
+                return
             except (ValueError, RecursionError) as exc:   # deeply nested JSON too
                 log.warning("agent request on %s refused: malformed (%s)", q.key_expr,
                             type(exc).__name__)

@@ -19,6 +19,7 @@ import zenoh
 
 from machdr.shared import topics
 from machdr.shared.messages import CaptureAck, CaptureChunk, MessageError
+from machdr.shared.zconf import PayloadCaps, payload_bytes
 
 from .config import UploadSection
 from .spool import Spool, SpoolEntry
@@ -41,9 +42,10 @@ class Uploader:
     """Sends spooled captures of one machine through an open session."""
 
     def __init__(self, session: zenoh.Session, machine_id: str,
-                 settings: UploadSection | None = None):
+                 settings: UploadSection | None = None, caps: PayloadCaps | None = None):
         self.session, self.machine_id = session, machine_id
         self.settings = settings if settings is not None else UploadSection()
+        self.caps = caps if caps is not None else PayloadCaps()
 
     def send(self, entry: SpoolEntry) -> UploadResult:
         man = entry.manifest
@@ -63,7 +65,7 @@ class Uploader:
             per_try = self.settings.ack_timeout_s / self.settings.attempts
             for attempt in range(self.settings.attempts):
                 self._put_all(pub, man, chunks)
-                ack = self._wait_ack(acks, man.capture_id, man.sha256, per_try)
+                ack = self._wait_ack(acks, man.capture_id, man.sha256, per_try, self.caps)
                 if ack is not None:
                     return UploadResult(man.capture_id, ack, ack.reason)
                 log.info("no ack for %s after attempt %d", man.capture_id, attempt + 1)
@@ -102,7 +104,7 @@ class Uploader:
                              congestion_control=zenoh.CongestionControl.BLOCK, attachment=head)
 
     @staticmethod
-    def _wait_ack(acks, cid: str, sha: str, timeout_s: float) -> CaptureAck | None:
+    def _wait_ack(acks, cid: str, sha: str, timeout_s: float, caps: PayloadCaps) -> CaptureAck | None:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             smp = acks.try_recv()
@@ -110,7 +112,7 @@ class Uploader:
                 time.sleep(0.01)
                 continue
             try:
-                ack = CaptureAck.from_bytes(smp.payload.to_bytes(), str(smp.key_expr))
+                ack = CaptureAck.from_bytes(payload_bytes(smp, "ack", caps), str(smp.key_expr))
             except MessageError as exc:
                 log.warning("ignoring a bad ack: %s", exc)
                 continue
@@ -120,10 +122,10 @@ class Uploader:
 
 
 def flush(spool: Spool, session: zenoh.Session, machine_id: str,
-          settings: UploadSection | None = None, only: set[str] | None = None
-          ) -> list[UploadResult]:
+          settings: UploadSection | None = None, only: set[str] | None = None,
+          caps: PayloadCaps | None = None) -> list[UploadResult]:
     """Send every pending entry (or those in ``only``); acknowledged ones leave the spool."""
-    up = Uploader(session, machine_id, settings)
+    up = Uploader(session, machine_id, settings, caps)
     results = []
     for entry in spool.pending():
         if only is not None and entry.capture_id not in only:

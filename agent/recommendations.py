@@ -15,6 +15,7 @@ from machdr.shared.daemon import Daemon, undeclare
 from machdr.shared.errors import MachdrError
 from machdr.shared.files import write_atomic
 from machdr.shared.messages import MessageError
+from machdr.shared.zconf import payload_bytes
 from machdr.shared.recommendation import Recommendation
 
 from . import apply as ap
@@ -77,11 +78,21 @@ class Recommendations:
         def declare() -> None:
             self._sub = zx.declare_advanced_subscriber(
                 self.a.z.session, topics.recommendations(self.a.machine_id),
-                lambda smp: daemon.post(self._spawn, smp.payload.to_bytes(), str(smp.key_expr)),
+                self._on_sample,
                 history=zx.HistoryConfig(detect_late_publishers=True, max_samples=1),
                 recovery=zx.RecoveryConfig(heartbeat=True, periodic_queries=None),
                 subscriber_detection=True)
         self.a.z.on_ready(declare)
+
+    def _on_sample(self, smp) -> None:
+        """Zenoh's thread: the size is checked before the payload is copied or parsed."""
+        try:
+            data = payload_bytes(smp, "recommendation", self.a.z.caps)
+        except MessageError as exc:
+            why = exc.oneline()
+            self.daemon.post(lambda: self.a.record("refused", reason=why))
+            return
+        self.daemon.post(self._spawn, data, str(smp.key_expr))
 
     def _spawn(self, data: bytes, key: str) -> None:
         self.daemon.spawn(self.handle(data, key), f"rec:{key}")

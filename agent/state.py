@@ -43,8 +43,8 @@ class Agent:
         self.state_dir = cfg.path(d.state_dir)
         self.state_dir.mkdir(parents=True, exist_ok=True)
         self.policy = Policy(mode=d.policy, max_step_ratio=d.max_step_ratio)
-        self.z = ZenohComponent(connect=cfg.zenoh.connect, lease_ms=d.lease_ms,
-                                config=cfg.zenoh.role_config(cfg.path), hosts_router=False)
+        self.z = ZenohComponent.of(cfg.zenoh, cfg.path, "machdr-agent", may_listen=False,
+                                   lease_ms=d.lease_ms)
         self.drv_name = drv_name
         self.drv = DriverOwner(machine.axes, lambda: open_driver(drv_name, machine, cfg,
                                                                  seed=cfg.sim.seed),

@@ -50,13 +50,21 @@ def run(config_: ConfigOpt = None,
     raise SystemExit(d.run())
 
 
-def _session(connect: list[str] | None):
+ZenohConfigOpt = Annotated[Optional[Path], typer.Option(
+    "--config", "-c", help="A TOML file whose [zenoh] section says how to reach the router "
+    "(role_file for TLS; e.g. deploy/monitor.toml); --connect overrides it.")]
+
+
+def _session(connect: list[str] | None, config_: Path | None, who: str):
+    """(an open-session context manager, the section's payload caps)."""
     from machdr.shared import zconf
-    return zconf.session("client", connect=connect or [DEFAULT_ROUTER], connect_timeout_ms=5000)
+    section, resolve = zconf.client_section(config_, connect, who, default=[DEFAULT_ROUTER])
+    return zconf.client_session(section, resolve, who), section.max_payload_bytes
 
 
 def monitor(machine: Annotated[Optional[str], typer.Option("--machine", help="Only this machine id.")] = None,
             connect: ConnectOpt = None,
+            config_: ZenohConfigOpt = None,
             duration_s: Annotated[Optional[float], number_option(
                 "--duration-s", min=0.1, help="Stop after this long (default: until Ctrl-C).")] = None,
             json_: Annotated[bool, typer.Option(
@@ -66,8 +74,9 @@ def monitor(machine: Annotated[Optional[str], typer.Option("--machine", help="On
     from .monitor import Fleet, render
     if json_ and duration_s is None:
         duration_s = 3.0
-    with _session(connect) as s:
-        fleet = Fleet(machine or "*").start(s)
+    opened, caps = _session(connect, config_, "machdr-cloud monitor")
+    with opened as s:
+        fleet = Fleet(machine or "*", caps).start(s)
         try:
             if json_:
                 time.sleep(duration_s)
@@ -91,6 +100,7 @@ def monitor(machine: Annotated[Optional[str], typer.Option("--machine", help="On
 
 def history(machine_id: Annotated[str, typer.Argument(help="Machine id, e.g. mcu5x.")],
             connect: ConnectOpt = None,
+            config_: ZenohConfigOpt = None,
             data_dir: Annotated[Optional[Path], typer.Option(
                 "--data-dir", help="Read the history database here instead of asking the cloud.")] = None,
             json_: JsonOpt = False) -> None:
@@ -110,11 +120,12 @@ def history(machine_id: Annotated[str, typer.Argument(help="Machine id, e.g. mcu
             st.close()
     else:
         from .monitor import query
-        with _session(connect) as s:
+        opened, caps = _session(connect, config_, "machdr-cloud history")
+        with opened as s:
             try:
-                events = query(s, machine_id, "history")
+                events = query(s, machine_id, "history", caps=caps)
                 known = [machine_id] if events else [m["machine_id"] for m in
-                                                     query(s, machine_id, "machines")]
+                                                     query(s, machine_id, "machines", caps=caps)]
             except LookupError as exc:
                 raise MachdrError(f"the cloud did not answer: {exc}",
                                   hint="is `machdr-cloud run` up? or pass --data-dir") from None

@@ -11,9 +11,8 @@ from typing import Annotated, Literal
 
 from pydantic import Field, model_validator
 
-from machdr.shared import tomlconfig
+from machdr.shared import tomlconfig, zconf
 from machdr.shared.tomlconfig import Strict
-from machdr.shared.zsecurity import RoleFile
 from machdr.shared.machine import BUILTIN
 
 Pos = Annotated[float, Field(gt=0, allow_inf_nan=False)]
@@ -27,21 +26,22 @@ class CloudSection(Strict):
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
 
 
-class ZenohSection(RoleFile, Strict):
-    """[zenoh]: host a router in-process (``listen``) or join an existing one (``connect``)."""
+class CloudZenoh(zconf.ZenohSection):
+    """[zenoh] of cloud.toml: host a router in-process (``listen``, or a router role file) or join
+    an existing one as a client (``connect``). Capture chunks are its largest messages."""
 
     listen: list[str] = ["tcp/127.0.0.1:7447"]
-    connect: list[str] = []
     lease_ms: int | None = Field(2000, gt=0)
+    max_message_bytes: Annotated[int, Field(ge=4 * zconf.KiB, le=1 << 30)] = 16 * zconf.MiB + 64 * zconf.KiB
 
     @model_validator(mode="after")
-    def _endpoints(self) -> "ZenohSection":
+    def _some_endpoint(self) -> "CloudZenoh":
         if not self.listen and not self.connect and not self.role_file:
             raise ValueError("give listen (in-process router), connect (existing router) or role_file")
-        for e in self.listen + self.connect:
-            if "/" not in e or e.split("/", 1)[0] not in ("tcp", "udp", "tls", "quic", "unixsock-stream"):
-                raise ValueError(f"endpoint {e!r} must look like tcp/127.0.0.1:7447")
         return self
+
+    def router_mode(self) -> bool:
+        return bool(self.listen)
 
 
 class TuningSection(Strict):
@@ -94,7 +94,7 @@ class CloudConfig(Strict):
     cloud: CloudSection = CloudSection()
     signing: SigningSection = SigningSection()
     http: HttpSection = HttpSection()
-    zenoh: ZenohSection = ZenohSection()
+    zenoh: CloudZenoh = CloudZenoh()
     tuning: TuningSection = TuningSection()
     monitor: MonitorSection = MonitorSection()
     machines: dict[str, MachineEntry] = {}

@@ -32,8 +32,10 @@ from machdr.shared import capturefile, topics
 from machdr.shared.errors import CaptureFileError, MachdrError, describe
 from machdr.shared.files import write_atomic
 from machdr.shared.messages import CaptureAck, CaptureChunk, CaptureManifest, MessageError
+from machdr.shared.zconf import PayloadCaps, payload_bytes
 
 log = logging.getLogger("machdr.cloud.ingest")
+HEADER_MAX_BYTES = 4096   # a CaptureChunk header is about 300 bytes
 
 
 # --- store -------------------------------------------------------------------------------------
@@ -129,8 +131,9 @@ class Ingest:
 
     def __init__(self, session: zenoh.Session, store: CaptureStore, *, machine: str = "*",
                  stale_s: float = 120.0, max_uploads_per_machine: int = 4,
-                 max_inflight_bytes: int = 512 << 20):
+                 max_inflight_bytes: int = 512 << 20, caps: PayloadCaps | None = None):
         self.session, self.store, self.machine = session, store, machine
+        self.caps = caps if caps is not None else PayloadCaps()   # checked before any parse
         self.stale_s = stale_s
         # Bounded memory: an agent uploads one capture at a time, so a few in flight per machine
         # is plenty; anything beyond is refused (logged) and re-sent later by a well-behaved agent.
@@ -189,13 +192,16 @@ class Ingest:
         key = topics.parse_capture(str(sample.key_expr))
         if key is None:
             return
-        payload = sample.payload.to_bytes()
+        payload = payload_bytes(sample, key.part, self.caps)   # "manifest" | "chunk"
         if key.part == "manifest":
             man = CaptureManifest.from_bytes(payload, str(sample.key_expr))
             ident = (man.capture_id, man.sha256)
         else:
             if sample.attachment is None:
                 raise MessageError("chunk without header attachment")
+            if len(sample.attachment) > HEADER_MAX_BYTES:
+                raise MessageError(f"chunk header of {len(sample.attachment)} bytes on {sample.key_expr} "
+                                   f"exceeds {HEADER_MAX_BYTES} bytes; dropped unread")
             head = CaptureChunk.from_bytes(sample.attachment.to_bytes(), "chunk attachment")
             ident = (head.capture_id, head.sha256)
         if ident[0] != key.capture_id:

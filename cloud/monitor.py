@@ -19,13 +19,15 @@ from machdr.shared import topics
 from machdr.shared.daemon import undeclare
 from machdr.shared.messages import MessageError
 from machdr.shared.recommendation import AgentStatus, AuditReport, MonitorBlock, Recommendation
+from machdr.shared.zconf import PayloadCaps, payload_bytes
 
 
 class Fleet:
     """Latest state of every machine, fed by Zenoh callbacks (thread-safe snapshot)."""
 
-    def __init__(self, machine: str = "*"):
+    def __init__(self, machine: str = "*", caps: PayloadCaps | None = None):
         self.machine = machine
+        self.caps = caps if caps is not None else PayloadCaps()
         self._lock = threading.Lock()
         self.alive: dict[str, bool] = {}
         self.status: dict[str, dict] = {}
@@ -62,7 +64,7 @@ class Fleet:
 
     def _on_status(self, smp) -> None:
         try:
-            st = AgentStatus.from_bytes(smp.payload.to_bytes())
+            st = AgentStatus.from_bytes(payload_bytes(smp, "status", self.caps))
         except MessageError:
             return
         with self._lock:
@@ -70,7 +72,7 @@ class Fleet:
 
     def _on_audit(self, smp) -> None:
         try:
-            r = AuditReport.from_bytes(smp.payload.to_bytes())
+            r = AuditReport.from_bytes(payload_bytes(smp, "audit", self.caps))
         except MessageError:
             return
         with self._lock:
@@ -78,7 +80,10 @@ class Fleet:
             del self.changes[r.machine_id][:-50]
 
     def _on_rec(self, smp) -> None:
-        data = smp.payload.to_bytes()
+        try:
+            data = payload_bytes(smp, "recommendation", self.caps)
+        except MessageError:
+            return
         try:   # a signed envelope: show its payload (a monitor displays; the agent verifies)
             doc = json.loads(data)
             if isinstance(doc, dict) and "payload_b64" in doc:
@@ -96,7 +101,7 @@ class Fleet:
 
     def _on_monitor(self, smp) -> None:
         try:
-            b = MonitorBlock.from_bytes(smp.payload.to_bytes())
+            b = MonitorBlock.from_bytes(payload_bytes(smp, "monitor", self.caps))
         except MessageError:
             return
         fe, cur = np.asarray(b.following_error), np.asarray(b.current_a)
@@ -153,10 +158,11 @@ def render(snap: dict):
     return t
 
 
-def query(s: zenoh.Session, machine: str, what: str, timeout_s: float = 5.0):
+def query(s: zenoh.Session, machine: str, what: str, timeout_s: float = 5.0,
+          caps: PayloadCaps | None = None):
     """Ask the cloud's queryable; raises LookupError if no cloud answers."""
     for r in s.get(topics.service(machine, what), timeout=timeout_s):
         if r.ok is not None:
-            return json.loads(r.ok.payload.to_bytes())
+            return json.loads(payload_bytes(r.ok, "reply", caps or PayloadCaps()))
         raise LookupError(r.err.payload.to_string())
     raise LookupError("no cloud answered")

@@ -26,6 +26,7 @@ from machdr.shared.errors import describe
 from machdr.shared.files import write_atomic
 from machdr.shared.messages import CaptureManifest, MessageError
 from machdr.shared.recommendation import AgentStatus, AuditReport, MonitorBlock, Recommendation
+from machdr.shared.zconf import payload_bytes
 
 from .config import CloudConfig
 from .dashboard.component import DashboardComponent
@@ -93,7 +94,7 @@ class IngestComponent:
     async def start(self, daemon: Daemon) -> None:
         cs = SqlCaptureStore(self.store, self.data_dir,
                              lambda row, cap: daemon.post(self.work.capture_stored, row, cap))
-        self.z.on_ready(lambda: setattr(self, "ingest", Ingest(self.z.session, cs).start()))
+        self.z.on_ready(lambda: setattr(self, "ingest", Ingest(self.z.session, cs, caps=self.z.caps).start()))
 
     async def close(self) -> None:
         if self.ingest:
@@ -211,6 +212,9 @@ class Work:
             self._pubs.clear()
 
 
+_KIND = {AgentStatus: "status", AuditReport: "audit", MonitorBlock: "monitor"}   # payload caps
+
+
 class AgentWatch:
     """What the agents say: liveliness, status, audit reports (acked), monitoring summaries."""
 
@@ -261,8 +265,7 @@ class AgentWatch:
         self.alive[mid] = up
         self._write(self.store.seen, mid, alive=up)
 
-    @staticmethod
-    def _accept(model, smp: zenoh.Sample, leaf: str | None = None):
+    def _accept(self, model, smp: zenoh.Sample, leaf: str | None = None):
         """The payload as ``model`` if it parses and belongs on its key, else None (logged).
 
         An agent may publish only under its own machine's keys, so the payload must name that
@@ -270,7 +273,7 @@ class AgentWatch:
         """
         key = str(smp.key_expr)
         try:
-            msg = model.from_bytes(smp.payload.to_bytes(), key)
+            msg = model.from_bytes(payload_bytes(smp, _KIND[model], self.z.caps), key)
         except MessageError as exc:
             log.warning("%s", exc.oneline())
             return None
@@ -406,13 +409,9 @@ class Queries:
 
 def build(cfg: CloudConfig) -> tuple[Daemon, dict]:
     """The daemon and its components (returned for tests and the CLI)."""
+    z = ZenohComponent.of(cfg.zenoh, cfg.path, "machdr-cloud", may_listen=True)  # refused first
     data = cfg.path(cfg.cloud.data_dir)
     store = Store(data / "history.db")
-    role = cfg.zenoh.role_config(cfg.path)
-    z = ZenohComponent(connect=cfg.zenoh.connect, router_listen=cfg.zenoh.listen,
-                       lease_ms=cfg.zenoh.lease_ms, config=role,
-                       hosts_router=None if role is None else
-                       json.loads(role.get_json("mode")) == "router")
     pipeline = Pipeline(cfg, store, data)
     work = Work(z, store, pipeline, cfg)
     watch = AgentWatch(z, store, cfg)

@@ -18,7 +18,7 @@ from typing import Any, Awaitable, Callable, Protocol, Sequence
 import zenoh
 
 from .errors import describe
-from .zconf import config as zconfig
+from .zconf import PayloadCaps, ZenohSection
 
 log = logging.getLogger("machdr")
 
@@ -133,7 +133,7 @@ class Daemon:
 class ZenohComponent:
     """The daemon's Zenoh session, with link state logged once per change.
 
-    A daemon that hosts the router (``router_listen``) opens at once. Otherwise it is a *client*
+    A daemon that hosts the router (its config's mode is router) opens at once. Otherwise it is a *client*
     of the router (peers do not reach each other through a router without gossip and listening
     endpoints, which we do not want on a machine PC): the session is opened in the background,
     retried until the router answers, so the daemon runs (and captures, spooling them) while the
@@ -143,14 +143,11 @@ class ZenohComponent:
 
     name = "zenoh"
 
-    def __init__(self, connect: Sequence[str] = (), router_listen: Sequence[str] = (),
-                 lease_ms: int | None = 2000, watch_s: float = 0.5, retry_s: float = 1.0,
-                 config: zenoh.Config | None = None, hosts_router: bool | None = None):
-        self.connect, self.router_listen = list(connect), list(router_listen)
-        # a custom config (a TLS/ACL role file) says itself whether this process is the router
-        self.hosts_router = bool(router_listen) if hosts_router is None else hosts_router
-        self.lease_ms, self.watch_s, self.retry_s = lease_ms, watch_s, retry_s
-        self.custom = config
+    def __init__(self, config: zenoh.Config, hosts_router: bool, where: str,
+                 caps: PayloadCaps | None = None, watch_s: float = 0.5, retry_s: float = 1.0):
+        self.config, self.hosts_router, self.where = config, hosts_router, where
+        self.caps = caps if caps is not None else PayloadCaps()   # every callback checks these
+        self.watch_s, self.retry_s = watch_s, retry_s
         self.session: zenoh.Session | None = None
         self.connected: bool | None = None
         self.on_link: list[Callable[[bool], None]] = []
@@ -158,23 +155,25 @@ class ZenohComponent:
         self._closing = False
         self._daemon: Daemon | None = None
 
-    def _config(self) -> zenoh.Config:
-        if self.custom is not None:
-            return self.custom
-        if self.router_listen:
-            return zconfig("router", listen=self.router_listen, connect=self.connect,
-                           lease_ms=self.lease_ms)
-        return zconfig("client", connect=self.connect, connect_timeout_ms=2000, lease_ms=self.lease_ms)
+    @classmethod
+    def of(cls, section: ZenohSection, resolve, who: str, may_listen: bool,
+           lease_ms: int | None = None) -> "ZenohComponent":
+        """The component for a config file's [zenoh] section (refused if it is insecure)."""
+        if lease_ms is not None and section.lease_ms is None:
+            section = section.model_copy(update={"lease_ms": lease_ms})
+        config = section.checked_config(resolve, who, may_listen, connect_timeout_ms=2000)
+        hosts = json.loads(config.get_json("mode")) == "router"
+        return cls(config, hosts, section.described(), section.max_payload_bytes)
 
     async def start(self, daemon: Daemon) -> None:
         from .zconf import ZenohError
         self._daemon = daemon
         if self.hosts_router:
             try:
-                self.session = await daemon.offload(zenoh.open, self._config())
+                self.session = await daemon.offload(zenoh.open, self.config)
             except zenoh.ZError as exc:
-                raise ZenohError(f"cannot host a Zenoh router on {', '.join(self.router_listen)}: "
-                                 f"{exc}") from None
+                raise ZenohError(f"cannot host a Zenoh router on {self.where}: "
+                                 f"{str(exc).split(' at /')[0]}") from None
             self.connected = True
             return
         daemon.spawn(self._open_loop(daemon), "zenoh-open")
@@ -183,11 +182,11 @@ class ZenohComponent:
         warned = False
         while not self._closing and self.session is None:
             try:
-                s = await daemon.offload(zenoh.open, self._config())
+                s = await daemon.offload(zenoh.open, self.config)
             except zenoh.ZError:
                 if not warned:
                     log.warning("zenoh: router %s not reachable yet; retrying in the background",
-                                ", ".join(self.connect))
+                                self.where)
                     warned = True
                 await asyncio.sleep(self.retry_s)
                 continue
@@ -196,7 +195,7 @@ class ZenohComponent:
                 return
             self.session = s
             self.connected = bool(list(s.info.routers_zid()))
-            log.info("zenoh: session open (%s)", ", ".join(self.connect) or "role file")
+            log.info("zenoh: session open (%s)", self.where)
             for fn in self._ready:
                 self._run_ready(fn)
             daemon.every(self.watch_s, self._watch, "zenoh-link")
@@ -218,7 +217,7 @@ class ZenohComponent:
         up = bool(list(self.session.info.routers_zid())) if self.session else False
         if up != self.connected:
             if up:
-                log.info("zenoh: connected to router (%s)", ", ".join(self.connect) or "role file")
+                log.info("zenoh: connected to router (%s)", self.where)
             else:
                 log.warning("zenoh: lost the router; reconnecting in the background")
             self.connected = up

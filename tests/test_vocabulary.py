@@ -36,6 +36,7 @@ OWNERS = {
     "SafetyLimits": "machdr.agent.config",         # [limits]: the capture envelope's settings
     "DriveLimits": "machdr.simulator.engine",      # the simulated drive's clamp and trips
     "Strict": "machdr.shared.tomlconfig",          # a configuration file's table
+    "ZenohSection": "machdr.shared.zconf",         # [zenoh] of every config file
 }
 # type aliases (``Loop = Literal[...]``) -> the one module that defines them
 ALIASES = {"Loop": "machdr.shared.model", "Action": "machdr.shared.recommendation"}

@@ -17,6 +17,8 @@ import uuid
 from pathlib import Path
 
 from machdr.shared import topics
+from machdr.shared.messages import MessageError
+from machdr.shared.zconf import PayloadCaps, payload_bytes
 
 # How long to wait for the agent: an approval applies (and may verify) before it answers; a
 # capture runs its excitation and uploads first.
@@ -86,7 +88,9 @@ def ask_agent(session, machine_id: str, what: str, payload: dict,
     for r in replies:
         if r.ok is not None:
             try:
-                out = json.loads(r.ok.payload.to_bytes())
+                out = json.loads(payload_bytes(r.ok, "reply", PayloadCaps()))
+            except MessageError as exc:
+                raise AgentUnreachable(f"the agent's reply was refused: {exc}") from None
             except ValueError:
                 raise AgentUnreachable("the agent sent a reply that is not JSON") from None
             return out if isinstance(out, dict) else {"ok": False, "error": "unexpected reply"}

@@ -20,7 +20,8 @@ def dashboard(config_: Annotated[Optional[Path], typer.Option(
               data_dir: Annotated[Optional[Path], typer.Option(
                   "--data-dir", help="The cloud's data folder (history.db); overrides [cloud] data_dir.")] = None,
               connect: Annotated[Optional[list[str]], typer.Option(
-                  "--connect", help="Router endpoint for live updates and actions (repeatable).")] = None,
+                  "--connect", help="Router endpoint for live updates and actions (repeatable; "
+                  "else the config's [zenoh] if it joins a router, e.g. role_file = \"monitor\").")] = None,
               host: Annotated[Optional[str], typer.Option(
                   "--host", help="Overrides [http] host (default 127.0.0.1).")] = None,
               port: Annotated[Optional[int], typer.Option(
@@ -29,7 +30,7 @@ def dashboard(config_: Annotated[Optional[Path], typer.Option(
     """Serve the web dashboard until SIGTERM (read-only unless [http] token is set)."""
     from machdr.cloud import config as cconf
     from machdr.cloud.store import Store
-    from machdr.shared.daemon import Daemon, ZenohComponent, setup_logging
+    from machdr.shared.daemon import Daemon, setup_logging
 
     from .component import DashboardComponent
     cfg = cconf.load(config_) if config_ else cconf.default()
@@ -43,12 +44,12 @@ def dashboard(config_: Annotated[Optional[Path], typer.Option(
                           hint="give the cloud's --data-dir (the folder with history.db)")
     setup_logging((log_level or cfg.cloud.log_level).upper())
     store = Store(db)
-    endpoints = list(connect or cfg.zenoh.connect)
-    z = ZenohComponent(connect=endpoints, lease_ms=cfg.zenoh.lease_ms) if endpoints else None
+    z = _zenoh(cfg, connect)
     if z is None:
         import logging
         logging.getLogger("machdr.cloud.dashboard").info(
-            "no --connect: history only (no live updates, actions answer 503)")
+            "no --connect, and the config's [zenoh] hosts a router rather than joining one: "
+            "history only (no live updates, actions answer 503)")
 
     class StoreComponent:
         name = "history"
@@ -62,6 +63,21 @@ def dashboard(config_: Annotated[Optional[Path], typer.Option(
     comps = [StoreComponent()] + ([z] if z else []) + [
         DashboardComponent(cfg, store, z, enabled=True, data_dir=data)]
     raise SystemExit(Daemon("machdr-dashboard", comps).run())
+
+
+def _zenoh(cfg, connect: list[str] | None):
+    """The dashboard's session as a client of the router: ``--connect`` endpoints, else the
+    config's [zenoh] if it joins a router (connect, or a client role file); None otherwise."""
+    from machdr.shared.daemon import ZenohComponent
+    z = cfg.zenoh
+    if connect:
+        z = z.model_copy(update={"connect": list(connect), "listen": [], "role_file": None})
+    elif not z.role_file:
+        if not z.connect:
+            return None
+        z = z.model_copy(update={"listen": []})
+    comp = ZenohComponent.of(z, cfg.path, "machdr-cloud dashboard", may_listen=False)
+    return None if comp.hosts_router else comp
 
 
 def register(app: typer.Typer) -> None:

@@ -86,7 +86,7 @@ class DashboardComponent:
                            hub=Hub())
         if self.z is not None:
             def subscribe() -> None:
-                self.ctx.fleet = LiveFleet(self.ctx.hub).start(self.z.session)
+                self.ctx.fleet = LiveFleet(self.ctx.hub, self.z.caps).start(self.z.session)
             self.z.on_ready(subscribe)
         app = create_app(self.ctx)
         config = uvicorn.Config(app, host=h.host, port=h.port, log_level="warning",

@@ -116,8 +116,8 @@ def _sse(event: str, data: str) -> str:
 class LiveFleet(Fleet):
     """The fleet view with every sample also published to the hub."""
 
-    def __init__(self, hub: Hub, machine: str = "*"):
-        super().__init__(machine)
+    def __init__(self, hub: Hub, caps=None, machine: str = "*"):
+        super().__init__(machine, caps)
         self.hub = hub
 
     def _on_alive(self, smp) -> None:
@@ -149,7 +149,8 @@ class LiveFleet(Fleet):
         super()._on_monitor(smp)
         try:
             from machdr.shared.recommendation import MonitorBlock
-            b = MonitorBlock.from_bytes(smp.payload.to_bytes())
+            from machdr.shared.zconf import payload_bytes
+            b = MonitorBlock.from_bytes(payload_bytes(smp, "monitor", self.caps))
         except Exception:   # malformed: Fleet ignored it as well
             return
         n = len(b.following_error)

@@ -97,14 +97,19 @@ def test_config_errors_name_file_key_value(capsys, tmp_path):
 
 def test_deploy_example_is_valid_and_documents_every_key():
     cfg = config.load(ROOT / "deploy" / "agent.toml")
-    assert cfg.agent.machine_id == "mcu5x" and cfg.zenoh.connect == ["tcp/127.0.0.1:7447"]
+    # secure as shipped: TLS role file, signatures required, absolute state paths
+    assert cfg.agent.machine_id == "mcu5x" and cfg.zenoh.role_file == "agent" and not cfg.zenoh.connect
+    assert cfg.security.require_signature and not cfg.zenoh.allow_insecure
+    assert all(Path(p).is_absolute() for p in (cfg.agent.out_dir, cfg.agent.spool_dir, cfg.daemon.state_dir))
     text = (ROOT / "deploy" / "agent.toml").read_text()
-    for section, model in [("agent", config.AgentSection), ("zenoh", config.ZenohSection),
+    for section, model in [("agent", config.AgentSection), ("zenoh", config.AgentZenoh),
                            ("upload", config.UploadSection), ("limits", config.SafetyLimits),
                            ("daemon", config.DaemonSection), ("security", config.SecuritySection),
                            ("sim", config.SimSection)]:
         for key in model.model_fields:
             assert key in text, f"[{section}] {key} missing from deploy/agent.toml"
+    for key in config.AgentZenoh.model_fields["max_payload_bytes"].annotation.model_fields:
+        assert f"\n{key} = " in text, f"[zenoh.max_payload_bytes] {key} missing from deploy/agent.toml"
 
 
 def test_inspect_reports_and_recovers(capsys, tmp_path):
