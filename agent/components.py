@@ -95,7 +95,7 @@ class AuditComponent:
         try:
             data = payload_bytes(smp, "ack", self.a.z.caps)
         except MessageError as exc:
-            log.warning("%s", exc)
+            log.warning("ignoring a malformed audit ack on %s: %s", smp.key_expr, exc)
             return
         if data != b"ok" or self.a.audit.get(cid) is None:
             log.warning("ignoring a malformed audit ack on %s", smp.key_expr)

@@ -162,6 +162,12 @@ class RemoteRequests:
     def _on_query(self, op: str):
         def cb(q: zenoh.Query) -> None:
             try:
+                answer(q)
+            finally:   # finalise now: a refusal's traceback could keep the query alive until a
+                q.drop()   # garbage collection, and the caller would also get "Timeout"
+
+        def answer(q: zenoh.Query) -> None:
+            try:
                 data = payload_bytes(q, "request", self.a.z.caps)
                 req = json.loads(data) if data else {}
                 if not isinstance(req, dict):

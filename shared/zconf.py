@@ -168,6 +168,9 @@ class ZenohSection(RoleFile, Strict):
             timeout = self.connect_timeout_ms if connect_timeout_ms is None else connect_timeout_ms
             c = config(mode, self.listen, self.connect, timeout, self.lease_ms)
         c.insert_json5("transport/link/rx/max_message_size", str(self.max_message_bytes))
+        # Shared memory would carry a large payload past that cap (measured: a 10 MB put reached
+        # a 1 MiB-capped subscriber on the same host) and maps other processes' buffers.
+        c.insert_json5("transport/shared_memory/enabled", "false")
         return c
 
     def checked_config(self, resolve, who: str, may_listen: bool = False,

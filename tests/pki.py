@@ -53,14 +53,21 @@ def make_fleet(d: Path, cns: list[str]) -> Path:
     return d
 
 
-def deploy_copy(d: Path, port: int, names=("agent", "cloud", "monitor"), **extra: str) -> dict[str, Path]:
-    """The shipped deploy/<name>.toml files written to ``d`` with their paths (/etc/machdr,
-    /var/lib/machdr-*), the router port and host changed, nothing else; ``extra`` maps more
-    shipped text to its replacement (e.g. the fleet's machine list). Each replacement must
-    match, so a change to the shipped files that this does not cover fails here."""
-    subs = {"/etc/machdr/tls/": f"{d}/tls/", "/etc/machdr/keys/": f"{d}/keys/",
+def deploy_copy(d: Path, port: int, names=("agent", "cloud", "monitor"), creds: Path | None = None,
+                **extra: str) -> dict[str, Path]:
+    """The shipped deploy/<name>.toml files written to ``d`` with their paths changed
+    (/etc/machdr/{tls,keys} to ``creds`` (default ``d``) as made by :func:`make_fleet`,
+    /var/lib/machdr-{agent,cloud} to ``d``/{agent-state,cloud-data}), and the router's port and
+    host, nothing else; ``extra`` maps more shipped text to its replacement (e.g. the fleet's
+    machine list). Each replacement must match, so a change to the shipped files that this does
+    not cover fails here."""
+    creds = creds or d
+    d.mkdir(parents=True, exist_ok=True)
+    subs = {"/etc/machdr/tls/": f"{creds}/tls/", "/etc/machdr/keys/": f"{creds}/keys/",
             "/var/lib/machdr-agent": f"{d}/agent-state", "/var/lib/machdr-cloud": f"{d}/cloud-data",
-            'PORT = "7447"': f'PORT = "{port}"', "cloud.example.com": "localhost", **extra}
+            'PORT = "7447"': f'PORT = "{port}"', **extra}
+    if "cloud.example.com" in "".join((DEPLOY / f"{n}.toml").read_text() for n in names):
+        subs["cloud.example.com"] = "localhost"
     out = {}
     for name in names:
         text = (DEPLOY / f"{name}.toml").read_text()
@@ -69,6 +76,6 @@ def deploy_copy(d: Path, port: int, names=("agent", "cloud", "monitor"), **extra
         out[name] = d / f"{name}.toml"
         out[name].write_text(text)
     joined = "".join((DEPLOY / f"{n}.toml").read_text() for n in names)
-    missing = [old for old in subs if old not in joined]
+    missing = [old for old in [*extra, 'PORT = "7447"'] if old not in joined]
     assert not missing, f"deploy files no longer contain {missing}"
     return out

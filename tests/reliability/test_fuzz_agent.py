@@ -413,13 +413,15 @@ def test_audit_ack_subscriber_ignores_garbage_acks(agent_rig, zenoh_client, refu
     time.sleep(0.3)
     rng = random.Random(51)
     ids = [rng.choice(["x", "0" * 32, "c" * 200, "ü", "'--", "a b"]) + str(i) for i in range(WARMUP + N)]
-    bodies = [p for _, p in fp.corpus("machdr.AuditReport", WARMUP + N, seed=52)]
+    # bodies over the agent's transport cap (1 MiB) never reach it (test_secure_deploy.py): not here
+    bodies = [p for _, p in fp.corpus("machdr.AuditReport", 2 * (WARMUP + N), seed=52)
+              if len(p) <= 1 << 20][:WARMUP + N]
 
     def send(lo, hi):
         for i in range(lo, hi):
             s.put(f"machdr/mcu5x/ack/audit/{ids[i]}", bodies[i],
                   congestion_control=zenoh.CongestionControl.BLOCK)
-        wait_until(lambda: refusals.matching(tag) >= hi, 60, "ignored acks")
+        wait_until(lambda: refusals.matching(tag) >= hi, 60, f"ignored acks ({refusals.matching(tag)} of {hi}; {refusals.count})")
     send(0, WARMUP)
     m = measure(lambda: send(WARMUP, WARMUP + N))
     report("audit acks", N, m)
@@ -492,5 +494,6 @@ def test_agent_queryable_refuses_a_deeply_nested_request(agent_rig, zenoh_client
     time.sleep(0.3)
     r = list(s.get(topics.agent_request("mcu5x", "status"), payload=b"[" * depth + b"]" * depth,
                    timeout=3.0))
-    assert len(r) == 1 and r[0].err is not None
-    assert r[0].err.payload.to_string() != "Timeout"
+    assert len(r) >= 1 and r[0].err is not None, [x.err.payload.to_string() for x in r if x.err]
+    assert r[0].err.payload.to_string() != "Timeout", [x.err.payload.to_string() for x in r]
+    assert len(r) == 1, [x.err.payload.to_string() if x.err else x.ok for x in r]
