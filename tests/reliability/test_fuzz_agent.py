@@ -421,7 +421,8 @@ def test_audit_ack_subscriber_ignores_garbage_acks(agent_rig, zenoh_client, refu
         for i in range(lo, hi):
             s.put(f"machdr/mcu5x/ack/audit/{ids[i]}", bodies[i],
                   congestion_control=zenoh.CongestionControl.BLOCK)
-        wait_until(lambda: refusals.matching(tag) >= hi, 60, f"ignored acks ({refusals.matching(tag)} of {hi}; {refusals.count})")
+        wait_until(lambda: refusals.matching(tag) >= hi, 60,
+                   f"ignored acks ({refusals.matching(tag)} of {hi}; {refusals.count})")
     send(0, WARMUP)
     m = measure(lambda: send(WARMUP, WARMUP + N))
     report("audit acks", N, m)
