@@ -94,9 +94,14 @@ class CaptureKeys:
         return self.require_signed or machine_id in self.keys
 
     def summary(self) -> str:
-        signed = ", ".join(sorted(self.keys)) or "none"
-        rest = ("refused" if self.require_signed else "accepted unsigned")
-        return f"captures must be signed by their machine's key: {signed}; other machines: {rest}"
+        """One line for the log at start: whose captures must be signed."""
+        signed = ", ".join(sorted(self.keys))
+        if self.require_signed:
+            return ("every capture must be signed by its machine's key (keys for: "
+                    f"{signed or 'no machine'}; a machine without one gets no capture stored)")
+        if signed:
+            return f"captures of {signed} must be signed by their machine's key; other machines' need no signature"
+        return "no capture keys: captures need no signature (under TLS the router's ACL admits each machine's own)"
 
     def manifest(self, payload: bytes, key: topics.CaptureKey, key_expr: str) -> CaptureManifest:
         """The manifest a manifest sample carries, or :class:`CaptureRefused`.

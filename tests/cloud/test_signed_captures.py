@@ -170,7 +170,7 @@ def test_unsigned_capture_of_a_machine_without_keys_is_stored_unless_required(cl
 
 
 @pytest.mark.parametrize("cloud", [True], indirect=True, ids=["required"])
-def test_required_signatures_refuse_unsigned_captures_of_every_machine(cloud, pki, zenoh_client,
+def test_required_signatures_refuse_unsigned_captures_of_every_machine(cloud, pki, zenoh_client, zenoh_router,
                                                                        tmp_path, monkeypatch, capsys):
     """require_signed_captures: m3 (no keys) is refused; the agent CLI with [security]
     capture_key gets m1's captures stored; without it they stay in the spool, refused."""
@@ -187,7 +187,7 @@ def test_required_signatures_refuse_unsigned_captures_of_every_machine(cloud, pk
     spool = tmp_path / "spool"
     Spool(spool).add(capture_file(tmp_path / "out" / "m1-Y-c-000001.mcap", "m1", "m1-Y-c-000001"))
     Spool(spool).add(capture_file(tmp_path / "out" / "m1-Y-c-000002.mcap", "m1", "m1-Y-c-000002"))
-    ep = cloud["zenoh"].connect[0]
+    ep = zenoh_router
 
     def upload(signed: bool) -> dict:
         doc = {"agent": {"machine_id": "m1", "spool_dir": str(spool)},
