@@ -146,7 +146,7 @@ def history(machine_id: Annotated[str, typer.Argument(help="Machine id, e.g. mcu
             extra = (",".join(det.get("loops") or []) + (" ABORTED" if det.get("aborted") else "")
                      + ("" if det.get("received", True) else " (not received yet)")
                      + (f": {det['reason']}" if det.get("reason") else ""))
-        typer.echo(f"{t}  {e['kind']:14} {e.get('axis') or '-':2} {str(e['id']):{width}} {extra}")
+        typer.echo(f"{t}  {e['kind']:15} {e.get('axis') or '-':2} {str(e['id']):{width}} {extra}")
 
 
 def register(app: typer.Typer) -> None:
