@@ -4,7 +4,6 @@ store's history epoch, the agent requiring signatures (manual policy: accepted =
 
 from __future__ import annotations
 
-import datetime as dt
 import logging
 import shutil
 import sqlite3
@@ -12,26 +11,18 @@ from pathlib import Path
 
 import pytest
 
-from machdr.shared import machine, signing
-from machdr.shared.gains import Gains
-from machdr.shared.recommendation import AxisModel, AxisRecommendation, LoopPrediction, Recommendation
+from machdr.shared import signing
+from machdr.shared.recommendation import Recommendation
 
-from tests.testkit import agent_doc, audit_entries, cli, cloud_doc, running, toml_text, wait_for
+from tests.testkit import (agent_doc, audit_entries, cli, cloud_doc, kpp_recommendation, running, toml_text,
+                           wait_for)
 
 pytestmark = pytest.mark.slow
-MCU = machine.load("mcu5x")
 
 
 def rec(rec_id: str, factor: float = 1.1) -> Recommendation:
-    axes = []
-    for a in ("X", "Z"):   # Y peaks +1.1 dB at its file gains: the agent would refuse it
-        g = MCU.axes[a].gains
-        axes.append(AxisRecommendation(
-            axis=a, before=g, after=Gains(kpp=g.kpp * factor, kvp=g.kvp, kvi=g.kvi),
-            model=AxisModel.from_axis(a, MCU.axes[a]),
-            predicted={"velocity": LoopPrediction(), "position": LoopPrediction()}))
-    return Recommendation(rec_id=rec_id, machine_id="mcu5x", seq=0,
-                          created_utc=dt.datetime.now(dt.timezone.utc).isoformat(), axes=axes)
+    return kpp_recommendation(rec_id, 0, factor)
+
 
 
 class Cloud:

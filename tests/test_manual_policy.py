@@ -4,7 +4,6 @@ Zenoh as the dashboard does, or by the CLI), applied with read-back, and rolled 
 from __future__ import annotations
 
 import contextlib
-import datetime as dt
 import json
 import subprocess
 import sys
@@ -14,28 +13,19 @@ from pathlib import Path
 import pytest
 
 from machdr.agent import control
-from machdr.shared import machine, topics, zconf
-from machdr.shared.gains import Gains
-from machdr.shared.recommendation import AxisModel, AxisRecommendation, LoopPrediction, Recommendation
+from machdr.shared import topics, zconf
+from machdr.shared.recommendation import Recommendation
 
-from tests.testkit import audit_entries, free_port, wait_for
+from tests.testkit import audit_entries, free_port, kpp_recommendation, wait_for
 
 pytestmark = pytest.mark.slow
 
 BIN = Path(sys.executable).parent
-MCU = machine.load("mcu5x")
 
 
 def rec(seq: int, factor: float) -> Recommendation:
-    axes = []
-    for a in ("X", "Z"):   # Y peaks +1.1 dB at its file gains: the agent would refuse it
-        g = MCU.axes[a].gains
-        axes.append(AxisRecommendation(
-            axis=a, before=g, after=Gains(kpp=g.kpp * factor, kvp=g.kvp, kvi=g.kvi),
-            model=AxisModel.from_axis(a, MCU.axes[a]),
-            predicted={"velocity": LoopPrediction(), "position": LoopPrediction()}))
-    return Recommendation(rec_id=f"r{seq:04d}", machine_id="mcu5x", seq=seq,
-                          created_utc=dt.datetime.now(dt.timezone.utc).isoformat(), axes=axes)
+    return kpp_recommendation(f"r{seq:04d}", seq, factor)
+
 
 
 @pytest.fixture

@@ -153,3 +153,34 @@ def audit_entries(state: Path, machine_id: str = "mcu5x") -> list:
         return log.entries()
     finally:
         log.close()
+
+
+def run_main(main, capsys, *argv) -> tuple[int, str, str]:
+    """A CLI's ``main`` run in this process: (exit code, stdout, stderr)."""
+    try:
+        main(list(argv))
+        rc = 0
+    except SystemExit as e:
+        rc = int(e.code or 0)
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def kpp_recommendation(rec_id: str, seq: int, factor: float, machine_id: str = "mcu5x"):
+    """A recommendation for the built-in mcu5x moving Kpp of X and Z by ``factor`` (Y peaks
+    +1.1 dB at its file gains: the agent would refuse a recommendation that includes it)."""
+    import datetime as dt
+
+    from machdr.shared import machine
+    from machdr.shared.axismodel import AxisModel
+    from machdr.shared.recommendation import AxisRecommendation, LoopPrediction, Recommendation
+    m = machine.load("mcu5x")
+    axes = []
+    for a in ("X", "Z"):
+        g = m.axes[a].gains
+        axes.append(AxisRecommendation(
+            axis=a, before=g, after=g.update(kpp=g.kpp * factor),
+            model=AxisModel.from_axis(a, m.axes[a]),
+            predicted={"velocity": LoopPrediction(), "position": LoopPrediction()}))
+    return Recommendation(rec_id=rec_id, machine_id=machine_id, seq=seq,
+                          created_utc=dt.datetime.now(dt.timezone.utc).isoformat(), axes=axes)

@@ -16,19 +16,15 @@ import pytest
 from machdr.agent import config
 from machdr.agent.cli import main
 from machdr.shared import capturefile
+from tests.testkit import run_main
 
 ROOT = Path(__file__).resolve().parents[2]
 AGENT = [sys.executable, "-c", "from machdr.agent.cli import main; main()"]
 
 
 def run(capsys, *argv) -> tuple[int, str, str]:
-    try:
-        main(list(argv))
-        rc = 0
-    except SystemExit as e:
-        rc = int(e.code or 0)
-    out = capsys.readouterr()
-    return rc, out.out, out.err
+    return run_main(main, capsys, *argv)
+
 
 
 def test_json_contract(capsys, tmp_path):

@@ -11,16 +11,12 @@ import pytest
 
 from machdr.cloud.cli import main
 from machdr.cloud.store import Store, migrations
+from tests.testkit import run_main
 
 
 def run_cli(capsys, *argv) -> tuple[int, str, str]:
-    try:
-        main(list(argv))
-        rc = 0
-    except SystemExit as e:
-        rc = int(e.code or 0)
-    out = capsys.readouterr()
-    return rc, out.out, out.err
+    return run_main(main, capsys, *argv)
+
 
 
 def test_a_fresh_history_has_an_epoch_of_now_that_stays(tmp_path):

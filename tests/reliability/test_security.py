@@ -30,6 +30,7 @@ from hypothesis import strategies as st
 from machdr.shared import signing, zconf, zsecurity
 from machdr.shared.errors import MachdrError
 
+from tests.pki import make_ca, make_cert
 from tests.testkit import free_port
 
 pytestmark = pytest.mark.slow
@@ -39,27 +40,6 @@ FLEET = {"upstream": [], "machine": ["m1", "m2"], "monitor": ["ops"], "router": 
 
 
 # --- certificates (the README's openssl recipe) --------------------------------------------------
-
-def _openssl(*args: str, cwd: Path) -> None:
-    subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True)
-
-
-def make_ca(d: Path, name: str) -> None:
-    _openssl("req", "-x509", "-new", "-nodes", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256",
-             "-keyout", f"{name}.key", "-out", f"{name}.pem", "-days", "2", "-subj", f"/CN={name}",
-             cwd=d)
-
-
-def make_cert(d: Path, ca: str, cn: str) -> None:
-    """A certificate for ``cn`` (router, agent-<m>, monitor-<n>, cloud), signed by ``ca``."""
-    (d / f"{cn}.ext").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n"
-                                 "extendedKeyUsage=serverAuth,clientAuth\n"
-                                 "basicConstraints=critical,CA:FALSE\n")
-    _openssl("req", "-new", "-nodes", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256",
-             "-keyout", f"{cn}.key", "-out", f"{cn}.csr", "-subj", f"/CN={cn}", cwd=d)
-    _openssl("x509", "-req", "-in", f"{cn}.csr", "-CA", f"{ca}.pem", "-CAkey", f"{ca}.key",
-             "-CAcreateserial", "-out", f"{cn}.pem", "-days", "2", "-extfile", f"{cn}.ext", cwd=d)
-
 
 @pytest.fixture(scope="module")
 def pki(tmp_path_factory) -> Path:

@@ -4,7 +4,6 @@ nothing. Certificates are made by the tests with openssl (deploy/zenoh/README.md
 
 from __future__ import annotations
 
-import shutil
 import signal
 import subprocess
 import sys
@@ -18,29 +17,19 @@ from machdr.agent.audit import AuditLog
 from machdr.cloud.store import Store
 from machdr.shared import zconf
 
+from tests.pki import make_ca, make_cert, needs_openssl
 from tests.testkit import free_port, wait_for
 
 BIN = Path(sys.executable).parent
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy" / "zenoh"
 pytestmark = [pytest.mark.slow,
-              pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed")]
-
-
-def _openssl(*args: str, cwd: Path) -> None:
-    subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True)
+              needs_openssl]
 
 
 def make_pki(d: Path, cns: list[str]) -> None:
-    _openssl("req", "-x509", "-new", "-nodes", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256",
-             "-keyout", "ca.key", "-out", "ca.pem", "-days", "2", "-subj", "/CN=fleet-ca", cwd=d)
+    make_ca(d, "ca")
     for cn in cns:
-        (d / f"{cn}.ext").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n"
-                                     "extendedKeyUsage=serverAuth,clientAuth\n"
-                                     "basicConstraints=critical,CA:FALSE\n")
-        _openssl("req", "-new", "-nodes", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256",
-                 "-keyout", f"{cn}.key", "-out", f"{cn}.csr", "-subj", f"/CN={cn}", cwd=d)
-        _openssl("x509", "-req", "-in", f"{cn}.csr", "-CA", "ca.pem", "-CAkey", "ca.key",
-                 "-CAcreateserial", "-out", f"{cn}.pem", "-days", "2", "-extfile", f"{cn}.ext", cwd=d)
+        make_cert(d, "ca", cn)
 
 
 def test_closed_loop_over_mtls_and_acl(tmp_path):
