@@ -19,6 +19,7 @@ from typing import Iterable
 import numpy as np
 
 from machdr.shared import capturefile, margins, model
+from machdr.shared import circle as circ
 from machdr.shared.axismodel import AxisModel
 from machdr.shared.driver import Recording
 from machdr.shared.errors import ModelError
@@ -306,13 +307,12 @@ def check_with_control(d: Drive, g: Gains, design=None, pade_order: int = 3) -> 
 def circle_path(d1: Drive, g1: Gains, d2: Drive, g2: Gains, radius_m: float,
                 freq_hz: float, points: int = 721) -> tuple[np.ndarray, np.ndarray, complex, complex]:
     """Steady-state path (x, y) about the centre of a circle x = R cos ωt, y = R sin ωt followed
-    by two axes with closed position loops G1, G2 (over one period), and G1, G2 at ω."""
-    w = np.array([2 * math.pi * freq_hz])
-    G1 = complex(model.position_closed(d1, g1, w)[0])
-    G2 = complex(model.position_closed(d2, g2, w)[0])
-    t = np.linspace(0, 2 * math.pi, points)
-    return (radius_m * np.real(G1 * np.exp(1j * t)), radius_m * np.real(-1j * G2 * np.exp(1j * t)),
-            G1, G2)
+    by two axes with tracking responses G1, G2 (over one period), and G1, G2 at ω
+    (:mod:`machdr.shared.circle`)."""
+    w = 2 * math.pi * freq_hz
+    G1, G2 = circ.tracking_response(d1, g1, w), circ.tracking_response(d2, g2, w)
+    x, y = circ.model_path(G1, G2, radius_m, points)
+    return x, y, G1, G2
 
 
 def circle_error(d1: Drive, g1: Gains, d2: Drive, g2: Gains, radius_m: float,
@@ -321,10 +321,10 @@ def circle_error(d1: Drive, g1: Gains, d2: Drive, g2: Gains, radius_m: float,
     tracking error R·|1 − G|, in µm."""
     x, y, G1, G2 = circle_path(d1, g1, d2, g2, radius_m, freq_hz)
     e = np.hypot(x, y) - radius_m
-    track = radius_m * np.array([abs(1 - G1), abs(1 - G2)])
+    track = [circ.axis_figures(g, radius_m)["following_um"] for g in (G1, G2)]
     return {"radial_error_um_mean": float(1e6 * e.mean()),
             "radial_error_um_max_abs": float(1e6 * np.abs(e).max()),
-            "tracking_error_um": [float(1e6 * v) for v in track]}
+            "tracking_error_um": [float(v) for v in track]}
 
 
 def circle_prediction(machine: Machine, axes: list[AxisDesign]) -> list[dict]:

@@ -14,6 +14,7 @@ from typing import Callable
 import numpy as np
 from numba import njit
 
+from machdr.shared import circle as circ
 from machdr.shared import model
 from machdr.shared.errors import ConfigError, UsageError
 from machdr.shared.gains import Gains
@@ -36,6 +37,7 @@ class Errors:
     tracking_max: dict[str, float]
     contour_rmse: float = math.nan
     contour_max: float = math.nan
+    circle: circ.Deviation | None = None   # the circle's signed radial deviation and glitches
 
 
 # --- references -----------------------------------------------------------------------------
@@ -45,9 +47,9 @@ def _t(n: int, fs_hz: float) -> np.ndarray:
 
 
 def circle(radius_m: float, freq_hz: float, n: int, fs_hz: float) -> np.ndarray:
-    """(n, 2) circle through the start point: [R(cos ωt − 1), R sin ωt], centre (−R, 0)."""
-    w = 2 * math.pi * freq_hz * _t(n, fs_hz)
-    return radius_m * np.column_stack([np.cos(w) - 1.0, np.sin(w)])
+    """(n, 2) circle through the start point: [R(cos ωt − 1), R sin ωt], centre (−R, 0)
+    (:func:`machdr.shared.circle.reference`)."""
+    return circ.reference(radius_m, freq_hz, n, fs_hz)
 
 
 def helix(radius_m: float, freq_hz: float, pitch_m: float, n: int, fs_hz: float) -> np.ndarray:
@@ -104,7 +106,7 @@ def tracking(ref: np.ndarray, actual: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 def radial_error(actual: np.ndarray, centre: np.ndarray, radius_m: float) -> np.ndarray:
     """Contour error of a circle: | |p − centre| − R | per sample."""
-    return np.abs(np.hypot(*(np.asarray(actual) - centre).T) - radius_m)
+    return np.abs(circ.radial_deviation(actual, radius_m, centre))
 
 
 def path_error(actual: np.ndarray, ref: np.ndarray, window: int, start: int = 0) -> np.ndarray:
@@ -196,8 +198,18 @@ def evaluate_circle(track: Tracker, machine: Machine, plane: str, radius_m: floa
     ref = circle(radius_m, freq_hz, n, fs)
     act = _run(track, names, ref)[-n_eval:]
     rmse, mx = _per_axis(names, ref[-n_eval:], act)
-    c = radial_error(act, np.array([-radius_m, 0.0]), radius_m)
-    return Errors(rmse, mx, float(np.sqrt(np.mean(c**2))), float(np.max(c)))
+    c = radial_error(act, circ.centre(radius_m), radius_m)
+    after = glitch_window_deg(machine, gains or {}, names, freq_hz)
+    return Errors(rmse, mx, float(np.sqrt(np.mean(c**2))), float(np.max(c)),
+                  circ.deviation(act, radius_m, (names[0], names[1]), after))
+
+
+def glitch_window_deg(machine: Machine, gains: dict[str, Gains], names: list[str],
+                      freq_hz: float) -> float:
+    """How far past a reversal a quadrant glitch is looked for: the angle the path turns in
+    three position-loop time constants (3/Kpp) of the slowest axis, clipped to [10°, 60°]."""
+    kpp = min(float(gains.get(a, machine.axes[a].gains).kpp) for a in names)
+    return float(np.clip(math.degrees(2 * math.pi * freq_hz * 3.0 / kpp), 10.0, 60.0))
 
 
 def evaluate_helix(track: Tracker, machine: Machine, axes: str, radius_m: float, freq_hz: float,
