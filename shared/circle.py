@@ -30,7 +30,7 @@ from .gains import Gains
 from .model import Drive, position_closed
 
 QUADRANTS_DEG = (0.0, 90.0, 180.0, 270.0)   # reversal of the first, second, first, second axis
-GLITCH_BEFORE_DEG = 5.0                      # a glitch window opens this far before a reversal
+GLITCH_BEFORE_DEG = 10.0                    # a glitch window opens this far before a reversal
 
 
 # --- the commanded circle -------------------------------------------------------------------
@@ -115,29 +115,37 @@ def _offset(theta: np.ndarray, at_rad: float) -> np.ndarray:
     return np.mod(theta - at_rad + math.pi, 2 * math.pi) - math.pi
 
 
-def _smooth_basis(theta: np.ndarray) -> np.ndarray:
-    return np.column_stack([np.ones_like(theta), np.cos(2 * theta), np.sin(2 * theta)])
+def smooth_radius(points: np.ndarray, radius_m: float, fit: np.ndarray | None = None
+                  ) -> np.ndarray:
+    """Radius of the centred ellipse a·x² + b·xy + c·y² = 1 fitted by least squares to the
+    points where ``fit`` is true (default all), at each point's angle, m: the shape two linear
+    axes draw at steady state (module docstring), without what friction adds."""
+    p = np.asarray(points, dtype=float) - centre(radius_m)
+    x, y = p[:, 0], p[:, 1]
+    quad = np.column_stack([x * x, x * y, y * y])
+    on = np.ones(len(p), dtype=bool) if fit is None else np.asarray(fit, dtype=bool)
+    coef = np.linalg.lstsq(quad[on], np.ones(int(on.sum())), rcond=None)[0]
+    r2 = np.hypot(x, y) ** 2
+    return np.sqrt(r2 / np.maximum(quad @ coef, 1e-300))
 
 
-def quadrant_glitches(theta: np.ndarray, dev_m: np.ndarray, axes: tuple[str, str],
+def quadrant_glitches(points: np.ndarray, radius_m: float, axes: tuple[str, str],
                       after_deg: float = 30.0) -> list[Glitch]:
     """The spike at each of the four reversals (:data:`QUADRANTS_DEG`) of a counter-clockwise
-    circle, from the points' angles ``theta`` (rad) and radial deviations ``dev_m``.
+    circle (points as for :func:`deviation`).
 
-    The smooth part of the deviation (what two linear axes give: a constant and a 2θ term, the
-    ellipse) is fitted by least squares to the points outside every window [reversal −
-    GLITCH_BEFORE_DEG, reversal + ``after_deg``]; a glitch is the residual's largest excursion in
-    its window (signed: > 0 outward), and where it is.
+    The smooth part of the path (:func:`smooth_radius`, the ellipse two linear axes draw) is
+    fitted to the points outside every window [reversal − GLITCH_BEFORE_DEG, reversal +
+    ``after_deg``]; a glitch is the largest excursion of the radius from it in its window
+    (signed: > 0 outward), and the angle where it is.
     """
-    theta, dev = np.asarray(theta, dtype=float), np.asarray(dev_m, dtype=float)
+    theta = polar_angle(points, radius_m)
+    r = radial_deviation(points, radius_m) + radius_m
     lo, hi = math.radians(GLITCH_BEFORE_DEG), math.radians(after_deg)
     windows = [(q, (d >= -lo) & (d <= hi))
                for q in QUADRANTS_DEG for d in [_offset(theta, math.radians(q))]]
     quiet = ~np.any([w for _, w in windows], axis=0)
-    basis = _smooth_basis(theta)
-    fit_on = quiet if quiet.sum() >= 10 else np.ones_like(quiet)
-    coef = np.linalg.lstsq(basis[fit_on], dev[fit_on], rcond=None)[0]
-    resid = dev - basis @ coef
+    resid = r - smooth_radius(points, radius_m, quiet if quiet.sum() >= 10 else None)
     out = []
     for i, (q, w) in enumerate(windows):
         if not w.any():
@@ -154,8 +162,7 @@ def deviation(points: np.ndarray, radius_m: float, axes: tuple[str, str] = ("X",
     dev = radial_deviation(points, radius_m)
     um = 1e6 * dev
     return Deviation(float(um.max()), float(um.min()), float(np.ptp(um)), float(um.mean()),
-                     quadrant_glitches(polar_angle(points, radius_m), dev, axes,
-                                       glitch_after_deg))
+                     quadrant_glitches(points, radius_m, axes, glitch_after_deg))
 
 
 # --- the linear model -----------------------------------------------------------------------

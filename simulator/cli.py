@@ -179,22 +179,87 @@ def _contour_doc(e, limited: dict, **meta) -> dict:
             "current_limited_fraction": limited, **meta}
 
 
+def feed_to_freq_hz(m: machines.Machine, radius_mm: float, feed_mm_min: float) -> float:
+    """Revolutions per second of a circle at a feed, or a one-line UsageError when the sample
+    rate cannot draw it (fewer than trajectory.MIN_SAMPLES_PER_PERIOD samples a revolution)."""
+    from machdr.shared import circle as circ
+    from machdr.simulator import trajectory
+
+    if not (radius_mm > 0 and feed_mm_min > 0):
+        raise UsageError(f"the radius ({radius_mm:g} mm) and the feed ({feed_mm_min:g} mm/min) "
+                         "must be > 0", hint="e.g. --radius-mm 10 --feed-mm-min 6000")
+    f = circ.freq_hz(radius_mm * 1e-3, feed_mm_min / 60e3)
+    fs = m.machine.sample_rate_hz
+    f_max = fs / trajectory.MIN_SAMPLES_PER_PERIOD
+    if f > f_max:
+        most = f_max * 2 * math.pi * radius_mm * 60
+        raise UsageError(f"{feed_mm_min:g} mm/min on R {radius_mm:g} mm is {f:g} revolutions/s, "
+                         f"fewer than {trajectory.MIN_SAMPLES_PER_PERIOD} servo samples a "
+                         f"revolution at {fs:g} Hz sampling",
+                         hint=f"use at most {most:.6g} mm/min at this radius, or a larger radius")
+    return f
+
+
+def circle_model(m: machines.Machine, plane: str, gains: dict[str, machines.Gains],
+                 radius_m: float, freq_hz: float) -> dict:
+    """The circle from the linear model of the machine file's plant at the gains in use (PI as the
+    simulator integrates it): two-axis radial error, and per axis circle_radial_um, following_um."""
+    from machdr.shared import circle as circ
+    from machdr.simulator import trajectory
+
+    names = trajectory.linear_axes(m, plane, 2)
+    ts = 1.0 / m.machine.sample_rate_hz
+    w = 2 * math.pi * freq_hz
+    t = {a: circ.tracking_response(model.Drive.from_axis(m.axes[a]),
+                                   model.pi_as_run(gains.get(a, m.axes[a].gains), ts), w)
+         for a in names}
+    return {**circ.model_deviation(t[names[0]], t[names[1]], radius_m),
+            "axes": {a: circ.axis_figures(t[a], radius_m) for a in names}}
+
+
 def virtual_circle(m: machines.Machine, plane: str, gains: dict[str, machines.Gains] | None = None,
-                   radius_mm: float = 1.0, freq_hz: float = 8.0, periods: int = 2,
-                   realism: bool = True, seed: Optional[int] = None) -> dict:
-    """The circular test (paper Table 8) on the simulator with the given gains (None: the file's)."""
+                   radius_mm: float = 1.0, freq_hz: float | None = 8.0, periods: int = 2,
+                   realism: bool = True, seed: Optional[int] = None,
+                   feed_mm_min: float | None = None) -> dict:
+    """The circular test on the simulator with the given gains (None: the file's): the paper's
+    Table 8 figures, the ISO 230-4 style radial deviation and quadrant glitches, and the linear
+    model's figures beside them. ``feed_mm_min``, when given, sets the frequency."""
     from machdr.simulator import trajectory
     from machdr.simulator.tnc640 import SimulatedTNC640
 
     trajectory.linear_axes(m, plane, 2)
+    if feed_mm_min is not None:
+        freq_hz = feed_to_freq_hz(m, radius_mm, feed_mm_min)
+    elif freq_hz is None:
+        raise UsageError("give the circle's feed or its frequency", hint="e.g. --feed-mm-min 6000")
+    else:
+        feed_mm_min = 2 * math.pi * radius_mm * freq_hz * 60
     sim = SimulatedTNC640(m, realism=realism, seed=seed)
     for name, g in (gains or {}).items():
         sim.write_gains(name, g)
     limited: dict = {}
     e = trajectory.evaluate_circle(_tracker(sim, limited), m, plane, radius_mm * 1e-3, freq_hz,
                                    periods, gains or {})
-    return _contour_doc(e, limited, plane=plane.upper(), radius_mm=radius_mm, freq_hz=freq_hz,
-                        periods=periods, realism=realism)
+    dev = e.circle.as_dict() if e.circle else {}
+    return _contour_doc(e, limited, plane=plane.upper(), radius_mm=radius_mm,
+                        feed_mm_min=feed_mm_min, freq_hz=freq_hz, periods=periods,
+                        realism=realism, **dev,
+                        linear_model=circle_model(m, plane, gains or {}, radius_mm * 1e-3, freq_hz))
+
+
+def _print_deviation(doc: dict) -> None:
+    """The ISO 230-4 style lines of a circle's document."""
+    typer.echo(f"  radial deviation: max {doc['max_radial_um']:+.2f} um, min "
+               f"{doc['min_radial_um']:+.2f} um, roundness (max - min) {doc['roundness_um']:.2f} "
+               f"um, mean radius error {doc['mean_radial_um']:+.2f} um")
+    glitches = ", ".join(f"{g['axis']} at {g['reversal_deg']:g} deg: {g['height_um']:+.2f} um "
+                         f"at {g['angle_deg']:.1f} deg" for g in doc["quadrant_glitches"])
+    typer.echo(f"  quadrant glitches (reversing axis, spike, where): {glitches}")
+    lm = doc["linear_model"]
+    per = ", ".join(f"{a} following {v['following_um']:.2f} um, circle radial "
+                    f"{v['circle_radial_um']:.2f} um" for a, v in lm["axes"].items())
+    typer.echo(f"  linear model (no friction, no current limit): max {lm['max_radial_um']:+.2f} "
+               f"um, min {lm['min_radial_um']:+.2f} um, roundness {lm['roundness_um']:.2f} um; {per}")
 
 
 def _print_errors(title: str, doc: dict, unit: str) -> None:
@@ -217,20 +282,31 @@ SeedOpt = Annotated[Optional[int], typer.Option(help="Noise seed (default: the m
 
 @app.command()
 def circle(machine: MachineOpt = "mcu5x",
-           plane: Annotated[str, typer.Option(help="Two linear axes, e.g. XY.")] = "XY",
-           radius_mm: Annotated[float, number_option(min=1e-6)] = 1.0,
-           freq_hz: Annotated[float, number_option(min=1e-3)] = 8.0,
+           plane: Annotated[str, typer.Option(help="Two linear axes, e.g. XY, XZ, YZ.")] = "XY",
+           radius_mm: Annotated[float, number_option(min=1e-6, help="Circle radius, mm.")] = 1.0,
+           feed_mm_min: Annotated[Optional[float], number_option(
+               min=1e-6, help="Feed along the path, mm/min (ISO 230-4 style; or --freq-hz).")
+           ] = None,
+           freq_hz: Annotated[Optional[float], number_option(
+               min=1e-3, help="Revolutions per second (or --feed-mm-min; neither: 8 Hz).")] = None,
            gains: GainsOpt = None, periods: PeriodsOpt = 2, realism: RealismOpt = True,
            seed: SeedOpt = None, json_: JsonOpt = False) -> None:
-    """Circular test (paper Table 8): tracking error per axis and radial contour error."""
+    """Circular test: radial deviation (max, min, roundness), quadrant glitches, tracking error per
+    axis and the linear model's figures (ISO 230-4 style; paper Table 8)."""
+    if feed_mm_min is not None and freq_hz is not None:
+        raise UsageError("--feed-mm-min and --freq-hz both set the circle's speed",
+                         hint="give one of them")
     m = machines.load(machine)
     chosen = load_gains(gains, m) if gains else None
-    doc = virtual_circle(m, plane, chosen, radius_mm, freq_hz, periods, realism, seed)
+    doc = virtual_circle(m, plane, chosen, radius_mm, 8.0 if freq_hz is None else freq_hz,
+                         periods, realism, seed, feed_mm_min)
     if json_:
         emit_json(doc)
         return
-    _print_errors(f"circle {plane.upper()}, R = {radius_mm:g} mm at {freq_hz:g} Hz, last "
-                  f"{periods} periods, realism {'on' if realism else 'off'}", doc, "mm")
+    _print_errors(f"circle {plane.upper()}, R = {radius_mm:g} mm at {doc['feed_mm_min']:.6g} "
+                  f"mm/min ({doc['freq_hz']:.4g} Hz), last {periods} periods, realism "
+                  f"{'on' if realism else 'off'}", doc, "mm")
+    _print_deviation(doc)
 
 
 @app.command()
