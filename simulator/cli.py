@@ -166,7 +166,7 @@ def _tracker(sim, limited: dict):
         rec = sim.track(axis, ref)
         if rec.aborted:
             raise SafetyAbort(f"axis {rec.axis}: {rec.reason}",
-                              hint="lower the radius or frequency, or check the gains")
+                              hint="lower the feed (or frequency) or the radius, or check the gains")
         limited[rec.axis] = rec.extra["current_limited_samples"] / max(len(rec), 1)
         return rec.position - rec.extra["start_position"]
     return track

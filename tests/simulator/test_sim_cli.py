@@ -35,6 +35,27 @@ def test_circle_json(capsys):
     assert 0 < d["contour_rmse_mm"] <= d["contour_max_mm"]
 
 
+def test_circle_by_feed_json_has_units_in_every_key(capsys):
+    d = doc(capsys, "circle", "--plane", "YZ", "--radius-mm", "10", "--feed-mm-min", "2000", *FAST)
+    assert d["radius_mm"] == 10 and d["feed_mm_min"] == 2000 and d["plane"] == "YZ"
+    assert d["freq_hz"] == pytest.approx(2000 / 60 / (2 * 3.141592653589793 * 10))
+    assert d["min_radial_um"] < d["mean_radial_um"] < d["max_radial_um"]
+    assert d["roundness_um"] == pytest.approx(d["max_radial_um"] - d["min_radial_um"])
+    assert [(g["axis"], g["reversal_deg"]) for g in d["quadrant_glitches"]] == [
+        ("Y", 0.0), ("Z", 90.0), ("Y", 180.0), ("Z", 270.0)]
+    assert set(d["quadrant_glitches"][0]) == {"axis", "reversal_deg", "angle_deg", "height_um"}
+    lm = d["linear_model"]
+    assert set(lm["axes"]) == {"Y", "Z"}
+    assert set(lm["axes"]["Y"]) == {"circle_radial_um", "following_um"}
+    assert {"max_radial_um", "min_radial_um", "roundness_um", "mean_radial_um"} <= set(lm)
+
+
+def test_circle_by_feed_human_output(capsys):
+    rc, out, _ = run(capsys, "circle", "--radius-mm", "10", "--feed-mm-min", "1000", *FAST)
+    assert rc == 0 and "1000 mm/min" in out and "roundness" in out and "quadrant glitches" in out
+    assert "linear model" in out
+
+
 def test_spiral_json(capsys):
     d = doc(capsys, "spiral", "--radius-mm", "1", "--freq-hz", "2", "--pitch-mm", "1", *FAST)
     assert set(d["tracking_rmse_mm"]) == {"X", "Y", "Z"}
@@ -78,6 +99,9 @@ def test_gains_files_change_the_result(capsys, tmp_path, fmt):
     (["circle", "--freq-hz", "6000"], "at most 500 Hz"),          # above fs/20 of mcu5x
     (["circle", "--freq-hz", "0.001", "--periods", "1000"], "samples"),
     (["frf", "--fmin-hz", "100", "--fmax-hz", "10"], "must exceed"),
+    (["circle", "--feed-mm-min", "6000", "--freq-hz", "2"], "both"),
+    (["circle", "--radius-mm", "10", "--feed-mm-min", "2e6"], "at most 1.88496e+06 mm/min"),
+    (["circle", "--plane", "XC", "--feed-mm-min", "1000"], "rotary"),
 ])
 def test_bad_input_one_line_exit_1(capsys, args, text):
     rc, out, err = run(capsys, *args, "--json")
@@ -95,6 +119,14 @@ def test_non_finite_options_are_usage_errors(capsys, args):
     assert rc == 2 and out == "" and err.count("\n") == 1 and "Invalid value" in err, err
     word = "'nan' is not a number" if "nan" in args else "inf is not a finite number"
     assert word in err, err     # not "should be >= 1e-06": nan fails every range check
+
+
+@pytest.mark.parametrize("args", [["circle", "--radius-mm", "0"], ["circle", "--radius-mm", "-5"],
+                                  ["circle", "--feed-mm-min", "0"]])
+def test_a_radius_or_feed_not_above_zero_is_one_line_with_a_hint(capsys, args):
+    rc, out, err = run(capsys, *args, "--json")
+    assert rc == 2 and out == "" and err.count("\n") == 1 and "below the minimum" in err, err
+    assert "hint:" in err
 
 
 @pytest.mark.parametrize("args", [["circle", "--radius-mm", "nan"], ["circle", "--freq-hz", "nan"],

@@ -1,0 +1,69 @@
+"""The virtual circle test (ISO 230-4 style) against the linear model: without friction the
+simulated radial deviation is the model's; with friction the quadrant glitches appear at the four
+reversals and are reported."""
+
+from __future__ import annotations
+
+import pytest
+
+from machdr.simulator.cli import virtual_circle
+
+from tests.simulator.simhelp import MCU5X, only_realism, with_axis
+
+# the simulator and the linear model (machine-file plant, PI as the simulator integrates it)
+# agree on the radial figures within 0.2 % or 0.1 um, whichever is larger (measured: 0.01 um)
+REL, ABS_UM = 0.002, 0.1
+
+
+def linear(plane: str):
+    """MCU-5X without the current limits of the plane's axes: the linear case."""
+    m = MCU5X
+    for a in plane:
+        m = with_axis(m, a, current_limit_a=None)
+    return m
+
+
+def friction(m, plane: str, newton: float):
+    """Coulomb friction only (no noise, no quantisation) on the plane's axes."""
+    for a in plane:
+        m = only_realism(m, a, coulomb_friction=newton)
+    return m
+
+
+@pytest.mark.parametrize("plane, radius_mm, feed_mm_min", [("XY", 10.0, 500.0), ("XY", 10.0, 6000.0),
+                                                           ("XZ", 150.0, 4000.0)])
+def test_without_friction_the_simulated_circle_is_the_linear_model(plane, radius_mm, feed_mm_min):
+    d = virtual_circle(linear(plane), plane, radius_mm=radius_mm, feed_mm_min=feed_mm_min,
+                       periods=1, realism=False)
+    lm = d["linear_model"]
+    assert d["feed_mm_min"] == feed_mm_min and d["radius_mm"] == radius_mm
+    for k in ("max_radial_um", "min_radial_um", "roundness_um", "mean_radial_um"):
+        assert d[k] == pytest.approx(lm[k], rel=REL, abs=ABS_UM), k
+    for a in plane:   # each axis's following error is the model's R·|1 − T|
+        assert 1e3 * d["tracking_max_mm"][a] == pytest.approx(lm["axes"][a]["following_um"],
+                                                              rel=REL, abs=ABS_UM)
+    assert all(abs(g["height_um"]) < 0.01 for g in d["quadrant_glitches"])
+    assert abs(lm["min_radial_um"]) > 1.0     # a test that says something: the lag is visible
+
+
+def test_with_friction_the_glitches_appear_at_the_reversals():
+    plane = "XY"
+    m = friction(linear(plane), plane, 500.0)
+    d = virtual_circle(m, plane, radius_mm=10.0, feed_mm_min=3000.0, periods=1, realism=True)
+    g = d["quadrant_glitches"]
+    assert [(x["axis"], x["reversal_deg"]) for x in g] == [("X", 0.0), ("Y", 90.0), ("X", 180.0),
+                                                           ("Y", 270.0)]
+    for x in g:   # outward, just after (or at) the reversal
+        assert x["height_um"] > 2.0
+        past = (x["angle_deg"] - x["reversal_deg"] + 180) % 360 - 180
+        assert -10 <= past <= 30
+    # the spikes are what friction adds to the linear figures
+    assert d["max_radial_um"] > d["linear_model"]["max_radial_um"]
+    assert d["roundness_um"] == pytest.approx(d["linear_model"]["roundness_um"], abs=20.0)
+
+
+def test_the_default_friction_glitches_are_reported_and_small():
+    """The MCU-5X's 20 N on a stiff PI loop: spikes of about 1 um, but not zero."""
+    d = virtual_circle(MCU5X, "XY", radius_mm=10.0, feed_mm_min=3000.0, periods=1, seed=1)
+    heights = [x["height_um"] for x in d["quadrant_glitches"]]
+    assert len(heights) == 4 and all(0.05 < h < 5 for h in heights), heights
