@@ -9,7 +9,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from machdr.shared.clitools import debug_option, emit_json, main_of, set_debug
+from machdr.shared.clitools import debug_option, emit_json, main_of, number_option, set_debug
 from machdr.shared.errors import ConfigError, UsageError
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, rich_markup_mode="markdown",
@@ -127,14 +127,25 @@ def tune(machine: MachineOpt = "mcu5x",
              "--models", help="Identified models (identify --json); default: the machine file's plant.")] = None,
          method: Annotated[Method, typer.Option(help="auto (better of both), two-step or joint.")] = Method.auto,
          verify: Annotated[bool, typer.Option(help="Cross-check each design with python-control.")] = True,
+         circle_radius_mm: Annotated[float, number_option(
+             "--circle-radius-mm", min=0.1, max=1000.0,
+             help="Radius of the circle test the tracking is predicted for.")] = 10.0,
+         circle_feed_mm_min: Annotated[float, number_option(
+             "--circle-feed-mm-min", min=1.0, max=100_000.0,
+             help="Feed of that circle test.")] = 6000.0,
          json_: JsonOpt = False) -> None:
-    """Recommend synchronised gains for every axis (nothing is written to the machine)."""
+    """Recommend synchronised gains for every axis (nothing is written to the machine).
+
+    Each axis's tracking x/x_ref (peak, bandwidth, and its radial and following error on the
+    circle test) and every plane's circle are predicted before and after."""
+    from machdr.shared import circle
     from machdr.shared import machine as machines
 
     from . import engine
     m = machines.load(machine)
+    test = circle.CircleTest(circle_radius_mm * 1e-3, circle_feed_mm_min / 6e4)
     doc = engine.tune_machine(m, _load_models(models) if models else None, method.value,
-                              verify=verify).model_dump(mode="json")
+                              verify=verify, circle_test=test).model_dump(mode="json")
     if json_:
         emit_json(doc)
         return
@@ -152,6 +163,11 @@ def tune(machine: MachineOpt = "mcu5x",
             typer.echo(f"{a['axis']:4} {label:6} {g['kpp']:9.3f} {g['kvp']:9.3f} {g['kvi']:10.2f} "
                        f"{f(p['bw_hz'], 2):>7} {f(v['bw_hz'], 1):>7} {f(v['gm_db']):>6} "
                        f"{f(v['pm_deg']):>6} {f(p['gm_db']):>6} {f(p['pm_deg']):>6}{tail}")
+        t0, t1 = a["predicted_before"]["tracking"], a["predicted"]["tracking"]
+        typer.echo(f"     tracking on R {circle_radius_mm:g} mm at {circle_feed_mm_min:g} mm/min: radial "
+                   f"{t0['circle_radial_um']:.1f} -> {t1['circle_radial_um']:.1f} um, following "
+                   f"{t0['following_um']:.0f} -> {t1['following_um']:.0f} um, peak "
+                   f"{t1['peak_db']:+.2f} dB")
         for i in a["infeasible"]:
             need = "" if i.get("needed") is None else f": needs {i['constraint']} = {i['needed']}"
             typer.echo(f"     ! infeasible {i['constraint']} (limit {i['limit']}){need} — {i['reason']}")

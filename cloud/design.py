@@ -15,9 +15,8 @@ from pydantic import BaseModel, ConfigDict
 
 from machdr.shared.axismodel import AxisModel
 from machdr.shared.gains import Gains
-from machdr.shared.model import Loop
-from machdr.shared.recommendation import (AxisRecommendation, GroupBandwidth, Infeasible,
-                                          LoopPrediction, Recommendation)
+from machdr.shared.recommendation import (AxisRecommendation, GroupBandwidth, Infeasible, Predicted,
+                                          Recommendation)
 
 
 class _Result(BaseModel):
@@ -44,8 +43,8 @@ class AxisDesign(_Result):
     after: Gains
     model: AxisModel
     identified: dict | None = None       # params and groups of the identification used
-    predicted: dict[Loop, LoopPrediction]
-    predicted_before: dict[Loop, LoopPrediction]
+    predicted: Predicted          # velocity and position loops, and tracking
+    predicted_before: Predicted
     binding: list[str] = []
     infeasible: list[Infeasible] = []
     limits: dict[str, float] = {}

@@ -27,7 +27,7 @@ from machdr.shared.gains import Gains
 from machdr.shared.jsonsafe import plain
 from machdr.shared.machine import Machine
 from machdr.shared.model import Drive
-from machdr.shared.recommendation import Infeasible, LoopPrediction
+from machdr.shared.recommendation import Infeasible, LoopPrediction, TrackingPrediction
 
 from . import identify as idf
 from .identification import Identification, Known
@@ -37,7 +37,6 @@ from .design import AxisDesign, GroupDesign, MachineDesign, MethodSummary
 
 METHODS = ("two-step", "joint")
 DISCRETE_PI = True   # the TNC (and the simulator) integrates the PI by backward Euler
-CIRCLE = {"radius_m": 1e-3, "freq_hz": 8.0}   # the paper's circular test (Section 5)
 
 
 # --- identification -----------------------------------------------------------------------------
@@ -168,8 +167,10 @@ def _before(machine: Machine, name: str, ident) -> Gains:
 
 def tune_machine(machine: Machine, models: "list[Identification] | None" = None,
                  method: str = "auto", verify: bool = True, circle: bool = True,
-                 max_step_ratio: float | None = None) -> MachineDesign:
-    """The machine's design (``machdr-cloud tune --json``; docs/tuning.md)."""
+                 max_step_ratio: float | None = None,
+                 circle_test: circ.CircleTest = circ.DEFAULT_TEST) -> MachineDesign:
+    """The machine's design (``machdr-cloud tune --json``; docs/tuning.md). Each axis's tracking
+    and, with ``circle``, every plane of two linear axes are predicted for ``circle_test``."""
     if method not in ("auto",) + METHODS:
         raise ModelError(f"unknown method {method!r}", hint="use auto, two-step or joint")
     plant = plants(machine, models)
@@ -192,11 +193,11 @@ def tune_machine(machine: Machine, models: "list[Identification] | None" = None,
             continue
         sync = tune.synchronise(members, method)
         for a, design in sync.designs.items():
-            axes[a] = _axis_design(a, plant[a], members[a], design, verify)
+            axes[a] = _axis_design(a, plant[a], members[a], design, verify, circle_test)
         groups.append(GroupDesign(axes=list(members), bw_hz=sync.bw_hz, limited_by=sync.limited_by))
     out = [axes[a] for a in machine.axes if a in axes]
     return MachineDesign(machine=machine.id, method=method, groups=groups, axes=out,
-                         circle=circle_prediction(machine, out) if circle else [])
+                         circle=circle_prediction(machine, out, circle_test) if circle else [])
 
 
 def _metrics(d: Drive, g: Gains) -> dict:
@@ -214,15 +215,22 @@ def _summary(x: "tune.Design") -> MethodSummary:
                          velocity_bw_hz=x.velocity.get("bw_hz"))
 
 
+def _tracking(d: Drive, g: Gains, test: circ.CircleTest) -> TrackingPrediction:
+    return TrackingPrediction(**circ.tracking_figures(d, g, margins.grid_for(d), test.radius_m,
+                                                      test.feed_m_s))
+
+
 def _axis_design(name: str, plant, cand: "tune.Candidate", design: "tune.Design",
-                 verify: bool) -> AxisDesign:
+                 verify: bool, test: circ.CircleTest) -> AxisDesign:
     am, ident = plant
     d, after = cand.drive, Gains(**design.gains)
     return AxisDesign(
         axis=name, method=design.method, before=cand.before, after=after, model=am,
         identified=None if ident is None else {"params": ident.params, "groups": ident.groups},
-        predicted={lp: _prediction(getattr(design, lp)) for lp in model.LOOPS},
-        predicted_before={lp: _prediction(m) for lp, m in _metrics(d, cand.before).items()},
+        predicted={**{lp: _prediction(getattr(design, lp)) for lp in model.LOOPS},
+                   "tracking": _tracking(d, after, test)},
+        predicted_before={**{lp: _prediction(m) for lp, m in _metrics(d, cand.before).items()},
+                          "tracking": _tracking(d, cand.before, test)},
         binding=design.binding, infeasible=[Infeasible(**i) for i in design.infeasible],
         limits=design.limits,
         methods={m: _summary(x) for m, x in cand.tuning.designs.items()},
@@ -327,16 +335,17 @@ def circle_error(d1: Drive, g1: Gains, d2: Drive, g2: Gains, radius_m: float,
             "tracking_error_um": [float(v) for v in track]}
 
 
-def circle_prediction(machine: Machine, axes: list[AxisDesign]) -> list[dict]:
-    """The paper's 1 mm / 8 Hz circle in every plane of two linear axes, before and after."""
+def circle_prediction(machine: Machine, axes: list[AxisDesign],
+                      test: circ.CircleTest = circ.DEFAULT_TEST) -> list[dict]:
+    """The circle ``test`` in every plane of two linear axes, before and after (linear model)."""
     by = {a.axis: a for a in axes if machine.axes[a.axis].kind == "linear"}
     lin = [a for a in machine.axes if a in by]
     out = []
     for i, a in enumerate(lin):
         for b in lin[i + 1:]:
             da, db = by[a].model.drive(), by[b].model.drive()
-            out.append({"plane": a + b, "radius_mm": CIRCLE["radius_m"] * 1e3,
-                        "freq_hz": CIRCLE["freq_hz"], "source": "analytic steady state",
-                        "before": circle_error(da, by[a].before, db, by[b].before, **CIRCLE),
-                        "after": circle_error(da, by[a].after, db, by[b].after, **CIRCLE)})
+            spec = {"radius_m": test.radius_m, "freq_hz": test.freq_hz}
+            out.append({"plane": a + b, **test.summary(), "source": "analytic steady state",
+                        "before": circle_error(da, by[a].before, db, by[b].before, **spec),
+                        "after": circle_error(da, by[a].after, db, by[b].after, **spec)})
     return out

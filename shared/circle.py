@@ -35,6 +35,25 @@ GLITCH_BEFORE_DEG = 10.0                    # a glitch window opens this far bef
 
 # --- the commanded circle -------------------------------------------------------------------
 
+@dataclass(frozen=True)
+class CircleTest:
+    """A circular test: radius and feed (ISO 230-4 style; the default is the tuner's)."""
+
+    radius_m: float = 0.010
+    feed_m_s: float = 0.100          # 6000 mm/min
+
+    @property
+    def freq_hz(self) -> float:
+        return freq_hz(self.radius_m, self.feed_m_s)
+
+    def summary(self) -> dict[str, float]:
+        return {"radius_mm": self.radius_m * 1e3, "feed_mm_min": self.feed_m_s * 6e4,
+                "freq_hz": self.freq_hz}
+
+
+DEFAULT_TEST = CircleTest()   # R 10 mm at 6000 mm/min
+
+
 def omega_rad_s(radius_m: float, feed_m_s: float) -> float:
     """Angular speed of the path, ω = v/R."""
     if not (radius_m > 0 and math.isfinite(radius_m)):
@@ -167,10 +186,33 @@ def deviation(points: np.ndarray, radius_m: float, axes: tuple[str, str] = ("X",
 
 # --- the linear model -----------------------------------------------------------------------
 
-def tracking_response(drive: Drive, gains: Gains, omega: float) -> complex:
-    """T(jω) = x/x_ref of one axis. Seam: today the closed position loop of
+def tracking(drive: Drive, gains: Gains, omega_rad_s: np.ndarray) -> np.ndarray:
+    """T(jω) = x/x_ref of one axis over ``omega_rad_s``. Seam: today the closed position loop of
     :mod:`machdr.shared.model`; with feedforward the model's tracking response goes here."""
-    return complex(position_closed(drive, gains, np.array([float(omega)]))[0])
+    return np.asarray(position_closed(drive, gains, np.asarray(omega_rad_s, float)))
+
+
+def tracking_response(drive: Drive, gains: Gains, omega: float) -> complex:
+    """T(jω) of one axis at one frequency (:func:`tracking`)."""
+    return complex(tracking(drive, gains, np.array([float(omega)]))[0])
+
+
+def tracking_figures(drive: Drive, gains: Gains, grid_hz: np.ndarray, radius_m: float,
+                     feed_m_s: float) -> dict[str, float | None]:
+    """What a servo engineer reads of one axis's tracking: the peak of |T| (dB) and its -3 dB
+    bandwidth (Hz, None if none), found on ``grid_hz`` and refined as the loops' are
+    (:mod:`machdr.shared.margins`), and :func:`axis_figures` for a circle of ``radius_m`` at
+    ``feed_m_s``."""
+    from . import margins
+    w = 2 * math.pi * np.asarray(grid_hz, float)
+    fn = lambda x: tracking(drive, gains, x)  # noqa: E731
+    T = fn(w)
+    dc = fn(np.array([1e-4 * w[0]]))[0]   # 0-d: the rows margins works on are one
+    bw = float(margins.bandwidth(fn, w, T, dc)) / (2 * math.pi)
+    pk = max(float(margins.peak(fn, w, T)), abs(complex(dc)))
+    t = tracking_response(drive, gains, omega_rad_s(radius_m, feed_m_s))
+    return {"peak_db": 20 * math.log10(pk), "bw_hz": None if math.isnan(bw) else bw,
+            **axis_figures(t, radius_m)}
 
 
 def axis_figures(t: complex, radius_m: float) -> dict[str, float]:

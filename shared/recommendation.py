@@ -30,6 +30,21 @@ class LoopPrediction(Message):
     stable: bool = True
 
 
+class TrackingPrediction(Message):
+    """Predicted tracking x/x_ref of one axis (feedforward included) and what it means for a
+    circle of radius R at feed v, from the linear model at ω = v/R (docs/tuning.md)."""
+
+    NAME: ClassVar[str] = "machdr.TrackingPrediction"
+    peak_db: float | None = Field(None, description="max |T(jω)| over all ω, dB")
+    bw_hz: float | None = Field(None, description="where |T| first falls below -3 dB")
+    circle_radial_um: float | None = Field(None, description="R·| |T(jω)| − 1 |, µm")
+    following_um: float | None = Field(None, description="R·|1 − T(jω)|, µm")
+
+
+# What a design predicts of one axis: each loop's metrics, and its tracking
+Predicted = dict[Literal["velocity", "position", "tracking"], LoopPrediction | TrackingPrediction]
+
+
 class Infeasible(Message):
     """A constraint the design could not meet: its limit, what the design needs, and why."""
 
@@ -52,7 +67,7 @@ class AxisRecommendation(Message):
     before: Gains
     after: Gains
     model: AxisModel
-    predicted: dict[Literal["velocity", "position"], LoopPrediction]
+    predicted: Predicted
     binding: list[str] = []
     infeasible: list[Infeasible] = []
 

@@ -3,9 +3,11 @@ properties (tightening never raises the bandwidth; gains always within bounds)."
 
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
+import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -173,3 +175,36 @@ def test_a_tiny_relaxed_region_is_found_not_the_before_gains():
     assert float(vel.gm_db) >= 10 - 0.05 and float(vel.pm_deg) >= 45 - 0.3
     assert float(pos.gm_db) >= 15 - 0.05 and float(pos.pm_deg) >= 45 - 0.3
     assert float(pos.peak_db) <= 0.01 and float(vel.bw_hz) >= 3 * float(pos.bw_hz) * 0.999
+
+
+def test_tracking_without_feedforward_is_the_closed_position_loop(plant_doc):
+    """predicted.tracking from an independent evaluation: T = L_p/(1 + L_p) at ω = v/R (here
+    the model's open position loop), the bandwidth the position loop's (bisected there)."""
+    R, v = 0.010, 0.100   # the default circle test: 10 mm at 6000 mm/min
+    w = np.array([v / R])
+    for a in plant_doc.axes:
+        d = a.model.drive()
+        for g, pred in ((a.after, a.predicted), (a.before, a.predicted_before)):
+            lp = model.position_open(d, g, w)[0]
+            t = lp / (1 + lp)
+            tr = pred["tracking"]
+            assert tr.circle_radial_um == pytest.approx(1e6 * R * abs(abs(t) - 1), rel=1e-9)
+            assert tr.following_um == pytest.approx(1e6 * R * abs(1 - t), rel=1e-9)
+            assert tr.bw_hz == pytest.approx(pred["position"].bw_hz, rel=2e-3)
+            assert -0.01 < tr.peak_db <= pred["position"].peak_db + 1e-6
+    c = {x["plane"]: x for x in plant_doc.circle}["XY"]
+    assert (c["radius_mm"], c["feed_mm_min"]) == (10.0, 6000.0)
+
+
+def test_the_circle_test_options_reach_the_prediction(capsys):
+    from machdr.cloud.cli import main
+
+    from tests.testkit import run_main
+    rc, out, _ = run_main(main, capsys, "tune", "--no-verify", "--circle-radius-mm", "20",
+                          "--circle-feed-mm-min", "3000", "--json")
+    doc = json.loads(out)
+    assert rc == 0 and {(c["radius_mm"], c["feed_mm_min"]) for c in doc["circle"]} == {(20.0, 3000.0)}
+    x = next(a for a in doc["axes"] if a["axis"] == "X")
+    d = M.axes["X"]
+    t = model.position_closed(Drive.from_axis(d), engine.Gains(**x["after"]), np.array([0.05 / 0.02]))[0]
+    assert x["predicted"]["tracking"]["following_um"] == pytest.approx(1e6 * 0.02 * abs(1 - t), rel=1e-9)
