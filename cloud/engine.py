@@ -217,7 +217,8 @@ def _summary(x: "tune.Design") -> MethodSummary:
 
 def _tracking(d: Drive, g: Gains, test: circ.CircleTest) -> TrackingPrediction:
     return TrackingPrediction(**circ.tracking_figures(d, g, margins.grid_for(d), test.radius_m,
-                                                      test.feed_m_s))
+                                                      test.feed_m_s),
+                              radius_mm=test.radius_m * 1e3, feed_mm_min=test.feed_m_s * 6e4)
 
 
 def _axis_design(name: str, plant, cand: "tune.Candidate", design: "tune.Design",

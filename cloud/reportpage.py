@@ -155,7 +155,22 @@ def _tuning_table(t: dict) -> str:
                      _pred(pr, "position", "peak_db", ".2f")])
     head = ["gains", "Kpp [1/s]", "Kvp [A·s/rad]", "Kvi [A/rad]", "BW pos [Hz]", "BW vel [Hz]",
             "GM vel [dB]", "PM vel [°]", "GM pos [dB]", "PM pos [°]", "peak pos [dB]"]
-    return _table(head, rows, ["", "after"])
+    return _table(head, rows, ["", "after"]) + _tracking_table(t)
+
+
+def _tracking_table(t: dict) -> str:
+    """Tracking x/x_ref before and after, and the circle test it was predicted for."""
+    tr = [((t.get(k) or {}).get("tracking") or {}) for k in ("predicted_before", "predicted")]
+    if not any(tr):
+        return ""
+    rows = [[label, _n(x.get("peak_db"), ".2f"), _n(x.get("bw_hz"), ".2f"),
+             _n(x.get("circle_radial_um"), ".1f"), _n(x.get("following_um"), ".0f")]
+            for label, x in zip(("before", "after"), tr)]
+    test = next((x for x in tr if x.get("radius_mm")), {})
+    caption = (f'<p class="meta">tracking on the circle test R {_n(test.get("radius_mm"), "g")} mm at '
+               f'{_n(test.get("feed_mm_min"), "g")} mm/min (linear model)</p>')
+    return caption + _table(["tracking", "peak T [dB]", "BW T [Hz]", "radial [µm]", "following [µm]"],
+                            rows, ["", "after"])
 
 
 def _axis_html(part: AxisPart) -> str:

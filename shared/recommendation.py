@@ -39,6 +39,8 @@ class TrackingPrediction(Message):
     bw_hz: float | None = Field(None, description="where |T| first falls below -3 dB")
     circle_radial_um: float | None = Field(None, description="R·| |T(jω)| − 1 |, µm")
     following_um: float | None = Field(None, description="R·|1 − T(jω)|, µm")
+    radius_mm: float | None = Field(None, description="the circle test's radius R")
+    feed_mm_min: float | None = Field(None, description="the circle test's feed v")
 
 
 # What a design predicts of one axis: each loop's metrics, and its tracking

@@ -124,6 +124,23 @@ const Tuning = {
       el("tbody", {}, rows));
   },
 
+  // tracking x/x_ref before and after, on the circle test it was predicted for (linear model)
+  tracking(a) {
+    const t = a.recommended;
+    const tr = t ? [(t.predicted_before || {}).tracking, (t.predicted || {}).tracking] : [];
+    if (!tr.some(Boolean)) return el("div", {});
+    const test = tr.find((x) => x && x.radius_mm) || {};
+    const line = (label, cls, x) => el("tr", { class: cls }, el("td", { class: "l" }, label),
+      el("td", {}, fixed((x || {}).peak_db, 2)), el("td", {}, fixed((x || {}).bw_hz, 2)),
+      el("td", {}, fixed((x || {}).circle_radial_um, 1)), el("td", {}, fixed((x || {}).following_um, 0)));
+    return el("div", {},
+      el("div", { class: "muted" }, "tracking on the circle test R " + fixed(test.radius_mm, 0) + " mm at " +
+        fixed(test.feed_mm_min, 0) + " mm/min (linear model)"),
+      el("table", { class: "tracking" }, el("thead", {}, el("tr", {}, ...["tracking", "peak T [dB]", "BW T [Hz]",
+        "radial [µm]", "following [µm]"].map((h, i) => el("th", { class: i ? "" : "l" }, h)))),
+        el("tbody", {}, [line("before", "", tr[0]), line("recommended", "after", tr[1])])));
+  },
+
   axis(a) {
     const t = a.recommended, m = a.model;
     const box = el("div", { class: "axis", id: "axis-" + a.axis },
@@ -138,7 +155,7 @@ const Tuning = {
         (m.drift.flag ? "drift: " : "change: ") + m.drift.message));
       cols.append(left);
     }
-    const right = el("div", {}, this.gains(a));
+    const right = el("div", {}, this.gains(a), this.tracking(a));
     if (t) {
       right.append(el("div", {}, "binding constraints: ", el("b", { class: "binding" }, (t.binding || []).join(", ") || "none"),
         "; method " + (t.method || "–") + (t.verified === false ? "; python-control disagrees!" : "")));

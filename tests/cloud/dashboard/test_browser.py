@@ -57,7 +57,8 @@ def test_tuning_view_shows_every_axis_gains_and_its_plots(dash, pending, page, s
         const cells = (sel) => Array.from(box.querySelectorAll(sel + ' td')).map((t) => t.textContent);
         return {axis: box.id.slice(5), after: cells('table.gains tr.after'),
                 current: cells('table.gains tr.current'), params: box.querySelectorAll('table.params tr').length,
-                binding: (box.querySelector('.binding') || {}).textContent}; })""")
+                binding: (box.querySelector('.binding') || {}).textContent,
+                tracking: cells('table.tracking tr.after')}; })""")
     assert [s["axis"] for s in shown] == AXES
     for s, a in zip(shown, api["axes"]):
         after = a["recommended"]["after"]
@@ -68,6 +69,9 @@ def test_tuning_view_shows_every_axis_gains_and_its_plots(dash, pending, page, s
             assert float(cell) == pytest.approx(a["current"][k], rel=1e-4), (s["axis"], k)
         assert s["params"] > 5
         assert s["binding"] == (", ".join(a["recommended"]["binding"]) or "none")
+        tr = a["recommended"]["predicted"]["tracking"]   # the predicted tracking, as the API has it
+        assert float(s["tracking"][3]) == pytest.approx(tr["circle_radial_um"], abs=0.051), s["axis"]
+        assert float(s["tracking"][4]) == pytest.approx(tr["following_um"], abs=0.51), s["axis"]
     n = 2 * len(AXES) + len(api["circle"])
     imgs = page.wait(f"""(() => {{ const im = Array.from(document.querySelectorAll('img[data-figure]'));
         return im.length === {n} && im.every((i) => i.complete) &&

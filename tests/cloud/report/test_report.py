@@ -103,6 +103,9 @@ def test_gains_and_bandwidths_are_the_recommendation(report, tuned):
         assert f"{a['predicted']['position']['bw_hz']:.2f}" in sec
         assert f"{a['predicted_before']['position']['bw_hz']:.2f}" in sec
         assert "status <b>applied</b>" in sec
+        tr0, tr1 = a["predicted_before"]["tracking"], a["predicted"]["tracking"]
+        assert "tracking on the circle test R 10 mm at 6000 mm/min" in sec
+        assert f"<td>{tr0['circle_radial_um']:.1f}</td>" in sec and f"<td>{tr1['following_um']:.0f}</td>" in sec
 
 
 def test_position_loop_shows_the_verification_capture_where_there_is_one(report):
