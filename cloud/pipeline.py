@@ -212,7 +212,8 @@ def current_gains(captured: dict | None, changes: list[dict]) -> dict | None:
         b, a = c.get("before"), c.get("after")
         if c.get("action") in ("applied", "rolled_back") and isinstance(a, dict) and \
                 isinstance(b, dict) and gainset.same(b, now):
-            now = {k: float(a[k]) for k in gainset.GAIN_NAMES}
+            now = {k: (float(a[k]) if k != "filters" else a[k]) for k in (*gainset.SETTING_NAMES,
+                   "filters") if k in a}
     return now
 
 

@@ -13,7 +13,7 @@ from typing import Annotated, Literal
 from pydantic import Field, model_validator
 
 from .errors import ConfigError
-from .gains import Gains
+from .gains import MAX_FILTERS, Gains
 from .tomlconfig import Strict, loads, read_text, validate
 
 AXIS_NAMES = ("X", "Y", "Z", "U", "V", "W", "A", "B", "C")
@@ -34,16 +34,32 @@ class Plant(Strict):
 
 
 class GainBounds(Strict):
-    """Absolute bounds on the gains a tuner may recommend and a driver may write."""
+    """Absolute bounds on the settings a tuner may recommend and a driver may write (None: the
+    default of :func:`machdr.shared.gains.bounds` / ``ff_bounds`` / ``filter_reasons``)."""
 
     kpp: tuple[Pos, Pos] | None = None
     kvp: tuple[Pos, Pos] | None = None
     kvi: tuple[NonNeg, NonNeg] | None = None
+    vel_ff: tuple[NonNeg, Annotated[float, Field(ge=0, le=1)]] | None = None
+    acc_ff: tuple[NonNeg, NonNeg] | None = None
+    vis_ff: tuple[NonNeg, NonNeg] | None = None
+    coulomb_ff: tuple[NonNeg, NonNeg] | None = None
+    ff_time_s: tuple[NonNeg, NonNeg] | None = None
+    filter_freq_hz: tuple[Pos, Pos] | None = Field(
+        None, description="default [10, inf], and at most 0.45 x Nyquist where fs is known")
+    notch_bandwidth_hz: tuple[Pos, Pos] | None = Field(
+        None, description="default [0.05, 2] x the notch's freq_hz")
+    notch_depth_db: tuple[Annotated[float, Field(ge=-120, le=0)],
+                          Annotated[float, Field(ge=-120, le=0)]] = (-40.0, 0.0)
+    lowpass_damping: tuple[Pos, Pos] = (0.2, 2.0)
+    max_filters: Annotated[int, Field(ge=0, le=MAX_FILTERS)] = MAX_FILTERS
 
     @model_validator(mode="after")
     def _ordered(self) -> "GainBounds":
-        for name in ("kpp", "kvp", "kvi"):
+        for name in type(self).model_fields:
             b = getattr(self, name)
+            if not isinstance(b, tuple):
+                continue
             if b is not None and not b[0] <= b[1]:
                 raise ValueError(f"{name} bounds must be [low, high] with low <= high, got {list(b)}")
         return self
@@ -199,7 +215,27 @@ class Machine(Strict):
 
 def parse(data: dict, source: str = "<machine>") -> Machine:
     """Validate a decoded machine table."""
-    return validate(Machine, data, source)
+    return validate(Machine, _filters_into_gains(data, source), source)
+
+
+def _filters_into_gains(data: dict, source: str) -> dict:
+    """``[[axes.<A>.filters]]`` are the axis's current-setpoint filters: they go into its gains
+    (the one settings type, which is the only place they are kept)."""
+    axes = data.get("axes") if isinstance(data, dict) else None
+    if not isinstance(axes, dict) or not any(
+            isinstance(a, dict) and "filters" in a for a in axes.values()):
+        return data
+    out = {}
+    for name, a in axes.items():
+        if isinstance(a, dict) and "filters" in a and isinstance(a.get("gains"), dict):
+            a = dict(a)
+            filters = a.pop("filters")
+            if "filters" in a["gains"]:
+                raise ConfigError(f"{source}: axes.{name}: filters given twice",
+                                  hint="give them as [[axes.<A>.filters]] only")
+            a["gains"] = {**a["gains"], "filters": filters}
+        out[name] = a
+    return {**data, "axes": out}
 
 
 def load(spec: str | Path) -> Machine:
