@@ -11,6 +11,11 @@ Linear axis (coupled two-mass, full-closed loop)::
     i_cmd = (Kvp + Kvi/s) (ω_cmd - θ'),  ω_cmd = Kpp (x_ref - x) / R
 
 Rotary axis: rigid, Jm θ'' + Bm θ' = kt i, ω_cmd = Kpp (θ_ref - θ).
+
+Current-setpoint filters F(s) (notch, lowpass; ``Gains.filters``) sit between the PI output and
+the current loop, so every loop response, margin and pole includes them; the feedforward
+(``vel_ff``, ``acc_ff``, ``vis_ff``, smoothed by P(s) = 1/(1 + ff_time_s·s)) changes only the
+tracking response :func:`tracking`.
 """
 
 from __future__ import annotations
@@ -116,11 +121,35 @@ def pi(g: Gains | GainArray, s: np.ndarray) -> np.ndarray:
     return kvp + kvi / s
 
 
+def setpoint_filter(g: Gains | GainArray, s: np.ndarray) -> np.ndarray | None:
+    """F(s), the product of the current-setpoint filters between the PI and the current loop;
+    None when there are none (then nothing is multiplied: the responses stay bit for bit)."""
+    filters = getattr(g, "filters", ())
+    if not filters:
+        return None
+    out = np.ones_like(s)
+    for f in filters:
+        num, den = f.sections()
+        out = out * (num[0] + s * (num[1] + s * num[2])) / (den[0] + s * (den[1] + s * den[2]))
+    return out
+
+
+def _drive_path(d: Drive, g: Gains | GainArray, s: np.ndarray) -> np.ndarray:
+    """Motor speed per PI output θ'/i_pre = F·A·N/Q, rad/s per A."""
+    n, q, _ = mechanics(d, s)
+    f = setpoint_filter(g, s)
+    a = actuator(d, s) if f is None else f * actuator(d, s)
+    return a * n / q
+
+
 def velocity_open(d: Drive, g: Gains | GainArray, omega_rad_s) -> np.ndarray:
-    """Open velocity loop L_v(jω) = C·A·N/Q (dimensionless)."""
+    """Open velocity loop L_v(jω) = C·F·A·N/Q (dimensionless)."""
     s = _s(omega_rad_s)
     n, q, _ = mechanics(d, s)
-    return pi(g, s) * actuator(d, s) * n / q
+    f = setpoint_filter(g, s)
+    if f is None:
+        return pi(g, s) * actuator(d, s) * n / q
+    return pi(g, s) * f * actuator(d, s) * n / q
 
 
 def velocity_closed(d: Drive, g: Gains | GainArray, omega_rad_s) -> np.ndarray:
@@ -133,7 +162,8 @@ def position_open(d: Drive, g: Gains | GainArray, omega_rad_s) -> np.ndarray:
     """Open position loop L_p(jω) = Kpp·Gv·Tx/s; R cancels (ω_cmd = Kpp·e/R)."""
     s = _s(omega_rad_s)
     n, q, tx = mechanics(d, s)
-    lv = pi(g, s) * actuator(d, s) * n / q
+    f = setpoint_filter(g, s)
+    lv = pi(g, s) * actuator(d, s) * n / q if f is None else pi(g, s) * f * actuator(d, s) * n / q
     kpp = g.arrays()[0]
     return kpp * lv / (1 + lv) * tx / s
 
@@ -142,6 +172,31 @@ def position_closed(d: Drive, g: Gains | GainArray, omega_rad_s) -> np.ndarray:
     """Closed position loop x/x_ref (θ/θ_ref for rotary axes)."""
     lp = position_open(d, g, omega_rad_s)
     return lp / (1 + lp)
+
+
+def ff_smoothing(g: Gains | GainArray, s: np.ndarray) -> np.ndarray:
+    """P(s) = 1/(1 + ff_time_s·s), the feedforward's smoothing (ff_time_s = 0: 1)."""
+    return 1 / (1 + np.asarray(g.ff_time_s, float)[..., None] * s)
+
+
+def tracking(d: Drive, g: Gains | GainArray, omega_rad_s) -> np.ndarray:
+    """Tracking response T(jω) = x/x_ref (θ/θ_ref on rotary axes) with the feedforward::
+
+        T = [L_p + Tx·P·G_v·(vel_ff + (acc_ff·s + vis_ff)/C)] / (1 + L_p)
+
+    (``docs/model.md``). With every feedforward setting 0 this is :func:`position_closed`.
+    The Coulomb feedforward is nonlinear (sign of the reference speed): time domain only.
+    """
+    lp = position_open(d, g, omega_rad_s)
+    if all(not np.any(np.asarray(getattr(g, n), float)) for n in ("vel_ff", "acc_ff", "vis_ff")):
+        return lp / (1 + lp)     # the feedback loop alone, exactly position_closed
+    s = _s(omega_rad_s)
+    _, _, tx = mechanics(d, s)
+    c = pi(g, s)
+    h = _drive_path(d, g, s)
+    ff = (np.asarray(g.vel_ff, float)[..., None] * c + np.asarray(g.acc_ff, float)[..., None] * s
+          + np.asarray(g.vis_ff, float)[..., None])
+    return (lp + tx * ff_smoothing(g, s) * h * ff / (1 + c * h)) / (1 + lp)
 
 
 def response(d: Drive, g: Gains | GainArray, loop: str, closed: bool, omega_rad_s) -> np.ndarray:
@@ -200,7 +255,8 @@ def char_poly(d: Drive, g: Gains | GainArray, loop: str, pade_order: int = 3) ->
     """Closed-loop characteristic polynomial (ascending), batched over the population.
 
     velocity: c_den·(1 + s/ωc)·pd·Q + kt·c_num·pn·N;  position: s·(velocity) + Kpp·kt·c_num·pn·Kx,
-    with C = c_num/c_den. For Kvi = 0 the PI is written as Kvp(s+1)/(s+1) so that every row keeps
+    with C·F = c_num/c_den (F the current-setpoint filters, :func:`filter_poly`). For Kvi = 0
+    the PI is written as Kvp(s+1)/(s+1) so that every row keeps
     the same degree (adds a stable root at -1 rad/s).
     """
     n, q, kx = _mech_poly(d)
@@ -215,12 +271,28 @@ def char_poly(d: Drive, g: Gains | GainArray, loop: str, pade_order: int = 3) ->
     lag = np.stack([np.ones_like(wc), 1 / wc], -1)
     pn, pd = pade(p["delay_s"], pade_order)
     kt = p["kt"][..., None]
+    f_num, f_den = filter_poly(g)
+    if f_num is not None:     # F = f_num/f_den in series with the PI
+        c_num, c_den = polymul(c_num, f_num), polymul(c_den, f_den)
     vel = polyadd(polymul(polymul(polymul(c_den, lag), pd), q), kt * polymul(polymul(c_num, pn), n))
     if loop == "velocity":
         return vel
     s1 = np.array([0.0, 1.0])
     extra = np.asarray(kpp, float)[..., None] * kt * polymul(polymul(c_num, pn), kx)
     return polyadd(polymul(s1, vel), extra)
+
+
+def filter_poly(g: Gains | GainArray) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(num, den) of F(s) as ascending coefficients (each filter an exact second-order factor,
+    normalised to unit DC gain), or (None, None) without filters."""
+    filters = getattr(g, "filters", ())
+    if not filters:
+        return None, None
+    num, den = np.ones(1), np.ones(1)
+    for f in filters:
+        a, b = f.sections()
+        num, den = polymul(num, np.asarray(a, float)), polymul(den, np.asarray(b, float))
+    return num, den
 
 
 def poles(d: Drive, g: Gains | GainArray, loop: str, pade_order: int = 3) -> np.ndarray:
