@@ -16,7 +16,7 @@ import numpy as np
 import scipy.linalg
 from numba import njit
 
-from machdr.shared.gains import Gains
+from machdr.shared.gains import MAX_FILTERS, Gains
 from machdr.shared.machine import Axis
 
 VELOCITY, POSITION = 0, 1          # modes: speed command (position loop open) / position reference
@@ -84,6 +84,10 @@ class State:
     ubuf: np.ndarray             # current commands u[k-d-1] .. u[k-1], oldest first
     # [PI integral (A), velocity-mode position reference (m or rad), samples at the current limit]
     ctrl: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    # current-setpoint filter states (transposed direct form II, two per section)
+    filt: np.ndarray = field(default_factory=lambda: np.zeros((MAX_FILTERS, 2)))
+    # feedforward: [started, θ_ref[k-1], θ_ref[k-2], smoothed speed, smoothed acceleration]
+    ff: np.ndarray = field(default_factory=lambda: np.zeros(5))
 
 
 @dataclass(frozen=True)
@@ -224,6 +228,34 @@ def noise(rng: np.random.Generator | None, s: Sensors, n: int) -> np.ndarray:
     return out
 
 
+def biquads(gains: Gains, ts_s: float) -> np.ndarray:
+    """The current-setpoint filters as digital sections, rows [b0, b1, b2, a1, a2] (a0 = 1):
+    Tustin's transform with the frequency prewarped at each filter's freq_hz, so that a notch's
+    centre (and a lowpass's ωn) falls exactly where the continuous filter has it."""
+    out = np.zeros((len(gains.filters), 5))
+    for j, f in enumerate(gains.filters):
+        num, den = f.sections()
+        wn = 2 * math.pi * f.freq_hz
+        k = wn / math.tan(wn * ts_s / 2)
+        b, a = _tustin(num, k), _tustin(den, k)
+        out[j] = [b[0] / a[0], b[1] / a[0], b[2] / a[0], a[1] / a[0], a[2] / a[0]]
+    return out
+
+
+def _tustin(c, k: float) -> tuple[float, float, float]:
+    """c0 + c1·s + c2·s² with s = k·(1 − z⁻¹)/(1 + z⁻¹), times (1 + z⁻¹)²: coefficients of z⁰..z⁻²."""
+    return (c[0] + c[1] * k + c[2] * k * k, 2 * c[0] - 2 * c[2] * k * k,
+            c[0] - c[1] * k + c[2] * k * k)
+
+
+def feedforward(gains: Gains, ts_s: float) -> np.ndarray:
+    """[vel_ff, acc_ff, vis_ff, coulomb_ff, α] with α = e^(−Ts/ff_time_s) the exact discrete
+    pole of the smoothing P(s) (0 when ff_time_s = 0: no smoothing)."""
+    tau = float(gains.ff_time_s)
+    alpha = math.exp(-ts_s / tau) if tau > 0 else 0.0
+    return np.array([gains.vel_ff, gains.acc_ff, gains.vis_ff, gains.coulomb_ff, alpha], float)
+
+
 def run(plant: DiscretePlant, s: Sensors, gains: Gains, lim: DriveLimits, state: State, mode: str,
         command: np.ndarray, rng: np.random.Generator | None = None) -> Block:
     """Run ``command`` sample by sample from ``state`` (updated in place).
@@ -245,7 +277,9 @@ def run(plant: DiscretePlant, s: Sensors, gains: Gains, lim: DriveLimits, state:
     out = np.zeros((4, n))
     nz = noise(rng, s, n)
     n_done, status = _loop(plant.phi, plant.gamma_a, plant.gamma_b, plant.gamma_f,
-                           state.z, state.ubuf, state.ctrl, MODES[mode], cmd, nz, out,
+                           state.z, state.ubuf, state.ctrl, state.filt, state.ff,
+                           biquads(gains, plant.ts_s), feedforward(gains, plant.ts_s),
+                           MODES[mode], cmd, nz, out,
                            plant.ts_s, plant.r_m_rad, plant.pos_index, plant.friction_index,
                            float(gains.kpp), float(gains.kvp), float(gains.kvi),
                            s.pos_quant, s.speed_quant_rad_s, s.friction, s.v_eps,
@@ -261,10 +295,11 @@ def _quant(v, q):
 
 
 @njit(cache=True)
-def _pi(e, integ, kvp, kvi, ts, i_lim):
-    """PI with backward-Euler integral; clamping anti-windup: no integration into saturation."""
+def _pi(e, integ, kvp, kvi, ts, i_lim, i_ff):
+    """PI with backward-Euler integral plus the feedforward current ``i_ff``; clamping
+    anti-windup: no integration into saturation."""
     trial = integ + kvi * ts * e
-    u = kvp * e + trial
+    u = kvp * e + trial + i_ff
     if u > i_lim:
         return i_lim, (integ if e > 0.0 else trial)
     if u < -i_lim:
@@ -273,19 +308,35 @@ def _pi(e, integ, kvp, kvi, ts, i_lim):
 
 
 @njit(cache=True)
-def _loop(phi, ga, gb, gf, z, ubuf, ctrl, mode, cmd, nz, out, ts, r, ipos, ifric,
-          kpp, kvp, kvi, q_pos, q_speed, fc, v_eps, i_lim, fe_lim, lo, hi):  # pragma: no cover
+def _loop(phi, ga, gb, gf, z, ubuf, ctrl, filt, ffs, bq, ffp, mode, cmd, nz, out, ts, r, ipos,
+          ifric, kpp, kvp, kvi, q_pos, q_speed, fc, v_eps, i_lim, fe_lim, lo, hi):  # pragma: no cover
     nstate = z.size
     nbuf = ubuf.size
     znew = np.empty(nstate)
+    nfilt = bq.shape[0]
+    has_ff = ffp[0] != 0.0 or ffp[1] != 0.0 or ffp[2] != 0.0 or ffp[3] != 0.0
+    if mode != 1:
+        ffs[0] = 0.0      # the feedforward starts afresh at the next position-mode run
     for k in range(cmd.size):
         # sample: what the drive measures at t = k·Ts, before this step's command acts
         pos_m = _quant(z[ipos] + nz[0, k], q_pos)
         speed_m = _quant(z[1] + nz[1, k], q_speed)
         cur_m = z[nstate - 1] + nz[2, k]
+        i_ff = 0.0
         if mode == 1:
             ref = cmd[k]
             w_cmd = kpp * (ref - pos_m) / r
+            if has_ff:
+                th = ref / r
+                if ffs[0] == 0.0:
+                    ffs[0], ffs[1], ffs[2], ffs[3], ffs[4] = 1.0, th, th, 0.0, 0.0
+                v = (th - ffs[1]) / ts                       # backward differences
+                acc = (th - 2.0 * ffs[1] + ffs[2]) / (ts * ts)
+                ffs[2], ffs[1] = ffs[1], th
+                ffs[3] = ffp[4] * ffs[3] + (1.0 - ffp[4]) * v      # smoothing P(s)
+                ffs[4] = ffp[4] * ffs[4] + (1.0 - ffp[4]) * acc
+                w_cmd += ffp[0] * ffs[3]
+                i_ff = ffp[1] * ffs[4] + ffp[2] * ffs[3] + ffp[3] * np.sign(v)
         else:
             ref = ctrl[1]
             w_cmd = cmd[k]
@@ -296,9 +347,16 @@ def _loop(phi, ga, gb, gf, z, ubuf, ctrl, mode, cmd, nz, out, ts, r, ipos, ifric
             return k + 1, 1
         if pos_m < lo or pos_m > hi:
             return k + 1, 2
-        u, ctrl[0] = _pi(w_cmd - speed_m, ctrl[0], kvp, kvi, ts, i_lim)
+        u, ctrl[0] = _pi(w_cmd - speed_m, ctrl[0], kvp, kvi, ts, i_lim, i_ff)
         if abs(u) >= i_lim:
             ctrl[2] += 1.0
+        if nfilt > 0:    # current-setpoint filters in series, then the clamp again
+            for j in range(nfilt):
+                y = bq[j, 0] * u + filt[j, 0]
+                filt[j, 0] = bq[j, 1] * u - bq[j, 3] * y + filt[j, 1]
+                filt[j, 1] = bq[j, 2] * u - bq[j, 4] * y
+                u = y
+            u = min(max(u, -i_lim), i_lim)
         for j in range(nbuf - 1):
             ubuf[j] = ubuf[j + 1]
         ubuf[nbuf - 1] = u
