@@ -49,10 +49,12 @@ def _start_position(axis: Axis) -> float:
     return 0.0 if t is None or t[0] <= 0.0 <= t[1] else 0.5 * (t[0] + t[1])
 
 
-def check_gains(axis: Axis, gains) -> Gains:
-    """The gains as a validated :class:`Gains`, or GainError naming the offending value: finite,
-    > 0 (kvi >= 0), inside ``axis.bounds`` where given, else 0.01x-100x the file's gains."""
-    return gainset.check(axis, gains, DEFAULT_RANGE)
+def check_gains(axis: Axis, gains, sample_rate_hz: float | None = None) -> Gains:
+    """The settings as a validated :class:`Gains`, or GainError naming the offending value: gains
+    finite, > 0 (kvi >= 0), inside ``axis.bounds`` where given, else 0.01x-100x the file's gains;
+    feedforward and filters inside the machine file's bounds or their defaults
+    (``docs/machine.md``), filter frequencies below 0.45 × Nyquist at ``sample_rate_hz``."""
+    return gainset.check(axis, gains, DEFAULT_RANGE, sample_rate_hz)
 
 
 class SimulatedTNC640:
@@ -82,7 +84,7 @@ class SimulatedTNC640:
         self._axes = {n: self._make_axis(i, n, a, realism, seed)
                       for i, (n, a) in enumerate(machine.axes.items())}
         for name, g in self._load_memory().items():
-            self._axes[name].gains = check_gains(self._axes[name].axis, g)
+            self._axes[name].gains = check_gains(self._axes[name].axis, g, self.sample_rate_hz)
         self._warm()
 
     def _warm(self) -> None:
@@ -137,7 +139,7 @@ class SimulatedTNC640:
         return self._axes[key]
 
     def read_gains(self, axis: str) -> Gains:
-        """The gains the axis runs with now."""
+        """The settings (gains, feedforward, filters) the axis runs with now."""
         return self._ax(axis).gains
 
     def write_gains(self, axis: str, gains: Gains) -> None:
@@ -146,10 +148,12 @@ class SimulatedTNC640:
         if ax.status == "exciting":
             raise DriverError(f"axis {ax.name} is exciting; gains cannot change now",
                               hint="wait for the excitation to end or stop the axis")
-        checked = check_gains(ax.axis, gains)
+        checked = check_gains(ax.axis, gains, self.sample_rate_hz)
         if self.write_delay_s:
             time.sleep(self.write_delay_s)
         self._save_memory({ax.name: checked})
+        if checked.filters != ax.gains.filters:
+            ax.state.filt[:] = 0.0      # new filters start from rest
         ax.gains = checked
 
     def read_state(self, axis: str) -> AxisState:

@@ -172,3 +172,43 @@ def test_closed_driver_refuses():
     s.close()   # idempotent
     with pytest.raises(DriverError, match="closed"):
         s.read_gains("X")
+
+
+FF = dict(vel_ff=1.0, acc_ff=0.005, vis_ff=0.1, coulomb_ff=0.5, ff_time_s=0.002,
+          filters=[{"type": "notch", "freq_hz": 61.0, "bandwidth_hz": 20.0, "depth_db": -20.0},
+                   {"type": "lowpass", "freq_hz": 900.0, "damping": 0.7}])
+
+
+def test_feedforward_and_filters_are_parameters_kept_in_the_memory(tmp_path):
+    mem = tmp_path / "tnc.json"
+    new = MCU5X.axes["Y"].gains.update(**FF)
+    with SimulatedTNC640(MCU5X, memory_file=mem) as s:
+        s.write_gains("Y", new)
+        assert s.read_gains("Y") == new and s.read_gains("Y").same(new)
+        rec = s.track("Y", np.linspace(0, 1e-3, 2000))     # runs with them
+        assert not rec.aborted
+    with SimulatedTNC640(MCU5X, memory_file=mem) as s:      # a restart keeps every setting
+        assert s.read_gains("Y") == new
+        assert s.read_gains("X") == MCU5X.axes["X"].gains
+
+
+@pytest.mark.parametrize("bad,name", [
+    (dict(vel_ff=1.5), "vel_ff"),
+    (dict(ff_time_s=0.2), "ff_time_s"),
+    (dict(acc_ff=10.0), "acc_ff"),
+    (dict(filters=[{"type": "notch", "freq_hz": 4000.0, "bandwidth_hz": 100.0, "depth_db": -20.0}]),
+     "freq_hz"),      # above 0.45 x Nyquist at 10 kHz
+    (dict(filters=[{"type": "notch", "freq_hz": 61.0, "bandwidth_hz": 20.0, "depth_db": -60.0}]),
+     "depth_db"),
+    (dict(filters=[{"type": "lowpass", "freq_hz": 900.0, "damping": 0.7}] * 5), "filters"),
+])
+def test_an_invalid_setting_is_refused_and_changes_nothing(sim, bad, name):
+    before = sim.read_gains("Y")
+
+    class Loose:   # bypasses the type's own validation, as a driver call from anywhere might
+        kpp, kvp, kvi = before.kpp, before.kvp, before.kvi
+    for k, v in bad.items():
+        setattr(Loose, k, v)
+    with pytest.raises(GainError, match=name):
+        sim.write_gains("Y", Loose())
+    assert sim.read_gains("Y") == before
