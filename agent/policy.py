@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from machdr.shared import gains as gainset
 from machdr.shared import margins
 from machdr.shared.gains import GAIN_NAMES as GAINS
+from machdr.shared.gains import SETTING_NAMES as SETTINGS
 from machdr.shared.gains import Gains
 from machdr.shared.machine import Machine
 from machdr.shared.recommendation import AxisRecommendation, Recommendation
@@ -24,6 +25,9 @@ class Policy:
 
     mode: str = "manual"
     max_step_ratio: float = 2.0      # each gain may change by at most this factor per step
+    # each feedforward setting may change by at most this fraction of its allowed range per step
+    # (absolute, since 0 is its natural value; 1.0: anywhere inside its bounds in one step)
+    max_ff_step: float = 1.0
     margin_slack_db: float = 0.5     # tolerance on GM (dB) and, ×2, on PM (deg) vs the machine's
     check_peaks: bool = True         # enforce peak limits unless the cloud reported them infeasible
 
@@ -38,7 +42,7 @@ def check_axis(machine: Machine, rec: AxisRecommendation, current: Gains,
     """Reasons this axis's recommendation is refused (empty: it passes)."""
     if rec.axis not in machine.axes:
         return [f"axis {rec.axis} is not on machine {machine.id}"]
-    reasons = _stale(rec, current) + _bounds(machine, rec) + _steps(rec, current, policy)
+    reasons = _stale(rec, current) + _bounds(machine, rec) + _steps(machine, rec, current, policy)
     if rec.model.kind != machine.axes[rec.axis].kind:
         reasons.append(f"{rec.axis}: model kind {rec.model.kind} does not match the machine")
     return reasons or _margins(machine, rec, policy)
@@ -49,10 +53,13 @@ def _stale(rec: AxisRecommendation, current: Gains) -> list[str]:
     and its step were for another starting point."""
     if rec.before.same(current):
         return []
-    off = [g for g in GAINS if not gainset.same({g: getattr(rec.before, g)}, {g: getattr(current, g)},
-                                                names=(g,))]
-    pair = ", ".join(f"{g} {float(getattr(rec.before, g)):g} vs {float(getattr(current, g)):g}"
-                     for g in off)
+    off = [g for g in SETTINGS if not gainset.same({g: getattr(rec.before, g)},
+                                                   {g: getattr(current, g)}, names=(g,))]
+    pairs = [f"{g} {float(getattr(rec.before, g)):g} vs {float(getattr(current, g)):g}" for g in off]
+    if not current.update(filters=rec.before.filters).same(current):
+        pairs.append(f"filters {gainset.filters_text(rec.before.filters)} vs "
+                     f"{gainset.filters_text(current.filters)}")
+    pair = ", ".join(pairs)
     return [f"{rec.axis}: computed from other gains than the axis has ({pair}); capture again"]
 
 
@@ -62,10 +69,12 @@ def _bounds(machine: Machine, rec: AxisRecommendation) -> list[str]:
         v = getattr(rec.after, g)
         if not math.isfinite(v) or not lo <= v <= hi:
             out.append(f"{rec.axis}.{g} = {v:g} outside the allowed [{lo:g}, {hi:g}]")
-    return out
+    why = gainset.setting_reasons(machine.axis(rec.axis), rec.after, machine.machine.sample_rate_hz)
+    return out + [f"{rec.axis}.{w.replace(' is outside', ' outside the allowed')}" for w in why]
 
 
-def _steps(rec: AxisRecommendation, current: Gains, policy: Policy) -> list[str]:
+def _steps(machine: Machine, rec: AxisRecommendation, current: Gains,
+           policy: Policy) -> list[str]:
     out = []
     for g in GAINS:
         new, old = getattr(rec.after, g), getattr(current, g)
@@ -74,6 +83,12 @@ def _steps(rec: AxisRecommendation, current: Gains, policy: Policy) -> list[str]
                        f"x{policy.max_step_ratio:g} in one step")
         elif (old == 0) != (new == 0):
             out.append(f"{rec.axis}.{g} switches between zero and non-zero ({old:g} -> {new:g})")
+    for g, (lo, hi) in gainset.ff_bounds(machine.axis(rec.axis)).items():
+        new, old = float(getattr(rec.after, g)), float(getattr(current, g))
+        step = policy.max_ff_step * (hi - lo)
+        if abs(new - old) > step * (1 + 1e-9) + 1e-12:
+            out.append(f"{rec.axis}.{g} changes {old:g} -> {new:g}, more than {step:g} "
+                       f"({policy.max_ff_step:g} of its range) in one step")
     return out
 
 

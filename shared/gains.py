@@ -332,7 +332,13 @@ def text(g: Gains | Mapping | None) -> str:
         return ""
     out = "/".join(f"{_get(g, n):.4g}" for n in GAIN_NAMES)
     extra = [f"{n}={_get(g, n):.4g}" for n in FF_NAMES if _get(g, n) != 0]
-    for f in _filters(g):
-        extra.append(f"notch {f.freq_hz:.4g}/{f.bandwidth_hz:.4g}/{f.depth_db:.4g}"
-                     if f.type == "notch" else f"lowpass {f.freq_hz:.4g}/{f.damping:.4g}")
+    if _get(g, "filters"):
+        extra.append(filters_text(_filters(g)))
     return out + (" " + " ".join(extra) if extra else "")
+
+
+def filters_text(filters) -> str:
+    """``notch 61/20/-20 lowpass 800/0.7`` (freq/bandwidth/depth, freq/damping); ``none``."""
+    return " ".join(f"notch {f.freq_hz:.4g}/{f.bandwidth_hz:.4g}/{f.depth_db:.4g}"
+                    if f.type == "notch" else f"lowpass {f.freq_hz:.4g}/{f.damping:.4g}"
+                    for f in filters) or "none"
