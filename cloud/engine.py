@@ -11,6 +11,7 @@ bandwidth with the largest margins.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,7 +23,7 @@ from machdr.shared import capturefile, margins, model
 from machdr.shared.axismodel import AxisModel
 from machdr.shared.driver import Recording
 from machdr.shared.errors import ModelError
-from machdr.shared.gains import Gains
+from machdr.shared.gains import FF_NAMES, Gains
 from machdr.shared.jsonsafe import plain
 from machdr.shared.machine import Machine
 from machdr.shared.model import Drive
@@ -177,7 +178,7 @@ def tune_machine(machine: Machine, models: "list[Identification] | None" = None,
         am, ident = plant[name]
         t = machine.tuning_for(name)
         before = _before(machine, name, ident)
-        box = tune.Box.of(machine.axes[name], t)
+        box = dataclasses.replace(tune.Box.of(machine.axes[name], t), filters=before.filters)
         if max_step_ratio:
             box = box.within_step(before, max_step_ratio)
         d = am.drive()
@@ -216,7 +217,9 @@ def _summary(x: "tune.Design") -> MethodSummary:
 def _axis_design(name: str, plant, cand: "tune.Candidate", design: "tune.Design",
                  verify: bool) -> AxisDesign:
     am, ident = plant
-    d, after = cand.drive, Gains(**design.gains)
+    # the feedforward the axis runs with is kept (the tuner designs the three gains with the
+    # axis's filters held in the loops; it does not design feedforward or filters yet)
+    d, after = cand.drive, Gains(**{n: getattr(cand.before, n) for n in FF_NAMES}, **design.gains)
     return AxisDesign(
         axis=name, method=design.method, before=cand.before, after=after, model=am,
         identified=None if ident is None else {"params": ident.params, "groups": ident.groups},
@@ -234,7 +237,8 @@ def control_loops(d: Drive, g: Gains, pade_order: int = 3):
     """(L_v, L_p) as python-control transfer functions, dead time by a Padé approximant.
 
     Built from the polynomials of docs/model.md independently of :mod:`machdr.shared.model`,
-    with C = Cn/s and A = An/Ad: L_v = Cn·An·N/(s·Ad·Q), L_p = Kpp·K·Cn·An/(s·(s·Ad·Q + Cn·An·N))
+    with C = Cn/s and A = An/Ad (filters F = Fn/Fd folded in: Cn·Fn, Ad·Fd):
+    L_v = Cn·An·N/(s·Ad·Q), L_p = Kpp·K·Cn·An/(s·(s·Ad·Q + Cn·An·N))
     (rotary: N = 1, Q = Jm·s + Bm, K = 1).
     """
     import control as ct
@@ -244,6 +248,10 @@ def control_loops(d: Drive, g: Gains, pade_order: int = 3):
     An = float(d.kt) * poly(num)
     Ad = poly(den) * poly([1 / (2 * math.pi * float(d.current_loop_hz)), 1.0])
     Cn = float(g.kvp) * s + float(g.kvi)          # C = Cn / s
+    for f in getattr(g, "filters", ()):           # current-setpoint filters: C·F = Cn·Fn/(s·Fd)
+        fn, fd = f.sections()
+        Cn = Cn * poly(list(reversed(fn)))
+        Ad = Ad * poly(list(reversed(fd)))
     jm, bm = float(d.jm), float(d.bm)
     if d.linear:
         mt, c, k, r2 = float(d.mt), float(d.ct), float(d.k), float(d.r) ** 2

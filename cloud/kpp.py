@@ -104,11 +104,11 @@ def k_peak(L1: np.ndarray, peak_db: float) -> np.ndarray:
     return np.min(np.where(k > 0, k, 0.0), axis=-1)
 
 
-def k_bandwidth(d: Drive, kvp, kvi, bw_hz) -> np.ndarray:
+def k_bandwidth(d: Drive, kvp, kvi, bw_hz, filters: tuple = ()) -> np.ndarray:
     """Kpp at which |Gp(j·2π·bw)| = 10^(-3/20) (the bandwidth equals bw when |Gp| falls
     monotonically): the positive root of k²|L1|²(1 − ℓ²) − 2ℓ²k·Re L1 − ℓ² = 0."""
     w = 2 * math.pi * np.asarray(bw_hz, float)
-    L = model.position_open(d, GainArray(1.0, kvp, kvi), w[..., None])[..., 0]
+    L = model.position_open(d, GainArray(1.0, kvp, kvi, filters=filters), w[..., None])[..., 0]
     a2, re, l2 = np.abs(L) ** 2, L.real, BW_LEVEL ** 2
     return (l2 * re + np.sqrt(l2 * l2 * re * re + l2 * a2 * (1 - l2))) / (a2 * (1 - l2))
 

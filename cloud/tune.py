@@ -72,11 +72,13 @@ class Constraints:
 
 @dataclass(frozen=True)
 class Box:
-    """Gain bounds (lo, hi) per gain."""
+    """Gain bounds (lo, hi) per gain, and the current-setpoint filters the axis runs with, held
+    fixed while the three gains are searched (so every loop the search sees includes them)."""
 
     kpp: tuple[float, float]
     kvp: tuple[float, float]
     kvi: tuple[float, float]
+    filters: tuple = ()
 
     @classmethod
     def of(cls, axis, tuning) -> "Box":
@@ -98,7 +100,7 @@ class Box:
             if c > 0:
                 lo, hi = max(lo, c / ratio), min(hi, c * ratio)
             out[name] = (lo, hi) if lo <= hi else (c, c)
-        return Box(**out)
+        return Box(**out, filters=self.filters)
 
     def contains(self, g: Gains, rel: float = 1e-9) -> bool:
         return all(lo * (1 - rel) <= float(getattr(g, n)) <= hi * (1 + rel)
@@ -185,7 +187,7 @@ def evaluate(d: Drive, box: Box, lim: Constraints, kvp, kvi, bw_target_hz: float
     w = 2 * math.pi * freq_hz(d, box) if w is None else w
     kvp, kvi = np.asarray(kvp, float), np.asarray(kvi, float)
     s = 1j * w
-    g1 = GainArray(1.0, kvp, kvi)
+    g1 = GainArray(1.0, kvp, kvi, filters=box.filters)
     Lv = model.velocity_open(d, g1, w)
     Tv = Lv / (1 + Lv)
     vel = grid_metrics(Lv, Tv, w, _dc(d, g1))
@@ -196,13 +198,15 @@ def evaluate(d: Drive, box: Box, lim: Constraints, kvp, kvi, bw_target_hz: float
         kmax = np.minimum.reduce([k_gm(L1, lim.pos_gm_db), k_pm(L1, lim.pos_pm_deg),
                                   k_peak(L1, lim.pos_peak_db),
                                   np.where(bwv > 0, k_bandwidth(d, kvp, kvi,
-                                                                np.maximum(bwv, 1e-9) / lim.bw_ratio),
+                                                                np.maximum(bwv, 1e-9) / lim.bw_ratio,
+                                                                box.filters),
                                            0.0),
                                   np.full(kvp.shape, box.kpp[1])])
         if bw_target_hz is None:
             kpp = np.clip(kmax, *box.kpp)
         else:
-            kpp = np.clip(k_bandwidth(d, kvp, kvi, np.full(kvp.shape, bw_target_hz)), *box.kpp)
+            kpp = np.clip(k_bandwidth(d, kvp, kvi, np.full(kvp.shape, bw_target_hz),
+                                       box.filters), *box.kpp)
         Lp = kpp[..., None] * L1
         pos = grid_metrics(Lp, Lp / (1 + Lp), w, 1.0)
     return Population(kvp, kvi, kpp, vel, pos, kmax, _violations(lim, vel, pos))
@@ -348,8 +352,9 @@ def _design(d: Drive, lim: Constraints, box: Box, method: str, g: Gains, infeasi
     if not (vel["stable"] and pos["stable"]):
         infeasible.append({"constraint": "stability", "limit": None, "needed": None,
                            "relaxed_by": None, "reason": "the design is unstable"})
+    held = {"filters": [f.model_dump() for f in g.filters]} if g.filters else {}
     return Design(method=method, gains={"kpp": float(g.kpp), "kvp": float(g.kvp),
-                                        "kvi": float(g.kvi)},
+                                        "kvi": float(g.kvi), **held},
                   velocity=vel, position=pos, binding=binding, infeasible=infeasible,
                   limits=asdict(lim))
 
@@ -407,7 +412,7 @@ def polish(d: Drive, box: Box, lim: Constraints, g: Gains) -> Gains:
     """
     for lo, hi, n in ((0.88, 1.03, 57), (0.2, 0.88, 60)):   # the wide range only if needed
         ks = np.clip(float(g.kpp) * np.geomspace(lo, hi, n), *box.kpp)
-        vel, pos = _fine(d, GainArray(ks, float(g.kvp), float(g.kvi)))
+        vel, pos = _fine(d, GainArray(ks, float(g.kvp), float(g.kvi), filters=box.filters))
         with np.errstate(all="ignore"):
             ok = ((pos.peak_db <= lim.pos_peak_db + _TOL["pos_peak_db"] / 2)
                   & (pos.gm_db >= lim.pos_gm_db - _TOL["pos_gm_db"] / 2)
@@ -418,15 +423,16 @@ def polish(d: Drive, box: Box, lim: Constraints, g: Gains) -> Gains:
     return g
 
 
-def _pick(pop: Population, i: int) -> Gains:
-    return Gains(kpp=float(pop.kpp[i]), kvp=float(pop.kvp[i]), kvi=float(pop.kvi[i]))
+def _pick(pop: Population, i: int, box: Box) -> Gains:
+    return Gains(kpp=float(pop.kpp[i]), kvp=float(pop.kvp[i]), kvi=float(pop.kvi[i]),
+                 filters=box.filters)
 
 
 def joint(d: Drive, box: Box, lim: Constraints, start=None) -> tuple[Gains | None, int]:
     """Maximise BWpos over (Kvp, Kvi, Kpp) under every constraint; None if infeasible."""
     score = lambda p: _toward(p, _feasible(p), p.pos.bw_hz)  # noqa: E731
     pop, i, n = _zoom(d, box, lim, score, start=start)
-    return (_pick(pop, i) if score(pop)[i] > FLOOR else None), n
+    return (_pick(pop, i, box) if score(pop)[i] > FLOOR else None), n
 
 
 def two_step(d: Drive, box: Box, lim: Constraints, start=None) -> tuple[Gains | None, int]:
@@ -436,7 +442,7 @@ def two_step(d: Drive, box: Box, lim: Constraints, start=None) -> tuple[Gains | 
     pop, i, n = _zoom(d, box, lim, score, start=start)
     if not score(pop)[i] > FLOOR:
         return None, n
-    return _pick(pop, i), n   # Kpp: the largest the position constraints allow (maybe none)
+    return _pick(pop, i, box), n   # Kpp: the largest the position constraints allow (maybe none)
 
 
 def at_bandwidth(d: Drive, box: Box, lim: Constraints, bw_hz: float) -> tuple[Gains | None, int]:
@@ -452,7 +458,7 @@ def at_bandwidth(d: Drive, box: Box, lim: Constraints, bw_hz: float) -> tuple[Ga
     def ok(p):
         return _feasible(p) & (np.abs(p.pos.bw_hz / bw_hz - 1) < 2e-3)
     pop, i, n = _zoom(d, box, lim, score, bw_target_hz=bw_hz)
-    return (_pick(pop, i) if score(pop)[i] > FLOOR else None), n
+    return (_pick(pop, i, box) if score(pop)[i] > FLOOR else None), n
 
 
 @dataclass
@@ -567,7 +573,7 @@ def match_bandwidth(d: Drive, box: Box, g: Gains, bw_hz: float) -> Gains:
     """Kpp adjusted so that the position bandwidth equals ``bw_hz`` (interpolated between 61
     dense-grid evaluations from 0.98× to 1.02×; Kvp and Kvi kept)."""
     ks = np.clip(float(g.kpp) * np.geomspace(0.98, 1.02, 61), *box.kpp)
-    bw = _fine(d, GainArray(ks, float(g.kvp), float(g.kvi)))[1].bw_hz
+    bw = _fine(d, GainArray(ks, float(g.kvp), float(g.kvi), filters=box.filters))[1].bw_hz
     ok = np.isfinite(bw)
     if np.sum(ok) < 2 or not (bw[ok].min() <= bw_hz <= bw[ok].max()):
         return g
