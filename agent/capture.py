@@ -86,7 +86,7 @@ def predict_series(axis: Axis, gains: Gains, loop: str, command: np.ndarray,
         cur = inv(tv * q / (nn * axis.kt))
         fe = r * np.cumsum(inv(1 - tv * tx)) / fs_hz
     elif loop == "position":
-        tp = model.position_closed(d, g, w)
+        tp = model.tracking(d, g, w)       # position_closed when the feedforward is off
         pos = inv(tp)
         cur = inv(tp * s * q / (r * tx * nn * axis.kt))
         fe = inv(1 - tp)

@@ -37,7 +37,7 @@ def compare(rec_axis, recording, start: float, tol_db: float, min_coherence: flo
     if ok.sum() < 5:
         return {"axis": rec_axis.axis, "ok": False, "max_error_db": None,
                 "reason": f"only {int(ok.sum())} points with coherence >= {min_coherence}"}
-    h = model.position_closed(rec_axis.model.drive(), rec_axis.after, 2 * math.pi * est.freq_hz[ok])
+    h = model.tracking(rec_axis.model.drive(), rec_axis.after, 2 * math.pi * est.freq_hz[ok])
     err = np.abs(20 * np.log10(np.abs(est.h[ok]) / np.abs(h)))
     worst = float(np.max(err))
     return {"axis": rec_axis.axis, "ok": worst <= tol_db, "max_error_db": worst,

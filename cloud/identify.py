@@ -137,10 +137,10 @@ def _response(space: _Space, gains: Gains, dd: _Data, x: np.ndarray, rigid=False
     """Closed-loop model response at the data's frequencies, rows of x → (P, F)."""
     d = space.drive(x, rigid, dd)
     if dd.nodes is None:
-        return model.response(d, dd.gains, dd.loop, True, dd.omega[:, None])[..., 0]
+        return model.measured(d, dd.gains, dd.loop, dd.omega[:, None])[..., 0]
     # averaged over each band as H1 was (a lightly damped mode narrower than a band is not
     # flattened into extra damping)
-    h = model.response(d, dd.gains, dd.loop, True, dd.nodes)
+    h = model.measured(d, dd.gains, dd.loop, dd.nodes)
     return np.sum(h * dd.node_w, axis=-1)
 
 

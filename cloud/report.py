@@ -101,8 +101,8 @@ def _tuned_drive(doc_model: dict) -> Drive:
 
 
 def _gains(d: dict) -> Gains:
-    from machdr.shared.gains import Gains
-    return Gains(**{k: float(d[k]) for k in ("kpp", "kvp", "kvi")})
+    from machdr.shared.gains import SETTING_NAMES, Gains
+    return Gains(**{k: v for k, v in d.items() if k in (*SETTING_NAMES, "filters")})
 
 
 def _measured(store: Store, data_dir: Path, m: Machine, part: AxisPart, capture_ids: list[str]
@@ -148,7 +148,7 @@ def _bode_figure(m: Machine, part: AxisPart, meas: dict) -> Figure | None:
     loops = {}
     for loop, (frf, g, fs, _) in meas.items():
         f = _grid(frf)
-        h = model.response(d, _pi_as_run(g, fs), loop, True, 2 * math.pi * f)
+        h = model.measured(d, _pi_as_run(g, fs), loop, 2 * math.pi * f)
         loops[loop] = [plots.Curve("measured (H1)", frf.freq_hz, frf.h, frf.coherence),
                        plots.Curve("identified model", f, h, style="model")]
     if not loops:
@@ -191,7 +191,7 @@ def _position_figure(store: Store, data_dir: Path, m: Machine, part: AxisPart,
                                       color=plots.AFTER))
     for label, key, col in (("model, before", "before", plots.BEFORE),
                             ("model, after (predicted)", "after", plots.AFTER)):
-        h = model.response(d, _gains(t[key]), "position", True, w)
+        h = model.tracking(d, _gains(t[key]), w)
         curves.append(plots.Curve(label, f, h, style="model", color=col))
     bw = {"before": (t.get("predicted_before") or {}).get("position", {}).get("bw_hz"),
           "after": (t.get("predicted") or {}).get("position", {}).get("bw_hz")}

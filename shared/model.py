@@ -199,6 +199,17 @@ def tracking(d: Drive, g: Gains | GainArray, omega_rad_s) -> np.ndarray:
     return (lp + tx * ff_smoothing(g, s) * h * ff / (1 + c * h)) / (1 + lp)
 
 
+def measured(d: Drive, g: Gains | GainArray, loop: str, omega_rad_s) -> np.ndarray:
+    """What a capture of ``loop`` measures: the closed velocity loop θ'/ω_cmd (the drive runs no
+    feedforward in velocity mode), or the tracking response x/x_ref of the position loop, which
+    is :func:`position_closed` exactly when the feedforward is off."""
+    if loop not in LOOPS:
+        raise ModelError(f"unknown loop {loop!r}", hint="use 'velocity' or 'position'")
+    if loop == "velocity":
+        return velocity_closed(d, g, omega_rad_s)
+    return tracking(d, g, omega_rad_s)
+
+
 def response(d: Drive, g: Gains | GainArray, loop: str, closed: bool, omega_rad_s) -> np.ndarray:
     """The named loop's frequency response."""
     if loop not in LOOPS:

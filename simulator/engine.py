@@ -86,8 +86,9 @@ class State:
     ctrl: np.ndarray = field(default_factory=lambda: np.zeros(3))
     # current-setpoint filter states (transposed direct form II, two per section)
     filt: np.ndarray = field(default_factory=lambda: np.zeros((MAX_FILTERS, 2)))
-    # feedforward: [started, θ_ref[k-1], θ_ref[k-2], smoothed speed, smoothed acceleration]
-    ff: np.ndarray = field(default_factory=lambda: np.zeros(5))
+    # feedforward: [started, θ_ref[k-1], (unused), smoothed speed, smoothed acceleration,
+    #               speed[k-1], acceleration[k-1]]
+    ff: np.ndarray = field(default_factory=lambda: np.zeros(7))
 
 
 @dataclass(frozen=True)
@@ -249,15 +250,17 @@ def _tustin(c, k: float) -> tuple[float, float, float]:
 
 
 def feedforward(gains: Gains, ts_s: float) -> np.ndarray:
-    """[vel_ff, acc_ff, vis_ff, coulomb_ff, α] with α = e^(−Ts/ff_time_s) the exact discrete
-    pole of the smoothing P(s) (0 when ff_time_s = 0: no smoothing)."""
+    """[vel_ff, acc_ff, vis_ff, coulomb_ff, a, b]: the smoothing P(s) = 1/(1 + τ·s) by Tustin,
+    y[k] = a·y[k−1] + b·(u[k] + u[k−1]), a = (2τ − Ts)/(2τ + Ts), b = Ts/(2τ + Ts) (τ = 0: a = 0,
+    b = 1/2 is not "off", so then y = u exactly: a = 0, b = 0 flags it)."""
     tau = float(gains.ff_time_s)
-    alpha = math.exp(-ts_s / tau) if tau > 0 else 0.0
-    return np.array([gains.vel_ff, gains.acc_ff, gains.vis_ff, gains.coulomb_ff, alpha], float)
+    a, b = ((2 * tau - ts_s) / (2 * tau + ts_s), ts_s / (2 * tau + ts_s)) if tau > 0 else (0.0, 0.0)
+    return np.array([gains.vel_ff, gains.acc_ff, gains.vis_ff, gains.coulomb_ff, a, b], float)
 
 
 def run(plant: DiscretePlant, s: Sensors, gains: Gains, lim: DriveLimits, state: State, mode: str,
-        command: np.ndarray, rng: np.random.Generator | None = None) -> Block:
+        command: np.ndarray, rng: np.random.Generator | None = None,
+        lookahead: float | None = None) -> Block:
     """Run ``command`` sample by sample from ``state`` (updated in place).
 
     Parameters
@@ -266,6 +269,8 @@ def run(plant: DiscretePlant, s: Sensors, gains: Gains, lim: DriveLimits, state:
         (command = absolute position reference, m or rad).
     command : per-sample command, one value per Ts.
     rng : noise source; None gives noise-free measurements.
+    lookahead : the position reference of the sample after this block (the feedforward's
+        central differences need it; None: the reference stops at the block's last value).
 
     Returns
     -------
@@ -279,7 +284,8 @@ def run(plant: DiscretePlant, s: Sensors, gains: Gains, lim: DriveLimits, state:
     n_done, status = _loop(plant.phi, plant.gamma_a, plant.gamma_b, plant.gamma_f,
                            state.z, state.ubuf, state.ctrl, state.filt, state.ff,
                            biquads(gains, plant.ts_s), feedforward(gains, plant.ts_s),
-                           MODES[mode], cmd, nz, out,
+                           MODES[mode], cmd, float(cmd[-1] if lookahead is None or n == 0
+                                                  else lookahead), nz, out,
                            plant.ts_s, plant.r_m_rad, plant.pos_index, plant.friction_index,
                            float(gains.kpp), float(gains.kvp), float(gains.kvi),
                            s.pos_quant, s.speed_quant_rad_s, s.friction, s.v_eps,
@@ -308,7 +314,7 @@ def _pi(e, integ, kvp, kvi, ts, i_lim, i_ff):
 
 
 @njit(cache=True)
-def _loop(phi, ga, gb, gf, z, ubuf, ctrl, filt, ffs, bq, ffp, mode, cmd, nz, out, ts, r, ipos,
+def _loop(phi, ga, gb, gf, z, ubuf, ctrl, filt, ffs, bq, ffp, mode, cmd, look, nz, out, ts, r, ipos,
           ifric, kpp, kvp, kvi, q_pos, q_speed, fc, v_eps, i_lim, fe_lim, lo, hi):  # pragma: no cover
     nstate = z.size
     nbuf = ubuf.size
@@ -329,12 +335,18 @@ def _loop(phi, ga, gb, gf, z, ubuf, ctrl, filt, ffs, bq, ffp, mode, cmd, nz, out
             if has_ff:
                 th = ref / r
                 if ffs[0] == 0.0:
-                    ffs[0], ffs[1], ffs[2], ffs[3], ffs[4] = 1.0, th, th, 0.0, 0.0
-                v = (th - ffs[1]) / ts                       # backward differences
-                acc = (th - 2.0 * ffs[1] + ffs[2]) / (ts * ts)
-                ffs[2], ffs[1] = ffs[1], th
-                ffs[3] = ffp[4] * ffs[3] + (1.0 - ffp[4]) * v      # smoothing P(s)
-                ffs[4] = ffp[4] * ffs[4] + (1.0 - ffp[4]) * acc
+                    ffs[:] = 0.0
+                    ffs[0], ffs[1] = 1.0, th
+                th_next = (cmd[k + 1] if k + 1 < cmd.size else look) / r
+                v = (th_next - ffs[1]) / (2.0 * ts)          # central differences
+                acc = (th_next - 2.0 * th + ffs[1]) / (ts * ts)
+                ffs[1] = th
+                if ffp[5] > 0.0:                             # smoothing P(s), Tustin
+                    ffs[3] = ffp[4] * ffs[3] + ffp[5] * (v + ffs[5])
+                    ffs[4] = ffp[4] * ffs[4] + ffp[5] * (acc + ffs[6])
+                else:
+                    ffs[3], ffs[4] = v, acc
+                ffs[5], ffs[6] = v, acc
                 w_cmd += ffp[0] * ffs[3]
                 i_ff = ffp[1] * ffs[4] + ffp[2] * ffs[3] + ffp[3] * np.sign(v)
         else:

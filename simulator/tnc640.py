@@ -235,8 +235,9 @@ class SimulatedTNC640:
         reason, done, tripped, saturated = "", 0, False, 0
         try:
             while done < series.size and not reason:
+                nxt = float(series[done + block]) if done + block < series.size else None
                 b = engine.run(ax.plant, ax.sensors, ax.gains, ax.limits, ax.state, loop,
-                               series[done:done + block], ax.rng)
+                               series[done:done + block], ax.rng, lookahead=nxt)
                 parts.append(b)
                 self._remember(ax, b)
                 tripped = b.status != engine.OK

@@ -61,10 +61,10 @@ def _tracked(axis, freq_hz, amp):
 
 @pytest.mark.parametrize("name", ["Y", "A"])
 def test_position_sine_with_feedforward_follows_the_models_tracking_response(name):
-    """T = x/x_ref with velocity and acceleration feedforward (smoothed): measured within 2 % and
-    1° (measured <= 1.2 %: the drive's backward differences lag the speed Ts/2 and the
-    acceleration Ts, which the continuous model does not have), and the following error 1 - T
-    within 10 % and 3° where it is above 1 %."""
+    """T = x/x_ref with velocity and acceleration feedforward (smoothed): measured within the
+    three-gain comparison's tolerance (the drive's central differences and Tustin smoothing
+    have no phase error; their magnitude is within 0.1 % below 50 Hz), and the following error
+    1 - T within 10 % and 3° where it is above 1 %."""
     ax = MCU5X.axes[name]
     je = ax.plant.jm + ((ax.plant.mt or 0.0) * ax.r_m_rad**2 if ax.kind == "linear" else 0.0)
     axis = _axis(name, vel_ff=1.0, acc_ff=je / ax.kt, ff_time_s=0.001)
@@ -76,7 +76,7 @@ def test_position_sine_with_feedforward_follows_the_models_tracking_response(nam
     for f, t0, tfb in zip(freqs, t_model, t_fb):
         t = _tracked(axis, f, amp)
         ratio = t / t0
-        assert abs(abs(ratio) - 1) < 2 * MAG_TOL, (name, f, abs(ratio))
+        assert abs(abs(ratio) - 1) < MAG_TOL, (name, f, abs(ratio))
         assert abs(math.degrees(np.angle(ratio))) < PHASE_TOL_DEG, (name, f, ratio)
         if f <= 20:   # (at 50 Hz it excites Y's table mode, |T| = 14 dB: model and drive agree)
             assert abs(1 - t0) < 0.5 * abs(1 - tfb)         # the feedforward helps here
