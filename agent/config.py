@@ -110,6 +110,9 @@ class DaemonSection(Strict):
                                               "pending until `machdr-agent apply`; auto: apply "
                                               "when every check passes")
     max_step_ratio: Annotated[float, Field(gt=1, le=10)] = 2.0
+    max_ff_step: Annotated[float, Field(gt=0, le=1)] = Field(
+        1.0, description="a feedforward setting may move by at most this fraction of its allowed "
+        "range in one recommendation (1: anywhere inside its bounds)")
     monitor_rate_hz: Annotated[float, Field(gt=0, le=10_000)] = 100.0
     monitor_block_s: Annotated[float, Field(gt=0, le=10)] = 0.1
     status_period_s: Pos = 2.0

@@ -43,7 +43,8 @@ class Agent:
         d = cfg.daemon
         self.state_dir = cfg.path(d.state_dir)
         self.state_dir.mkdir(parents=True, exist_ok=True)
-        self.policy = Policy(mode=d.policy, max_step_ratio=d.max_step_ratio)
+        self.policy = Policy(mode=d.policy, max_step_ratio=d.max_step_ratio,
+                             max_ff_step=d.max_ff_step)
         self.capture_signer = capture_signer(cfg)   # [security] capture_key, or None
         self.z = ZenohComponent.of(cfg.zenoh, cfg.path, "machdr-agent", may_listen=False,
                                    lease_ms=d.lease_ms)
