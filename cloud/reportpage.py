@@ -246,7 +246,10 @@ def _circle_html(figs: list[Figure], rows: list[dict]) -> str:
 def _gains_text(g) -> str:
     if not isinstance(g, dict) or not g:
         return "–"
-    return " ".join(f"{k}={_n(g.get(k), '.5g')}" for k in ("kpp", "kvp", "kvi") if k in g)
+    names = ("kpp", "kvp", "kvi", "vel_ff", "acc_ff", "vis_ff", "coulomb_ff", "ff_time_s")
+    out = " ".join(f"{k}={_n(g.get(k), '.5g')}" for k in names if k in g)
+    n = len(g.get("filters") or ())
+    return out + (f" {n} filter{'s' if n > 1 else ''}" if n else "")
 
 
 def _short_id(kind: str, ident: str) -> str:

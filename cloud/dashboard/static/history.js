@@ -16,7 +16,7 @@ const History = {
   shown() { if (!this.loaded) this.refresh(); },
 
   text(e) {
-    const d = e.detail || {}, g = (x) => x ? ["kpp", "kvp", "kvi"].filter((k) => k in x).map((k) => k + "=" + num(x[k], 5)).join(" ") : "–";
+    const d = e.detail || {}, g = (x) => x ? ["kpp", "kvp", "kvi", "vel_ff", "acc_ff", "vis_ff", "coulomb_ff", "ff_time_s"].filter((k) => k in x).map((k) => k + "=" + num(x[k], 5)).join(" ") + (x.filters && x.filters.length ? " " + x.filters.length + " filter(s)" : "") : "–";
     switch (e.kind) {
       case "capture": return "loops " + (d.loops || []).join(", ") + "; gains " + g(d.gains) + (d.aborted ? "; ABORTED" : "") +
                              (d.aborted && d.reason ? ": " + d.reason : "") + (d.received === false ? "; not received by the cloud yet" : "");
