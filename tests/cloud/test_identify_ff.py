@@ -35,10 +35,12 @@ def _settings(axis, ff: bool):
     return ax.gains.update(filters=[NOTCH], **extra)
 
 
-# On X with the table's Coulomb friction (realism on, 20 N) a position-loop capture taken with
-# the feedforward running fits poorly (weighted RMS 0.10, refused; 0.06 with vel_ff alone;
-# 0.0025 without feedforward): not understood yet, left to the identification step of issue 14.
-XFAIL = pytest.mark.xfail(strict=True, reason="X, feedforward and Coulomb friction: fit 0.10")
+# On X with acceleration feedforward the capture plan (rightly) scales the position-loop chirp
+# from 0.48 mm to 1.8 um: the feedforward current of a chirp to 2 kHz grows as w^2. At 1.8 um the
+# table's 20 N Coulomb friction and the 5 nm scale dominate, the response is not linear and the
+# fit is refused (weighted RMS 0.10). Left to the identification step of issue 14 (capture the
+# position loop with the feedforward off: it does not change the feedback loops).
+XFAIL = pytest.mark.xfail(strict=True, reason="X, acc_ff: chirp amplitude 1.8 um, friction-bound")
 
 
 @pytest.mark.parametrize("axis,ff,realism", [("X", False, True), ("A", False, True),
