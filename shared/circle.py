@@ -27,7 +27,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .gains import Gains
-from .model import Drive, position_closed
+from .model import Drive
+from .model import tracking as model_tracking
 
 QUADRANTS_DEG = (0.0, 90.0, 180.0, 270.0)   # reversal of the first, second, first, second axis
 GLITCH_BEFORE_DEG = 10.0                    # a glitch window opens this far before a reversal
@@ -187,9 +188,9 @@ def deviation(points: np.ndarray, radius_m: float, axes: tuple[str, str] = ("X",
 # --- the linear model -----------------------------------------------------------------------
 
 def tracking(drive: Drive, gains: Gains, omega_rad_s: np.ndarray) -> np.ndarray:
-    """T(jω) = x/x_ref of one axis over ``omega_rad_s``. Seam: today the closed position loop of
-    :mod:`machdr.shared.model`; with feedforward the model's tracking response goes here."""
-    return np.asarray(position_closed(drive, gains, np.asarray(omega_rad_s, float)))
+    """T(jω) = x/x_ref of one axis over ``omega_rad_s``, feedforward and filters included
+    (:func:`machdr.shared.model.tracking`; the closed position loop when the feedforward is off)."""
+    return np.asarray(model_tracking(drive, gains, np.asarray(omega_rad_s, float)))
 
 
 def tracking_response(drive: Drive, gains: Gains, omega: float) -> complex:
