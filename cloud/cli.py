@@ -26,6 +26,12 @@ class Method(str, Enum):
     joint = "joint"
 
 
+class Structure(str, Enum):
+    full = "full"
+    p_pi = "p-pi"
+    held = "held"
+
+
 class Solver(str, Enum):
     lsq = "lsq"
     pso = "pso"
@@ -127,6 +133,10 @@ def tune(machine: MachineOpt = "mcu5x",
              "--models", help="Identified models (identify --json); default: the machine file's plant.")] = None,
          method: Annotated[Method, typer.Option(help="auto (better of both), two-step or joint.")] = Method.auto,
          verify: Annotated[bool, typer.Option(help="Cross-check each design with python-control.")] = True,
+         structure: Annotated[Structure, typer.Option(
+             help="full: gains, a notch at the table mode where it helps and the feedforward; "
+                  "p-pi: the paper's three gains only; held: the gains with the axis's own "
+                  "filters and feedforward kept.")] = Structure.full,
          circle_radius_mm: Annotated[float, number_option(
              "--circle-radius-mm", min=0.1, max=1000.0,
              help="Radius of the circle test the tracking is predicted for.")] = 10.0,
@@ -139,13 +149,15 @@ def tune(machine: MachineOpt = "mcu5x",
     Each axis's tracking x/x_ref (peak, bandwidth, and its radial and following error on the
     circle test) and every plane's circle are predicted before and after."""
     from machdr.shared import circle
+    from machdr.shared import gains as gainset
     from machdr.shared import machine as machines
 
     from . import engine
     m = machines.load(machine)
     test = circle.CircleTest(circle_radius_mm * 1e-3, circle_feed_mm_min / 6e4)
     doc = engine.tune_machine(m, _load_models(models) if models else None, method.value,
-                              verify=verify, circle_test=test).model_dump(mode="json")
+                              verify=verify, circle_test=test,
+                              structure=structure.value).model_dump(mode="json")
     if json_:
         emit_json(doc)
         return
@@ -163,6 +175,9 @@ def tune(machine: MachineOpt = "mcu5x",
             typer.echo(f"{a['axis']:4} {label:6} {g['kpp']:9.3f} {g['kvp']:9.3f} {g['kvi']:10.2f} "
                        f"{f(p['bw_hz'], 2):>7} {f(v['bw_hz'], 1):>7} {f(v['gm_db']):>6} "
                        f"{f(v['pm_deg']):>6} {f(p['gm_db']):>6} {f(p['pm_deg']):>6}{tail}")
+        extra = gainset.text(a["after"]).partition(" ")[2]
+        if extra:
+            typer.echo(f"     settings: {extra}")
         t0, t1 = a["predicted_before"]["tracking"], a["predicted"]["tracking"]
         typer.echo(f"     tracking on R {circle_radius_mm:g} mm at {circle_feed_mm_min:g} mm/min: radial "
                    f"{t0['circle_radial_um']:.1f} -> {t1['circle_radial_um']:.1f} um, following "

@@ -24,7 +24,7 @@ from machdr.shared import circle as circ
 from machdr.shared.axismodel import AxisModel
 from machdr.shared.driver import Recording
 from machdr.shared.errors import ModelError
-from machdr.shared.gains import FF_NAMES, Gains
+from machdr.shared.gains import FF_NAMES, Gains, Notch, ff_bounds, filter_freq_bounds
 from machdr.shared.jsonsafe import plain
 from machdr.shared.machine import Machine
 from machdr.shared.model import Drive
@@ -32,6 +32,7 @@ from machdr.shared.recommendation import Infeasible, LoopPrediction, TrackingPre
 
 from . import identify as idf
 from .identification import Identification, Known
+from . import feedforward as ff
 from . import sweeps
 from . import tune
 from .design import AxisDesign, GroupDesign, MachineDesign, MethodSummary
@@ -166,12 +167,24 @@ def _before(machine: Machine, name: str, ident) -> Gains:
     return ident.gains if ident is not None else machine.axes[name].gains
 
 
+STRUCTURES = ("held", "full", "p-pi")
+
+
 def tune_machine(machine: Machine, models: "list[Identification] | None" = None,
                  method: str = "auto", verify: bool = True, circle: bool = True,
                  max_step_ratio: float | None = None,
-                 circle_test: circ.CircleTest = circ.DEFAULT_TEST) -> MachineDesign:
+                 circle_test: circ.CircleTest = circ.DEFAULT_TEST,
+                 structure: str = "held") -> MachineDesign:
     """The machine's design (``machdr-cloud tune --json``; docs/tuning.md). Each axis's tracking
-    and, with ``circle``, every plane of two linear axes are predicted for ``circle_test``."""
+    and, with ``circle``, every plane of two linear axes are predicted for ``circle_test``.
+
+    ``structure`` "full": after the synchronised gains (with the axis's filters held), a notch at
+    the table mode where it helps and the feedforward for the circle test under the axis's
+    ``tracking_peak_db`` (:mod:`machdr.cloud.feedforward`); "p-pi": the paper's three gains, no
+    filters, no feedforward. Keeping the axis's own feedforward and filters is "p-pi" with them
+    held, as the daemon does until it verifies feedforward (docs/tuning.md)."""
+    if structure not in STRUCTURES:
+        raise ModelError(f"unknown structure {structure!r}", hint="use held, full or p-pi")
     if method not in ("auto",) + METHODS:
         raise ModelError(f"unknown method {method!r}", hint="use auto, two-step or joint")
     plant = plants(machine, models)
@@ -180,11 +193,16 @@ def tune_machine(machine: Machine, models: "list[Identification] | None" = None,
         am, ident = plant[name]
         t = machine.tuning_for(name)
         before = _before(machine, name, ident)
-        box = dataclasses.replace(tune.Box.of(machine.axes[name], t), filters=before.filters)
+        held = () if structure == "p-pi" else before.filters
+        box = dataclasses.replace(tune.Box.of(machine.axes[name], t), filters=held)
         if max_step_ratio:
             box = box.within_step(before, max_step_ratio)
         d = am.drive()
-        return tune.Candidate(d, box, tune.tune_axis(d, box, tune.Constraints.from_tuning(t)), before)
+        lim = tune.Constraints.from_tuning(t)
+        cand = tune.Candidate(d, box, tune.tune_axis(d, box, lim), before)
+        if structure == "full":   # a notch at the table mode, where it lifts the axis's bandwidth
+            cand = _with_notch(machine, name, cand, lim)
+        return cand
 
     found = dict(zip(plant, _map(one, plant)))
     axes, groups = {}, []
@@ -194,7 +212,8 @@ def tune_machine(machine: Machine, models: "list[Identification] | None" = None,
             continue
         sync = tune.synchronise(members, method)
         for a, design in sync.designs.items():
-            axes[a] = _axis_design(a, plant[a], members[a], design, verify, circle_test)
+            after = _settings(machine, a, members[a], design, structure, circle_test)
+            axes[a] = _axis_design(a, plant[a], members[a], design, verify, circle_test, after)
         groups.append(GroupDesign(axes=list(members), bw_hz=sync.bw_hz, limited_by=sync.limited_by))
     out = [axes[a] for a in machine.axes if a in axes]
     return MachineDesign(machine=machine.id, method=method, groups=groups, axes=out,
@@ -222,12 +241,52 @@ def _tracking(d: Drive, g: Gains, test: circ.CircleTest) -> TrackingPrediction:
                               radius_mm=test.radius_m * 1e3, feed_mm_min=test.feed_m_s * 6e4)
 
 
+NOTCH_TRIES = ((0.3, -20.0), (0.6, -20.0))   # (bandwidth as a fraction of the mode, depth dB)
+
+
+def _with_notch(machine: Machine, name: str, cand: "tune.Candidate", lim) -> "tune.Candidate":
+    """``cand`` re-tuned with a notch at its table mode added to its filters, if that lifts its
+    best feasible position bandwidth by more than 1 % (else ``cand`` as it is)."""
+    ax = machine.axes[name]
+    fr = ff.table_mode_hz(cand.drive)
+    lo, hi = filter_freq_bounds(ax, machine.machine.sample_rate_hz)
+    if fr is None or not lo <= fr <= hi or len(cand.box.filters) >= ax.bounds.max_filters:
+        return cand
+    best, bw = cand, cand.tuning.best().bw_hz
+    for width, depth in NOTCH_TRIES:
+        notch = Notch(freq_hz=fr, bandwidth_hz=width * fr, depth_db=depth)
+        box = dataclasses.replace(cand.box, filters=cand.box.filters + (notch,))
+        tuning = tune.tune_axis(cand.drive, box, lim)
+        d = tuning.best()
+        if d.feasible and d.bw_hz > 1.01 * bw:
+            best, bw = tune.Candidate(cand.drive, box, tuning, cand.before), d.bw_hz
+    return best
+
+
+def _settings(machine: Machine, name: str, cand: "tune.Candidate", design: "tune.Design",
+              structure: str, test: circ.CircleTest) -> Gains:
+    """The recommended settings of one axis: its synchronised gains, and per ``structure`` no
+    filters or feedforward (p-pi), the axis's own held (held), or designed (full)."""
+    gains = Gains(**design.gains)
+    if structure == "p-pi":
+        return gains
+    held = Gains(**{**design.gains, **{n: getattr(cand.before, n) for n in FF_NAMES},
+                    "filters": cand.box.filters})
+    if structure == "held":
+        return held
+    ax, t = machine.axes[name], machine.tuning_for(name)
+    filters, f = ff.design_with_filters(
+        cand.drive, held.update(**{n: 0.0 for n in FF_NAMES}), test, t.tracking_peak_db,
+        ff_bounds(ax), tune.Constraints.from_tuning(t),
+        filter_freq_bounds(ax, machine.machine.sample_rate_hz), ax.bounds.max_filters)
+    return held.update(filters=filters, **(f.settings() if f else {n: 0.0 for n in FF_NAMES}),
+                       coulomb_ff=held.coulomb_ff)
+
+
 def _axis_design(name: str, plant, cand: "tune.Candidate", design: "tune.Design",
-                 verify: bool, test: circ.CircleTest) -> AxisDesign:
+                 verify: bool, test: circ.CircleTest, after: Gains) -> AxisDesign:
     am, ident = plant
-    # the feedforward the axis runs with is kept (the tuner designs the three gains with the
-    # axis's filters held in the loops; it does not design feedforward or filters yet)
-    d, after = cand.drive, Gains(**{n: getattr(cand.before, n) for n in FF_NAMES}, **design.gains)
+    d = cand.drive
     return AxisDesign(
         axis=name, method=design.method, before=cand.before, after=after, model=am,
         identified=None if ident is None else {"params": ident.params, "groups": ident.groups},

@@ -157,7 +157,8 @@ class Pipeline:
                   for a in group]
         found = engine.tune_machine(sub, models=models, method=self.cfg.tuning.method,
                                     verify=True, circle=True,
-                                    max_step_ratio=self.cfg.tuning.max_step_ratio)
+                                    max_step_ratio=self.cfg.tuning.max_step_ratio,
+                                    structure=self.cfg.tuning.structure)
         reason = "; ".join(f"{a}: {latest[a]['drift']['message']}" for a in group
                            if latest[a]["drift"].get("flag")) or "new identification"
         rec = self.recommendation(found, reason)

@@ -75,6 +75,8 @@ class Tuning(Strict):
     pos_gm_db: float = 15.0
     pos_pm_deg: float = 45.0
     bw_ratio: Pos = Field(3.0, description="BWpos <= BWvel / bw_ratio")
+    tracking_peak_db: float = Field(0.5, ge=0, le=6, description="max |T(jw)| of the tracking "
+                                    "response with feedforward, dB")
     gain_range: tuple[Pos, Pos] = Field((0.2, 5.0), description="default bounds, x current gain")
 
 

@@ -12,7 +12,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from machdr.cloud import engine, kpp, tune
-from machdr.shared import machine, margins, model
+from machdr.shared import circle, machine, margins, model
 from machdr.shared.gains import GainArray
 from machdr.shared.model import Drive
 
@@ -200,7 +200,7 @@ def test_the_circle_test_options_reach_the_prediction(capsys):
     from machdr.cloud.cli import main
 
     from tests.testkit import run_main
-    rc, out, _ = run_main(main, capsys, "tune", "--no-verify", "--circle-radius-mm", "20",
+    rc, out, _ = run_main(main, capsys, "tune", "--no-verify", "--structure", "p-pi", "--circle-radius-mm", "20",
                           "--circle-feed-mm-min", "3000", "--json")
     doc = json.loads(out)
     assert rc == 0 and {(c["radius_mm"], c["feed_mm_min"]) for c in doc["circle"]} == {(20.0, 3000.0)}
@@ -208,3 +208,58 @@ def test_the_circle_test_options_reach_the_prediction(capsys):
     d = M.axes["X"]
     t = model.position_closed(Drive.from_axis(d), engine.Gains(**x["after"]), np.array([0.05 / 0.02]))[0]
     assert x["predicted"]["tracking"]["following_um"] == pytest.approx(1e6 * 0.02 * abs(1 - t), rel=1e-9)
+
+
+# --- the full structure: a notch and the feedforward designed with the gains ----------------------
+
+@pytest.fixture(scope="module")
+def full_and_ppi():
+    return (engine.tune_machine(M, None, verify=True, circle=True, structure="full"),
+            engine.tune_machine(M, None, verify=False, circle=True, structure="p-pi"))
+
+
+def test_p_pi_is_the_three_gain_design(full_and_ppi):
+    _, ppi = full_and_ppi
+    held = engine.tune_machine(M, None, verify=False, circle=False)   # mcu5x has none to hold
+    for a, b in zip(ppi.axes, held.axes):
+        assert a.after == b.after and not a.after.filters and a.after.vel_ff == 0
+
+
+def test_full_design_meets_every_constraint_with_its_filters_in_the_loops(full_and_ppi):
+    full, ppi = full_and_ppi
+    assert full.groups[0].bw_hz >= ppi.groups[0].bw_hz - 1e-9   # never below the p-pi design
+    for a in full.axes:
+        t = M.tuning_for(a.axis)
+        d = a.model.drive()
+        ctl = engine.check_with_control(d, a.after)   # python-control, with the filters
+        lim = tune.Constraints.from_tuning(t).__dict__
+        held = limits_hold(lim, ctl)
+        relaxed = {i.constraint for i in a.infeasible}
+        assert all(ok or k in relaxed for k, ok in held.items()), (a.axis, held)
+        tr = circle.tracking_figures(d, a.after, margins.grid_for(d), 0.01, 0.1)
+        assert tr["peak_db"] <= t.tracking_peak_db + 0.01, a.axis
+        assert tr["following_um"] == pytest.approx(a.predicted["tracking"].following_um, rel=1e-9)
+
+
+def test_full_design_cuts_the_circle_errors(full_and_ppi):
+    """Against the p-pi design of the same machine (bench/bench_feedforward.py has the figures)."""
+    full, ppi = full_and_ppi
+    for a, b in zip(full.axes, ppi.axes):
+        f, p = a.predicted["tracking"], b.predicted["tracking"]
+        assert f.circle_radial_um < p.circle_radial_um / 3, a.axis
+        assert f.following_um < p.following_um / 2, a.axis
+    notched = [a.axis for a in full.axes if a.after.filters]
+    assert notched == ["Y"], notched   # Y's table mode (54 Hz) bound its bandwidth: the notch lifts it
+
+
+def test_feedforward_of_an_ideal_rigid_axis_is_the_inverse_model():
+    """No current-loop lag, no delay, a rigid axis: vel_ff = 1 and acc_ff = Je/kt follow exactly."""
+    from machdr.cloud import feedforward as ff
+    ax = M.axes["C"]
+    d = Drive.from_axis(ax).replace(current_loop_hz=1e9, delay_s=0.0)
+    g = ax.gains
+    bounds = {"vel_ff": (0, 1), "acc_ff": (0, 10), "vis_ff": (0, 10), "ff_time_s": (0, 0.05)}
+    f = ff.design(d, g, circle.CircleTest(0.01, 0.1), 0.5, bounds)
+    acc, vis = ff.ideal(d)
+    assert f.vel_ff == 1.0 and f.acc_ff == pytest.approx(acc, rel=0.05) and f.ff_time_s == 0
+    assert f.following_um < 0.05 * circle.axis_figures(circle.tracking_response(d, g, 10.0), 0.01)["following_um"]

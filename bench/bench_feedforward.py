@@ -1,0 +1,90 @@
+"""Feedforward and filters designed with the gains (`tune --structure full`) against the paper's
+three-gain design (p-pi) of the same machine, in the same run: circle figures from the linear
+model at R 10 mm, 6000 mm/min, the group bandwidth, what the notch gains, the design time, and
+the trade-off of tracking peak against following error.
+
+Machines: the MCU-5X, and a variant nobody tuned by hand (every linear axis's table 1.6× heavier
+on a coupling 0.6× as stiff, so its table modes sit lower).
+"""
+
+from __future__ import annotations
+
+import time
+
+from machdr.cloud import engine
+from machdr.cloud import feedforward as ff
+from machdr.shared import circle as circ
+from machdr.shared import gains as gainset
+from machdr.shared import machine
+from machdr.shared.gains import FF_NAMES, ff_bounds
+
+RADIAL_X, FOLLOW_X = 10.0, 3.0   # the issue's targets: × smaller than p-pi
+PEAKS_DB = (0.1, 0.25, 0.5, 1.0, 2.0)
+
+
+def variant(m):
+    """The MCU-5X with heavier tables on softer couplings (lower table modes)."""
+    axes = {}
+    for n, a in m.axes.items():
+        if a.kind == "linear":
+            a = a.model_copy(update={"plant": a.plant.model_copy(update={"mt": 1.6 * a.plant.mt,
+                                                                          "k": 0.6 * a.plant.k})})
+        axes[n] = a
+    return m.model_copy(update={"axes": axes})
+
+
+def _time(fn, repeat: int = 3) -> tuple[float, object]:
+    best, out = float("inf"), None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def compare(name: str, m) -> bool:
+    t_full, full = _time(lambda: engine.tune_machine(m, None, verify=False, circle=False, structure="full"))
+    t_ppi, ppi = _time(lambda: engine.tune_machine(m, None, verify=False, circle=False, structure="p-pi"))
+    print(f"\n{name}: group bandwidth p-pi {ppi.groups[0].bw_hz:.3f} Hz, full {full.groups[0].bw_hz:.3f} Hz; "
+          f"design time p-pi {t_ppi:.2f} s, full {t_full:.2f} s (best of 3, 5 axes, no python-control check)")
+    print(f"{'axis':4} {'radial p-pi':>11} {'full':>8} {'x':>6} {'follow p-pi':>11} {'full':>8} {'x':>6} "
+          f"{'peak dB':>7}  settings")
+    ok = True
+    for a, b in zip(full.axes, ppi.axes):
+        f, p = a.predicted["tracking"], b.predicted["tracking"]
+        rx, fx = p.circle_radial_um / f.circle_radial_um, p.following_um / f.following_um
+        ok &= rx >= RADIAL_X and fx >= FOLLOW_X
+        print(f"{a.axis:4} {p.circle_radial_um:9.1f}um {f.circle_radial_um:6.1f}um {rx:6.1f} "
+              f"{p.following_um:9.0f}um {f.following_um:6.0f}um {fx:6.1f} {f.peak_db:7.2f}  "
+              f"{gainset.text(a.after).partition(' ')[2]}")
+    return ok
+
+
+def tradeoff(m) -> None:
+    """Following error (µm) of each axis's feedforward at several tracking-peak limits, on the
+    full design's gains and filters."""
+    full = engine.tune_machine(m, None, verify=False, circle=False, structure="full")
+    print(f"\ntrade-off on {m.id}: following error (um) at R 10 mm, 6000 mm/min against the tracking peak")
+    print(f"{'axis':4} " + " ".join(f"{p:>7.2f}dB" for p in PEAKS_DB))
+    for a in full.axes:
+        g = a.after.update(**{n: 0.0 for n in FF_NAMES})
+        row = []
+        for p in PEAKS_DB:
+            f = ff.design(a.model.drive(), g, circ.DEFAULT_TEST, p, ff_bounds(m.axes[a.axis]))
+            row.append(f"{f.following_um:9.1f}" if f else f"{'-':>9}")
+        print(f"{a.axis:4} " + " ".join(row))
+
+
+def main() -> bool:
+    m = machine.load("mcu5x")
+    ok = compare("mcu5x", m)
+    v = variant(m)
+    ok_v = compare("mcu5x, heavier tables on softer couplings", v)
+    tradeoff(m)
+    print(f"\ntargets (radial >= {RADIAL_X:g}x and following >= {FOLLOW_X:g}x smaller on every axis): "
+          f"mcu5x {'met' if ok else 'NOT met'}, variant {'met' if ok_v else 'NOT met'}")
+    return ok and ok_v
+
+
+if __name__ == "__main__":
+    raise SystemExit(0 if main() else 1)
