@@ -78,9 +78,16 @@ def test_tune_json_contract(models):
     assert doc["groups"][0]["axes"] == ["X", "Z"] and doc["groups"][0]["bw_hz"] > 0
     for a in doc["axes"]:
         assert {"axis", "before", "after", "predicted", "binding", "infeasible"} <= set(a)
-        assert set(a["after"]) == {"kpp", "kvp", "kvi"}
+        # the full structure adds the feedforward it designed (and filters where it set any)
+        assert {"kpp", "kvp", "kvi", "vel_ff", "acc_ff", "vis_ff"} <= set(a["after"])
+        assert set(a["after"]) <= {"kpp", "kvp", "kvi", "vel_ff", "acc_ff", "vis_ff", "coulomb_ff",
+                                   "ff_time_s", "filters"}
         for loop in ("velocity", "position"):
             assert {"gm_db", "pm_deg", "peak_db", "bw_hz"} <= set(a["predicted"][loop])
+        assert {"peak_db", "bw_hz", "circle_radial_um", "following_um"} <= set(a["predicted"]["tracking"])
+    r = cli("tune", "--machine", "mcu5x", "--models", str(path), "--structure", "p-pi", "--json")
+    for a in json.loads(r.stdout)["axes"]:   # the paper's design: three gains, nothing else
+        assert set(a["after"]) == {"kpp", "kvp", "kvi"}
 
 
 def test_tune_machine_plant_tables_and_methods():
