@@ -57,6 +57,18 @@ def compare(name: str, m) -> bool:
         print(f"{a.axis:4} {p.circle_radial_um:9.1f}um {f.circle_radial_um:6.1f}um {rx:6.1f} "
               f"{p.following_um:9.0f}um {f.following_um:6.0f}um {fx:6.1f} {f.peak_db:7.2f}  "
               f"{gainset.text(a.after).partition(' ')[2]}")
+    from machdr.simulator.cli import virtual_circle
+    for plane in ("XY", "XZ"):   # the contour on the simulator (friction, quantisation, noise)
+        r = {}
+        for label, doc in (("p-pi", ppi), ("full", full)):
+            g = {a.axis: a.after for a in doc.axes if a.axis in plane}
+            r[label] = virtual_circle(m, plane, g, radius_mm=10.0, feed_mm_min=6000.0, periods=1,
+                                      seed=1)
+        print(f"simulated {plane} circle R 10 mm at 6000 mm/min: roundness p-pi "
+              f"{r['p-pi']['roundness_um']:.1f} um, full {r['full']['roundness_um']:.1f} um "
+              f"({r['p-pi']['roundness_um'] / r['full']['roundness_um']:.1f}x); largest quadrant glitch "
+              f"{max(x['height_um'] for x in r['p-pi']['quadrant_glitches']):.2f} -> "
+              f"{max(x['height_um'] for x in r['full']['quadrant_glitches']):.2f} um")
     return ok
 
 

@@ -211,9 +211,13 @@ def tune_machine(machine: Machine, models: "list[Identification] | None" = None,
         if not members:
             continue
         sync = tune.synchronise(members, method)
+        args = {a: (machine, a, members[a], design, structure, circle_test,
+                    _friction(machine, a, plant[a][1])) for a, design in sync.designs.items()}
+        after = {a: _settings(*x) for a, x in args.items()}
+        if structure == "full":
+            after = _matched(machine, members, after, args, circle_test)
         for a, design in sync.designs.items():
-            after = _settings(machine, a, members[a], design, structure, circle_test)
-            axes[a] = _axis_design(a, plant[a], members[a], design, verify, circle_test, after)
+            axes[a] = _axis_design(a, plant[a], members[a], design, verify, circle_test, after[a])
         groups.append(GroupDesign(axes=list(members), bw_hz=sync.bw_hz, limited_by=sync.limited_by))
     out = [axes[a] for a in machine.axes if a in axes]
     return MachineDesign(machine=machine.id, method=method, groups=groups, axes=out,
@@ -263,10 +267,34 @@ def _with_notch(machine: Machine, name: str, cand: "tune.Candidate", lim) -> "tu
     return best
 
 
+def _friction(machine: Machine, name: str, ident) -> float:
+    """The axis's Coulomb friction (N on the table, N·m on a rotary motor): identified, else
+    the machine file's (the virtual machine's)."""
+    fr = (ident.friction or {}).get("coulomb") if ident is not None else None
+    return float(fr) if fr is not None else float(machine.axes[name].realism.coulomb_friction)
+
+
+def _matched(machine: Machine, members: dict, after: dict[str, Gains], args: dict,
+             test: circ.CircleTest) -> dict[str, Gains]:
+    """Matched tracking of a group's linear axes: every one's feedforward re-designed to track
+    the circle test as the one that follows it worst does (its T(jω)); axes that track alike
+    draw a round contour, axes that each follow as well as they can draw an ellipse."""
+    lin = [a for a in after if machine.axes[a].kind == "linear"]
+    if len(lin) < 2:
+        return after
+    w = circ.omega_rad_s(test.radius_m, test.feed_m_s)
+    t = {a: circ.tracking_response(members[a].drive, after[a], w) for a in lin}
+    ref = max(lin, key=lambda a: abs(1 - t[a]))
+    return {a: _settings(*args[a], target=t[ref]) if a in lin and a != ref else g
+            for a, g in after.items()}
+
+
 def _settings(machine: Machine, name: str, cand: "tune.Candidate", design: "tune.Design",
-              structure: str, test: circ.CircleTest) -> Gains:
+              structure: str, test: circ.CircleTest, friction: float = 0.0,
+              target: complex = 1.0) -> Gains:
     """The recommended settings of one axis: its synchronised gains, and per ``structure`` no
-    filters or feedforward (p-pi), the axis's own held (held), or designed (full)."""
+    filters or feedforward (p-pi), the axis's own held (held), or designed (full: with the
+    Coulomb feedforward cancelling ``friction``)."""
     gains = Gains(**design.gains)
     if structure == "p-pi":
         return gains
@@ -278,9 +306,9 @@ def _settings(machine: Machine, name: str, cand: "tune.Candidate", design: "tune
     filters, f = ff.design_with_filters(
         cand.drive, held.update(**{n: 0.0 for n in FF_NAMES}), test, t.tracking_peak_db,
         ff_bounds(ax), tune.Constraints.from_tuning(t),
-        filter_freq_bounds(ax, machine.machine.sample_rate_hz), ax.bounds.max_filters)
+        filter_freq_bounds(ax, machine.machine.sample_rate_hz), ax.bounds.max_filters, target)
     return held.update(filters=filters, **(f.settings() if f else {n: 0.0 for n in FF_NAMES}),
-                       coulomb_ff=held.coulomb_ff)
+                       coulomb_ff=ff.coulomb(cand.drive, friction, ff_bounds(ax)))
 
 
 def _axis_design(name: str, plant, cand: "tune.Candidate", design: "tune.Design",

@@ -52,14 +52,16 @@ def ideal(d: Drive) -> tuple[float, float]:
     return je / float(d.kt), be / float(d.kt)
 
 
-def _evaluate(d: Drive, g: Gains, v, a, tau, w_grid, w_test: float, radius_m: float, ideal_ab):
-    """(peak dB on the grid, following µm at the test) of every candidate (v, a, tau)."""
+def _evaluate(d: Drive, g: Gains, v, a, tau, w_grid, w_test: float, radius_m: float, ideal_ab,
+              target: complex = 1.0):
+    """(peak dB on the grid, R·|target − T(jω)| µm at the test) of every candidate (v, a, tau);
+    ``target`` 1 is the following error, another axis's T(jω) the mismatch of their tracking."""
     acc, vis = ideal_ab
     ga = GainArray(g.kpp, g.kvp, g.kvi, vel_ff=v, acc_ff=a * acc, vis_ff=a * vis,
                    ff_time_s=tau, filters=g.filters)
     t = tracking(d, ga, np.append(w_grid, w_test))
     peak = 20 * np.log10(np.abs(t[..., :-1]).max(axis=-1))
-    return peak, 1e6 * radius_m * np.abs(1 - t[..., -1])
+    return peak, 1e6 * radius_m * np.abs(target - t[..., -1])
 
 
 def _best(peak, follow, limit_db: float):
@@ -68,10 +70,13 @@ def _best(peak, follow, limit_db: float):
 
 
 def design(d: Drive, g: Gains, test: circ.CircleTest, peak_db: float,
-           bounds: dict[str, tuple[float, float]], grid_hz: np.ndarray | None = None) -> Feedforward | None:
+           bounds: dict[str, tuple[float, float]], grid_hz: np.ndarray | None = None,
+           target: complex = 1.0) -> Feedforward | None:
     """The feedforward of ``d`` with feedback ``g`` that follows ``test`` best under ``peak_db``
     (max |T| over ω, dB) inside ``bounds`` (:func:`machdr.shared.gains.ff_bounds`); None when
-    even no feedforward exceeds the peak (then the feedback alone decides)."""
+    even no feedforward exceeds the peak (then the feedback alone decides). With ``target``
+    another axis's T(jω) on the test, the one whose tracking matches it best (synchronised axes
+    that track alike draw a round contour); ``following_um`` is then that mismatch."""
     grid_hz = margins.grid_for(d, per_decade=60) if grid_hz is None else grid_hz
     w, wt, R = 2 * math.pi * np.asarray(grid_hz, float), circ.omega_rad_s(test.radius_m, test.feed_m_s), test.radius_m
     ab = ideal(d)
@@ -80,7 +85,7 @@ def design(d: Drive, g: Gains, test: circ.CircleTest, peak_db: float,
     v_hi, t_hi = bounds["vel_ff"][1], bounds["ff_time_s"][1]
     vs, as_, ts = (np.clip(VEL, 0, v_hi), np.clip(ACC, 0, a_hi), np.clip(TAU_S, 0, t_hi))
     V, A, T = (x.ravel() for x in np.meshgrid(vs, as_, ts, indexing="ij"))
-    peak, follow = _evaluate(d, g, V, A, T, w, wt, R, ab)
+    peak, follow = _evaluate(d, g, V, A, T, w, wt, R, ab, target)
     i = _best(peak, follow, peak_db)
     if i is None:
         return None
@@ -90,7 +95,7 @@ def design(d: Drive, g: Gains, test: circ.CircleTest, peak_db: float,
             for c, s, hi in zip((V[i], A[i], T[i]), steps, (v_hi, a_hi, t_hi))]
     V2, A2, T2 = (x.ravel() for x in np.meshgrid(*axes, indexing="ij"))
     V2, A2, T2 = np.append(V2, V[i]), np.append(A2, A[i]), np.append(T2, T[i])
-    peak2, follow2 = _evaluate(d, g, V2, A2, T2, w, wt, R, ab)
+    peak2, follow2 = _evaluate(d, g, V2, A2, T2, w, wt, R, ab, target)
     for _ in range(8):   # the grid may miss the top of a sharp peak: refine it, else the next best
         j = _best(peak2, follow2, peak_db)
         if j is None:
@@ -102,6 +107,16 @@ def design(d: Drive, g: Gains, test: circ.CircleTest, peak_db: float,
             return dataclasses.replace(f, peak_db=exact)
         peak2[j] = exact
     return None
+
+
+def coulomb(d: Drive, friction: float | None, bounds: dict[str, tuple[float, float]]) -> float:
+    """``coulomb_ff`` (A, motor current) cancelling a Coulomb friction ``friction`` (N on the
+    table of a linear axis, N·m on the motor of a rotary one): R·Fc/kt or Fc/kt, inside bounds."""
+    if not friction or friction <= 0:
+        return 0.0
+    amps = friction * (float(d.r) if d.linear else 1.0) / float(d.kt)
+    lo, hi = bounds["coulomb_ff"]
+    return float(min(max(amps, lo), hi))
 
 
 # --- a notch at the table mode, chosen with the feedforward ---------------------------------------
@@ -136,12 +151,12 @@ def _no_worse(d: Drive, g: Gains, base: dict, limits) -> bool:
 
 def design_with_filters(d: Drive, g: Gains, test: circ.CircleTest, peak_db: float,
                         bounds: dict[str, tuple[float, float]], limits,
-                        freq_range_hz: tuple[float, float] = (10.0, math.inf), max_filters: int = 4
-                        ) -> tuple[tuple, Feedforward | None]:
+                        freq_range_hz: tuple[float, float] = (10.0, math.inf), max_filters: int = 4,
+                        target: complex = 1.0) -> tuple[tuple, Feedforward | None]:
     """(filters, feedforward): the axis's own filters, plus a notch at the table mode where one
     lets the feedforward follow the circle better under the peak while every feedback
     constraint stays met (or no worse than without it); the feedback gains are held."""
-    best_f, best_filters = design(d, g, test, peak_db, bounds), g.filters
+    best_f, best_filters = design(d, g, test, peak_db, bounds, target=target), g.filters
     fr = table_mode_hz(d)
     if fr is None or len(g.filters) >= max_filters or not freq_range_hz[0] <= fr <= freq_range_hz[1]:
         return best_filters, best_f
@@ -151,7 +166,7 @@ def design_with_filters(d: Drive, g: Gains, test: circ.CircleTest, peak_db: floa
         for depth in NOTCH_DEPTH_DB:
             filters = g.filters + (Notch(freq_hz=fr, bandwidth_hz=width * fr, depth_db=depth),)
             gn = g.update(filters=filters)
-            f = design(d, gn, test, peak_db, bounds)
+            f = design(d, gn, test, peak_db, bounds, target=target)
             if f is None or (best_f is not None and f.following_um >= best_f.following_um):
                 continue
             if _no_worse(d, gn, base, limits):

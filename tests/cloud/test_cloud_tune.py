@@ -263,3 +263,16 @@ def test_feedforward_of_an_ideal_rigid_axis_is_the_inverse_model():
     acc, vis = ff.ideal(d)
     assert f.vel_ff == 1.0 and f.acc_ff == pytest.approx(acc, rel=0.05) and f.ff_time_s == 0
     assert f.following_um < 0.05 * circle.axis_figures(circle.tracking_response(d, g, 10.0), 0.01)["following_um"]
+
+
+def test_full_design_draws_a_rounder_circle_on_the_simulator(full_and_ppi):
+    """Matched tracking: on the simulated TNC640 (friction, quantisation, noise) the XY circle of
+    R 10 mm at 6000 mm/min is rounder than with the p-pi gains (measured: 369 -> 61 um)."""
+    from machdr.simulator.cli import virtual_circle
+    full, ppi = full_and_ppi
+    roundness = {}
+    for name, doc in (("full", full), ("p-pi", ppi)):
+        g = {a.axis: a.after for a in doc.axes if a.axis in "XY"}
+        roundness[name] = virtual_circle(M, "XY", g, radius_mm=10.0, feed_mm_min=6000.0, periods=1,
+                                         seed=1)["roundness_um"]
+    assert roundness["full"] < roundness["p-pi"] / 3, roundness
