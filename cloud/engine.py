@@ -240,9 +240,10 @@ def _summary(x: "tune.Design") -> MethodSummary:
 
 
 def _tracking(d: Drive, g: Gains, test: circ.CircleTest) -> TrackingPrediction:
+    spec = test.summary()
     return TrackingPrediction(**circ.tracking_figures(d, g, margins.grid_for(d), test.radius_m,
                                                       test.feed_m_s),
-                              radius_mm=test.radius_m * 1e3, feed_mm_min=test.feed_m_s * 6e4)
+                              radius_mm=spec["radius_mm"], feed_mm_min=spec["feed_mm_min"])
 
 
 NOTCH_TRIES = ((0.3, -20.0), (0.6, -20.0))   # (bandwidth as a fraction of the mode, depth dB)

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import margins
 from .gains import Gains
 from .model import Drive
 from .model import tracking as model_tracking
@@ -204,7 +205,6 @@ def tracking_figures(drive: Drive, gains: Gains, grid_hz: np.ndarray, radius_m: 
     bandwidth (Hz, None if none), found on ``grid_hz`` and refined as the loops' are
     (:mod:`machdr.shared.margins`), and :func:`axis_figures` for a circle of ``radius_m`` at
     ``feed_m_s``."""
-    from . import margins
     w = 2 * math.pi * np.asarray(grid_hz, float)
     fn = lambda x: tracking(drive, gains, x)  # noqa: E731
     T = fn(w)

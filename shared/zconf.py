@@ -12,12 +12,14 @@ import json
 import logging
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Annotated, Literal
 
 import zenoh
 from pydantic import Field, model_validator
 
 from .errors import ConfigError, MachdrError
+from . import tomlconfig
 from .messages import MessageError
 from .tomlconfig import Strict
 from .zsecurity import RoleFile
@@ -197,11 +199,8 @@ def client_section(path, connect: Sequence[str] | None, who: str,
                    default: Sequence[str] = ("tcp/127.0.0.1:7447",)) -> tuple[ZenohSection, object]:
     """The [zenoh] table of a TOML file (other tables are the other programs'), or plain
     ``connect`` endpoints, for a command that joins a router as a client: (section, resolver)."""
-    from pathlib import Path
-
-    from . import tomlconfig
     if path is None or connect:
-        return ZenohSection(connect=list(connect or default)), (lambda p: Path(p))
+        return ZenohSection(connect=list(connect or default)), Path
     p = Path(path)
     if not p.is_file():
         raise ConfigError(f"config {str(path)!r} not found",
