@@ -181,6 +181,13 @@ def loop_names(which: str) -> list[str]:
     return [which]
 
 
+def loop_gains(gains: Gains, loop: str) -> Gains:
+    """The settings a loop is captured with: the position loop with the feedforward off (it
+    does not change the feedback loops, and its current at the chirp's top frequency, growing
+    as ω², would shrink the sweep to the friction's scale), the velocity loop as it runs."""
+    return gains.without_ff() if loop == "position" else gains
+
+
 def plan_capture(machine: Machine, axis: str, loops: Sequence[str], cfg: AgentConfig,
                  gains: Gains, start_position: float, *, duration_s: float | None = None,
                  fixed: dict[str, Excitation] | None = None,
@@ -192,6 +199,7 @@ def plan_capture(machine: Machine, axis: str, loops: Sequence[str], cfg: AgentCo
     lim = cfg.limits
     plans = []
     for loop in loops:
+        lg = loop_gains(gains, loop)
         if fixed and loop in fixed:
             e = fixed[loop]
             chirp = Chirp(e.f0_hz, e.f1_hz, e.duration_s, e.amplitude, e.fade_s, e.periods)
@@ -204,14 +212,15 @@ def plan_capture(machine: Machine, axis: str, loops: Sequence[str], cfg: AgentCo
             chirp.check(fs)
             source = "config"
             if le.amplitude is None:
-                chirp = replace(chirp, amplitude=auto_amplitude(ax, gains, loop, chirp, fs, lim))
+                chirp = replace(chirp, amplitude=auto_amplitude(ax, lg, loop, chirp, fs, lim))
                 source = "auto"
         chirp.check(fs)
         exc = Excitation(loop=loop, f0_hz=chirp.f0_hz, f1_hz=chirp.f1_hz,
                          duration_s=chirp.duration_s, amplitude=chirp.amplitude,
                          amplitude_unit=amplitude_unit(ax, loop), amplitude_source=source,
-                         fade_s=chirp.fade_s, periods=chirp.periods)
-        plans.append(LoopPlan(loop, chirp, exc, predict(ax, gains, loop, chirp, fs)))
+                         fade_s=chirp.fade_s, periods=chirp.periods,
+                         gains=None if lg.same(gains) else lg)
+        plans.append(LoopPlan(loop, chirp, exc, predict(ax, lg, loop, chirp, fs)))
     env = Envelope.of(name, ax, lim, start_position)
     return Plan(machine=machine, machine_id=machine_id or machine.id, axis=name, gains=gains,
                 sample_rate_hz=fs, block=cfg.excitation.block, start_position=start_position,
@@ -324,7 +333,11 @@ def _excite(driver: Driver, plan: Plan, lp: LoopPlan, writer: CaptureWriter,
         return env.check_block(block)
 
     try:
+        if lp.excitation.gains is not None:   # restored below, or by the run's guard on abort
+            _write_checked(driver, plan.axis, lp.excitation.gains)
         rec = driver.excite(plan.axis, lp.loop, cmd, check=check, block=plan.block)
+        if lp.excitation.gains is not None:
+            _write_checked(driver, plan.axis, plan.gains)
     except KeyboardInterrupt:
         writer.end_loop(lp.loop, True, "interrupted by the user (Ctrl-C)")
         raise
@@ -344,6 +357,16 @@ def _excite(driver: Driver, plan: Plan, lp: LoopPlan, writer: CaptureWriter,
     if progress:
         progress(lp.loop, total, total)
     return aborted, reason
+
+
+def _write_checked(driver: Driver, axis: str, gains: Gains) -> None:
+    """Write an axis's settings and read them back (DriverError if they differ)."""
+    driver.write_gains(axis, gains)
+    now = driver.read_gains(axis)
+    if not now.same(gains):
+        raise DriverError(f"axis {axis}: settings read back as {now} after writing {gains}",
+                          hint="check the control's parameters by hand")
+    log.info("axis %s: capture runs with %s", axis, gains)
 
 
 def _rest(driver: Driver, axis: str) -> None:

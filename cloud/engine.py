@@ -48,11 +48,12 @@ class LoopData:
     """One loop's recording with what identification needs to know about its excitation."""
 
     recording: Recording
-    gains: Gains
+    gains: Gains                       # as the loop ran (the position loop: feedforward off)
     f0_hz: float = 1.0
     f1_hz: float | None = None
     amplitude: float | None = None
     periods: int = 1
+    running: Gains | None = None       # the axis's settings when they differ from ``gains``
 
 
 def loops_of(captures: Iterable[capturefile.Capture]) -> dict[str, dict[str, LoopData]]:
@@ -63,9 +64,10 @@ def loops_of(captures: Iterable[capturefile.Capture]) -> dict[str, dict[str, Loo
         for loop, rec in cap.recordings.items():
             e = cap.meta.excitation.get(loop)
             out.setdefault(cap.meta.axis.upper(), {})[loop] = LoopData(
-                recording=rec, gains=g,
+                recording=rec, gains=e.gains if e and e.gains is not None else g,
                 f0_hz=e.f0_hz if e else 1.0, f1_hz=e.f1_hz if e else None,
-                amplitude=e.amplitude if e else None, periods=e.periods if e else 1)
+                amplitude=e.amplitude if e else None, periods=e.periods if e else 1,
+                running=g if e and e.gains is not None else None)
     return out
 
 
@@ -80,9 +82,12 @@ def identify_loops(machine: Machine, axis: str, loops: dict[str, LoopData],
         amps[loop] = ld.amplitude if ld.amplitude else _amplitude(ld.recording)
         gains[loop] = ld.gains
     ts = 1.0 / next(iter(loops.values())).recording.sample_rate_hz
-    return idf.identify_axis(axis.upper(), Known.from_axis(ax, known_mt), gains, frfs,
-                             solver=solver, amplitudes=amps,
-                             integrator_ts_s=ts if DISCRETE_PI else None)
+    ident = idf.identify_axis(axis.upper(), Known.from_axis(ax, known_mt), gains, frfs,
+                              solver=solver, amplitudes=amps,
+                              integrator_ts_s=ts if DISCRETE_PI else None)
+    running = next((ld.running for ld in loops.values() if ld.running is not None), None)
+    # the model's gains are what the axis runs (the tuner's "before"), not the position loop's
+    return ident if running is None else ident.model_copy(update={"gains": running})
 
 
 def _amplitude(rec: Recording) -> float:

@@ -131,6 +131,11 @@ class Gains(BaseModel):
         """A copy with some settings replaced (validated)."""
         return Gains(**{**self.as_dict(), **kw})
 
+    def without_ff(self) -> "Gains":
+        """The feedback controller alone: every feedforward off, the filters (which are in the
+        feedback loops) kept. How the position loop is captured (docs/capture.md)."""
+        return self.update(**{n: 0.0 for n in FF_NAMES})
+
     def array(self) -> "GainArray":
         return GainArray(self.kpp, self.kvp, self.kvi, **self.extras())
 

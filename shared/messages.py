@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 from typing import Annotated, ClassVar, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_serializer
 
 from .errors import MachdrError
 from .gains import Gains
@@ -80,6 +80,17 @@ class Excitation(Message):
     amplitude_source: Literal["auto", "config", "override", "file"] = "config"
     fade_s: float = Field(ge=0)
     periods: int = Field(ge=1)
+    gains: Gains | None = Field(None, description="the settings this loop ran with, where they "
+                                "differ from the capture's (the position loop, feedforward off)")
+
+    @model_serializer(mode="wrap")
+    def _without_none(self, handler):
+        """Serialised without ``gains`` when the loop ran the capture's settings: files and
+        messages of a capture without feedforward keep their old shape and bytes."""
+        out = handler(self)
+        if isinstance(out, dict) and self.gains is None:
+            out.pop("gains", None)
+        return out
 
 
 class Prediction(Message):

@@ -35,17 +35,15 @@ def _settings(axis, ff: bool):
     return ax.gains.update(filters=[NOTCH], **extra)
 
 
-# On X with acceleration feedforward the capture plan (rightly) scales the position-loop chirp
-# from 0.48 mm to 1.8 um: the feedforward current of a chirp to 2 kHz grows as w^2. At 1.8 um the
-# table's 20 N Coulomb friction and the 5 nm scale dominate, the response is not linear and the
-# fit is refused (weighted RMS 0.10). Left to the identification step of issue 14 (capture the
-# position loop with the feedforward off: it does not change the feedback loops).
-XFAIL = pytest.mark.xfail(strict=True, reason="X, acc_ff: chirp amplitude 1.8 um, friction-bound")
+# With acceleration feedforward a position-loop chirp to 2 kHz would need a feedforward current
+# growing as w^2: the capture plan scaled X's sweep from 0.48 mm to 1.8 um, where the table's
+# friction dominates and the fit was refused. The position loop is therefore captured with the
+# feedforward off (it does not change the feedback loops), and the capture says so per loop.
 
 
 @pytest.mark.parametrize("axis,ff,realism", [("X", False, True), ("A", False, True),
                                              ("X", True, False), ("A", True, False),
-                                             pytest.param("X", True, True, marks=XFAIL),
+                                             ("X", True, True),
                                              ("A", True, True)])
 def test_identification_with_settings_running(tmp_path, axis, ff, realism):
     ax = M.axes[axis]
@@ -53,6 +51,11 @@ def test_identification_with_settings_running(tmp_path, axis, ff, realism):
     res = capture(axis, tmp_path, g, realism)
     assert not res.aborted, res.reason
     assert res.meta.gains.same(g)                   # the capture says what the axis ran with
+    pos = res.meta.excitation["position"]
+    assert (pos.gains is not None) == ff           # ... and what its position loop ran with
+    if ff:
+        assert pos.gains.same(g.without_ff()) and pos.gains.filters == g.filters
+    assert not res.gains_restored                   # put back by the capture, read back, not by the guard
     ident = engine.identify_captures(M, [res.written.capture])[0]
     assert ident.gains.same(g)
     assert ident.params["jm"] == pytest.approx(ax.plant.jm, rel=0.02)
