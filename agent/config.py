@@ -122,6 +122,15 @@ class DaemonSection(Strict):
     verify_tolerance_db: Pos = Field(3.0, description="max |measured - predicted| of the closed "
                                      "position loop below its bandwidth before rolling back")
     verify_duration_s: Pos = 4.0
+    verify_tracking: bool = Field(True, description="after the chirp, run the circle test's sine on "
+                                  "each applied axis with its feedforward and compare the following error")
+    verify_tracking_periods: Annotated[int, Field(ge=1, le=20)] = Field(
+        2, description="revolutions measured (after one to settle)")
+    verify_tracking_tolerance: Annotated[float, Field(gt=0, le=10)] = Field(
+        0.10, description="max |measured - predicted| following error (as phasors at the test "
+        "frequency), as a fraction of the predicted one")
+    verify_tracking_floor_um: Pos = Field(5.0, description="... plus this much (um or urad): friction "
+                                          "and the scale's resolution the linear model does not have")
     capture_every_s: Annotated[float, Field(ge=0)] = Field(0.0, description="scheduled captures "
                                                            "of every axis (0: off)")
 

@@ -163,3 +163,18 @@ def _sub_bands(fb, suu, c_w, i0, i1, centre_hz, k: int = SUB_BANDS
         nodes = np.where(w > 0, wf / w, centre_hz[:, None])
         w = w / np.sum(w, axis=1, keepdims=True)
     return nodes, np.nan_to_num(w)
+
+
+def sine_ratio(u: np.ndarray, y: np.ndarray, omega_rad_s: float, fs_hz: float) -> complex:
+    """y/u at one frequency: both fitted by least squares to a + b·cos ωt + c·sin ωt over the
+    samples (exact for a steady sine over any length, whole periods or not; the offset and any
+    harmonics, such as friction's, fall out), then the ratio of their complex amplitudes."""
+    t = np.arange(len(u)) / fs_hz
+    basis = np.column_stack([np.ones_like(t), np.cos(omega_rad_s * t), np.sin(omega_rad_s * t)])
+    (_, cu, su), (_, cy, sy) = (np.linalg.lstsq(basis, np.asarray(v, float), rcond=None)[0]
+                                for v in (u, y))
+    zu, zy = complex(cu, -su), complex(cy, -sy)      # b·cos + c·sin = Re((b − jc)·e^(jωt))
+    if abs(zu) == 0:
+        raise ModelError("the reference has no component at the test frequency",
+                         hint="run a sine of non-zero amplitude")
+    return zy / zu

@@ -39,6 +39,7 @@ def test_right_model_verifies(tmp_path, cfg):
     out = verify_applied(drv, MCU, cfg, rec(), tmp_path, "mcu5x")
     assert out["ok"], out["summary"]
     assert out["axes"][0]["max_error_db"] < 3.0 and out["files"]
+    assert out["axes"][0]["tracking"]["ok"] and "following" in out["summary"]
 
 
 @pytest.mark.parametrize("wrong", [{"kt": 2 * 1.36}, {"jm": 0.0477 / 3, "bm": 5.31 / 3},
@@ -64,6 +65,7 @@ def test_verified_on_the_recording_just_made_as_on_the_file(tmp_path, cfg):
     ex = c.meta.excitation["position"]
     again = compare(rec().axes[0], c.recordings["position"], c.meta.start_position,
                     cfg.daemon.verify_tolerance_db, f0_hz=ex.f0_hz, f1_hz=ex.f1_hz)
-    assert out["axes"][0] == again
+    frf_part = {k: v for k, v in out["axes"][0].items() if k != "tracking"}
+    assert frf_part == {**again, "ok": out["axes"][0]["ok"]} and again["ok"]
     [entry] = spool.pending()
     assert entry.manifest.sha256 == capturefile.sha256_file(path)
