@@ -143,11 +143,15 @@ def tune(machine: MachineOpt = "mcu5x",
          circle_feed_mm_min: Annotated[float, number_option(
              "--circle-feed-mm-min", min=1.0, max=100_000.0,
              help="Feed of that circle test.")] = 6000.0,
+         simulate: Annotated[bool, typer.Option(
+             help="Run every plane's circle test on the simulated machine too, before and after "
+                  "(the machine file's plant with its friction).")] = True,
          json_: JsonOpt = False) -> None:
     """Recommend synchronised gains for every axis (nothing is written to the machine).
 
     Each axis's tracking x/x_ref (peak, bandwidth, and its radial and following error on the
-    circle test) and every plane's circle are predicted before and after."""
+    circle test) and every plane's circle are predicted before and after, from the linear
+    model and (``--simulate``) on the simulator."""
     from machdr.shared import circle
     from machdr.shared import gains as gainset
     from machdr.shared import machine as machines
@@ -158,6 +162,9 @@ def tune(machine: MachineOpt = "mcu5x",
     doc = engine.tune_machine(m, _load_models(models) if models else None, method.value,
                               verify=verify, circle_test=test,
                               structure=structure.value).model_dump(mode="json")
+    if simulate:
+        for c in doc["circle"]:
+            c["simulated"] = simulated_circle(m, c["plane"], doc["axes"], test)
     if json_:
         emit_json(doc)
         return
@@ -189,7 +196,34 @@ def tune(machine: MachineOpt = "mcu5x",
         if a.get("verified") and not a["verified"].get("agree", True):
             typer.echo("     ! python-control disagrees with the engine's metrics: "
                        + json.dumps(a["verified"]["diff"]))
+    for c in doc["circle"]:
+        sim = c.get("simulated")
+        if sim:
+            b, a = sim["before"], sim["after"]
+            typer.echo(f"circle {c['plane']} on the simulator: roundness {b['roundness_um']:.1f} -> "
+                       f"{a['roundness_um']:.1f} um, largest quadrant glitch {b['glitch_max_um']:.2f} "
+                       f"-> {a['glitch_max_um']:.2f} um")
     typer.echo("nothing was written to the machine; apply with the agent after review")
+
+
+SIMULATED_KEYS = ("max_radial_um", "min_radial_um", "roundness_um", "mean_radial_um",
+                  "contour_max_mm", "quadrant_glitches")
+
+
+def simulated_circle(m, plane: str, axes: list[dict], test) -> dict:
+    """One plane's circle test on the simulator (friction, quantisation; one revolution, a fixed
+    noise seed) at the settings before and after: ISO 230-4 style radial figures and glitches."""
+    from machdr.shared.gains import Gains
+    from machdr.simulator.cli import virtual_circle
+    out: dict = {"source": "simulator (the machine file's plant, with friction)"}
+    for which in ("before", "after"):
+        g = {a["axis"]: Gains(**a[which]) for a in axes if a["axis"] in plane}
+        r = virtual_circle(m, plane, g, radius_mm=test.radius_m * 1e3,
+                           feed_mm_min=test.feed_m_s * 6e4, periods=1, seed=1)
+        fig = {k: r[k] for k in SIMULATED_KEYS if k in r}
+        fig["glitch_max_um"] = max((x["height_um"] for x in r.get("quadrant_glitches", [])), default=0.0)
+        out[which] = fig
+    return out
 
 
 @app.command("new-epoch")
