@@ -55,9 +55,9 @@ class TuningSection(Strict):
     drift_threshold: Annotated[float, Field(gt=0, lt=1)] = Field(
         0.05, description="relative change of an identified group that flags drift")
     structure: Literal["held", "full", "p-pi"] = Field(
-        "held", description="held: the gains, with each axis's own filters and feedforward kept; "
-        "full: also a notch at the table mode where it lifts the bandwidth and the feedforward "
-        "for the circle test (docs/tuning.md); p-pi: the paper's three gains only")
+        "full", description="full: the gains, a notch at the table mode where it lifts the "
+        "bandwidth and the feedforward for the circle test (docs/tuning.md); held: the gains, "
+        "with each axis's own filters and feedforward kept; p-pi: the paper's three gains only")
     min_change: Annotated[float, Field(ge=0, lt=1)] = Field(
         0.01, description="a recommendation whose every gain moves by less than this fraction "
         "is recorded (status no_change) but not sent to the agent; 0: send every one")

@@ -108,11 +108,17 @@ def test_capture_every_axis_leads_to_an_applied_recommendation(running):
                        "the agent to apply a recommendation")
     rec_id = applied[0].rec_id
     assert {e.axis for e in applied} == set(AXES)
-    # The simulator's gains are now the recommendation's, and differ from before.
+    # verified (the position loop is captured with the feedforward off: wait for its end), by a
+    # tracking run too, as the default design is the full one with feedforward on every axis
+    verified = wait_for(lambda: [e for e in system.audit() if e.action == "verified"], 60,
+                        "the agent to verify the change")
+    assert "following" in verified[0].reason
+    # The simulator's settings are now the recommendation's, and differ from before.
     after = system.gains()
     for e in applied:
-        assert after[e.axis] == pytest.approx(e.after)
-    assert any(after[a] != pytest.approx(before[a]) for a in AXES)
+        assert Gains(**after[e.axis]).same(Gains(**e.after))
+    assert any(not Gains(**after[a]).same(Gains(**before[a])) for a in AXES)
+    assert all(Gains(**after[a]).vel_ff > 0 for a in AXES)
     # The cloud stored the recommendation and the agent's report of the change.
     hist = wait_for(lambda: [e for e in system.history() if e["kind"] == "applied"], 30,
                     "the applied change in the cloud's history")
@@ -126,7 +132,7 @@ def test_capture_every_axis_leads_to_an_applied_recommendation(running):
                           "--duration-s", "2").stdout)
     m = snap["machines"]["mcu5x"]
     assert m["alive"] and m["last_applied"] == rec_id
-    assert m["gains"]["X"] == pytest.approx(after["X"])
+    assert Gains(**m["gains"]["X"]).same(Gains(**after["X"]))
     assert set(m["axes"]) == set(AXES)   # monitoring blocks of every axis arrived
 
 
