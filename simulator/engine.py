@@ -348,7 +348,9 @@ def _loop(phi, ga, gb, gf, z, ubuf, ctrl, filt, ffs, bq, ffp, mode, cmd, look, n
                     ffs[3], ffs[4] = v, acc
                 ffs[5], ffs[6] = v, acc
                 w_cmd += ffp[0] * ffs[3]
-                i_ff = ffp[1] * ffs[4] + ffp[2] * ffs[3] + ffp[3] * np.sign(v)
+                i_ff = ffp[1] * ffs[4] + ffp[2] * ffs[3]
+                if v != 0.0:     # Coulomb current while the reference moves, the way the axis turns
+                    i_ff += ffp[3] * np.sign(speed_m)
         else:
             ref = ctrl[1]
             w_cmd = cmd[k]

@@ -67,3 +67,60 @@ def test_the_default_friction_glitches_are_reported_and_small():
     d = virtual_circle(MCU5X, "XY", radius_mm=10.0, feed_mm_min=3000.0, periods=1, seed=1)
     heights = [x["height_um"] for x in d["quadrant_glitches"]]
     assert len(heights) == 4 and all(0.05 < h < 5 for h in heights), heights
+
+
+def _heights(m, plane="XY", gains=None) -> dict[str, float]:
+    d = virtual_circle(m, plane, gains, radius_mm=10.0, feed_mm_min=6000.0, periods=1, seed=1)
+    out: dict[str, float] = {}
+    for g in d["quadrant_glitches"]:
+        out[g["axis"]] = max(out.get(g["axis"], 0.0), abs(g["height_um"]))
+    return out
+
+
+def _stiff(m, plane: str, factor: float):
+    for a in plane:
+        m = with_axis(m, a, plant={**m.axes[a].plant.model_dump(), "k": factor * m.axes[a].plant.k})
+    return m
+
+
+def test_the_glitch_grows_with_the_friction_force_as_the_screw_compliance_says():
+    """Friction on the table behind a screw of stiffness k: at the reversal the table springs
+    back by 2Fc/k and rings at its lightly damped mode, so the spike is proportional to Fc and
+    1-2.5 × 2Fc/k (measured on Y 1.76 ×: 2.5, 5.0, 10.0 um at 50, 100, 200 N; X 0.74, 1.43,
+    2.53 um: the tanh's width v_eps grows with Fc, a slower switch rings X's mode less)."""
+    h = {fc: _heights(friction(linear("XY"), "XY", fc)) for fc in (50.0, 100.0, 200.0)}
+    for a in "XY":
+        assert h[100.0][a] == pytest.approx(2 * h[50.0][a], rel=0.1)
+        assert h[200.0][a] == pytest.approx(4 * h[50.0][a], rel=0.2)
+        bound_um = 1e6 * 2 * 100.0 / MCU5X.axes[a].plant.k
+        assert 1.0 < h[100.0][a] / bound_um < 2.5, (a, h[100.0][a], bound_um)
+
+
+def test_the_coulomb_feedforward_removes_the_spike_of_friction_the_motor_feels():
+    """On a rigid coupling (k × 1000) the spike is the motor's: the right coulomb_ff removes
+    >= 5x of it (measured 33x); on the MCU-5X's own screws it stays (see docs/simulator.md)."""
+    for k_factor, least in ((1000.0, 5.0), (1.0, None)):
+        m = _stiff(friction(linear("XY"), "XY", 100.0), "XY", k_factor)
+        ff = {a: m.axes[a].gains.update(coulomb_ff=100.0 * m.axes[a].r_m_rad / m.axes[a].kt)
+              for a in "XY"}
+        off, on = _heights(m), _heights(m, gains=ff)
+        for a in "XY":
+            if least:
+                assert on[a] < off[a] / least, (a, off[a], on[a])
+            else:
+                assert on[a] == pytest.approx(off[a], rel=0.1), (a, off[a], on[a])
+
+
+def test_the_glitch_floor_is_the_speed_quantisation():
+    """Without friction the measure still finds ~0.3 um on the MCU-5X: the motor encoder's
+    2^20 counts give a speed resolution of 0.06 rad/s (one count a sample), whose error repeats
+    each revolution (the same for every noise seed); with 2^23 counts it is ~0.01 um."""
+    plane = "XY"
+    coarse = linear(plane)
+    for a in plane:
+        coarse = only_realism(coarse, a, encoder_counts_per_rev=2**20)
+    fine = linear(plane)
+    for a in plane:
+        fine = only_realism(fine, a, encoder_counts_per_rev=2**23)
+    assert 0.1 < max(_heights(coarse).values()) < 0.6
+    assert max(_heights(fine).values()) < 0.05

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from machdr.shared import model
-from machdr.shared.gains import Lowpass, Notch
+from machdr.shared.gains import Gains, Lowpass, Notch
 from machdr.simulator import engine
 
-from tests.simulator.simhelp import FS_HZ, MCU5X, TS_S, sine_fit
+from tests.simulator.simhelp import FS_HZ, MCU5X, TS_S, only_realism, sine_fit
 from tests.simulator.test_sim_engine import FREQS_HZ, MAG_TOL, PHASE_TOL_DEG, measured
 
 NOTCH = Notch(freq_hz=150.0, bandwidth_hz=60.0, depth_db=-20.0)
@@ -102,14 +102,63 @@ def test_velocity_feedforward_removes_the_ramp_following_error():
     assert abs(out[1.0]) < 0.01 * out[0.0]
 
 
-def test_coulomb_feedforward_is_the_sign_of_the_reference_speed():
-    """With the loops' gains tiny the current is the feedforward alone: ±coulomb_ff."""
+def _reversal_spike(name: str, friction: float, coulomb_ff: float, k_factor: float = 1.0,
+                    realism: dict | None = None) -> float:
+    """Largest |following error with friction − following error without| over the last of three
+    periods of x_ref = A(1 − cos ωt) (m or rad): the spike the friction leaves at the two
+    reversals. ``coulomb_ff`` may be negative (a wrong sign, which a machine file refuses)."""
+    m = only_realism(MCU5X, name, coulomb_friction=friction, **(realism or {}))
+    ax = m.axes[name]
+    if k_factor != 1.0:
+        ax = ax.model_copy(update={"plant": ax.plant.model_copy(update={"k": k_factor * ax.plant.k})})
+    amp, f_hz = (0.01, 1.59) if ax.kind == "linear" else (math.radians(5.0), 0.5)
+    n = int(3 * FS_HZ / f_hz)
+    ref = amp * (1 - np.cos(2 * math.pi * f_hz * np.arange(n) / FS_HZ))
+    plant = engine.discretise(ax, TS_S)
+    ff = Gains.model_construct(**{**dict(ax.gains), "coulomb_ff": coulomb_ff})
+    fe = []
+    for sens, g in ((engine.sensors(ax, TS_S), ff), (engine.Sensors(), ax.gains)):
+        b = engine.run(plant, sens, g, engine.DriveLimits(), engine.initial_state(plant),
+                       "position", ref)
+        fe.append(b.following_error[-int(FS_HZ / f_hz):])
+    return float(np.max(np.abs(fe[0] - fe[1])))
+
+
+def _coulomb_a(name: str, friction: float) -> float:
+    ax = MCU5X.axes[name]
+    return friction * (ax.r_m_rad if ax.kind == "linear" else 1.0) / ax.kt
+
+
+@pytest.mark.parametrize("name,friction,k_factor", [("A", 50.0, 1.0), ("C", 2.0, 1.0),
+                                                    ("X", 100.0, 1000.0), ("Y", 100.0, 1000.0)])
+def test_coulomb_feedforward_cancels_friction_the_motor_feels(name, friction, k_factor):
+    """Friction on the motor (rotary axes) or behind a rigid coupling (k × 1000): the right
+    coulomb_ff (R·Fc/kt) removes >= 5x of the reversal spike, the wrong sign doubles it.
+    Measured: A 12x, C 10x. With the sign of the reference speed (before) 1.0x and 0.9x: the
+    reference reverses one position-loop lag (≈ 1/Kpp) before the axis does."""
+    c = _coulomb_a(name, friction)
+    none, right, wrong = (_reversal_spike(name, friction, s * c, k_factor) for s in (0.0, 1.0, -1.0))
+    assert none > 0.0 and right < none / 5, (none, right)
+    assert wrong > 1.5 * none, (none, wrong)
+
+
+def test_coulomb_feedforward_does_not_remove_the_table_side_spike():
+    """On the MCU-5X's Y the friction acts on the table behind a screw of stiffness k: at the
+    reversal the table springs back by 2Fc/k and rings at the table mode; the motor current can
+    not undo that (the velocity loop holds the motor), so the spike stays (1.0 um at 20 N, 1.76 ×
+    2Fc/k). What the Coulomb current can remove is the small motor-side part."""
+    ax = MCU5X.axes["Y"]
+    none, right = (_reversal_spike("Y", 20.0, s * _coulomb_a("Y", 20.0)) for s in (0.0, 1.0))
+    assert 1.0 < none / (2 * 20.0 / ax.plant.k) < 2.5
+    assert right == pytest.approx(none, rel=0.1)
+
+
+def test_coulomb_feedforward_is_off_at_standstill():
+    """Holding still, the speed's sign is noise: no Coulomb current then (no chatter)."""
     axis = _axis("A", coulomb_ff=2.0)
-    axis = axis.model_copy(update={"gains": axis.gains.update(kpp=1e-9, kvp=1e-9, kvi=0.0)})
     plant = engine.discretise(axis, TS_S)
-    ref = np.concatenate([np.linspace(0, 1e-3, 500), np.linspace(1e-3, 0, 500)[1:]])
-    b = engine.run(plant, engine.Sensors(), axis.gains, engine.DriveLimits(),
-                   engine.initial_state(plant), "position", ref)
-    cur = b.current_a
-    assert cur[200:480] == pytest.approx(2.0, rel=1e-3)
-    assert cur[800:990] == pytest.approx(-2.0, rel=1e-3)
+    sens = engine.sensors(axis, TS_S)
+    rng = np.random.default_rng(1)
+    b = engine.run(plant, sens, axis.gains, engine.DriveLimits(), engine.initial_state(plant),
+                   "position", np.zeros(5000), rng)
+    assert np.max(np.abs(b.current_a)) < 0.5
