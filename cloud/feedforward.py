@@ -111,7 +111,9 @@ def design(d: Drive, g: Gains, test: circ.CircleTest, peak_db: float,
 
 def coulomb(d: Drive, friction: float | None, bounds: dict[str, tuple[float, float]]) -> float:
     """``coulomb_ff`` (A, motor current) cancelling a Coulomb friction ``friction`` (N on the
-    table of a linear axis, N·m on the motor of a rotary one): R·Fc/kt or Fc/kt, inside bounds."""
+    table of a linear axis, N·m on the motor of a rotary one): R·Fc/kt or Fc/kt, inside bounds.
+    It cancels the friction the motor feels; the table's spring-back 2·Fc/k behind the screw at
+    a reversal stays (``docs/simulator.md``, "Friction at a reversal")."""
     if not friction or friction <= 0:
         return 0.0
     amps = friction * (float(d.r) if d.linear else 1.0) / float(d.kt)

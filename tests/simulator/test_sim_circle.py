@@ -63,7 +63,8 @@ def test_with_friction_the_glitches_appear_at_the_reversals():
 
 
 def test_the_default_friction_glitches_are_reported_and_small():
-    """The MCU-5X's 20 N on a stiff PI loop: spikes of about 1 um, but not zero."""
+    """The MCU-5X's 20 N: spikes of about 0.3 um (X) and 1 um (Y), the tables' spring-back
+    2Fc/k (0.18 and 0.57 um) ringing their modes, but not zero."""
     d = virtual_circle(MCU5X, "XY", radius_mm=10.0, feed_mm_min=3000.0, periods=1, seed=1)
     heights = [x["height_um"] for x in d["quadrant_glitches"]]
     assert len(heights) == 4 and all(0.05 < h < 5 for h in heights), heights
