@@ -91,3 +91,16 @@ def test_planted_glitches_are_found_on_an_ellipse():
         assert g.angle_deg == pytest.approx(g.reversal_deg + 8, abs=0.1)
     assert d.max_radial_um == pytest.approx(1e6 * np.max(smooth + spike))
     assert d.roundness_um == pytest.approx(1e6 * np.ptp(smooth + spike))
+
+
+def test_a_spike_below_the_ripple_is_not_measured():
+    """The measure's floor: a 0.1 µm spike on a 0.3 µm ripple of seven waves a revolution (what
+    the MCU-5X's encoder speed quantisation leaves) reads as the ripple, not the spike."""
+    theta = np.linspace(0, 2 * math.pi, 20_000, endpoint=False)
+    ripple = 0.3e-6 * np.cos(7 * theta + 0.3)
+    spike = sum(0.1e-6 * np.exp(-0.5 * (np.degrees(circle._offset(theta, math.radians(q + 5))) / 2) ** 2)
+                for q in circle.QUADRANTS_DEG)
+    r = R - 40e-6 + 15e-6 * np.cos(2 * theta - 0.4) + ripple + spike
+    pts = np.column_stack([r * np.cos(theta), r * np.sin(theta)]) + circle.centre(R)
+    heights = [abs(g.height_um) for g in circle.deviation(pts, R).glitches]
+    assert max(heights) == pytest.approx(0.3, abs=0.08)
