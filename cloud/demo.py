@@ -18,6 +18,7 @@ import sys
 import time
 from pathlib import Path
 
+from machdr.shared import gains as gainset
 from machdr.shared import machine as machines
 from machdr.shared.errors import MachdrError
 
@@ -251,6 +252,9 @@ def tables(s: dict) -> str:
                      f"{arrow(pb['velocity']['bw_hz'], pa['velocity']['bw_hz'], 3):>13} "
                      f"{arrow(pb['position']['gm_db'], pa['position']['gm_db'], 3):>11} "
                      f"{arrow(pb['position']['pm_deg'], pa['position']['pm_deg'], 3):>11}")
+        extra = gainset.text(n).partition(" ")[2]
+        if extra:   # the feedforward and the filters designed with the gains
+            lines.append(f"     settings: {extra}")
         for x in v["infeasible"]:
             lines.append(f"     ! {x.get('constraint') if isinstance(x, dict) else x}: "
                          f"{(x.get('reason') if isinstance(x, dict) else '')[:110]}")
