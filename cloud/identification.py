@@ -51,8 +51,10 @@ class Identification(BaseModel):
     stderr: dict[str, float | None]
     fit_error: float
     coherence_mean: float
-    resonance_hz: float | None = None
+    resonance_hz: float | None = None           # the locked-rotor table mode √(K/Mt)/2π
     damping_ratio: float | None = None
+    resonance_hz_stderr: float | None = None    # their 1-σ errors (what a notch is made robust to)
+    damping_ratio_stderr: float | None = None
     bw_hz: float | None = None
     warnings: list[str] = []
     effective: dict[str, float] = {}

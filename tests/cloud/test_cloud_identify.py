@@ -44,6 +44,17 @@ def test_linear_axis_with_mass_given_recovers_every_parameter(name):
     assert res.resonance_hz == pytest.approx(math.sqrt(p.k / p.mt) / (2 * math.pi), rel=0.005)
     assert res.fit_error < 0.02
     assert all(v is not None and v >= 0 for v in res.stderr.values())
+    # the table mode comes with its uncertainty (a notch is designed robust to it)
+    assert 0 < res.resonance_hz_stderr < 0.01 * res.resonance_hz
+    assert 0 < res.damping_ratio_stderr < 0.5 * res.damping_ratio
+
+
+def test_the_table_modes_uncertainty_grows_with_the_noise():
+    ax = M.axis("Y")
+    d, g = Drive.from_axis(ax), ax.gains
+    known = idf.Known.from_axis(ax, ax.plant.mt)
+    quiet, loud = (idf.identify_axis("Y", known, g, analytic(d, g, noise=n)) for n in (0.002, 0.02))
+    assert loud.resonance_hz_stderr > 3 * quiet.resonance_hz_stderr
 
 
 def test_linear_axis_without_mass_reports_effective_values_and_groups():
