@@ -10,6 +10,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Annotated, Literal
 
+import numpy as np
 from pydantic import Field, model_validator
 
 from .errors import ConfigError
@@ -30,7 +31,34 @@ class Plant(Strict):
     bm: NonNeg = Field(description="motor-side viscous damping, N·m·s/rad")
     mt: Pos | None = Field(None, description="table mass, kg")
     ct: NonNeg | None = Field(None, description="table (guideway) damping, N·s/m")
-    k: Pos | None = Field(None, description="axial stiffness of screw/nut/bearings, N/m")
+    k: Pos | None = Field(None, description="axial stiffness of screw/nut/bearings, N/m (with "
+                          "k_at: its value at the middle of the travel)")
+    k_at: list[tuple[float, Pos]] | None = Field(
+        None, description="axial stiffness along the travel: support points [[pos_mm, k N/m], ...], "
+        "linear between them, constant beyond the ends (docs/model.md)")
+    mt_payload_kg: tuple[NonNeg, NonNeg] | None = Field(
+        None, description="payload range [lo, hi] kg a workpiece adds to the table mass mt")
+
+    @model_validator(mode="after")
+    def _support_points(self) -> "Plant":
+        if self.mt_payload_kg is not None and not self.mt_payload_kg[0] <= self.mt_payload_kg[1]:
+            raise ValueError(f"mt_payload_kg must be [lo, hi] with lo <= hi, got {list(self.mt_payload_kg)}")
+        pts = self.k_at
+        if pts is None:
+            return self
+        if len(pts) < 2:
+            raise ValueError("k_at needs at least two support points [[pos_mm, k], ...]")
+        if any(b[0] <= a[0] for a, b in zip(pts, pts[1:])):
+            raise ValueError("k_at positions must increase: [[pos_mm, k], ...] sorted by pos_mm")
+        return self
+
+    def k_at_m(self, position_m: float) -> float | None:
+        """Axial stiffness (N/m) with the table at ``position_m``: k_at interpolated linearly,
+        constant beyond its ends; ``k`` where k_at is not given."""
+        if self.k_at is None:
+            return self.k
+        x_mm = [p[0] for p in self.k_at]
+        return float(np.interp(position_m * 1e3, x_mm, [p[1] for p in self.k_at]))
 
 
 class GainBounds(Strict):
@@ -128,7 +156,31 @@ class Axis(Strict):
         for t in (self.travel_mm, self.travel_deg):
             if t is not None and not t[0] < t[1]:
                 raise ValueError(f"travel must be [min, max] with min < max, got {list(t)}")
+        if not lin and (self.plant.k_at or self.plant.mt_payload_kg):
+            raise ValueError("a rotary axis takes no plant.k_at or plant.mt_payload_kg")
+        if self.plant.k_at:
+            if not self.travel_mm:
+                raise ValueError("plant.k_at needs travel_mm (k is the stiffness at mid-travel)")
+            mid = self.plant.k_at_m(0.5e-3 * (self.travel_mm[0] + self.travel_mm[1]))
+            if abs(mid - self.plant.k) > 1e-3 * self.plant.k:
+                raise ValueError(f"plant.k ({self.plant.k:.6g} N/m) must be k_at at mid-travel "
+                                 f"({mid:.6g} N/m): k stays the mid-travel value")
         return self
+
+    def at(self, position_m: float | None = None, payload_kg: float = 0.0) -> "Axis":
+        """This axis with the table at ``position_m`` (k from k_at) carrying ``payload_kg`` (added
+        to mt): the plant the model and the simulator use there. Rotary axes come back as they are."""
+        if self.kind != "linear" or (position_m is None and not payload_kg):
+            return self
+        p = self.plant
+        k = p.k if position_m is None else p.k_at_m(position_m)
+        return self.model_copy(update={"plant": p.model_copy(update={"k": k, "mt": p.mt + payload_kg})})
+
+    @property
+    def mid_travel_si(self) -> float:
+        """The middle of the travel, m or rad (0 where no travel is given)."""
+        t = self.travel_si
+        return 0.5 * (t[0] + t[1]) if t else 0.0
 
     @property
     def r_m_rad(self) -> float:

@@ -10,7 +10,7 @@ state is carried between calls, so an excitation can be run block by block.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.linalg
@@ -47,6 +47,9 @@ class DiscretePlant:
     delay_frac_s: float          # fractional part of the pure delay, 0 <= frac < Ts
     r_m_rad: float
     linear: bool
+    # position-dependent stiffness (k_at): the same matrices at table positions grid_m (uniform),
+    # interpolated linearly in the table's position every sample; None: one plant everywhere
+    schedule: "Schedule | None" = None
 
     @property
     def pos_index(self) -> int:
@@ -153,7 +156,43 @@ def split_delay(delay_s: float, ts_s: float) -> tuple[int, float]:
     return d, (frac if frac > 1e-12 * ts_s else 0.0)
 
 
+@dataclass(frozen=True)
+class Schedule:
+    """Discretisations of one axis at uniformly spaced table positions (stacked on axis 0)."""
+
+    grid_m: np.ndarray
+    phi: np.ndarray
+    gamma_a: np.ndarray
+    gamma_b: np.ndarray
+    gamma_f: np.ndarray
+
+
+SCHEDULE_POINTS = 65   # over the travel: ±30 % of k changes by < 1 % between neighbours
+
+
+def stacked(plant: DiscretePlant) -> tuple[np.ndarray, ...]:
+    """(grid, Φ, Γa, Γb, Γf) stacked over positions, one position where K is constant."""
+    sc = plant.schedule
+    if sc is None:
+        return (np.zeros(1), plant.phi[None], plant.gamma_a[None], plant.gamma_b[None],
+                plant.gamma_f[None])
+    return sc.grid_m, sc.phi, sc.gamma_a, sc.gamma_b, sc.gamma_f
+
+
 def discretise(axis: Axis, ts_s: float) -> DiscretePlant:
+    """:func:`discretise_at` the axis's own plant; with ``plant.k_at`` (a linear axis with a
+    travel) also at :data:`SCHEDULE_POINTS` positions over the travel, for the schedule."""
+    base = discretise_at(axis, ts_s)
+    if axis.kind != "linear" or not axis.plant.k_at or not axis.travel_si:
+        return base
+    grid = np.linspace(*axis.travel_si, SCHEDULE_POINTS)
+    at = [discretise_at(axis.at(float(x)), ts_s) for x in grid]
+    sched = Schedule(grid_m=grid, **{n: np.stack([getattr(p, n) for p in at])
+                                     for n in ("phi", "gamma_a", "gamma_b", "gamma_f")})
+    return replace(base, schedule=sched)
+
+
+def discretise_at(axis: Axis, ts_s: float) -> DiscretePlant:
     """Exact discretisation of the axis at Ts with the delayed, sample-held current command.
 
     Inside a step the delayed command switches from u[k-d-1] to u[k-d] after ``frac`` seconds,
@@ -281,7 +320,8 @@ def run(plant: DiscretePlant, s: Sensors, gains: Gains, lim: DriveLimits, state:
     n = cmd.size
     out = np.zeros((4, n))
     nz = noise(rng, s, n)
-    n_done, status = _loop(plant.phi, plant.gamma_a, plant.gamma_b, plant.gamma_f,
+    grid, phis, gas, gbs, gfs = stacked(plant)
+    n_done, status = _loop(grid, phis, gas, gbs, gfs,
                            state.z, state.ubuf, state.ctrl, state.filt, state.ff,
                            biquads(gains, plant.ts_s), feedforward(gains, plant.ts_s),
                            MODES[mode], cmd, float(cmd[-1] if lookahead is None or n == 0
@@ -314,11 +354,14 @@ def _pi(e, integ, kvp, kvi, ts, i_lim, i_ff):
 
 
 @njit(cache=True)
-def _loop(phi, ga, gb, gf, z, ubuf, ctrl, filt, ffs, bq, ffp, mode, cmd, look, nz, out, ts, r, ipos,
+def _loop(grid, phis, gas, gbs, gfs, z, ubuf, ctrl, filt, ffs, bq, ffp, mode, cmd, look, nz, out, ts, r, ipos,
           ifric, kpp, kvp, kvi, q_pos, q_speed, fc, v_eps, i_lim, fe_lim, lo, hi):  # pragma: no cover
     nstate = z.size
     nbuf = ubuf.size
     znew = np.empty(nstate)
+    npts = grid.size
+    phi, ga, gb, gf = phis[0].copy(), gas[0].copy(), gbs[0].copy(), gfs[0].copy()
+    dx = (grid[npts - 1] - grid[0]) / (npts - 1) if npts > 1 else 1.0
     nfilt = bq.shape[0]
     has_ff = ffp[0] != 0.0 or ffp[1] != 0.0 or ffp[2] != 0.0 or ffp[3] != 0.0
     if mode != 1:
@@ -376,6 +419,16 @@ def _loop(phi, ga, gb, gf, z, ubuf, ctrl, filt, ffs, bq, ffp, mode, cmd, look, n
         ubuf[nbuf - 1] = u
         # delayed command: ubuf[0] = u[k-d-1] (early part of the step), ubuf[1] = u[k-d]
         f = -fc * np.tanh(z[ifric] / v_eps) if fc > 0.0 else 0.0
+        if npts > 1:    # K follows the table: the plant between the two grid points around it
+            u_pos = min(max((z[ipos] - grid[0]) / dx, 0.0), npts - 1.0)
+            j0 = min(int(u_pos), npts - 2)
+            wt = u_pos - j0
+            for a in range(nstate):
+                ga[a] = (1.0 - wt) * gas[j0, a] + wt * gas[j0 + 1, a]
+                gb[a] = (1.0 - wt) * gbs[j0, a] + wt * gbs[j0 + 1, a]
+                gf[a] = (1.0 - wt) * gfs[j0, a] + wt * gfs[j0 + 1, a]
+                for b in range(nstate):
+                    phi[a, b] = (1.0 - wt) * phis[j0, a, b] + wt * phis[j0 + 1, a, b]
         for a in range(nstate):
             acc = ga[a] * ubuf[0] + gb[a] * ubuf[1] + gf[a] * f
             for b in range(nstate):

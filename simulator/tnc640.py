@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from machdr.shared.driver import AxisState, BlockCheck, Loop, Recording
-from machdr.shared.errors import DriverError, SafetyAbort
+from machdr.shared.errors import ConfigError, DriverError, SafetyAbort
 from machdr.shared.files import write_atomic
 from machdr.shared import gains as gainset
 from machdr.shared.gains import Gains
@@ -57,6 +57,23 @@ def check_gains(axis: Axis, gains, sample_rate_hz: float | None = None) -> Gains
     return gainset.check(axis, gains, DEFAULT_RANGE, sample_rate_hz)
 
 
+def _payloads(machine: Machine, payload_kg: dict[str, float]) -> dict[str, float]:
+    """{AXIS: kg} checked: a linear axis of the machine, finite, >= 0, inside mt_payload_kg."""
+    out = {}
+    for name, kg in payload_kg.items():
+        ax = machine.axes.get(str(name).upper())
+        if ax is None or ax.kind != "linear":
+            raise ConfigError(f"payload on {name!r}: not a linear axis of {machine.id}",
+                              hint="give a payload per linear axis, e.g. X=50")
+        rng = ax.plant.mt_payload_kg
+        if not (math.isfinite(kg) and kg >= 0) or (rng and not rng[0] <= kg <= rng[1]):
+            raise ConfigError(f"payload {kg} kg on {name}: outside "
+                              f"{list(rng) if rng else '[0, inf)'} kg",
+                              hint="stay inside the machine file's plant.mt_payload_kg")
+        out[str(name).upper()] = float(kg)
+    return out
+
+
 class SimulatedTNC640:
     """A TNC640 with every axis of ``machine`` simulated at the machine's sample rate.
 
@@ -69,19 +86,23 @@ class SimulatedTNC640:
     memory_file : the control's parameter memory (JSON). A real control keeps its gains when the
         PC beside it crashes; with a file the simulated one does too: gains are loaded from it at
         start and every write is saved atomically before it takes effect.
+    payload_kg : {axis: kg} a workpiece on the table of a linear axis (added to its mass mt;
+        inside the machine file's ``mt_payload_kg`` where that is given).
     """
 
     name = "sim-tnc640"
 
     def __init__(self, machine: Machine, realism: bool = True, seed: int | None = None,
-                 memory_file: str | Path | None = None, write_delay_s: float = 0.0):
+                 memory_file: str | Path | None = None, write_delay_s: float = 0.0,
+                 payload_kg: dict[str, float] | None = None):
         self.machine = machine
+        loads = _payloads(machine, payload_kg or {})
         self.write_delay_s = write_delay_s   # a real control takes tens of ms per parameter write
         self.memory_file = Path(memory_file) if memory_file else None
         self.sample_rate_hz = float(machine.machine.sample_rate_hz)
         self._ts_s = 1.0 / self.sample_rate_hz
         self._closed = False
-        self._axes = {n: self._make_axis(i, n, a, realism, seed)
+        self._axes = {n: self._make_axis(i, n, a.at(payload_kg=loads.get(n, 0.0)), realism, seed)
                       for i, (n, a) in enumerate(machine.axes.items())}
         for name, g in self._load_memory().items():
             self._axes[name].gains = check_gains(self._axes[name].axis, g, self.sample_rate_hz)
