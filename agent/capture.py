@@ -31,7 +31,7 @@ from machdr.shared import model
 from machdr.shared.capturefile import CaptureWriter, Written, _software_version
 from machdr.shared.chirp import Chirp, log_chirp
 from machdr.shared.driver import Driver, Recording
-from machdr.shared.errors import ConfigError, DriverError, MachdrError, describe
+from machdr.shared.errors import ConfigError, DriverError, MachdrError, SafetyAbort, describe
 from machdr.shared.gains import Gains
 from machdr.shared.machine import Axis, Machine
 from machdr.shared.messages import SIGNALS, CaptureMeta, Excitation, Prediction
@@ -170,6 +170,7 @@ class Plan:
                 "duration_s": p.duration_s}
         return {"machine_id": self.machine_id, "axis": self.axis, "gains": self.gains.model_dump(),
                 "sample_rate_hz": self.sample_rate_hz, "duration_s": self.duration_s,
+                f"start_position_{unit}": self.start_position * scale,
                 "current_limit_a": ax.current_limit_a, "loops": loops}
 
 
@@ -369,6 +370,62 @@ def _write_checked(driver: Driver, axis: str, gains: Gains) -> None:
     log.info("axis %s: capture runs with %s", axis, gains)
 
 
+# --- moving to a capture position ---------------------------------------------------------------
+
+MOVE_TOLERANCE = 0.05   # of the way: the move must end this close to its target (after its hold)
+
+
+def move_profile(distance: float, speed: float, fs_hz: float) -> np.ndarray:
+    """x(t) = d/2·(1 − cos(πt/T)) relative to the start, T = π|d|/(2v) (at least 0.2 s): peak
+    speed v, no step in speed or position at either end; samples at ``fs_hz``, the last = d."""
+    t_end = max(math.pi * abs(distance) / (2 * speed), 0.2)
+    n = int(math.ceil(t_end * fs_hz)) + 1
+    return 0.5 * distance * (1 - np.cos(math.pi * np.minimum(np.arange(n) / fs_hz / t_end, 1.0)))
+
+
+def check_target(env: Envelope, target: float) -> None:
+    """SafetyAbort unless ``target`` (m or rad) lies inside the envelope's usable travel."""
+    scale, unit = (1e3, "mm") if env.axis.kind == "linear" else (180 / math.pi, "deg")
+    if not env.travel_lo <= target <= env.travel_hi:
+        raise SafetyAbort(f"axis {env.axis_name}: capture position {target * scale:.3f} {unit} is "
+                          f"outside the usable travel [{env.travel_lo * scale:.3f}, "
+                          f"{env.travel_hi * scale:.3f}] {unit}",
+                          hint="pick a position inside the travel less [limits] travel_margin")
+
+
+def move_axis(driver: Driver, machine: Machine, cfg: AgentConfig, axis: str, target: float) -> float:
+    """Move ``axis`` to ``target`` (m or rad) through its closed position loop at its own
+    settings, the profile predicted and checked against the envelope first, every block checked
+    during it; returns the position reached. SafetyAbort if the move would leave (or left) the
+    envelope, DriverError if the axis did not arrive."""
+    ax = machine.axis(axis)
+    start = driver.read_state(axis).position
+    env = Envelope.of(axis, ax, cfg.limits, start)
+    scale, unit = (1e3, "mm") if ax.kind == "linear" else (180 / math.pi, "deg")
+    check_target(env, target)
+    speed = (cfg.excitation.move_speed_mm_min / 6e4 if ax.kind == "linear"
+             else math.radians(cfg.excitation.move_speed_deg_min) / 60)
+    fs = float(machine.machine.sample_rate_hz)
+    path = move_profile(target - start, speed, fs)
+    # predicted there and back: the FFT's zero padding would otherwise step from d back to 0
+    p = predict_series(ax, driver.read_gains(axis), "position", np.concatenate([path, path[::-1]]), fs)
+    env.precheck(Prediction(loop="position", excursion_min=float(min(path.min(), 0.0)),
+                            excursion_max=float(max(path.max(), 0.0)),
+                            peak_current_a=float(np.max(np.abs(p["current_a"]))),
+                            peak_following_error=float(np.max(np.abs(p["following_error"]))),
+                            duration_s=path.size / fs))
+    rec = driver.excite(axis, "position", path, check=env.check_block)
+    if rec.aborted:
+        raise SafetyAbort(f"axis {axis}: the move to {target * scale:.3f} {unit} stopped: {rec.reason}",
+                          hint=f"lower [excitation] move_speed_{unit}_min or check the axis")
+    reached = driver.read_state(axis).position
+    if abs(reached - target) > MOVE_TOLERANCE * abs(target - start) + 1e-6:
+        raise DriverError(f"axis {axis}: moved to {reached * scale:.4f} {unit}, not {target * scale:.4f}",
+                          hint="the driver does not hold a position reference's end; report it")
+    log.info("axis %s moved %.4f -> %.4f %s", axis, start * scale, reached * scale, unit)
+    return reached
+
+
 def _rest(driver: Driver, axis: str) -> None:
     try:
         driver.stop(axis)
@@ -424,6 +481,7 @@ class AxisCapture:
     fixed: dict[str, Excitation] | None = None
     driver_name: str | None = None
     spool: Spool | None = None
+    position: float | None = None      # m or rad: move there first, capture, move back
 
     def start(self, driver: Driver) -> Start:
         """The axis's gains and position now (on the driver's thread)."""
@@ -432,8 +490,12 @@ class AxisCapture:
     def plan(self, start: Start, *, check: bool = True) -> Plan:
         """The chirps and their predictions from ``start``; SafetyAbort if a prediction leaves the
         envelope (``check=False``: the dry run, which reports that instead). Any thread."""
+        where = start.position if self.position is None else self.position
+        if self.position is not None:
+            check_target(Envelope.of(self.axis, self.machine.axis(self.axis), self.cfg.limits,
+                                     start.position), self.position)
         p = plan_capture(self.machine, self.axis, self.loops, self.cfg, start.gains,
-                         start.position, duration_s=self.duration_s, fixed=self.fixed,
+                         where, duration_s=self.duration_s, fixed=self.fixed,
                          machine_id=self.machine_id)
         if check:
             p.check()
@@ -441,8 +503,19 @@ class AxisCapture:
 
     def excite(self, driver: Driver, plan: Plan, out_dir: str | Path,
                progress: Progress | None = None) -> CaptureResult:
-        """Excite and record (:func:`run`), on the driver's thread."""
-        return run(driver, plan, out_dir, progress=progress, driver_name=self.driver_name)
+        """Excite and record (:func:`run`), on the driver's thread; with ``position`` the axis
+        is moved there first (the plan re-anchored where it arrived) and back afterwards, unless
+        the capture was aborted (then it rests where it stopped, as after any abort)."""
+        if self.position is None:
+            return run(driver, plan, out_dir, progress=progress, driver_name=self.driver_name)
+        origin = driver.read_state(self.axis).position
+        at = move_axis(driver, self.machine, self.cfg, self.axis, self.position)
+        env = Envelope.of(self.axis, self.machine.axis(self.axis), self.cfg.limits, at)
+        plan = replace(plan, start_position=at, envelope=env)
+        result = run(driver, plan, out_dir, progress=progress, driver_name=self.driver_name)
+        if not result.aborted:
+            move_axis(driver, self.machine, self.cfg, self.axis, origin)
+        return result
 
     def spool_result(self, result: CaptureResult) -> SpoolEntry | None:
         """Spool the finished file for upload (aborted ones too: the cloud keeps them as

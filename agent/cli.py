@@ -13,7 +13,7 @@ from typing import Annotated, Optional
 import typer
 
 from machdr.shared.clitools import debug_option, emit_json, main_of, number_option, set_debug
-from machdr.shared.errors import SafetyAbort
+from machdr.shared.errors import SafetyAbort, UsageError
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, rich_markup_mode="markdown",
                   help="Machine Dr. edge agent.")  # markdown: "[daemon] x" is not a rich tag
@@ -102,6 +102,11 @@ def capture(
     replay: Annotated[Optional[Path], typer.Option("--replay",
                       help="Capture file for the replay driver.")] = None,
     seed: Annotated[Optional[int], typer.Option("--seed", help="Simulator noise seed.")] = None,
+    position_mm: Annotated[Optional[float], number_option(
+        "--position-mm", min=-1e5, max=1e5,
+        help="Capture a linear axis here: moved there first (inside the envelope), back after.")] = None,
+    position_deg: Annotated[Optional[float], number_option(
+        "--position-deg", min=-1e5, max=1e5, help="The same for a rotary axis.")] = None,
 ) -> None:
     """Excite one axis with a safe chirp, record it to MCAP and publish it to the cloud."""
     from machdr.shared import machine as machines
@@ -115,7 +120,8 @@ def capture(
     m.axis(name)
     machine_id = cfg.agent.machine_id or m.id
     loops = cap.loop_names(loop.value)
-    if not dry_run and _via_daemon(cfg, name, loop.value, duration_s, no_publish, json_):
+    position = _position(m.axis(name), name, position_mm, position_deg)
+    if not dry_run and _via_daemon(cfg, name, loop.value, duration_s, no_publish, json_, position):
         return
     drv_name = (driver.value if driver else cfg.agent.driver)
     if replay and drv_name != "replay":
@@ -125,7 +131,7 @@ def capture(
         fixed = excitation_of(replay or cfg.path(cfg.replay.file)) if (replay or cfg.replay.file) else None
     zsec = _zenoh(cfg, connect)
     job = cap.AxisCapture(m, name, loops, cfg, machine_id=machine_id, duration_s=duration_s,
-                          fixed=fixed, driver_name=drv_name)
+                          fixed=fixed, driver_name=drv_name, position=position)
     drv = open_driver(drv_name, m, cfg, file=replay, seed=seed)
     try:
         start = job.start(drv)
@@ -173,14 +179,27 @@ def capture(
         raise SystemExit(130 if result.interrupted else 1)
 
 
-def _via_daemon(cfg, axis: str, loop: str, duration_s, no_publish: bool, json_: bool) -> bool:
+def _position(ax, name: str, position_mm, position_deg) -> float | None:
+    """The capture position in SI from --position-mm (linear) or --position-deg (rotary)."""
+    if position_mm is not None and position_deg is not None:
+        raise UsageError("give --position-mm or --position-deg, not both", hint="one per axis kind")
+    if position_mm is not None and ax.kind != "linear":
+        raise UsageError(f"axis {name} is rotary", hint=f"use --position-deg for {name}")
+    if position_deg is not None and ax.kind != "rotary":
+        raise UsageError(f"axis {name} is linear", hint=f"use --position-mm for {name}")
+    return (position_mm * 1e-3 if position_mm is not None
+            else math.radians(position_deg) if position_deg is not None else None)
+
+
+def _via_daemon(cfg, axis: str, loop: str, duration_s, no_publish: bool, json_: bool,
+                position: float | None = None) -> bool:
     """If an agent daemon owns the driver, ask it to capture; False when there is none."""
     from . import control
     state = cfg.path(cfg.daemon.state_dir)
     if not control.daemon_running(state):
         return False
     out = control.request(state, "capture", axis=axis, loop=loop, duration_s=duration_s,
-                          publish=not no_publish)
+                          publish=not no_publish, position=position)
     if json_:
         emit_json({k: out[k] for k in ("capture_id", "files", "published", "aborted", "reason", "upload")})
     else:

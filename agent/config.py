@@ -65,6 +65,10 @@ class ExcitationSection(Strict):
     position: LoopExcitation = LoopExcitation()
     block: Annotated[int, Field(ge=10, le=100_000)] = 1000
     plot_rate_hz: Annotated[float, Field(ge=0, le=100_000)] = 1000.0
+    move_speed_mm_min: Annotated[float, Field(gt=0, le=60_000)] = Field(
+        1000.0, description="peak speed of the move to a capture's --position-mm (and back)")
+    move_speed_deg_min: Annotated[float, Field(gt=0, le=360_000)] = Field(
+        1800.0, description="... and to a rotary axis's --position-deg")
 
 
 class SafetyLimits(Strict):

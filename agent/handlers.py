@@ -49,7 +49,8 @@ class Control:
         publish = req.get("publish", True)
         job = cap.AxisCapture(a.machine, axis, cap.loop_names(req.get("loop", "both")), a.cfg,
                               machine_id=a.machine_id, duration_s=req.get("duration_s"),
-                              driver_name=a.drv_name, spool=a.spool if publish else None)
+                              driver_name=a.drv_name, spool=a.spool if publish else None,
+                              position=_position(req))
         parts = set(a.out_dir.glob("*.part"))
         start = await a.drv.call(job.start, a.drv.driver)
         plan = await asyncio.to_thread(job.plan, start)
@@ -197,3 +198,15 @@ class RemoteRequests:
 
     async def close(self) -> None:
         undeclare(*self._qs)
+
+
+def _position(req: dict) -> float | None:
+    """A request's capture position (m or rad), checked: a finite number or absent."""
+    import math
+    v = req.get("position")
+    if v is None:
+        return None
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ConfigError(f"capture position must be a finite number (m or rad), got {v!r}",
+                          hint="e.g. {\"position\": 0.1}")
+    return float(v)
