@@ -2,8 +2,8 @@
 its own noise seed, each identified and tuned (structure full) as the cloud does. Printed: the
 spread of every identified parameter and of every recommended setting over the five, against the
 issue's targets (the gains Kpp, Kvp, Kvi <= 1 %, table mode <= 0.5 %; the feedforward's spread is
-reported: it follows the friction and damping estimates, the least repeatable of the parameters). Spread = (max - min) / mean; 1-sigma
-relative beside it."""
+reported: it follows the friction and damping estimates, the least repeatable of the parameters).
+Spread = (max - min) / mean; 1-sigma relative beside it."""
 
 from __future__ import annotations
 
