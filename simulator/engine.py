@@ -24,9 +24,9 @@ MODES = {"velocity": VELOCITY, "position": POSITION}
 OK, FOLLOWING_ERROR, TRAVEL = 0, 1, 2  # status codes of a block
 STATUS_TEXT = {FOLLOWING_ERROR: "following error limit exceeded", TRAVEL: "travel limit exceeded"}
 
-# Friction smoothing: the tanh slope Fc/v_eps, treated explicitly, may remove at most this
-# fraction of the speed of the mass it acts on per sample (see ``friction_v_eps``).
-FRICTION_STEP_FRACTION = 0.1
+# Friction: −Fc·tanh(v/v_eps), v_eps the width of the switch (m/s on the table, rad/s on a rotary
+# motor): Coulomb-like above a few v_eps, a steep viscous slope Fc/v_eps below (pre-sliding).
+FRICTION_V_EPS = {"linear": 1e-5, "rotary": 1e-4}
 
 
 @dataclass(frozen=True)
@@ -209,18 +209,9 @@ def discretise_at(axis: Axis, ts_s: float) -> DiscretePlant:
 
 
 def friction_v_eps(axis: Axis, ts_s: float) -> float:
-    """Smoothing speed of −Fc·tanh(v/v_eps) so that the explicit friction step is stable.
-
-    Friction is evaluated at the start of a step and held, i.e. explicit Euler on its slope
-    Fc/v_eps acting on the mass M it pushes (table Mt, or motor Jm): the step is stable for
-    Fc·Ts/(M·v_eps) < 2 and free of sign-flipping chatter below 1. We keep it at
-    ``FRICTION_STEP_FRACTION``. On the linear axes M = Mt alone, not Mt + Jm/R²: the screw
-    resonance (≈150 Hz) is far below fs, so within one sample the table moves as a free mass;
-    the smaller mass is the conservative choice.
-    """
-    fc = axis.realism.coulomb_friction
-    mass = axis.plant.mt if axis.kind == "linear" else axis.plant.jm
-    return max(fc * ts_s / (mass * FRICTION_STEP_FRACTION), 1e-12)
+    """Switch width v_eps of −Fc·tanh(v/v_eps): physical, the same at any Fc (the step is
+    linearly implicit in the speed, stable for any width; docs/simulator.md)."""
+    return FRICTION_V_EPS[axis.kind]
 
 
 def sensors(axis: Axis, ts_s: float, realism: bool = True) -> Sensors:
@@ -418,7 +409,15 @@ def _loop(grid, phis, gas, gbs, gfs, z, ubuf, ctrl, filt, ffs, bq, ffp, mode, cm
             ubuf[j] = ubuf[j + 1]
         ubuf[nbuf - 1] = u
         # delayed command: ubuf[0] = u[k-d-1] (early part of the step), ubuf[1] = u[k-d]
-        f = -fc * np.tanh(z[ifric] / v_eps) if fc > 0.0 else 0.0
+        f = 0.0
+        if fc > 0.0:   # linearly implicit in the speed it acts on: stable for any v_eps
+            vk = z[ifric]
+            th = np.tanh(vk / v_eps)
+            slope = -fc / v_eps * (1.0 - th * th)
+            vfree = ga[ifric] * ubuf[0] + gb[ifric] * ubuf[1]
+            for b in range(nstate):
+                vfree += phi[ifric, b] * z[b]
+            f = (-fc * th + slope * (vfree - vk)) / (1.0 - slope * gf[ifric])
         if npts > 1:    # K follows the table: the plant between the two grid points around it
             u_pos = min(max((z[ipos] - grid[0]) / dx, 0.0), npts - 1.0)
             j0 = min(int(u_pos), npts - 2)

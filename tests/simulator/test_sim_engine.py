@@ -135,12 +135,23 @@ def test_coulomb_friction_costs_its_current(name):
                                         rel=0.02)
 
 
-def test_friction_smoothing_is_stable_and_small():
-    for axis in MCU5X.axes.values():
-        v_eps = engine.friction_v_eps(axis, TS_S)
-        mass = axis.plant.mt if axis.kind == "linear" else axis.plant.jm
-        assert axis.realism.coulomb_friction * TS_S / (mass * v_eps) <= 0.1 + 1e-12
-        assert v_eps < 0.01   # m/s or rad/s: Coulomb-like at any feed worth measuring
+@pytest.mark.parametrize("fc", [20.0, 200.0, 2000.0])
+def test_friction_is_a_sharp_switch_and_stable_at_any_level(fc):
+    """The tanh's width is physical (10 um/s on a table), far below what an explicit step could
+    take at these levels (Fc·Ts/(Mt·v_eps) up to 80): the linearly implicit step stays stable
+    through reversals, and already at 1 mm/s the friction costs its full Coulomb current."""
+    axis = MCU5X.axes["X"]
+    assert engine.friction_v_eps(axis, TS_S) == 1e-5
+    assert fc * TS_S / (axis.plant.mt * 1e-5) > 0.7          # an explicit step would chatter
+    m = only_realism(MCU5X, "X", coulomb_friction=fc)
+    t = np.arange(20000) * TS_S
+    rev, _ = _hold(m, "X", "velocity", 2.0 * np.sin(2 * math.pi * 2.0 * t))   # eight reversals
+    assert np.all(np.isfinite(rev.speed_rad_s)) and np.max(np.abs(rev.speed_rad_s)) < 4.0
+    slow = 1e-3 / axis.r_m_rad                                 # 1 mm/s of table speed
+    fr, _ = _hold(m, "X", "velocity", np.full(10000, slow))
+    free, _ = _hold(MCU5X, "X", "velocity", np.full(10000, slow), realism=False)
+    extra_a = np.mean(fr.current_a[-2000:] - free.current_a[-2000:])
+    assert extra_a == pytest.approx(fc * axis.r_m_rad / axis.kt, rel=0.02)
 
 
 def test_current_limit_and_anti_windup():
