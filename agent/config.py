@@ -24,7 +24,7 @@ class AgentSection(Strict):
     machine: str = Field("mcu5x", description="machine file path or built-in name")
     machine_id: str | None = Field(None, pattern=r"^[a-z0-9_-]+$",
                                    description="defaults to the machine file's [machine] id")
-    driver: Literal["sim", "replay"] = "sim"
+    driver: Literal["sim", "replay", "linuxcnc"] = "sim"
     out_dir: str = "captures"
     spool_dir: str = "spool"
 
@@ -102,6 +102,35 @@ class ReplaySection(Strict):
     file: str | None = None
 
 
+class LinuxcncAxis(Strict):
+    """[linuxcnc.axes.<A>]: where one axis's cascade lives in HAL (``<a>``: the axis in lower
+    case; the defaults are the names ``machdr-sim hal-rig`` uses, docs/linuxcnc.md)."""
+
+    pos_pid: str | None = Field(None, description="position-loop pid component, default pid-<a>-pos")
+    vel_pid: str | None = Field(None, description="velocity-loop pid component, default pid-<a>-vel")
+    velocity_loop: Literal["hal", "drive"] = Field(
+        "hal", description="drive: a velocity-mode amplifier closes the velocity loop; Kvp and "
+        "Kvi are read-only (drive_kvp/drive_kvi, else the machine file's)")
+    drive_kvp: Pos | None = None
+    drive_kvi: Annotated[float, Field(ge=0, allow_inf_nan=False)] | None = None
+    gate: str | None = Field(None, description="machdr_gate component, default gate-<a>")
+    biquads: list[str] | None = Field(None, description="current-setpoint biquad components in "
+                                      "series, default bq-<a>-0 .. bq-<a>-3 (hal velocity loop)")
+    streamer: Annotated[int, Field(ge=0, le=31)] | None = Field(
+        None, description="streamer channel, default the axis's place in the machine file")
+    sampler: Annotated[int, Field(ge=0, le=31)] | None = Field(
+        None, description="sampler channel, default the axis's place in the machine file")
+
+
+class LinuxcncSection(Strict):
+    """[linuxcnc]: the LinuxCNC HAL driver (halcmd, halstreamer and halsampler as subprocesses)."""
+
+    bin_dir: str = Field("/usr/bin", description="folder of halcmd, halstreamer, halsampler")
+    timeout_s: Pos = Field(10.0, description="longest wait for a HAL command or a sample")
+    prefill_s: Pos = Field(0.5, description="excitation queued in the streamer before it starts")
+    axes: dict[str, LinuxcncAxis] = {}
+
+
 class DaemonSection(Strict):
     """[daemon]: the long-running agent (``machdr-agent run``)."""
 
@@ -154,6 +183,7 @@ class AgentConfig(Strict):
     limits: SafetyLimits = SafetyLimits()
     sim: SimSection = SimSection()
     replay: ReplaySection = ReplaySection()
+    linuxcnc: LinuxcncSection = LinuxcncSection()
     daemon: DaemonSection = DaemonSection()
     security: SecuritySection = SecuritySection()
     base_dir: str = Field(".", exclude=True, description="folder relative paths start from")

@@ -2,6 +2,7 @@
 
     "sim"     SimulatedTNC640 (machdr.simulator), options from [sim]
     "replay"  ReplayDriver playing back a capture file, [replay] file
+    "linuxcnc" LinuxCNCDriver on a running HAL session (LinuxCNC or the rig), [linuxcnc]
 
 A real control's driver (e.g. TNC640 over LSV-2) is one more entry here; capture, publishing and
 tuning do not change.
@@ -36,7 +37,12 @@ def _replay(machine: Machine, cfg: AgentConfig, **opts) -> Driver:
     return ReplayDriver(machine, Path(path))
 
 
-DRIVERS: dict[str, Callable[..., Driver]] = {"sim": _sim, "replay": _replay}
+def _linuxcnc(machine: Machine, cfg: AgentConfig, **opts) -> Driver:
+    from .linuxcnc import LinuxCNCDriver
+    return LinuxCNCDriver(machine, cfg.linuxcnc)
+
+
+DRIVERS: dict[str, Callable[..., Driver]] = {"sim": _sim, "replay": _replay, "linuxcnc": _linuxcnc}
 
 
 def open_driver(name: str, machine: Machine, cfg: AgentConfig, **opts) -> Driver:

@@ -366,4 +366,35 @@ def harmonic(machine: MachineOpt = "mcu5x",
                    "tracking_max_deg": {name: doc["tracking_max_deg"]}}, "deg")
 
 
+@app.command(name="hal-rig")
+def hal_rig(directory: Annotated[Path, typer.Option("--dir", help="Folder for rig.hal, the "
+                                                    "components and halrun's log.")],
+            machine: MachineOpt = "mcu5x",
+            start: Annotated[bool, typer.Option("--start", help="Run it with halrun; print one "
+                                                "JSON line.")] = False,
+            stop: Annotated[bool, typer.Option("--stop", help="End the rig started in --dir.")] = False,
+            substeps: Annotated[int, typer.Option(min=5, max=100, help="Plant substeps per servo "
+                                                  "period.")] = 5,
+            realism: Annotated[bool, typer.Option("--realism/--no-realism",
+                                                  help="Friction, quantisation and noise.")] = True,
+            user: Annotated[Optional[str], typer.Option("--user", help="Run halrun as this user "
+                                                        "when root (default $SUDO_USER, else "
+                                                        "nobody).")] = None) -> None:
+    """A LinuxCNC HAL session of the machine file's axes (docs/linuxcnc.md)."""
+    from machdr.simulator import halrig
+
+    if start and stop:
+        raise UsageError("give --start or --stop, not both")
+    if stop:
+        emit_json({"stopped": halrig.stop(directory, user=user), "dir": str(directory.resolve())})
+        return
+    m = machines.load(machine)
+    if start:
+        emit_json(halrig.start(m, directory, substeps, realism, user=user))
+        return
+    files = halrig.write(m, directory, substeps, realism)
+    emit_json({"hal": str(files.hal.resolve()), "servo_hz": float(m.machine.sample_rate_hz),
+               "axes": list(m.axes), "components": [str(c) for c in files.comps]})
+
+
 main = main_of(app, "machdr-sim")

@@ -1,0 +1,464 @@
+"""The HAL rig: a machine file's axes as a real LinuxCNC HAL session (``machdr-sim hal-rig``).
+
+Per axis, in one servo thread at the machine's ``sample_rate_hz`` (docs/linuxcnc.md)::
+
+    streamer.N → gate-<a> → pid-<a>-pos → mux-<a>-vel → pid-<a>-vel → bq-<a>-0..3
+               → sampler.N (scaled) → plant-<a> (machdr_plant, last)
+
+LinuxCNC's own ``pid``, ``mux2``, ``biquad``, ``scale``, ``streamer`` and ``sampler`` components;
+the plant is one component compiled with ``halcompile``, integrating the continuous model of
+docs/model.md exactly (zero-order hold) in ``substeps`` (≥ 5) steps per servo period. It runs
+in the servo thread, after the controllers, rather than in a thread of its own: two
+non-realtime uspace threads interleave by wall-clock timing, so the servo samples would see the
+plant at a random phase; in one thread the plant's substeps are in lock-step with the servo
+period, as on a drive whose current loop runs faster than its position loop.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import pwd
+import shutil
+import signal
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import scipy.linalg
+
+from machdr.agent.linuxcnc import (GATE_BUILD, GATE_COMP, INSTALL_HINT, SAMPLE_CFG, SAMPLE_SCALE,
+                                   STREAM_CFG, AxisNames, Hal, hal_settings)
+from machdr.agent.config import LinuxcncSection
+from machdr.shared.errors import ConfigError, DriverError
+from machdr.shared.machine import Axis, Machine
+
+from . import engine
+
+PLANT_BUILD = 1
+MIN_SUBSTEPS = 5
+MAX_DELAY_SUBSTEPS = 254     # the plant's delay buffer holds 256 substep commands
+MODULES = Path("/usr/lib/linuxcnc/modules")
+START_TIMEOUT_S = 30.0
+
+PLANT_COMP = r'''component machdr_plant "Machine Dr. rig: one feed drive's plant, exact zero-order hold in substeps";
+description """One feed drive of a Machine Dr. machine file (docs/model.md): a two-mass linear axis
+(states motor angle, motor speed, table position, table speed, current) or a rigid rotary axis (motor angle,
+speed, current), with the first-order current loop and a dead time. The matrices are computed by
+machdr-sim hal-rig (docs/linuxcnc.md). With velocity-mode set the drive's own PI velocity loop runs here.""";
+pin in float current_cmd "current command from the HAL velocity loop, A";
+pin in float speed_cmd "speed command, rad/s (velocity-mode drives only)";
+pin out float position "measured position: table (m) on linear axes, axis angle (rad) on rotary ones";
+pin out float speed "measured motor speed, rad/s";
+pin out float current "measured motor current, A";
+pin out float drive_current_cmd "current command of the drive's own velocity loop (velocity mode), A";
+pin out u32 periods "servo periods run";
+param rw u32 nstate = 5 "number of states (5 linear, 3 rotary)";
+param rw u32 substeps = 5 "plant substeps per servo period";
+param rw u32 delay = 0 "whole substeps of pure dead time";
+param rw float phi_##[25] "state transition over one substep, row-major";
+param rw float ga_#[5] "input matrix of the early part of a substep (previous delayed command)";
+param rw float gb_#[5] "input matrix of the late part of a substep";
+param rw float gf_#[5] "friction input matrix";
+param rw u32 ipos = 2 "state index of the measured position";
+param rw u32 ifric = 3 "state index of the speed friction acts against";
+param rw float r = 1 "R = lead/2pi, m/rad (1 on rotary axes)";
+param rw float init_pos = 0 "start position, m or rad";
+param rw float friction = 0 "Coulomb friction, N (linear) or N.m (rotary)";
+param rw float v_eps = 1 "tanh smoothing speed of the friction";
+param rw float pos_quant = 0 "position resolution, m or rad";
+param rw float speed_quant = 0 "speed resolution, rad/s";
+param rw float pos_noise = 0 "position noise, standard deviation";
+param rw float speed_noise = 0 "speed noise, rad/s standard deviation";
+param rw float current_noise = 0 "current noise, A standard deviation";
+param rw u32 seed = 1 "noise seed";
+param rw float current_limit = 0 "current clamp, A (0: none)";
+param rw bit velocity_mode = 0 "the velocity loop is the drive's (speed-cmd in)";
+param rw float drive_kvp = 0 "velocity-mode drive: proportional gain, A/(rad/s)";
+param rw float drive_kvi = 0 "velocity-mode drive: integral gain, A/rad";
+param r u32 build = 1 "version of this component";
+variable double z[5];
+variable double zn[5];
+variable double ubuf[256];
+variable double integ = 0;
+variable double meas_speed = 0;
+variable int started = 0;
+variable rtapi_u64 rng = 0;
+function _ "advance the plant by one servo period";
+license "GPL";
+include <rtapi_math.h>;
+;;
+
+static double uniform(rtapi_u64 *s) {
+    rtapi_u64 x = *s;       /* xorshift64 */
+    x ^= x << 13; x ^= x >> 7; x ^= x << 17;
+    *s = x;
+    return ((double)(x >> 11) + 0.5) / 9007199254740992.0;
+}
+
+static double normal(rtapi_u64 *s) {
+    double u1 = uniform(s), u2 = uniform(s);   /* Box-Muller */
+    return sqrt(-2.0 * log(u1)) * cos(6.283185307179586 * u2);
+}
+
+static double quant(double v, double q) {
+    return q > 0.0 ? q * rint(v / q) : v;
+}
+
+FUNCTION(_) {
+    int n = nstate > 5 ? 5 : nstate, nb = delay + 2, a, b, j;
+    double u;
+    if (nb > 256) nb = 256;
+    if (!started) {
+        for (a = 0; a < 5; a++) z[a] = 0.0;
+        for (a = 0; a < 256; a++) ubuf[a] = 0.0;
+        z[0] = init_pos / r;
+        if (n == 5) z[2] = init_pos;
+        rng = 0x9E3779B97F4A7C15ULL ^ ((rtapi_u64)seed * 0x2545F4914F6CDD1DULL);
+        if (rng == 0) rng = 1;
+        meas_speed = 0.0;
+        started = 1;
+    }
+    if (velocity_mode) {   /* the drive's PI, backward-Euler integral, clamping anti-windup */
+        double e = speed_cmd - meas_speed, trial = integ + drive_kvi * fperiod * e;
+        u = drive_kvp * e + trial;
+        if (current_limit > 0.0 && u > current_limit) { u = current_limit; if (e <= 0.0) integ = trial; }
+        else if (current_limit > 0.0 && u < -current_limit) { u = -current_limit; if (e >= 0.0) integ = trial; }
+        else integ = trial;
+        drive_current_cmd = u;
+    } else {
+        u = current_cmd;
+    }
+    if (current_limit > 0.0) u = u > current_limit ? current_limit : (u < -current_limit ? -current_limit : u);
+    for (j = 0; j < (int)substeps; j++) {
+        double f = 0.0;
+        for (a = 0; a < nb - 1; a++) ubuf[a] = ubuf[a + 1];
+        ubuf[nb - 1] = u;
+        if (friction > 0.0) f = -friction * tanh(z[ifric] / v_eps);
+        for (a = 0; a < n; a++) {
+            double acc = ga(a) * ubuf[0] + gb(a) * ubuf[1] + gf(a) * f;
+            for (b = 0; b < n; b++) acc += phi(a * 5 + b) * z[b];
+            zn[a] = acc;
+        }
+        for (a = 0; a < n; a++) z[a] = zn[a];
+    }
+    position = quant(z[ipos] + (pos_noise > 0.0 ? pos_noise * normal(&rng) : 0.0), pos_quant);
+    meas_speed = quant(z[1] + (speed_noise > 0.0 ? speed_noise * normal(&rng) : 0.0), speed_quant);
+    speed = meas_speed;
+    current = z[n - 1] + (current_noise > 0.0 ? current_noise * normal(&rng) : 0.0);
+    periods++;
+}
+'''
+
+
+# --- the plant's discretisation ------------------------------------------------------------------
+
+def _zoh(a: np.ndarray, b: np.ndarray, h_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """(e^(A h), ∫0^h e^(A σ) dσ · b) from one exponential of the augmented matrix."""
+    n = a.shape[0]
+    m = np.zeros((n + 1, n + 1))
+    m[:n, :n], m[:n, n] = a * h_s, b * h_s
+    e = scipy.linalg.expm(m)
+    return e[:n, :n], e[:n, n]
+
+
+def plant_params(axis: Axis, fs_hz: float, substeps: int, realism: bool = True) -> dict[str, float]:
+    """machdr_plant's parameters for one axis: the model of docs/model.md at h = Ts/substeps.
+
+    The servo period's hold already delays the current command by Ts/2 on average, so the pure
+    dead time is delay_s − Ts/2 (as in the simulated control), split into D whole substeps and
+    a fraction: inside a substep the delayed command switches from u[j−D−1] to u[j−D] after
+    ``frac`` seconds (Γa the early part propagated to the substep's end, Γb the late part).
+    """
+    if substeps < MIN_SUBSTEPS:
+        raise ConfigError(f"substeps = {substeps}: the plant must run at least {MIN_SUBSTEPS}x the "
+                          "servo rate", hint=f"give --substeps {MIN_SUBSTEPS} or more")
+    ts = 1.0 / fs_hz
+    h = ts / substeps
+    a, bu, bf = engine.continuous(axis)
+    pure = max(axis.delay_s - ts / 2, 0.0)
+    d = int(math.floor(pure / h + 1e-9))
+    frac = pure - d * h
+    frac = frac if frac > 1e-12 * h else 0.0
+    if d > MAX_DELAY_SUBSTEPS:
+        raise ConfigError(f"delay_s {axis.delay_s:g} s is {d} substeps; the rig holds at most "
+                          f"{MAX_DELAY_SUBSTEPS}", hint="lower --substeps")
+    phi, gf = _zoh(a, bf, h)
+    phi_late, gb = _zoh(a, bu, h - frac)
+    _, g_early = _zoh(a, bu, frac)
+    ga = phi_late @ g_early
+    n = a.shape[0]
+    linear = axis.kind == "linear"
+    sens = engine.sensors(axis, ts, realism)
+    out: dict[str, float] = {"nstate": n, "substeps": substeps, "delay": d, "r": axis.r_m_rad,
+                             "ipos": 2 if linear else 0, "ifric": 3 if linear else 1,
+                             "init-pos": _start_position(axis),
+                             "current-limit": axis.current_limit_a or 0.0,
+                             "friction": sens.friction,
+                             "v-eps": engine.friction_v_eps(axis, h) if sens.friction else 1.0,
+                             "pos-quant": sens.pos_quant, "speed-quant": sens.speed_quant_rad_s,
+                             "pos-noise": sens.pos_noise, "speed-noise": sens.speed_noise_rad_s,
+                             "current-noise": sens.current_noise_a,
+                             "seed": int(axis.realism.seed) + 1}
+    for i in range(5):
+        for j in range(5):
+            out[f"phi-{5 * i + j:02d}"] = float(phi[i, j]) if i < n and j < n else 0.0
+        for name, vec in (("ga", ga), ("gb", gb), ("gf", gf)):
+            out[f"{name}-{i}"] = float(vec[i]) if i < n else 0.0
+    return out
+
+
+def _start_position(axis: Axis) -> float:
+    """Mid-travel if zero is outside the travel, else zero (as the simulated control)."""
+    t = axis.travel_si
+    return 0.0 if t is None or t[0] <= 0.0 <= t[1] else 0.5 * (t[0] + t[1])
+
+
+# --- the HAL file --------------------------------------------------------------------------------
+
+def hal_text(machine: Machine, substeps: int = MIN_SUBSTEPS, realism: bool = True,
+             section: LinuxcncSection | None = None) -> str:
+    """The rig's HAL file: every axis of ``machine`` with the names the driver's defaults use."""
+    section = section or LinuxcncSection()
+    fs = float(machine.machine.sample_rate_hz)
+    period_ns = int(round(1e9 / fs))
+    if abs(1e9 / period_ns - fs) > 1e-6 * fs:
+        raise ConfigError(f"sample_rate_hz {fs:g} is not a whole number of ns per period",
+                          hint="use a rate such as 10000, 8000, 4000 or 1000 Hz")
+    names = {a: AxisNames.of(machine, a, section) for a in machine.axes}
+    depth = int(2 * fs)    # 2 s of samples in each FIFO
+    pids = [p for n in names.values() for p in (n.pos_pid, n.vel_pid) if p]
+    bqs = [b for n in names.values() for b in n.biquads]
+    lower = [a.lower() for a in machine.axes]
+    scales = [f"{a}-rec-{k}" for a in lower for k in range(1, len(SAMPLE_SCALE))]
+    out = [f"# Machine Dr. HAL rig of machine {machine.id!r} ({machine.machine.name}), written by",
+           "# machdr-sim hal-rig (docs/linuxcnc.md). Servo thread at sample_rate_hz; the plant",
+           f"# (machdr_plant) integrates {substeps} substeps per servo period.",
+           f"loadrt threads name1=servo-thread period1={period_ns} fp1=1",
+           f"loadrt machdr_plant names={','.join(f'plant-{a}' for a in lower)}",
+           f"loadrt machdr_gate names={','.join(n.gate for n in names.values())}",
+           f"loadrt pid names={','.join(pids)}",
+           f"loadrt mux2 names={','.join(f'mux-{a}-vel' for a in lower)}",
+           f"loadrt scale names={','.join(scales)}",
+           f"loadrt streamer depth={','.join([str(depth)] * len(names))} "
+           f"cfg={','.join([STREAM_CFG] * len(names))}",
+           f"loadrt sampler depth={','.join([str(depth)] * len(names))} "
+           f"cfg={','.join([SAMPLE_CFG] * len(names))}"]
+    if bqs:
+        out.append(f"loadrt biquad names={','.join(bqs)}")
+    for a, n in names.items():
+        out += [""] + _axis_hal(machine.axes[a], a.lower(), n, fs, substeps, realism)
+    out += ["", "start", "loadusr -w sleep infinity", ""]
+    return "\n".join(out)
+
+
+def _axis_hal(axis: Axis, a: str, n: AxisNames, fs: float, substeps: int, realism: bool) -> list[str]:
+    st, sm, g, p = f"streamer.{n.streamer}", f"sampler.{n.sampler}", n.gate, f"plant-{a}"
+    thread = "servo-thread"
+    funcs = [st, g, f"{n.pos_pid}.do-pid-calcs", f"mux-{a}-vel"]
+    if n.vel_pid:
+        funcs += [f"{n.vel_pid}.do-pid-calcs", *n.biquads]
+    funcs += [f"{a}-rec-{k}" for k in range(1, len(SAMPLE_SCALE))] + [sm, p]
+    out = [f"# axis {axis.kind} {a.upper()}"] + [f"addf {f} {thread}" for f in funcs]
+    cur_cmd = f"{p}.drive-current-cmd"
+    out += [f"net {a}-stream-speed {st}.pin.0 {g}.stream-speed",
+            f"net {a}-stream-pos {st}.pin.1 {g}.stream-pos",
+            f"net {a}-stream-open {st}.pin.2 {g}.stream-open",
+            f"net {a}-stream-rec {st}.pin.3 {g}.stream-rec",
+            f"net {a}-stream-index {st}.pin.4 {g}.stream-index",
+            f"net {a}-pos-cmd {g}.pos-cmd {n.pos_pid}.command {a}-rec-1.in",
+            f"net {a}-pos-fb {p}.position {n.pos_pid}.feedback {g}.feedback {a}-rec-2.in",
+            f"net {a}-speed-from-pos {n.pos_pid}.output mux-{a}-vel.in0",
+            f"net {a}-speed-inj {g}.speed-inj mux-{a}-vel.in1",
+            f"net {a}-loop-open {g}.open mux-{a}-vel.sel",
+            f"net {a}-rec {g}.rec {sm}.enable",
+            f"net {a}-index {g}.index {sm}.pin.0",
+            f"net {a}-current {p}.current {a}-rec-6.in"]
+    if n.vel_pid:
+        chain = [f"{n.vel_pid}.output", *[x for b in n.biquads for x in (f"{b}.in", f"{b}.out")]]
+        out += [f"net {a}-speed-fb {p}.speed {n.vel_pid}.feedback {a}-rec-3.in",
+                f"net {a}-speed-cmd mux-{a}-vel.out {n.vel_pid}.command {a}-rec-4.in"]
+        for k in range(0, len(chain) - 1, 2):
+            out.append(f"net {a}-current-{k // 2} {chain[k]} {chain[k + 1]}")
+        cur_cmd = chain[-1]
+        out.append(f"net {a}-current-cmd {cur_cmd} {p}.current-cmd {a}-rec-5.in")
+    else:
+        out += [f"net {a}-speed-fb {p}.speed {a}-rec-3.in",
+                f"net {a}-speed-cmd mux-{a}-vel.out {p}.speed-cmd {a}-rec-4.in",
+                f"net {a}-current-cmd {cur_cmd} {a}-rec-5.in"]
+    for k in range(1, len(SAMPLE_SCALE)):
+        out += [f"setp {a}-rec-{k}.gain {SAMPLE_SCALE[k]!r}", f"net {a}-rec-{k}-out {a}-rec-{k}.out {sm}.pin.{k}"]
+    for k, v in plant_params(axis, fs, substeps, realism).items():
+        out.append(f"setp {p}.{k} {v!r}")
+    if not n.vel_pid:
+        out += [f"setp {p}.velocity-mode 1", f"setp {p}.drive-kvp {float(axis.gains.kvp)!r}",
+                f"setp {p}.drive-kvi {float(axis.gains.kvi)!r}"]
+    fe = axis.max_following_error_si or 0.0
+    out += [f"setp {g}.r {axis.r_m_rad!r}", f"setp {g}.ferror {fe!r}",
+            f"setp {g}.base {_start_position(axis)!r}", f"setp {st}.enable 0",
+            f"setp {n.pos_pid}.enable 1", f"setp {n.pos_pid}.error-previous-target 0"]
+    if n.vel_pid:
+        out += [f"setp {n.vel_pid}.enable 1", f"setp {n.vel_pid}.error-previous-target 0"]
+        if axis.current_limit_a:
+            out.append(f"setp {n.vel_pid}.maxoutput {float(axis.current_limit_a)!r}")
+    for k, v in hal_settings(n, axis, axis.gains, 1.0 / fs).items():
+        out.append(f"setp {k} {v!r}" if isinstance(v, float) else f"setp {k} {v}")
+    return out
+
+
+# --- files, components, session ------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class RigFiles:
+    hal: Path
+    comps: tuple[Path, ...]
+
+
+def write(machine: Machine, out_dir: str | Path, substeps: int = MIN_SUBSTEPS,
+          realism: bool = True) -> RigFiles:
+    """Write rig.hal and the two component sources into ``out_dir``."""
+    d = Path(out_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    hal = d / "rig.hal"
+    hal.write_text(hal_text(machine, substeps, realism))
+    comps = []
+    for name, text in (("machdr_plant", PLANT_COMP), ("machdr_gate", GATE_COMP)):
+        path = d / f"{name}.comp"
+        path.write_text(text)
+        comps.append(path)
+    (d / "rig.json").write_text(json.dumps({"machine": machine.id,
+                                            "servo_hz": float(machine.machine.sample_rate_hz),
+                                            "substeps": substeps, "axes": list(machine.axes)}))
+    return RigFiles(hal=hal, comps=tuple(comps))
+
+
+def installed(name: str) -> bool:
+    return (MODULES / f"{name}.so").exists()
+
+
+def install(comps: tuple[Path, ...], force: bool = False) -> list[str]:
+    """halcompile --install the components that are missing (all with ``force``); needs root
+    (or a writable modules folder). Returns the names installed."""
+    todo = [c for c in comps if force or not installed(c.stem)]
+    if not todo:
+        return []
+    tool = shutil.which("halcompile")
+    if tool is None:
+        raise DriverError("halcompile not found", hint=INSTALL_HINT)
+    if not os.access(MODULES, os.W_OK):
+        raise DriverError(f"{', '.join(c.stem for c in todo)} not installed in {MODULES}, which "
+                          "only root may write",
+                          hint=f"run once: sudo halcompile --install {' '.join(str(c) for c in todo)}")
+    for c in todo:
+        p = subprocess.run([tool, "--install", str(c)], capture_output=True, text=True,
+                           cwd=c.parent, timeout=300)
+        if p.returncode != 0:
+            raise DriverError(f"halcompile {c.name} failed: {' '.join(p.stderr.split())[:300]}",
+                              hint="check that linuxcnc-uspace-dev is installed")
+    return [c.stem for c in todo]
+
+
+def _user(name: str | None) -> str | None:
+    """The user halrun runs as: None when not root (the caller), else ``name`` or nobody."""
+    if os.geteuid() != 0:
+        return None
+    return name or os.environ.get("SUDO_USER") or "nobody"
+
+
+def start(machine: Machine, out_dir: str | Path, substeps: int = MIN_SUBSTEPS,
+          realism: bool = True, user: str | None = None, hal: Hal | None = None) -> dict:
+    """Write the rig, install its components if needed, run it with halrun and wait until the
+    servo thread runs; the JSON document ``--start`` prints."""
+    if shutil.which("halrun") is None:
+        raise DriverError("halrun not found: LinuxCNC is not installed", hint=INSTALL_HINT)
+    hal = hal or Hal()
+    if hal.alive():
+        raise DriverError("a HAL session is already running on this computer",
+                          hint="stop it first (machdr-sim hal-rig --dir DIR --stop, or halrun -U)")
+    files = write(machine, out_dir, substeps, realism)
+    install(files.comps)
+    d = files.hal.parent.resolve()
+    who = _user(user)
+    argv = ["halrun", "-f", str(files.hal.resolve())]
+    env = {**os.environ, "HOME": str(d)}
+    if who:                                  # halrun refuses root
+        pw = pwd.getpwnam(who)
+        os.chown(d, pw.pw_uid, pw.pw_gid)
+        argv = ["runuser", "-u", who, "--", "env", f"HOME={d}", *argv]
+    log = open(d / "halrun.log", "wb")
+    proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                            cwd=d, env=env, start_new_session=True)
+    (d / "halrun.pid").write_text(str(proc.pid))
+    try:
+        _wait_running(machine, hal, proc, d)
+    except BaseException:
+        stop(d, hal)
+        raise
+    return {"hal": str(files.hal.resolve()), "servo_hz": float(machine.machine.sample_rate_hz),
+            "plant_hz": float(machine.machine.sample_rate_hz) * substeps,
+            "axes": list(machine.axes), "pid": proc.pid, "user": who or pwd.getpwuid(os.geteuid()).pw_name}
+
+
+def _wait_running(machine: Machine, hal: Hal, proc: subprocess.Popen, d: Path) -> None:
+    """Until every plant has run (the thread is started) and the components are this version."""
+    first = f"plant-{next(iter(machine.axes)).lower()}"
+    deadline = time.monotonic() + START_TIMEOUT_S
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise DriverError(f"halrun ended (exit {proc.returncode}): "
+                              + " ".join((d / "halrun.log").read_text(errors="replace").split())[-400:],
+                              hint=f"see {d / 'halrun.log'}")
+        try:
+            v = hal.get([f"{first}.periods", f"{first}.build", f"gate-{first[6:]}.build"])
+        except DriverError:
+            time.sleep(0.2)
+            continue
+        if v[f"{first}.build"] != PLANT_BUILD or v[f"gate-{first[6:]}.build"] != GATE_BUILD:
+            raise DriverError("the installed machdr_plant/machdr_gate are another version",
+                              hint=f"reinstall: sudo halcompile --install {d}/machdr_plant.comp "
+                              f"{d}/machdr_gate.comp")
+        if v[f"{first}.periods"] > 0:
+            return
+        time.sleep(0.1)
+    raise DriverError(f"the rig's servo thread did not start in {START_TIMEOUT_S:g} s",
+                      hint=f"see {d / 'halrun.log'}")
+
+
+def stop(out_dir: str | Path, hal: Hal | None = None, user: str | None = None) -> bool:
+    """End the rig started in ``out_dir``: unload HAL (halrun -U) and end halrun; True if one ran."""
+    d = Path(out_dir).resolve()
+    pid_file = d / "halrun.pid"
+    if not pid_file.exists():
+        return False
+    who = _user(user)
+    argv = ["halrun", "-U"]
+    if who:
+        argv = ["runuser", "-u", who, "--", "env", f"HOME={d}", *argv]
+    subprocess.run(argv, capture_output=True, timeout=60, cwd=d)
+    pid = int(pid_file.read_text())
+    try:
+        os.killpg(pid, signal.SIGTERM)
+    except ProcessLookupError:
+        pass
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        try:
+            os.killpg(pid, 0)
+        except ProcessLookupError:
+            break
+        try:
+            os.waitpid(pid, os.WNOHANG)
+        except ChildProcessError:
+            pass
+        time.sleep(0.1)
+    pid_file.unlink(missing_ok=True)
+    return True
+
+
+def source_hash() -> str:
+    """sha256 of the two component sources (changes when either does)."""
+    return hashlib.sha256((PLANT_COMP + GATE_COMP).encode()).hexdigest()
