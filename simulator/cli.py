@@ -386,7 +386,7 @@ def hal_rig(directory: Annotated[Path, typer.Option("--dir", help="Folder for ri
     if start and stop:
         raise UsageError("give --start or --stop, not both")
     if stop:
-        emit_json({"stopped": halrig.stop(directory, user=user), "dir": str(directory.resolve())})
+        emit_json({"stopped": halrig.stop(directory), "dir": str(directory.resolve())})
         return
     m = machines.load(machine)
     if start:

@@ -16,6 +16,7 @@ period, as on a drive whose current loop runs faster than its position loop.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
@@ -24,6 +25,7 @@ import pwd
 import shutil
 import signal
 import subprocess
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -369,6 +371,22 @@ def _user(name: str | None) -> str | None:
     return name or os.environ.get("SUDO_USER") or "nobody"
 
 
+def _runtime(who: str | None) -> Path:
+    """halrun's HOME (rtapi_app's socket lives there) and the copy of rig.hal it reads: a folder
+    of the rig's user, since the rig's own folder may be one only root can enter."""
+    name = who or pwd.getpwuid(os.geteuid()).pw_name
+    d = Path(tempfile.gettempdir()) / f"machdr-hal-{name}"
+    d.mkdir(mode=0o700, exist_ok=True)
+    if who:
+        pw = pwd.getpwnam(who)
+        os.chown(d, pw.pw_uid, pw.pw_gid)
+    return d
+
+
+def _as(who: str | None, home: Path, argv: list[str]) -> list[str]:
+    return ["runuser", "-u", who, "--", "env", f"HOME={home}", *argv] if who else argv
+
+
 def start(machine: Machine, out_dir: str | Path, substeps: int = MIN_SUBSTEPS,
           realism: bool = True, user: str | None = None, hal: Hal | None = None) -> dict:
     """Write the rig, install its components if needed, run it with halrun and wait until the
@@ -382,21 +400,21 @@ def start(machine: Machine, out_dir: str | Path, substeps: int = MIN_SUBSTEPS,
     files = write(machine, out_dir, substeps, realism)
     install(files.comps)
     d = files.hal.parent.resolve()
-    who = _user(user)
-    argv = ["halrun", "-f", str(files.hal.resolve())]
-    env = {**os.environ, "HOME": str(d)}
-    if who:                                  # halrun refuses root
+    who = _user(user)                         # halrun refuses root
+    home = _runtime(who)
+    shutil.copyfile(files.hal, home / "rig.hal")
+    if who:
         pw = pwd.getpwnam(who)
-        os.chown(d, pw.pw_uid, pw.pw_gid)
-        argv = ["runuser", "-u", who, "--", "env", f"HOME={d}", *argv]
+        os.chown(home / "rig.hal", pw.pw_uid, pw.pw_gid)
     log = open(d / "halrun.log", "wb")
-    proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                            cwd=d, env=env, start_new_session=True)
-    (d / "halrun.pid").write_text(str(proc.pid))
+    proc = subprocess.Popen(_as(who, home, ["halrun", "-f", str(home / "rig.hal")]),
+                            stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                            cwd=home, env={**os.environ, "HOME": str(home)}, start_new_session=True)
+    (d / "halrun.pid").write_text(json.dumps({"pid": proc.pid, "user": who, "home": str(home)}))
     try:
         _wait_running(machine, hal, proc, d)
     except BaseException:
-        stop(d, hal)
+        stop(d)
         raise
     return {"hal": str(files.hal.resolve()), "servo_hz": float(machine.machine.sample_rate_hz),
             "plant_hz": float(machine.machine.sample_rate_hz) * substeps,
@@ -406,6 +424,7 @@ def start(machine: Machine, out_dir: str | Path, substeps: int = MIN_SUBSTEPS,
 def _wait_running(machine: Machine, hal: Hal, proc: subprocess.Popen, d: Path) -> None:
     """Until every plant has run (the thread is started) and the components are this version."""
     first = f"plant-{next(iter(machine.axes)).lower()}"
+    gate = f"gate-{first[6:]}"
     deadline = time.monotonic() + START_TIMEOUT_S
     while time.monotonic() < deadline:
         if proc.poll() is not None:
@@ -413,11 +432,11 @@ def _wait_running(machine: Machine, hal: Hal, proc: subprocess.Popen, d: Path) -
                               + " ".join((d / "halrun.log").read_text(errors="replace").split())[-400:],
                               hint=f"see {d / 'halrun.log'}")
         try:
-            v = hal.get([f"{first}.periods", f"{first}.build", f"gate-{first[6:]}.build"])
+            v = hal.get([f"{first}.periods", f"{first}.build", f"{gate}.build"])
         except DriverError:
             time.sleep(0.2)
             continue
-        if v[f"{first}.build"] != PLANT_BUILD or v[f"gate-{first[6:]}.build"] != GATE_BUILD:
+        if v[f"{first}.build"] != PLANT_BUILD or v[f"{gate}.build"] != GATE_BUILD:
             raise DriverError("the installed machdr_plant/machdr_gate are another version",
                               hint=f"reinstall: sudo halcompile --install {d}/machdr_plant.comp "
                               f"{d}/machdr_gate.comp")
@@ -428,35 +447,57 @@ def _wait_running(machine: Machine, hal: Hal, proc: subprocess.Popen, d: Path) -
                       hint=f"see {d / 'halrun.log'}")
 
 
-def stop(out_dir: str | Path, hal: Hal | None = None, user: str | None = None) -> bool:
-    """End the rig started in ``out_dir``: unload HAL (halrun -U) and end halrun; True if one ran."""
+def stop(out_dir: str | Path) -> bool:
+    """End the rig started in ``out_dir``; True if one ran.
+
+    The HAL file ends in ``loadusr -w sleep infinity``: ending that sleep lets halrun finish the
+    file and unload HAL itself (threads stopped, components unloaded, rtapi_app ended). Only if
+    that does not happen in time is the session's process group ended.
+    """
     d = Path(out_dir).resolve()
     pid_file = d / "halrun.pid"
     if not pid_file.exists():
         return False
-    who = _user(user)
-    argv = ["halrun", "-U"]
-    if who:
-        argv = ["runuser", "-u", who, "--", "env", f"HOME={d}", *argv]
-    subprocess.run(argv, capture_output=True, timeout=60, cwd=d)
-    pid = int(pid_file.read_text())
-    try:
-        os.killpg(pid, signal.SIGTERM)
-    except ProcessLookupError:
-        pass
-    deadline = time.monotonic() + 10
-    while time.monotonic() < deadline:
-        try:
-            os.killpg(pid, 0)
-        except ProcessLookupError:
-            break
-        try:
-            os.waitpid(pid, os.WNOHANG)
-        except ChildProcessError:
-            pass
-        time.sleep(0.1)
+    pid = int(json.loads(pid_file.read_text())["pid"])
+    for p in _session(pid):
+        if p["cmd"][:2] == ["sleep", "infinity"]:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(p["pid"], signal.SIGTERM)
+    if not _gone(pid, 30.0):
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(pid, signal.SIGTERM)
+        _gone(pid, 10.0)
     pid_file.unlink(missing_ok=True)
     return True
+
+
+def _session(sid: int) -> list[dict]:
+    """Processes of session ``sid`` (from /proc): pid and command line."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            fields = stat[stat.rindex(")") + 2:].split()
+            if int(fields[3]) == sid:
+                cmd = (entry / "cmdline").read_bytes().split(b"\0")
+                out.append({"pid": int(entry.name), "cmd": [c.decode() for c in cmd if c]})
+        except (OSError, ValueError, IndexError):
+            continue
+    return out
+
+
+def _gone(pid: int, timeout_s: float) -> bool:
+    """Wait until no process of the session is left (reaping our own child)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with contextlib.suppress(ChildProcessError):
+            os.waitpid(pid, os.WNOHANG)
+        if not _session(pid):
+            return True
+        time.sleep(0.1)
+    return False
 
 
 def source_hash() -> str:
