@@ -40,6 +40,7 @@ log = logging.getLogger("machdr.agent.linuxcnc")
 INSTALL_HINT = "apt-get install -y linuxcnc-uspace linuxcnc-uspace-dev"
 DEFAULT_RANGE = (0.01, 100.0)   # allowed gains x machine-file gains without [bounds] (as the sim)
 MAX_BIQUADS = 4
+TRIP = "following error limit exceeded"   # the reason of a gate trip (the simulated drive's words)
 REST_S = 0.2                    # hold after an excitation before the axis counts as at rest
 
 # streamer channel: speed rad/s, position offset m|rad, loop open, recording, sample number
@@ -455,10 +456,13 @@ class LinuxCNCDriver:
                         int(REST_S * self.sample_rate_hz))
         self._status[key] = "exciting"
         self._stop[key].clear()
+        tripped = False
         try:
-            return self._run(key, ax, names, loop, cmd, lines, start, check, block)
-        finally:
-            self._status[key] = "fault" if self.hal.get([f"{g}.tripped"])[f"{g}.tripped"] else "idle"
+            rec = self._run(key, ax, names, loop, cmd, lines, start, check, block)
+            tripped = rec.reason.startswith(TRIP)
+            return rec
+        finally:   # a trip shows as "fault" until the next excitation (the gate is released)
+            self._status[key] = "fault" if tripped else "idle"
 
     def _run(self, key, ax, names, loop, cmd, lines, start, check, block) -> Recording:
         n = cmd.size
@@ -556,8 +560,7 @@ class LinuxCNCDriver:
         g = names.gate
         v = self.hal.get([f"{g}.tripped", f"{g}.ferror"])
         if v[f"{g}.tripped"]:
-            return (f"following error limit exceeded ({g} tripped at {v[f'{g}.ferror']:.6g}) "
-                    f"at sample {done}")
+            return f"{TRIP} ({g}.ferror {v[f'{g}.ferror']:.6g}) at sample {done}"
         return f"{g}.abort set outside the driver at sample {done}"
 
     def _abort(self, names: AxisNames) -> None:
