@@ -54,7 +54,7 @@ SAMPLE_SCALE = (1.0, 1e9, 1e9, 1e6, 1e6, 1e6, 1e6)
 POS_OFF = ("Igain", "Dgain", "FF0", "FF2", "bias", "deadband")   # pid terms the model has not
 VEL_OFF = ("Dgain", "FF0", "FF1", "FF2", "bias", "deadband")
 
-GATE_BUILD = 1   # machdr_gate's ``build`` parameter: the driver refuses another version
+GATE_BUILD = 2   # machdr_gate's ``build`` parameter: the driver refuses another version
 
 GATE_COMP = r'''component machdr_gate "Machine Dr.: a streamed excitation into one axis's cascade; rest on abort";
 description """Between the streamer and an axis's pid components (Machine Dr., docs/linuxcnc.md).
@@ -89,8 +89,9 @@ param rw u32 filter_type_#[4] "design of biquad i: 0 none, 1 notch, 2 lowpass";
 param rw float filter_freq_#[4] "notch centre or lowpass natural frequency, Hz";
 param rw float filter_width_#[4] "notch -3 dB width (Hz) or lowpass damping";
 param rw float filter_depth_#[4] "notch depth, dB";
-param r u32 build = 1 "version of this component";
+param r u32 build = 2 "version of this component";
 variable double v0 = 0;
+variable int ticks = 0;
 variable int k = 0;
 variable int nramp = 0;
 function _ "pass the stream or rest the axis";
@@ -107,6 +108,10 @@ FUNCTION(_) {
         resting = 0;
         tripped = 0;
         ferror_now = pos_cmd - feedback;
+        if (ticks < 2) {          /* the feedback is valid from the second period on */
+            ticks++;
+            return;
+        }
         if (ferror > 0.0 && fabs(ferror_now) > ferror) {
             tripped = 1;
             abort = 1;

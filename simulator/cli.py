@@ -379,7 +379,10 @@ def hal_rig(directory: Annotated[Path, typer.Option("--dir", help="Folder for ri
                                                   help="Friction, quantisation and noise.")] = True,
             user: Annotated[Optional[str], typer.Option("--user", help="Run halrun as this user "
                                                         "when root (default $SUDO_USER, else "
-                                                        "nobody).")] = None) -> None:
+                                                        "nobody).")] = None,
+            velocity_drive: Annotated[Optional[list[str]], typer.Option(
+                "--velocity-drive", help="An axis whose velocity loop is the drive's "
+                "(velocity-mode amplifier; repeatable).")] = None) -> None:
     """A LinuxCNC HAL session of the machine file's axes (docs/linuxcnc.md)."""
     from machdr.simulator import halrig
 
@@ -390,9 +393,10 @@ def hal_rig(directory: Annotated[Path, typer.Option("--dir", help="Folder for ri
         return
     m = machines.load(machine)
     if start:
-        emit_json(halrig.start(m, directory, substeps, realism, user=user))
+        emit_json(halrig.start(m, directory, substeps, realism, user=user,
+                               velocity_drives=tuple(velocity_drive or ())))
         return
-    files = halrig.write(m, directory, substeps, realism)
+    files = halrig.write(m, directory, substeps, realism, tuple(velocity_drive or ()))
     emit_json({"hal": str(files.hal.resolve()), "servo_hz": float(m.machine.sample_rate_hz),
                "axes": list(m.axes), "components": [str(c) for c in files.comps]})
 

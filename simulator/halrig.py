@@ -35,7 +35,7 @@ import scipy.linalg
 
 from machdr.agent.linuxcnc import (GATE_BUILD, GATE_COMP, INSTALL_HINT, SAMPLE_CFG, SAMPLE_SCALE,
                                    STREAM_CFG, AxisNames, Hal, hal_settings)
-from machdr.agent.config import LinuxcncSection
+from machdr.agent.config import LinuxcncAxis, LinuxcncSection
 from machdr.shared.errors import ConfigError, DriverError
 from machdr.shared.machine import Axis, Machine
 
@@ -320,13 +320,21 @@ class RigFiles:
     comps: tuple[Path, ...]
 
 
+def section_of(machine: Machine, velocity_drives: list[str] | tuple[str, ...] = ()) -> LinuxcncSection:
+    """The driver's [linuxcnc] section matching a rig whose ``velocity_drives`` axes close their
+    velocity loop in the (simulated) drive."""
+    for a in velocity_drives:
+        machine.axis(a)
+    return LinuxcncSection(axes={a.upper(): LinuxcncAxis(velocity_loop="drive") for a in velocity_drives})
+
+
 def write(machine: Machine, out_dir: str | Path, substeps: int = MIN_SUBSTEPS,
-          realism: bool = True) -> RigFiles:
+          realism: bool = True, velocity_drives: tuple[str, ...] = ()) -> RigFiles:
     """Write rig.hal and the two component sources into ``out_dir``."""
     d = Path(out_dir)
     d.mkdir(parents=True, exist_ok=True)
     hal = d / "rig.hal"
-    hal.write_text(hal_text(machine, substeps, realism))
+    hal.write_text(hal_text(machine, substeps, realism, section_of(machine, velocity_drives)))
     comps = []
     for name, text in (("machdr_plant", PLANT_COMP), ("machdr_gate", GATE_COMP)):
         path = d / f"{name}.comp"
@@ -334,18 +342,27 @@ def write(machine: Machine, out_dir: str | Path, substeps: int = MIN_SUBSTEPS,
         comps.append(path)
     (d / "rig.json").write_text(json.dumps({"machine": machine.id,
                                             "servo_hz": float(machine.machine.sample_rate_hz),
-                                            "substeps": substeps, "axes": list(machine.axes)}))
+                                            "substeps": substeps, "axes": list(machine.axes),
+                                            "velocity_drives": [a.upper() for a in velocity_drives]}))
     return RigFiles(hal=hal, comps=tuple(comps))
 
 
-def installed(name: str) -> bool:
-    return (MODULES / f"{name}.so").exists()
+def _stamp(name: str) -> Path:
+    return MODULES / f".{name}.sha256"
+
+
+def installed(comp: Path) -> bool:
+    """The component is installed from this very source (a stamp beside the module says so)."""
+    digest = hashlib.sha256(comp.read_bytes()).hexdigest()
+    so, stamp = MODULES / f"{comp.stem}.so", _stamp(comp.stem)
+    return so.exists() and (not stamp.exists() or stamp.read_text().strip() == digest)
 
 
 def install(comps: tuple[Path, ...], force: bool = False) -> list[str]:
-    """halcompile --install the components that are missing (all with ``force``); needs root
-    (or a writable modules folder). Returns the names installed."""
-    todo = [c for c in comps if force or not installed(c.stem)]
+    """halcompile --install the components that are missing or from another source (all with
+    ``force``); needs root (or a writable modules folder). Returns the names installed. A module
+    installed by hand (no stamp) is taken as it is; its ``build`` parameter is checked at start."""
+    todo = [c for c in comps if force or not installed(c)]
     if not todo:
         return []
     tool = shutil.which("halcompile")
@@ -361,6 +378,7 @@ def install(comps: tuple[Path, ...], force: bool = False) -> list[str]:
         if p.returncode != 0:
             raise DriverError(f"halcompile {c.name} failed: {' '.join(p.stderr.split())[:300]}",
                               hint="check that linuxcnc-uspace-dev is installed")
+        _stamp(c.stem).write_text(hashlib.sha256(c.read_bytes()).hexdigest() + "\n")
     return [c.stem for c in todo]
 
 
@@ -388,7 +406,8 @@ def _as(who: str | None, home: Path, argv: list[str]) -> list[str]:
 
 
 def start(machine: Machine, out_dir: str | Path, substeps: int = MIN_SUBSTEPS,
-          realism: bool = True, user: str | None = None, hal: Hal | None = None) -> dict:
+          realism: bool = True, user: str | None = None, hal: Hal | None = None,
+          velocity_drives: tuple[str, ...] = ()) -> dict:
     """Write the rig, install its components if needed, run it with halrun and wait until the
     servo thread runs; the JSON document ``--start`` prints."""
     if shutil.which("halrun") is None:
@@ -397,7 +416,7 @@ def start(machine: Machine, out_dir: str | Path, substeps: int = MIN_SUBSTEPS,
     if hal.alive():
         raise DriverError("a HAL session is already running on this computer",
                           hint="stop it first (machdr-sim hal-rig --dir DIR --stop, or halrun -U)")
-    files = write(machine, out_dir, substeps, realism)
+    files = write(machine, out_dir, substeps, realism, velocity_drives)
     install(files.comps)
     d = files.hal.parent.resolve()
     who = _user(user)                         # halrun refuses root
@@ -418,7 +437,8 @@ def start(machine: Machine, out_dir: str | Path, substeps: int = MIN_SUBSTEPS,
         raise
     return {"hal": str(files.hal.resolve()), "servo_hz": float(machine.machine.sample_rate_hz),
             "plant_hz": float(machine.machine.sample_rate_hz) * substeps,
-            "axes": list(machine.axes), "pid": proc.pid, "user": who or pwd.getpwuid(os.geteuid()).pw_name}
+            "axes": list(machine.axes), "velocity_drives": [a.upper() for a in velocity_drives],
+            "pid": proc.pid, "user": who or pwd.getpwuid(os.geteuid()).pw_name}
 
 
 def _wait_running(machine: Machine, hal: Hal, proc: subprocess.Popen, d: Path) -> None:
