@@ -40,6 +40,7 @@ log = logging.getLogger("machdr.agent.linuxcnc")
 INSTALL_HINT = "apt-get install -y linuxcnc-uspace linuxcnc-uspace-dev"
 DEFAULT_RANGE = (0.01, 100.0)   # allowed gains x machine-file gains without [bounds] (as the sim)
 MAX_BIQUADS = 4
+STATE_CACHE_S = 0.05            # read_state of every axis shares one halcmd call this long
 TRIP = "following error limit exceeded"   # the reason of a gate trip (the simulated drive's words)
 REST_S = 0.2                    # hold after an excitation before the axis counts as at rest
 
@@ -362,6 +363,7 @@ class LinuxCNCDriver:
         self._names = {a: AxisNames.of(machine, a, self.section) for a in machine.axes}
         self._status = {a: "idle" for a in machine.axes}
         self._stop = {a: threading.Event() for a in machine.axes}
+        self._cache: tuple[float, dict[str, float]] = (-math.inf, {})
         self._closed = False
         self._check_session()
 
@@ -419,20 +421,33 @@ class LinuxCNCDriver:
                 raise GainError(f"axis {key}: the velocity loop is the drive's (Kvp {kvp:g}, Kvi "
                                 f"{kvi:g}); Machine Dr. cannot change it",
                                 hint="keep kvp and kvi; tune the position loop and feedforward")
+        self._cache = (-math.inf, {})
         self.hal.set(hal_settings(names, ax, checked, self._ts_s))
 
     def read_state(self, axis: str) -> AxisState:
         """Position, following error, motor speed and current from the signals the sampler
-        records (its input pins), and the gate's trip."""
-        key, _, names = self._ax(axis)
+        records (its input pins), the gate's trip and the settings. Every axis is read in one
+        halcmd call and kept for STATE_CACHE_S, so a monitor reading each axis in turn costs one
+        subprocess, not one per axis."""
+        key, ax, names = self._ax(axis)
+        now = time.monotonic()
+        if now - self._cache[0] > STATE_CACHE_S:
+            want = [n for a in self._names for n in self._state_names(self._names[a])]
+            self._cache = (now, self.hal.get(want))
+        v = self._cache[1]
         sm = f"sampler.{names.sampler}"
-        pins = [f"{sm}.pin.{i}" for i in range(1, len(SAMPLE_FIELDS))]
-        v = self.hal.get([*pins, f"{names.gate}.tripped"])
-        sig = {f: v[p] / s for f, p, s in zip(SAMPLE_FIELDS[1:], pins, SAMPLE_SCALE[1:])}
+        sig = {f: v[f"{sm}.pin.{i}"] / s for i, (f, s) in enumerate(zip(SAMPLE_FIELDS, SAMPLE_SCALE)) if i}
         status = "fault" if v[f"{names.gate}.tripped"] else self._status[key]
+        gains = settings_of(names, ax, v, self._ts_s, self._drive_gains(key, ax))
         return AxisState(axis=key, position=sig["pos_fb"], following_error=sig["pos_cmd"] - sig["pos_fb"],
-                         speed_rad_s=sig["speed_fb"], current_a=sig["current"],
-                         gains=self.read_gains(key), state=status)
+                         speed_rad_s=sig["speed_fb"], current_a=sig["current"], gains=gains,
+                         state=status)
+
+    @staticmethod
+    def _state_names(names: AxisNames) -> list[str]:
+        sm = f"sampler.{names.sampler}"
+        return [*(f"{sm}.pin.{i}" for i in range(1, len(SAMPLE_FIELDS))), f"{names.gate}.tripped",
+                *read_names(names)]
 
     # --- motion -----------------------------------------------------------------------------------
 
@@ -460,6 +475,7 @@ class LinuxCNCDriver:
         lines = _stream(loop, cmd, start - v[f"{g}.base"], ax.r_m_rad, self._ts_s,
                         int(REST_S * self.sample_rate_hz))
         self._status[key] = "exciting"
+        self._cache = (-math.inf, {})
         self._stop[key].clear()
         tripped = False
         try:
@@ -468,6 +484,7 @@ class LinuxCNCDriver:
             return rec
         finally:   # a trip shows as "fault" until the next excitation (the gate is released)
             self._status[key] = "fault" if tripped else "idle"
+            self._cache = (-math.inf, {})
 
     def _run(self, key, ax, names, loop, cmd, lines, start, check, block) -> Recording:
         n = cmd.size

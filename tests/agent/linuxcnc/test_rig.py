@@ -91,3 +91,33 @@ def test_hal_rig_without_start_writes_the_files(tmp_path):
     assert (tmp_path / "rig.hal").is_file() and (tmp_path / "machdr_plant.comp").is_file()
     assert (tmp_path / "machdr_gate.comp").is_file() and doc["servo_hz"] == 10_000.0
     assert math.isclose(doc["servo_hz"], MCU.machine.sample_rate_hz)
+
+
+def test_without_linuxcnc_the_driver_says_how_to_install_it(tmp_path):
+    from machdr.agent.config import LinuxcncSection
+    from machdr.agent.linuxcnc import LinuxCNCDriver
+    from machdr.shared.errors import DriverError
+    with pytest.raises(DriverError) as exc:
+        LinuxCNCDriver(MCU, LinuxcncSection(bin_dir=str(tmp_path)))
+    assert "apt-get install -y linuxcnc-uspace" in exc.value.oneline()
+
+
+def test_the_linuxcnc_section_is_strict():
+    from machdr.agent import config
+    from machdr.shared.errors import ConfigError
+    with pytest.raises(ConfigError, match="halcmd_path"):
+        config.parse({"linuxcnc": {"halcmd_path": "/usr/bin"}})
+    with pytest.raises(ConfigError, match="velocity_loop"):
+        config.parse({"linuxcnc": {"axes": {"X": {"velocity_loop": "amp"}}}})
+
+
+@needs_linuxcnc
+def test_without_a_session_the_driver_says_how_to_start_one(tmp_path):
+    from machdr.agent.config import LinuxcncSection
+    from machdr.agent.linuxcnc import Hal, LinuxCNCDriver
+    from machdr.shared.errors import DriverError
+    if Hal().alive():
+        pytest.skip("a HAL session is running on this computer")
+    with pytest.raises(DriverError, match="no HAL session") as exc:
+        LinuxCNCDriver(MCU, LinuxcncSection())
+    assert "hal-rig" in exc.value.oneline()
