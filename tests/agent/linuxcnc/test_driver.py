@@ -146,3 +146,24 @@ def test_a_disabled_axis_is_not_excited(x):
             x.excite("X", "position", np.zeros(100))
     finally:
         halcmd("setp", "gate-x.enabled", "1")
+
+
+def test_a_notch_in_hal_filters_as_the_simulated_controls(x):
+    """LinuxCNC's biquad with the driver's coefficients is the simulated control's filter: a
+    -30 dB notch at the excitation's 300 Hz cuts the current about 30-fold in both, to within 5 %
+    of each other."""
+    from machdr.simulator.tnc640 import SimulatedTNC640
+    g = MCU.axes["X"].gains.update(filters=[{"type": "notch", "freq_hz": 300.0, "bandwidth_hz": 150.0,
+                                             "depth_db": -30.0}])
+    t = np.arange(6000) / 1e4
+    cmd = 3.0 * np.sin(2 * np.pi * 300 * t) * np.minimum(t / 0.05, 1)
+    x.write_gains("X", g)
+    rec = x.excite("X", "velocity", cmd)
+    sim = SimulatedTNC640(MCU, realism=True, seed=1)
+    sim.write_gains("X", g)
+    with_notch = sim.excite("X", "velocity", cmd)
+    plain = SimulatedTNC640(MCU, realism=True, seed=1).excite("X", "velocity", cmd)
+    rms = lambda a: float(np.sqrt(np.mean(a ** 2)))  # noqa: E731
+    assert rms(with_notch.current_a) < 0.05 * rms(plain.current_a)
+    assert rms(rec.current_a) == pytest.approx(rms(with_notch.current_a), rel=0.05)
+    assert rms(rec.current_a - with_notch.current_a) < 0.01 * rms(plain.current_a)
