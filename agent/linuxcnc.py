@@ -24,6 +24,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterable, Iterator
 
 import numpy as np
 
@@ -473,7 +474,7 @@ class LinuxCNCDriver:
                               hint=f"stop the axis (driver.stop) or setp {g}.abort 0 when at rest")
         start = v[f"{g}.pos-cmd"]
         lines = _stream(loop, cmd, start - v[f"{g}.base"], ax.r_m_rad, self._ts_s,
-                        int(REST_S * self.sample_rate_hz))
+                        int(REST_S * self.sample_rate_hz))   # (count, text chunks)
         self._status[key] = "exciting"
         self._cache = (-math.inf, {})
         self._stop[key].clear()
@@ -494,15 +495,15 @@ class LinuxCNCDriver:
         feeder = subprocess.Popen([self.hal.tool("halstreamer"), "-c", str(names.streamer)],
                                   stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
                                   stderr=subprocess.DEVNULL)
-        writer = threading.Thread(target=_feed, args=(feeder, lines), daemon=True)
+        count, chunks = lines
+        writer = threading.Thread(target=_feed, args=(feeder, chunks), daemon=True)
         writer.start()
         reader = subprocess.Popen([self.hal.tool("halsampler"), "-c", str(names.sampler), "-n", str(n)],
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         rows: list[np.ndarray] = []
         reason = ""
         try:
-            self._prefill(st, min(len(lines), int(self.section.prefill_s * self.sample_rate_hz)),
-                          feeder)
+            self._prefill(st, min(count, int(self.section.prefill_s * self.sample_rate_hz)), feeder)
             self.hal.set({f"{st}.enable": 1})
             done = 0
             while done < n and not reason:
@@ -654,31 +655,40 @@ class LinuxCNCDriver:
         self.close()
 
 
-def _stream(loop: str, cmd: np.ndarray, offset0: float, r: float, ts_s: float, rest: int) -> list[str]:
-    """Streamer lines (speed, position offset, open, rec, index) of an excitation and its rest.
+def _stream(loop: str, cmd: np.ndarray, offset0: float, r: float, ts_s: float, rest: int,
+            chunk: int = 2000) -> tuple[int, Iterator[str]]:
+    """Streamer lines (speed, position offset, open, rec, index) of an excitation and its rest:
+    their count and the text in chunks (made as halstreamer takes them, so a long chirp is never
+    held as text).
 
     Velocity loop: the position command is the integrated speed command R·Ts·Σ ω (what the axis
     would follow), so the loop closes on it without a jump; position loop: the offset itself.
     """
     n = cmd.size
-    idx = np.arange(n)
     if loop == "velocity":
         pos = offset0 + r * ts_s * np.concatenate([[0.0], np.cumsum(cmd)[:-1]])
-        speed, open_ = cmd, np.ones(n, int)
+        speed, open_ = cmd, 1
         end = float(pos[-1] + r * ts_s * cmd[-1])
     else:
-        pos, speed, open_ = offset0 + cmd, np.zeros(n), np.zeros(n, int)
+        pos, speed, open_ = offset0 + cmd, np.zeros(n), 0
         end = float(pos[-1])
-    body = [f"{s!r} {p!r} {o} 1 {i}\n" for s, p, o, i in zip(speed.tolist(), pos.tolist(),
-                                                             open_.tolist(), idx.tolist())]
-    return body + [f"0 {end!r} 0 0 {n}\n"] * max(rest, 1)
+    rest = max(rest, 1)
+
+    def chunks() -> Iterator[str]:
+        for a in range(0, n, chunk):
+            b = min(a + chunk, n)
+            yield "".join(f"{s!r} {p!r} {open_} 1 {i}\n" for s, p, i in
+                          zip(speed[a:b].tolist(), pos[a:b].tolist(), range(a, b)))
+        yield f"0 {end!r} 0 0 {n}\n" * rest
+
+    return n + rest, chunks()
 
 
-def _feed(p: subprocess.Popen, lines: list[str]) -> None:
-    """Write the lines to halstreamer's stdin (blocks while its FIFO is full), then close it."""
+def _feed(p: subprocess.Popen, chunks: Iterable[str]) -> None:
+    """Write the text to halstreamer's stdin (blocks while its FIFO is full), then close it."""
     try:
-        for a in range(0, len(lines), 2000):
-            p.stdin.write("".join(lines[a:a + 2000]).encode())
+        for text in chunks:
+            p.stdin.write(text.encode())
         p.stdin.close()
     except (BrokenPipeError, ValueError, OSError):
         pass

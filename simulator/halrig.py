@@ -519,7 +519,3 @@ def _gone(pid: int, timeout_s: float) -> bool:
         time.sleep(0.1)
     return False
 
-
-def source_hash() -> str:
-    """sha256 of the two component sources (changes when either does)."""
-    return hashlib.sha256((PLANT_COMP + GATE_COMP).encode()).hexdigest()
