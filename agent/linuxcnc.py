@@ -19,6 +19,9 @@ from __future__ import annotations
 
 import logging
 import math
+import os
+import select
+import shutil
 import subprocess
 import threading
 import time
@@ -154,6 +157,14 @@ class Hal:
 
     def tool(self, name: str) -> str:
         return str(self.bin / name)
+
+    def sampler(self, channel: int, count: int) -> subprocess.Popen:
+        """halsampler for ``count`` samples, its output line-buffered (stdbuf) so that the
+        samples before a trip are not left in its stdio buffer."""
+        argv = [self.tool("halsampler"), "-c", str(channel), "-n", str(count)]
+        stdbuf = shutil.which("stdbuf")
+        return subprocess.Popen(([stdbuf, "-oL"] if stdbuf else []) + argv, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE)
 
     def cmd(self, lines: list[str]) -> list[str]:
         """Run halcmd commands (one process); their output lines. DriverError on any error."""
@@ -498,8 +509,7 @@ class LinuxCNCDriver:
         count, chunks = lines
         writer = threading.Thread(target=_feed, args=(feeder, chunks), daemon=True)
         writer.start()
-        reader = subprocess.Popen([self.hal.tool("halsampler"), "-c", str(names.sampler), "-n", str(n)],
-                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        reader = _Lines(self.hal.sampler(names.sampler, n))
         rows: list[np.ndarray] = []
         reason = ""
         try:
@@ -526,7 +536,7 @@ class LinuxCNCDriver:
             self._abort(names)
             raise
         finally:
-            _end(reader)
+            _end(reader.proc)
             self._finish(names, feeder, writer)
         data = np.concatenate(rows) if rows else np.zeros((0, len(SAMPLE_FIELDS)))
         return _recording(key, loop, self.sample_rate_hz, data, start, cmd[:data.shape[0]],
@@ -542,42 +552,37 @@ class LinuxCNCDriver:
         raise DriverError(f"{st} did not fill in {self.section.timeout_s:g} s",
                           hint="is halstreamer allowed to attach to the HAL session?")
 
-    def _read(self, reader: subprocess.Popen, count: int, names: AxisNames) -> np.ndarray | None:
-        """``count`` samples from halsampler, unscaled to SI; None when the gate stopped the
-        recording (a trip) before they came."""
-        out = np.empty((count, len(SAMPLE_FIELDS)))
-        scale = np.asarray(SAMPLE_SCALE)
-        for i in range(count):
-            line = self._line(reader, names)
-            if line is None:
-                return out[:i] / scale if i else None
-            try:
-                out[i] = np.asarray(line.split(), float)
-            except ValueError:
-                raise DriverError(f"halsampler printed {line!r}, not {len(SAMPLE_FIELDS)} numbers",
-                                  hint=f"the sampler channel must be cfg={SAMPLE_CFG}") from None
-        return out / scale
-
-    def _line(self, reader: subprocess.Popen, names: AxisNames) -> str | None:
-        """The next sampler line; None if the gate stopped the recording (tripped or aborted)."""
-        import select
+    def _read(self, reader: "_Lines", count: int, names: AxisNames) -> np.ndarray | None:
+        """``count`` samples from halsampler, unscaled to SI (fewer if the gate stopped the
+        recording, a trip; None if it stopped before any)."""
+        lines: list[str] = []
         deadline = time.monotonic() + self.section.timeout_s
-        while True:
-            ready, _, _ = select.select([reader.stdout], [], [], 0.2)
-            if ready:
-                line = reader.stdout.readline()
-                if line.startswith("overrun"):   # halsampler's note of a tag gap: the sample
-                    continue                     # numbers show whether one was lost
-                if line:
-                    return line
-                raise DriverError("halsampler ended early: " + (reader.stderr.read() or "")[:200])
+        while len(lines) < count:
+            got = reader.lines(count - len(lines), 0.2)
+            if got is None:
+                raise DriverError("halsampler ended early: " + reader.error()[:200])
+            # halsampler notes a gap in its tags as "overrun": the sample numbers show any loss
+            lines += [ln for ln in got if not ln.startswith("overrun")]
+            if got:
+                deadline = time.monotonic() + self.section.timeout_s
+                continue
             g = names.gate
             v = self.hal.get([f"{g}.abort", f"{g}.rec"])
             if v[f"{g}.abort"] and not v[f"{g}.rec"]:
-                return None
+                lines += [ln for ln in reader.lines(count - len(lines), 0.05) or []
+                          if not ln.startswith("overrun")]
+                break
             if time.monotonic() > deadline:
                 raise DriverError(f"no sample from sampler.{names.sampler} in {self.section.timeout_s:g} s",
                                   hint="is the servo thread running? (halcmd show thread)")
+        if not lines:
+            return None
+        try:
+            out = np.array(" ".join(lines).split(), float).reshape(len(lines), len(SAMPLE_FIELDS))
+        except ValueError:
+            raise DriverError(f"halsampler printed {lines[0]!r}..., not {len(SAMPLE_FIELDS)} numbers "
+                              "a line", hint=f"the sampler channel must be cfg={SAMPLE_CFG}") from None
+        return out / np.asarray(SAMPLE_SCALE)
 
     def _trip_reason(self, names: AxisNames, done: int) -> str:
         g = names.gate
@@ -692,6 +697,38 @@ def _feed(p: subprocess.Popen, chunks: Iterable[str]) -> None:
         p.stdin.close()
     except (BrokenPipeError, ValueError, OSError):
         pass
+
+
+class _Lines:
+    """Complete lines from a process's stdout, read in bulk from its file descriptor."""
+
+    def __init__(self, proc: subprocess.Popen):
+        self.proc, self.fd = proc, proc.stdout.fileno()
+        self.buf, self.eof = b"", False
+
+    def lines(self, most: int, wait_s: float) -> list[str] | None:
+        """Up to ``most`` lines; waits at most ``wait_s`` for the first; None at the end of the
+        output with nothing left."""
+        if self.buf.count(b"\n") < 1 and not self.eof:
+            ready, _, _ = select.select([self.fd], [], [], wait_s)
+            if ready:
+                data = os.read(self.fd, 1 << 20)
+                self.buf += data
+                self.eof = not data
+        parts = self.buf.split(b"\n", most)
+        if len(parts) <= most:          # fewer than ``most`` complete lines: keep the tail
+            done, self.buf = parts[:-1], parts[-1]
+        else:
+            done, self.buf = parts[:most], parts[most]
+        if not done and self.eof:
+            return None
+        return [d.decode() for d in done]
+
+    def error(self) -> str:
+        try:
+            return (self.proc.stderr.read() or b"").decode(errors="replace")
+        except (OSError, ValueError):
+            return ""
 
 
 def _end(p: subprocess.Popen) -> None:
