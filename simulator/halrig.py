@@ -340,10 +340,6 @@ def write(machine: Machine, out_dir: str | Path, substeps: int = MIN_SUBSTEPS,
         path = d / f"{name}.comp"
         path.write_text(text)
         comps.append(path)
-    (d / "rig.json").write_text(json.dumps({"machine": machine.id,
-                                            "servo_hz": float(machine.machine.sample_rate_hz),
-                                            "substeps": substeps, "axes": list(machine.axes),
-                                            "velocity_drives": [a.upper() for a in velocity_drives]}))
     return RigFiles(hal=hal, comps=tuple(comps))
 
 
