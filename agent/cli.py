@@ -28,6 +28,7 @@ class LoopOpt(str, Enum):
 class DriverOpt(str, Enum):
     sim = "sim"
     replay = "replay"
+    linuxcnc = "linuxcnc"
 
 
 ConfigOpt = Annotated[Optional[Path], typer.Option("--config", "-c",

@@ -98,7 +98,7 @@ class Control:
                               hint="`machdr-agent pending` lists them")
         rec = recs[rid]
         current = await self.a.drv.call(self.a.drv.gains)
-        problems = check(self.a.machine, rec, current, self.a.policy)
+        problems = check(self.a.machine, rec, current, self.a.policy, self.a.drv.driver)
         if problems:   # the machine may have changed since it was received
             why = "; ".join(r for rs in problems.values() for r in rs)
             self.a.record("refused", rec_id=rid, reason=f"at apply time: {why}")

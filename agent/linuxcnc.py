@@ -203,6 +203,11 @@ class Hal:
         return any(len(ln.split()) >= 3 and not ln.split()[2].startswith("halcmd") for ln in lines)
 
 
+BOUNDS_HINT = ("hold what LinuxCNC cannot run at zero in the machine file: [axes.<A>.bounds] "
+               "acc_ff = [0, 0], vis_ff = [0, 0], coulomb_ff = [0, 0], ff_time_s = [0, 0], "
+               "max_filters = the biquads wired (docs/linuxcnc.md)")
+
+
 def _number(v: str) -> float:
     s = v.strip().upper()
     if s in ("TRUE", "FALSE"):
@@ -406,6 +411,26 @@ class LinuxCNCDriver:
         return (c.drive_kvp if c.drive_kvp is not None else float(axis.gains.kvp),
                 c.drive_kvi if c.drive_kvi is not None else float(axis.gains.kvi))
 
+    def setting_reasons(self, axis: str, gains: Gains) -> list[str]:
+        """Why this control cannot run ``gains`` on ``axis`` (empty: it can), without touching
+        HAL: what the agent checks before it applies a recommendation. The machine file's
+        bounds should exclude these, so that the cloud never designs them (docs/linuxcnc.md)."""
+        key, ax, names = self._ax(axis)
+        out = []
+        off = [n for n in FF_NAMES if n != "vel_ff" and getattr(gains, n) != 0]
+        if off:
+            out.append(f"axis {key}: {', '.join(off)} cannot be set on LinuxCNC's pid cascade "
+                       "(only vel_ff, as pid FF1)")
+        if len(gains.filters) > len(names.biquads):
+            out.append(f"axis {key}: {len(gains.filters)} filters, HAL has {len(names.biquads)} "
+                       "biquads for it")
+        if not names.vel_pid:
+            kvp, kvi = self._drive_gains(key, ax)
+            if not gainset.same(gains, {"kvp": kvp, "kvi": kvi}, names=("kvp", "kvi")):
+                out.append(f"axis {key}: the velocity loop is the drive's (Kvp {kvp:g}, Kvi "
+                           f"{kvi:g}); Machine Dr. cannot change it")
+        return out
+
     def read_gains(self, axis: str) -> Gains:
         """The settings HAL runs now (halcmd getp, 7 significant digits)."""
         key, ax, names = self._ax(axis)
@@ -420,19 +445,9 @@ class LinuxCNCDriver:
             raise DriverError(f"axis {key} is exciting; gains cannot change now",
                               hint="wait for the excitation to end or stop the axis")
         checked = gainset.check(ax, gains, DEFAULT_RANGE, self.sample_rate_hz)
-        off = [n for n in FF_NAMES if n != "vel_ff" and getattr(checked, n) != 0]
-        if off:
-            raise GainError(f"axis {key}: {', '.join(off)} cannot be set on LinuxCNC's pid cascade "
-                            "(only vel_ff, as pid FF1)", hint="tune with vel_ff and filters only")
-        if len(checked.filters) > len(names.biquads):
-            raise GainError(f"axis {key}: {len(checked.filters)} filters, HAL has "
-                            f"{len(names.biquads)} biquads for it")
-        if not names.vel_pid:
-            kvp, kvi = self._drive_gains(key, ax)
-            if not gainset.same(checked, {"kvp": kvp, "kvi": kvi}, names=("kvp", "kvi")):
-                raise GainError(f"axis {key}: the velocity loop is the drive's (Kvp {kvp:g}, Kvi "
-                                f"{kvi:g}); Machine Dr. cannot change it",
-                                hint="keep kvp and kvi; tune the position loop and feedforward")
+        why = self.setting_reasons(key, checked)
+        if why:
+            raise GainError(why[0], hint=BOUNDS_HINT)
         self._cache = (-math.inf, {})
         self.hal.set(hal_settings(names, ax, checked, self._ts_s))
 

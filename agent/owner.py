@@ -69,6 +69,12 @@ class OwnedDriver:
         self._guard()
         return self._raw.read_gains(axis)
 
+    def setting_reasons(self, axis: str, gains: Gains) -> list[str]:
+        """What the control cannot run (a driver's own rule, without touching the control:
+        any thread); none where the driver has no such rule."""
+        fn = getattr(self._raw, "setting_reasons", None)
+        return list(fn(axis, gains)) if fn is not None else []
+
     def read_state(self, axis: str) -> AxisState:
         self._guard()
         return self._raw.read_state(axis)

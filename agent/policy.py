@@ -117,8 +117,10 @@ def _margins(machine: Machine, rec: AxisRecommendation, policy: Policy) -> list[
 
 
 def check(machine: Machine, rec: Recommendation, current: dict[str, Gains],
-          policy: Policy) -> dict[str, list[str]]:
-    """Refusal reasons per axis (only axes with reasons); empty dict: the whole set passes."""
+          policy: Policy, control=None) -> dict[str, list[str]]:
+    """Refusal reasons per axis (only axes with reasons); empty dict: the whole set passes.
+    ``control``: the driver, whose ``setting_reasons(axis, gains)`` (where it has one) says
+    what the control itself cannot run, so such a set is refused before anything is written."""
     if rec.machine_id != machine.id:
         return {"*": [f"recommendation is for machine {rec.machine_id!r}, this is {machine.id!r}"]}
     out = {}
@@ -127,6 +129,9 @@ def check(machine: Machine, rec: Recommendation, current: dict[str, Gains],
             out[ax.axis] = [f"axis {ax.axis} is not on machine {machine.id}"]
             continue
         reasons = check_axis(machine, ax, current[ax.axis], policy)
+        can = getattr(control, "setting_reasons", None)
+        if not reasons and can is not None:
+            reasons = can(ax.axis, ax.after)
         if reasons:
             out[ax.axis] = reasons
     return out

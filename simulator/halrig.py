@@ -140,7 +140,12 @@ FUNCTION(_) {
         double f = 0.0;
         for (a = 0; a < nb - 1; a++) ubuf[a] = ubuf[a + 1];
         ubuf[nb - 1] = u;
-        if (friction > 0.0) f = -friction * tanh(z[ifric] / v_eps);
+        if (friction > 0.0) {   /* linearly implicit in the speed it acts on, as the simulator */
+            double vk = z[ifric], th = tanh(vk / v_eps), slope = -friction / v_eps * (1.0 - th * th);
+            double vfree = ga(ifric) * ubuf[0] + gb(ifric) * ubuf[1];
+            for (b = 0; b < n; b++) vfree += phi(ifric * 5 + b) * z[b];
+            f = (-friction * th + slope * (vfree - vk)) / (1.0 - slope * gf(ifric));
+        }
         for (a = 0; a < n; a++) {
             double acc = ga(a) * ubuf[0] + gb(a) * ubuf[1] + gf(a) * f;
             for (b = 0; b < n; b++) acc += phi(a * 5 + b) * z[b];

@@ -75,6 +75,27 @@ def test_unsafe_or_unsupported_settings_change_nothing(x):
     assert x.read_gains("X").same(before) and getp("pid-x-vel.Pgain") == 10.0
 
 
+def test_the_agent_refuses_what_linuxcnc_cannot_run_before_writing(x):
+    """The policy check asks the driver (no HAL access): a recommendation with an acceleration
+    feedforward is refused with the machine-file fix, a vel_ff-only one passes."""
+    import datetime as dt
+
+    from machdr.agent.policy import Policy, check
+    from machdr.shared.recommendation import AxisModel, AxisRecommendation, Recommendation
+    before = x.read_gains("X")
+
+    def rec(after):
+        return Recommendation(rec_id="r1", machine_id="mcu5x", seq=1,
+                              created_utc=dt.datetime.now(dt.timezone.utc).isoformat(),
+                              axes=[AxisRecommendation(axis="X", before=before, after=after,
+                                                       model=AxisModel.from_axis("X", MCU.axes["X"]),
+                                                       predicted={})])
+    bad = check(MCU, rec(before.update(acc_ff=1e-4)), {"X": before}, Policy(), x)
+    assert "acc_ff cannot be set on LinuxCNC" in bad["X"][0]
+    assert check(MCU, rec(before.update(vel_ff=0.8)), {"X": before}, Policy(), x) == {}
+    assert x.read_gains("X").same(before)
+
+
 def test_apply_then_rollback_restores_the_hal_values(x, tmp_path):
     audit = AuditLog(tmp_path / "audit.db", "mcu5x")
     before = x.read_gains("X")

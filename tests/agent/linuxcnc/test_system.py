@@ -11,6 +11,7 @@ import pytest
 
 from machdr.agent import control
 from machdr.shared import machine, zconf
+from machdr.shared.gains import Gains
 
 from tests.cloud.tunekit import machine_file
 from tests.testkit import agent_doc, audit_entries, cli, cloud_doc, free_port, spawn, toml_text, wait_for
@@ -24,6 +25,13 @@ pytestmark = [pytest.mark.slow, needs_linuxcnc]
 def system(tmp_path_factory):
     root = tmp_path_factory.mktemp("lcnc-system")
     path = machine_file(root)                 # mcu5x without sync groups: X is tuned alone
+    # what LinuxCNC's pid cascade cannot run is held at zero in the machine file (docs/linuxcnc.md),
+    # so the cloud's full design (its default) is one the agent can apply
+    text = path.read_text()
+    for a in ("X", "Y", "Z", "A", "C"):
+        text += (f"\n[axes.{a}.bounds]\nacc_ff = [0.0, 0.0]\nvis_ff = [0.0, 0.0]\n"
+                 "coulomb_ff = [0.0, 0.0]\nff_time_s = [0.0, 0.0]\n")
+    path.write_text(text)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     agent = agent_doc(endpoint, duration_s=4.0, verify_duration_s=3.0)
     agent["agent"].update(machine=str(path), driver="linuxcnc")
@@ -68,6 +76,10 @@ def test_capture_through_the_daemon_is_applied_verified_and_in_hal(system):
     assert [e.action for e in done] == ["verified"], [e.reason for e in done]
     print("daemon verification:", done[0].reason)
     status = control.request(root / "state", "status")
-    assert status["gains"]["X"] == pytest.approx(after)
+    assert Gains(**status["gains"]["X"]).same(Gains(**after))
+    # the default full design, as LinuxCNC can run it: vel_ff as FF1, a notch as a biquad
+    assert after.get("vel_ff", 0) > 0 and not any(after.get(n) for n in ("acc_ff", "vis_ff", "coulomb_ff"))
+    assert getp("pid-x-pos.FF1") == pytest.approx(after["vel_ff"] / r, rel=5e-7)
+    assert getp("bq-x-0.enable") == float(bool(after.get("filters")))
     # the capture and the after-apply verification ran with the daemons on the same cores
     assert getp("sampler.0.overruns") == overruns
