@@ -1,0 +1,140 @@
+"""Designs that hold on the real plant (issue 18): the cases a design must meet its limits on —
+positions along the travel (K from ``plant.k_at``), payloads (``plant.mt_payload_kg``) and the
+identified model's ±kσ — the worst of each loop's metrics over them, and the limits tightened
+until the worst case meets the nominal limits. Pure numerics (docs/tuning.md, "Robust design").
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+from machdr.shared import margins
+from machdr.shared.gains import Gains
+from machdr.shared.machine import Axis
+from machdr.shared.model import Drive
+
+SIGMA = 2.0              # the identified parameters' box: ±2σ
+PERTURBED = ("jm", "bm", "mt", "ct", "k")
+ROUNDS = 4               # tightening rounds at most
+TOL = {"gm_db": 0.005, "pm_deg": 0.05, "peak_db": 0.005}   # what "met" allows (below the issue's 0.01 dB / 0.1°)
+LIMIT = {"velocity": ("vel_gm_db", "vel_pm_deg", "vel_peak_db"),
+         "position": ("pos_gm_db", "pos_pm_deg", "pos_peak_db")}
+
+
+@dataclass(frozen=True)
+class Case:
+    """One plant the design must hold on, and what it is."""
+
+    label: str
+    drive: Drive
+    position_mm: float | None = None
+    payload_kg: float = 0.0
+    perturbed: str | None = None         # "k+2σ", ...
+
+    def as_dict(self) -> dict:
+        return {"label": self.label, "position_mm": self.position_mm, "payload_kg": self.payload_kg,
+                "perturbed": self.perturbed}
+
+
+def cases(axis: Axis, nominal: Drive, stderr: dict | None = None, sigma: float = SIGMA) -> list[Case]:
+    """The nominal plant; on a linear axis with ``k_at`` the travel's ends and middle, with a
+    payload range its ends (every position × payload); and each identified parameter at ±σ·its
+    error (one at a time, on the nominal). K scales as k_at(x)/k about the nominal model's K
+    (which is taken as the mid-travel one), a payload adds to its Mt."""
+    out = [Case("nominal", nominal)]
+    p = axis.plant
+    if nominal.linear:
+        xs = [None]
+        if p.k_at and axis.travel_mm:
+            lo, hi = axis.travel_mm
+            xs = [lo, 0.5 * (lo + hi), hi]
+        loads = [0.0] if not p.mt_payload_kg else sorted(set(p.mt_payload_kg))
+        for x in xs:
+            for m in loads:
+                if x in (None, 0.5 * sum(axis.travel_mm or (0, 0))) and m == 0.0:
+                    continue                                         # that is the nominal
+                k = float(nominal.k) * (p.k_at_m(x * 1e-3) / p.k if x is not None else 1.0)
+                out.append(Case(_label(x, m), nominal.replace(k=k, mt=float(nominal.mt) + m),
+                                position_mm=x, payload_kg=m))
+    for name in PERTURBED:
+        s = (stderr or {}).get(name)
+        v = getattr(nominal, name, None)
+        if not s or v is None or not math.isfinite(s):
+            continue
+        for sign in (1, -1):
+            val = float(v) + sign * sigma * float(s)
+            if val > 0 or (name in ("bm", "ct") and val >= 0):
+                out.append(Case(f"{name}{'+' if sign > 0 else '-'}{sigma:g}σ",
+                                nominal.replace(**{name: val}), perturbed=f"{name}{sign * sigma:+g}σ"))
+    return out
+
+
+def _label(x, m) -> str:
+    parts = ([] if x is None else [f"x {x:g} mm"]) + ([f"payload {m:g} kg"] if m else [])
+    return ", ".join(parts) or "nominal"
+
+
+def worst(cs: list[Case], g: Gains) -> dict[str, dict]:
+    """Per loop, the worst over the cases of GM, PM (smallest) and peak (largest), the case
+    each came from, and whether every case is stable."""
+    out = {}
+    for loop in LIMIT:
+        w = {"gm_db": math.inf, "pm_deg": math.inf, "peak_db": -math.inf, "stable": True, "case": {}}
+        for c in cs:
+            m = margins.loop_metrics(c.drive, g, loop).as_dict()
+            w["stable"] &= bool(m["stable"])
+            for k, pick in (("gm_db", min), ("pm_deg", min), ("peak_db", max)):
+                v = math.inf if m[k] is None and k != "peak_db" else m[k]
+                if v is not None and pick(v, w[k]) == v and v != w[k]:
+                    w[k], w["case"][k] = v, c.label
+        out[loop] = {k: (None if isinstance(v, float) and math.isinf(v) else v) for k, v in w.items()}
+    return out
+
+
+def deficits(w: dict, lim) -> dict[str, float]:
+    """How far the worst case misses each limit (only the missed ones, > their tolerance)."""
+    out = {}
+    for loop, (gm, pm, pk) in LIMIT.items():
+        x = w[loop]
+        for key, name, sign in (("gm_db", gm, 1), ("pm_deg", pm, 1), ("peak_db", pk, -1)):
+            v = x[key]
+            if v is None:
+                continue
+            miss = sign * (getattr(lim, name) - v)
+            if miss > TOL[key]:
+                out[name] = miss
+    return out
+
+
+def tightened(lim, miss: dict[str, float]):
+    """The limits moved by what the worst case missed (and a tolerance more): GM and PM up,
+    peaks down."""
+    kw = {}
+    for name, d in miss.items():
+        step = d + 2 * TOL["gm_db" if name.endswith("gm_db") else "pm_deg" if name.endswith("pm_deg") else "peak_db"]
+        kw[name] = getattr(lim, name) + (step if not name.endswith("peak_db") else -step)
+    return replace(lim, **kw)
+
+
+def robust_tuning(d: Drive, box, lim, cs: list[Case]):
+    """(tuning, rounds, worst): :func:`machdr.cloud.tune.tune_axis` on the nominal plant with
+    the limits tightened by what the worst case misses, until every case meets the limits the
+    tuner had to meet (at most :data:`ROUNDS` more designs). With one case this is tune_axis."""
+    from . import tune
+    run = lim
+    tuning = tune.tune_axis(d, box, run)
+    if len(cs) <= 1:
+        return tuning, 0, None
+    target = tuning.limits           # the limits as given, or as the tuner had to relax them
+    for r in range(ROUNDS + 1):
+        best = tuning.best()
+        if not best.gains:
+            return tuning, r, None
+        w = worst(cs, Gains(**best.gains, filters=box.filters))
+        miss = deficits(w, target)
+        if not miss or r == ROUNDS:
+            return tuning, r, w
+        run = tightened(run if r else target, miss)
+        tuning = tune.tune_axis(d, box, run)
+    return tuning, ROUNDS, w
