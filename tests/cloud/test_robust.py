@@ -8,7 +8,7 @@ import math
 import pytest
 
 from machdr.cloud import robust, tune
-from machdr.shared import margins, machine
+from machdr.shared import margins
 from machdr.shared.gains import Gains
 from machdr.shared.model import Drive
 
