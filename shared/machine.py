@@ -106,6 +106,8 @@ class Tuning(Strict):
     tracking_peak_db: float = Field(0.5, ge=0, le=6, description="max |T(jw)| of the tracking "
                                     "response with feedforward, dB")
     gain_range: tuple[Pos, Pos] = Field((0.2, 5.0), description="default bounds, x current gain")
+    robust_sigma: float = Field(0.0, ge=0, le=5, description="also hold every limit with each "
+                                "identified parameter at +-this many standard errors (0: off)")
 
 
 class Realism(Strict):

@@ -43,8 +43,22 @@ class TrackingPrediction(Message):
     feed_mm_min: float | None = Field(None, description="the circle test's feed v")
 
 
-# What a design predicts of one axis: each loop's metrics, and its tracking
-Predicted = dict[Literal["velocity", "position", "tracking"], LoopPrediction | TrackingPrediction]
+class WorstPrediction(Message):
+    """Each loop's metrics at their worst over the cases a design was made to hold on (positions
+    along the travel, payloads, the model's ±kσ: docs/tuning.md, "Robust design")."""
+
+    NAME: ClassVar[str] = "machdr.WorstPrediction"
+    velocity: LoopPrediction
+    position: LoopPrediction
+    cases: int = Field(ge=1, description="how many plants the worst is taken over")
+    case: dict[str, str] = Field({}, description="which case gave each worst metric, e.g. "
+                                 "{'position.gm_db': 'x -300 mm, payload 250 kg'}")
+
+
+# What a design predicts of one axis: each loop's metrics, its tracking, and (where it was made to
+# hold on several plants) each loop's worst case
+Predicted = dict[Literal["velocity", "position", "tracking", "worst"],
+                 LoopPrediction | TrackingPrediction | WorstPrediction]
 
 
 class Infeasible(Message):
