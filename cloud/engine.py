@@ -199,10 +199,7 @@ def tune_machine(machine: Machine, models: "list[Identification] | None" = None,
             box = box.within_step(before, max_step_ratio)
         d = am.drive()
         lim = tune.Constraints.from_tuning(t)
-        cand = tune.Candidate(d, box, tune.tune_axis(d, box, lim), before)
-        if structure == "full":   # a notch at the table mode, where it lifts the axis's bandwidth
-            cand = _with_notch(machine, name, cand, lim)
-        return cand
+        return tune.Candidate(d, box, tune.tune_axis(d, box, lim), before)
 
     found = dict(zip(plant, _map(one, plant)))
     axes, groups = {}, []
@@ -210,7 +207,10 @@ def tune_machine(machine: Machine, models: "list[Identification] | None" = None,
         members = {a: found[a] for a in grp if a in found}
         if not members:
             continue
-        sync = tune.synchronise(members, method)
+        if structure == "full":   # a notch on the axis that limits the group, where it lifts it
+            members, sync = _full_sync(machine, members, method, circle_test)
+        else:
+            sync = tune.synchronise(members, method)
         args = {a: (machine, a, members[a], design, structure, circle_test,
                     _friction(machine, a, plant[a][1])) for a, design in sync.designs.items()}
         after = {a: _settings(*x) for a, x in args.items()}
@@ -246,7 +246,7 @@ def _tracking(d: Drive, g: Gains, test: circ.CircleTest) -> TrackingPrediction:
                               radius_mm=spec["radius_mm"], feed_mm_min=spec["feed_mm_min"])
 
 
-NOTCH_TRIES = ((0.3, -20.0), (0.6, -20.0))   # (bandwidth as a fraction of the mode, depth dB)
+NOTCH_TRIES = ((0.3, -20.0),)   # (bandwidth as a fraction of the mode, depth dB)
 
 
 def _with_notch(machine: Machine, name: str, cand: "tune.Candidate", lim) -> "tune.Candidate":
@@ -268,6 +268,44 @@ def _with_notch(machine: Machine, name: str, cand: "tune.Candidate", lim) -> "tu
     return best
 
 
+def _full_sync(machine: Machine, members: dict, method: str, test: circ.CircleTest
+               ) -> tuple[dict, "tune.Synchronised"]:
+    """The full structure's synchronisation: the axis that limits the group re-tuned with a notch
+    at its table mode (:func:`_with_notch`); the group then runs at the bandwidth the notch
+    allows, or at the one it had without it (the p-pi design's) where the limiting axis's
+    feedforward tracks the circle test better there (its gains then keep margins to spare, which
+    the feedforward uses: docs/tuning.md)."""
+    chosen = {a: c.tuning.best(method) for a, c in members.items()}
+    slow = min(chosen, key=lambda a: chosen[a].bw_hz)
+    bw0 = chosen[slow].bw_hz
+    t = machine.tuning_for(slow)
+    c = _with_notch(machine, slow, members[slow], tune.Constraints.from_tuning(t))
+    members = {**members, slow: c}
+    chosen[slow] = c.tuning.best(method)
+    bw1 = min(x.bw_hz for x in chosen.values())
+    if len(members) < 2 or bw1 <= bw0 * (1 + 1e-3) or not all(x.gains for x in chosen.values()):
+        return members, tune.synchronise(members, method)
+    base = chosen[slow].method
+    high = chosen[slow] if chosen[slow].bw_hz <= bw1 * (1 + 1e-3) else \
+        tune.redesign_at(c.drive, c.box, c.tuning.limits, bw1, base, c.tuning.relaxed)[0]
+    low = tune.redesign_at(c.drive, c.box, c.tuning.limits, bw0, base, c.tuning.relaxed)[0]
+
+    def score(design) -> float:   # the limiting axis's feedforward objective on the circle test
+        f = ff.design(c.drive, Gains(**design.gains), test,
+                      t.tracking_peak_db, ff_bounds(machine.axes[slow]))
+        return math.inf if f is None else ff.score(f)
+    if low is None or high is None or score(low) >= score(high):
+        return members, tune.synchronise(members, method)
+    designs = {slow: dataclasses.replace(low, method=f"{base}, synchronised")}
+    for a, m in members.items():
+        x = chosen[a]
+        if a != slow and x.bw_hz > bw0 * (1 + 1e-3):
+            redo, _ = tune.redesign_at(m.drive, m.box, m.tuning.limits, bw0, x.method, m.tuning.relaxed)
+            x = dataclasses.replace(redo, method=f"{x.method}, synchronised") if redo is not None else x
+        designs.setdefault(a, x)
+    return members, tune.Synchronised(designs=designs, bw_hz=bw0, limited_by=slow)
+
+
 def _friction(machine: Machine, name: str, ident) -> float:
     """The axis's Coulomb friction (N on the table, N·m on a rotary motor): identified, else
     the machine file's (the virtual machine's)."""
@@ -286,8 +324,17 @@ def _matched(machine: Machine, members: dict, after: dict[str, Gains], args: dic
     w = circ.omega_rad_s(test.radius_m, test.feed_m_s)
     t = {a: circ.tracking_response(members[a].drive, after[a], w) for a in lin}
     ref = max(lin, key=lambda a: abs(1 - t[a]))
-    return {a: _settings(*args[a], target=t[ref]) if a in lin and a != ref else g
+    return {a: _retarget(machine, a, members[a].drive, g, test, t[ref]) if a in lin and a != ref else g
             for a, g in after.items()}
+
+
+def _retarget(machine: Machine, name: str, d: Drive, g: Gains, test: circ.CircleTest,
+              target: complex) -> Gains:
+    """``g`` with its feedforward re-designed to track ``test`` as ``target`` (T(jω) of another
+    axis) does, its gains and filters held; ``g`` itself if none stays under the peak."""
+    f = ff.design(d, g.update(**{n: 0.0 for n in FF_NAMES}), test, machine.tuning_for(name).tracking_peak_db,
+                  ff_bounds(machine.axes[name]), target=target)
+    return g if f is None else g.update(**f.settings())
 
 
 def _settings(machine: Machine, name: str, cand: "tune.Candidate", design: "tune.Design",
@@ -308,7 +355,7 @@ def _settings(machine: Machine, name: str, cand: "tune.Candidate", design: "tune
         cand.drive, held.update(**{n: 0.0 for n in FF_NAMES}), test, t.tracking_peak_db,
         ff_bounds(ax), tune.Constraints.from_tuning(t),
         filter_freq_bounds(ax, machine.machine.sample_rate_hz), ax.bounds.max_filters, target)
-    return held.update(filters=filters, **(f.settings() if f else {n: 0.0 for n in FF_NAMES}),
+    return held.update(filters=filters, **(f.settings() if f else {n: 0.0 for n in FF_NAMES if n != "coulomb_ff"}),
                        coulomb_ff=ff.coulomb(cand.drive, friction, ff_bounds(ax)))
 
 

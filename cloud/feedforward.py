@@ -10,7 +10,6 @@ its best. The peak max |T(jω)| is what keeps the feedforward from exciting the 
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -18,14 +17,19 @@ import numpy as np
 
 from machdr.shared import circle as circ
 from machdr.shared import margins
-from machdr.shared.gains import GainArray, Gains
-from machdr.shared.model import Drive, tracking
+from machdr.shared import model
+from machdr.shared.gains import FF_NAMES, Gains, Notch
+from machdr.shared.model import Drive
 
-# coarse grid: vel_ff, acceleration scale a, smoothing time (s)
-VEL = np.linspace(0.0, 1.0, 11)
-ACC = np.linspace(0.0, 1.2, 13)
-TAU_S = np.array([0.0, 1e-4, 3e-4, 1e-3, 3e-3])
-FINE = 5   # points per parameter in the refinement around the coarse best
+# coarse grid: vel_ff, acceleration scale a (acc_ff = a·Je/kt), viscous scale b (vis_ff = b·Be/kt),
+# smoothing time (s); then a zoomed search from the best few (a 3⁴ neighbourhood, steps halved
+# when the centre stays best)
+VEL = np.array([0.0, 0.3, 0.55, 0.7, 0.85, 1.0])
+ACC = np.array([0.0, 0.4, 1.0, 1.5])
+VIS = np.array([0.0, 1.0, 2.0])
+TAU_S = np.array([0.0, 5e-4, 2e-3, 6e-3, 1.5e-2, 3e-2])
+STARTS, ZOOMS = 3, 14
+RADIAL_WEIGHT = 10.0   # a radial error counts ten times a lag (docs/tuning.md, "Feedforward")
 
 
 @dataclass(frozen=True)
@@ -38,6 +42,7 @@ class Feedforward:
     ff_time_s: float
     peak_db: float
     following_um: float
+    radial_um: float = 0.0
 
     def settings(self) -> dict[str, float]:
         return {"vel_ff": self.vel_ff, "acc_ff": self.acc_ff, "vis_ff": self.vis_ff,
@@ -52,61 +57,153 @@ def ideal(d: Drive) -> tuple[float, float]:
     return je / float(d.kt), be / float(d.kt)
 
 
-def _evaluate(d: Drive, g: Gains, v, a, tau, w_grid, w_test: float, radius_m: float, ideal_ab,
-              target: complex = 1.0):
-    """(peak dB on the grid, R·|target − T(jω)| µm at the test) of every candidate (v, a, tau);
-    ``target`` 1 is the following error, another axis's T(jω) the mismatch of their tracking."""
-    acc, vis = ideal_ab
-    ga = GainArray(g.kpp, g.kvp, g.kvi, vel_ff=v, acc_ff=a * acc, vis_ff=a * vis,
-                   ff_time_s=tau, filters=g.filters)
-    t = tracking(d, ga, np.append(w_grid, w_test))
-    peak = 20 * np.log10(np.abs(t[..., :-1]).max(axis=-1))
-    return peak, 1e6 * radius_m * np.abs(target - t[..., -1])
+def pieces(d: Drive, g: Gains, omega_rad_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(T0, K) with the tracking response of feedforward (v, a, b, τ) on ``g``'s feedback and
+    filters T = T0 + (v·K[0] + a·K[1] + b·K[2])/(1 + τ·s): vel_ff = v, acc_ff = a·Je/kt,
+    vis_ff = b·Be/kt (:func:`machdr.shared.model.tracking` is affine in them for a fixed τ).
+    T0 is the closed position loop; shapes (F,) and (3, F)."""
+    s = 1j * np.asarray(omega_rad_s, float)
+    g = g.update(**{n: 0.0 for n in FF_NAMES})
+    lp = model.position_open(d, g, omega_rad_s)
+    n, q, tx = model.mechanics(d, s)
+    f = model.setpoint_filter(g, s)
+    h = model.actuator(d, s) * (1.0 if f is None else f) * n / q   # motor speed per PI output
+    c = model.pi(g, s)
+    common = tx * h / ((1 + c * h) * (1 + lp))
+    acc, vis = ideal(d)
+    return lp / (1 + lp), np.stack([common * c, common * s * acc, common * vis])
 
 
-def _best(peak, follow, limit_db: float):
-    ok = peak <= limit_db
-    return None if not ok.any() else int(np.argmin(np.where(ok, follow, np.inf)))
+@dataclass(frozen=True)
+class _Problem:
+    """The tracking pieces on the peak grid (``t0``, ``k``, ``s``) and at the test frequency."""
+
+    t0: np.ndarray
+    k: np.ndarray
+    s: np.ndarray
+    t0_test: complex
+    k_test: np.ndarray
+    s_test: complex
+    radius_m: float
+    target: complex
+    limit: float          # largest allowed |T| on the grid (linear)
+
+    def evaluate(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(peak |T| on the grid, objective µm, T at the test) of candidates x (n, 4) = (v, a, b, τ)."""
+        v, a, b, tau = (x[:, i:i + 1] for i in range(4))
+        t = self.t0 + (v * self.k[0] + a * self.k[1] + b * self.k[2]) / (1 + tau * self.s)
+        x0 = x[:, 0] * self.k_test[0] + x[:, 1] * self.k_test[1] + x[:, 2] * self.k_test[2]
+        tt = self.t0_test + x0 / (1 + x[:, 3] * self.s_test)
+        return np.abs(t).max(axis=-1), objective(tt, self.target, self.radius_m), tt
+
+
+def objective(t, target: complex, radius_m: float):
+    """R·(|target − T| + RADIAL_WEIGHT·||T| − 1|) at the test frequency, µm: the following
+    error (target 1) or the mismatch with another axis, plus the radial error weighted."""
+    return 1e6 * radius_m * (np.abs(target - t) + RADIAL_WEIGHT * np.abs(np.abs(t) - 1.0))
+
+
+OFFSETS = np.array(np.meshgrid(*[[-1.0, 0.0, 1.0]] * 4, indexing="ij")).reshape(4, -1).T
+
+
+def _search(p: _Problem, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every candidate evaluated, (x, objective with inf where the peak is exceeded), from the
+    coarse grid and the zoomed search of its best few feasible points."""
+    axes = [np.unique(np.clip(c, 0, h)) for c, h in zip((VEL, ACC, VIS, TAU_S), hi)]
+    x = np.array(np.meshgrid(*axes, indexing="ij")).reshape(4, -1).T
+    pk, j, _ = p.evaluate(x)
+    j = np.where(pk <= p.limit, j, np.inf)
+    xs, js = [x], [j]
+    # the best of each smoothing time, then the best few of those: distinct basins
+    firsts = [np.flatnonzero(x[:, 3] == t)[np.argmin(j[x[:, 3] == t])] for t in axes[3]]
+    order = sorted((i for i in firsts if np.isfinite(j[i])), key=lambda i: j[i])[:STARTS]
+    centres = x[order].copy()
+    if not len(centres):
+        return x, j
+    step = np.tile(np.array([0.15, 0.25, 0.5, 0.0]) * np.maximum(hi, 1e-12), (len(centres), 1))
+    step[:, 3] = np.maximum(0.5 * centres[:, 3], 2.5e-4)
+    best = np.full(len(centres), np.inf)
+    for _ in range(ZOOMS):
+        cand = np.clip(centres[:, None, :] + OFFSETS[None] * step[:, None, :], 0, hi).reshape(-1, 4)
+        pk, j, _ = p.evaluate(cand)
+        j = np.where(pk <= p.limit, j, np.inf).reshape(len(centres), -1)
+        xs.append(cand)
+        js.append(j.ravel())
+        i = np.argmin(j, axis=1)
+        stay = j[np.arange(len(centres)), i] >= best
+        step[stay] *= 0.5
+        moved = ~stay
+        centres[moved] = cand.reshape(len(centres), -1, 4)[moved, i[moved]]
+        best[moved] = j[moved, i[moved]]
+    return np.concatenate(xs), np.concatenate(js)
+
+
+PEAK_SLACK_DB = 0.005     # what the parabolic refinement may underestimate a golden-section one by
+SEARCH_MARGIN_DB = 0.02   # the grid's peak may sit just below the refined one
+SEARCH_PER_DECADE = 30    # peak grid of the search; the design's peak is then refined exactly
+
+
+def peak_db_of(mag: np.ndarray) -> float:
+    """max |T| (dB) of a response on a fine log grid, the top refined by a parabola through the
+    three points around the grid maximum (in dB against log ω, equally spaced)."""
+    db = 20 * np.log10(mag)
+    i = int(np.argmax(db))
+    if 0 < i < db.size - 1:
+        lo, mid, hi = db[i - 1], db[i], db[i + 1]
+        curv = lo - 2 * mid + hi
+        if curv < 0:
+            return float(mid - (hi - lo) ** 2 / (8 * curv))
+    return float(db[i])
 
 
 def design(d: Drive, g: Gains, test: circ.CircleTest, peak_db: float,
            bounds: dict[str, tuple[float, float]], grid_hz: np.ndarray | None = None,
            target: complex = 1.0) -> Feedforward | None:
-    """The feedforward of ``d`` with feedback ``g`` that follows ``test`` best under ``peak_db``
-    (max |T| over ω, dB) inside ``bounds`` (:func:`machdr.shared.gains.ff_bounds`); None when
-    even no feedforward exceeds the peak (then the feedback alone decides). With ``target``
-    another axis's T(jω) on the test, the one whose tracking matches it best (synchronised axes
-    that track alike draw a round contour); ``following_um`` is then that mismatch."""
-    grid_hz = margins.grid_for(d, per_decade=60) if grid_hz is None else grid_hz
-    w, wt, R = 2 * math.pi * np.asarray(grid_hz, float), circ.omega_rad_s(test.radius_m, test.feed_m_s), test.radius_m
-    ab = ideal(d)
-    a_hi = min(ACC[-1], bounds["acc_ff"][1] / ab[0] if ab[0] > 0 else ACC[-1],
-               bounds["vis_ff"][1] / ab[1] if ab[1] > 0 else ACC[-1])
-    v_hi, t_hi = bounds["vel_ff"][1], bounds["ff_time_s"][1]
-    vs, as_, ts = (np.clip(VEL, 0, v_hi), np.clip(ACC, 0, a_hi), np.clip(TAU_S, 0, t_hi))
-    V, A, T = (x.ravel() for x in np.meshgrid(vs, as_, ts, indexing="ij"))
-    peak, follow = _evaluate(d, g, V, A, T, w, wt, R, ab, target)
-    i = _best(peak, follow, peak_db)
-    if i is None:
-        return None
-    # refine around the coarse best: half a coarse step either way
-    steps = [np.diff(vs).max(initial=0.1), np.diff(as_).max(initial=0.1), 0.5 * max(T[i], 1e-4)]
-    axes = [np.clip(np.linspace(c - s / 2, c + s / 2, FINE), 0, hi)
-            for c, s, hi in zip((V[i], A[i], T[i]), steps, (v_hi, a_hi, t_hi))]
-    V2, A2, T2 = (x.ravel() for x in np.meshgrid(*axes, indexing="ij"))
-    V2, A2, T2 = np.append(V2, V[i]), np.append(A2, A[i]), np.append(T2, T[i])
-    peak2, follow2 = _evaluate(d, g, V2, A2, T2, w, wt, R, ab, target)
-    for _ in range(8):   # the grid may miss the top of a sharp peak: refine it, else the next best
-        j = _best(peak2, follow2, peak_db)
-        if j is None:
+    """The feedforward of ``d`` with feedback ``g`` that tracks ``test`` best under ``peak_db``
+    (max |T| over ω, dB) inside ``bounds`` (:func:`machdr.shared.gains.ff_bounds`): the smallest
+    :func:`objective`, i.e. following error plus the weighted radial error. None when even no
+    feedforward exceeds the peak (then the feedback alone decides). With ``target`` another
+    axis's T(jω) on the test, the one whose tracking matches it best (synchronised axes that
+    track alike draw a round contour); ``following_um`` is then that mismatch."""
+    grid_hz = search_grid_hz(d) if grid_hz is None else np.asarray(grid_hz, float)
+    w, wt, R = 2 * math.pi * grid_hz, circ.omega_rad_s(test.radius_m, test.feed_m_s), test.radius_m
+    acc, vis = ideal(d)
+    t0, k = pieces(d, g, np.append(w, wt))
+    scale = lambda name, unit: bounds[name][1] / unit if unit > 0 else 0.0  # noqa: E731
+    hi = np.array([bounds["vel_ff"][1], scale("acc_ff", acc), scale("vis_ff", vis), bounds["ff_time_s"][1]])
+    wd = 2 * math.pi * margins.grid_for(d)    # the grid the prediction refines its peak on
+    t0d, kd = pieces(d, g, wd)
+    margin_db = SEARCH_MARGIN_DB
+    for _ in range(3):   # the search grid may miss the top of a sharp peak: search again below it
+        prob = _Problem(t0[:-1], k[:, :-1], 1j * w, complex(t0[-1]), k[:, -1], 1j * wt, R, complex(target),
+                        10 ** ((peak_db - margin_db) / 20))
+        x, j = _search(prob, hi)
+        i = int(np.argmin(j))
+        if not np.isfinite(j[i]):
             return None
-        f = Feedforward(vel_ff=float(V2[j]), acc_ff=float(A2[j] * ab[0]), vis_ff=float(A2[j] * ab[1]),
-                        ff_time_s=float(T2[j]), peak_db=float(peak2[j]), following_um=float(follow2[j]))
-        exact = circ.tracking_figures(d, g.update(**f.settings()), grid_hz, R, test.feed_m_s)["peak_db"]
-        if exact <= peak_db:
-            return dataclasses.replace(f, peak_db=exact)
-        peak2[j] = exact
+        v, a, b, tau = (float(c) for c in x[i])
+        pk = peak_db_of(np.abs(t0d + (v * kd[0] + a * kd[1] + b * kd[2]) / (1 + tau * 1j * wd)))
+        if pk <= peak_db - PEAK_SLACK_DB:
+            tt = complex(prob.t0_test + (x[i, :3] @ prob.k_test) / (1 + tau * prob.s_test))
+            return Feedforward(vel_ff=v, acc_ff=a * acc, vis_ff=b * vis, ff_time_s=tau, peak_db=pk,
+                               following_um=1e6 * R * abs(complex(target) - tt),
+                               radial_um=1e6 * R * abs(abs(tt) - 1))
+        grid_pk = 20 * math.log10(float(prob.evaluate(x[i:i + 1])[0][0]))
+        margin_db += pk - grid_pk + PEAK_SLACK_DB
     return None
+
+
+def search_grid_hz(d: Drive) -> np.ndarray:
+    """The search's peak grid: SEARCH_PER_DECADE points a decade, and the prediction's density
+    around a linear axis's table modes (from √(k/Mt) to the locked-rotor one), whose peaks are
+    sharp."""
+    coarse = margins.grid_for(d, per_decade=SEARCH_PER_DECADE)
+    fr = table_mode_hz(d)
+    if fr is None:
+        return coarse
+    lo = 0.7 * math.sqrt(float(d.k) / float(d.mt)) / (2 * math.pi)
+    dense = margins.grid_for(d)
+    return np.union1d(coarse, dense[(dense >= lo) & (dense <= 1.3 * fr)])
 
 
 def coulomb(d: Drive, friction: float | None, bounds: dict[str, tuple[float, float]]) -> float:
@@ -121,8 +218,7 @@ def coulomb(d: Drive, friction: float | None, bounds: dict[str, tuple[float, flo
 
 # --- a notch at the table mode, chosen with the feedforward ---------------------------------------
 
-NOTCH_WIDTH = (0.3, 0.6, 1.0)      # bandwidth_hz as a fraction of the mode's frequency
-NOTCH_DEPTH_DB = (-10.0, -20.0)
+NOTCH = (0.3, -20.0)   # (bandwidth_hz as a fraction of the mode's frequency, depth dB)
 
 
 def table_mode_hz(d: Drive) -> float | None:
@@ -153,22 +249,23 @@ def design_with_filters(d: Drive, g: Gains, test: circ.CircleTest, peak_db: floa
                         bounds: dict[str, tuple[float, float]], limits,
                         freq_range_hz: tuple[float, float] = (10.0, math.inf), max_filters: int = 4,
                         target: complex = 1.0) -> tuple[tuple, Feedforward | None]:
-    """(filters, feedforward): the axis's own filters, plus a notch at the table mode where one
-    lets the feedforward follow the circle better under the peak while every feedback
-    constraint stays met (or no worse than without it); the feedback gains are held."""
+    """(filters, feedforward): the axis's own filters, plus a notch at the table mode (where it
+    has none near it) if that lets the feedforward track the circle better under the peak while
+    every feedback constraint stays met (or no worse than without it); the gains are held."""
     best_f, best_filters = design(d, g, test, peak_db, bounds, target=target), g.filters
     fr = table_mode_hz(d)
-    if fr is None or len(g.filters) >= max_filters or not freq_range_hz[0] <= fr <= freq_range_hz[1]:
+    if (fr is None or len(g.filters) >= max_filters or not freq_range_hz[0] <= fr <= freq_range_hz[1]
+            or any(abs(f.freq_hz / fr - 1) < NOTCH[0] for f in g.filters)):
+        return best_filters, best_f
+    filters = g.filters + (Notch(freq_hz=fr, bandwidth_hz=NOTCH[0] * fr, depth_db=NOTCH[1]),)
+    gn = g.update(filters=filters)
+    f = design(d, gn, test, peak_db, bounds, target=target)
+    if f is None or (best_f is not None and score(f) >= score(best_f)):
         return best_filters, best_f
     base = {lp: margins.loop_metrics(d, g, lp).as_dict() for lp in ("velocity", "position")}
-    from machdr.shared.gains import Notch
-    for width in NOTCH_WIDTH:
-        for depth in NOTCH_DEPTH_DB:
-            filters = g.filters + (Notch(freq_hz=fr, bandwidth_hz=width * fr, depth_db=depth),)
-            gn = g.update(filters=filters)
-            f = design(d, gn, test, peak_db, bounds, target=target)
-            if f is None or (best_f is not None and f.following_um >= best_f.following_um):
-                continue
-            if _no_worse(d, gn, base, limits):
-                best_f, best_filters = f, filters
-    return best_filters, best_f
+    return (filters, f) if _no_worse(d, gn, base, limits) else (best_filters, best_f)
+
+
+def score(f: Feedforward) -> float:
+    """What the design minimises, µm: following (or mismatch) plus RADIAL_WEIGHT × radial."""
+    return f.following_um + RADIAL_WEIGHT * f.radial_um
