@@ -160,28 +160,31 @@ def main() -> bool:
         for a, exc in refused:
             print(f"  {a}: refused — {exc}")
 
-    # --- speed: identification of all axes + synchronised tuning -------------------------------
-    times = []
+    # --- speed: identification of all axes + synchronised tuning, p-pi and full, interleaved ----
+    times: dict[str, list] = {"p-pi": [], "full": []}
     for _ in range(RUNS):   # the least of several runs: what the code costs on a quiet host
-        t0 = time.perf_counter()
-        refused = []
-        models = engine.identify_captures(m, caps, refused=refused)
-        t1 = time.perf_counter()
-        got = {x.axis for x in models}
-        models += [Identification(axis=n, kind=a.kind, params={"jm": a.plant.jm, "bm": a.plant.bm},
-                                  stderr={}, fit_error=0.0, coherence_mean=1.0, gains=a.gains)
-                   for n, a in m.axes.items() if n not in got and a.kind == "rotary"]
-        engine.tune_machine(m, models, verify=False, circle=False)
-        t2 = time.perf_counter()
-        times.append((t1 - t0, t2 - t1, t2 - t0))
-    ti, tt, tw = min(times, key=lambda x: x[2])
-    median = sorted(x[2] for x in times)[len(times) // 2]
-    print(f"wall: identification {ti:.3f} s + tuning {tt:.3f} s = {tw:.3f} s "
-          f"(best of {RUNS}, median {median:.3f} s; target < {TARGET['wall_s']} s; refused axes "
-          "tuned on the machine plant)")
-    if tw > TARGET["wall_s"]:
-        print("  TARGET MISSED: wall time")
-        ok = False
+        for structure in times:
+            t0 = time.perf_counter()
+            refused = []
+            models = engine.identify_captures(m, caps, refused=refused)
+            t1 = time.perf_counter()
+            got = {x.axis for x in models}
+            models += [Identification(axis=n, kind=a.kind, params={"jm": a.plant.jm, "bm": a.plant.bm},
+                                      stderr={}, fit_error=0.0, coherence_mean=1.0, gains=a.gains)
+                       for n, a in m.axes.items() if n not in got and a.kind == "rotary"]
+            engine.tune_machine(m, models, verify=False, circle=False, structure=structure)
+            t2 = time.perf_counter()
+            times[structure].append((t1 - t0, t2 - t1, t2 - t0))
+    for structure, runs in times.items():
+        ti, tt, tw = min(runs, key=lambda x: x[2])
+        median = sorted(x[2] for x in runs)[len(runs) // 2]
+        print(f"wall, structure {structure}: identification {ti:.3f} s + tuning {tt:.3f} s = {tw:.3f} s "
+              f"(best of {RUNS}, median {median:.3f} s; target < {TARGET['wall_s']} s; refused axes "
+              "tuned on the machine plant)")
+        if tw > TARGET["wall_s"]:
+            print(f"  TARGET MISSED: wall time ({structure})")
+            ok = False
+    tt = min(times["p-pi"], key=lambda x: x[2])[1]
 
     # --- baseline: the paper's PSO settings for identification (one axis) ----------------------
     lin = [c for c in caps if c.meta.axis == "X"]
@@ -241,4 +244,4 @@ def main() -> bool:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(0 if main() else 1)

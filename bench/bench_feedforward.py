@@ -47,16 +47,24 @@ def compare(name: str, m) -> bool:
     t_ppi, ppi = _time(lambda: engine.tune_machine(m, None, verify=False, circle=False, structure="p-pi"))
     print(f"\n{name}: group bandwidth p-pi {ppi.groups[0].bw_hz:.3f} Hz, full {full.groups[0].bw_hz:.3f} Hz; "
           f"design time p-pi {t_ppi:.2f} s, full {t_full:.2f} s (best of 3, 5 axes, no python-control check)")
-    print(f"{'axis':4} {'radial p-pi':>11} {'full':>8} {'x':>6} {'follow p-pi':>11} {'full':>8} {'x':>6} "
-          f"{'peak dB':>7}  settings")
-    ok = True
+    notch_gain(m, full)
+    print(f"{'axis':4} {'radial p-pi':>11} {'full':>8} {'x':>7} {'follow p-pi':>11} {'full':>8} {'x':>5} "
+          f"{'alone':>7} {'peak dB':>7}  settings")
+    ok, missed = True, []
     for a, b in zip(full.axes, ppi.axes):
         f, p = a.predicted["tracking"], b.predicted["tracking"]
         rx, fx = p.circle_radial_um / f.circle_radial_um, p.following_um / f.following_um
         ok &= rx >= RADIAL_X and fx >= FOLLOW_X
-        print(f"{a.axis:4} {p.circle_radial_um:9.1f}um {f.circle_radial_um:6.1f}um {rx:6.1f} "
-              f"{p.following_um:9.0f}um {f.following_um:6.0f}um {fx:6.1f} {f.peak_db:7.2f}  "
-              f"{gainset.text(a.after).partition(' ')[2]}")
+        missed += [f"{a.axis} radial {rx:.1f}x"] if rx < RADIAL_X else []
+        missed += [f"{a.axis} following {fx:.2f}x"] if fx < FOLLOW_X else []
+        alone = ff.design(a.model.drive(), a.after, circ.DEFAULT_TEST, m.tuning_for(a.axis).tracking_peak_db,
+                          ff_bounds(m.axes[a.axis]))   # unmatched: what the axis follows on its own
+        print(f"{a.axis:4} {p.circle_radial_um:9.1f}um {f.circle_radial_um:6.2f}um {min(rx, 9999):7.0f} "
+              f"{p.following_um:9.0f}um {f.following_um:6.0f}um {fx:5.2f} {alone.following_um if alone else 0:5.0f}um "
+              f"{f.peak_db:7.2f}  {gainset.text(a.after).partition(' ')[2]}")
+    print("  alone: the axis's own feedforward without matched tracking (the group's linear axes track")
+    print("  as the worst-following one does, so that the contour is round); targets missed: "
+          f"{', '.join(missed) or 'none'}")
     from machdr.simulator.cli import virtual_circle
     for plane in ("XY", "XZ"):   # the contour on the simulator (friction, quantisation, noise)
         r = {}
@@ -72,11 +80,37 @@ def compare(name: str, m) -> bool:
     return ok
 
 
+def notch_gain(m, full) -> None:
+    """What the notch at the limiting axis's table mode gains: its attainable bandwidth with and
+    without it, and its feedforward at the group's bandwidth and at the notch's."""
+    import dataclasses
+
+    from machdr.cloud import tune
+    g = full.groups[0]
+    a = next(x for x in full.axes if x.axis == g.limited_by)
+    if not a.after.filters:
+        print(f"notch: none on {a.axis} (the limiting axis)")
+        return
+    ax, t = m.axes[a.axis], m.tuning_for(a.axis)
+    d, lim = a.model.drive(), tune.Constraints.from_tuning(t)
+    box = tune.Box.of(ax, t)
+    without = tune.tune_axis(d, box, lim).best().bw_hz
+    at = tune.tune_axis(d, dataclasses.replace(box, filters=a.after.filters), lim)
+    high = at.best()
+    f_hi = ff.design(d, gainset.Gains(**high.gains), circ.DEFAULT_TEST, t.tracking_peak_db, ff_bounds(ax))
+    f_lo = ff.design(d, a.after, circ.DEFAULT_TEST, t.tracking_peak_db, ff_bounds(ax))
+    print(f"notch on {a.axis} ({a.after.filters[0].freq_hz:.1f} Hz): attainable bandwidth {without:.3f} -> "
+          f"{high.bw_hz:.3f} Hz; {a.axis}'s feedforward follows {f_lo.following_um:.0f} um (radial "
+          f"{f_lo.radial_um:.1f}) at the group's {g.bw_hz:.3f} Hz, {f_hi.following_um:.0f} um (radial "
+          f"{f_hi.radial_um:.1f}) at {high.bw_hz:.3f} Hz: the design keeps the first")
+
+
 def tradeoff(m) -> None:
     """Following error (µm) of each axis's feedforward at several tracking-peak limits, on the
     full design's gains and filters."""
     full = engine.tune_machine(m, None, verify=False, circle=False, structure="full")
-    print(f"\ntrade-off on {m.id}: following error (um) at R 10 mm, 6000 mm/min against the tracking peak")
+    print(f"\ntrade-off on {m.id}: following error (um) at R 10 mm, 6000 mm/min against the tracking peak "
+          "(each axis alone, its radial error driven to ~0)")
     print(f"{'axis':4} " + " ".join(f"{p:>7.2f}dB" for p in PEAKS_DB))
     for a in full.axes:
         g = a.after.update(**{n: 0.0 for n in FF_NAMES})

@@ -249,61 +249,46 @@ def _tracking(d: Drive, g: Gains, test: circ.CircleTest) -> TrackingPrediction:
 NOTCH_TRIES = ((0.3, -20.0),)   # (bandwidth as a fraction of the mode, depth dB)
 
 
-def _with_notch(machine: Machine, name: str, cand: "tune.Candidate", lim) -> "tune.Candidate":
-    """``cand`` re-tuned with a notch at its table mode added to its filters, if that lifts its
-    best feasible position bandwidth by more than 1 % (else ``cand`` as it is)."""
+def _full_sync(machine: Machine, members: dict, method: str, test: circ.CircleTest
+               ) -> tuple[dict, "tune.Synchronised"]:
+    """The full structure's synchronisation at the p-pi design's bandwidth (the slowest axis's
+    best without filters added), where the slowest linear axis takes a notch at its table mode
+    if, re-designed with it at that bandwidth (largest margins), its feedforward tracks the circle
+    test better: its gains then keep margins to spare, which the feedforward uses. The bandwidth
+    the notch would lift the axis to is reported by bench/bench_feedforward.py (docs/tuning.md)."""
+    sync = tune.synchronise(members, method)
+    slow = sync.limited_by
+    c, t = members[slow], machine.tuning_for(slow)
+    notched = _notched_box(machine, slow, c)
+    if notched is None or not sync.designs[slow].gains:
+        return members, sync
+    base = sync.designs[slow].method.split(",")[0]
+    low = tune.redesign_at(c.drive, notched, c.tuning.limits, sync.bw_hz, base, c.tuning.relaxed)[0]
+    if low is None or not low.feasible and sync.designs[slow].feasible:
+        return members, sync
+
+    def score(design) -> float:   # the slowest axis's feedforward objective on the circle test
+        f = ff.design(c.drive, Gains(**design.gains), test, t.tracking_peak_db,
+                      ff_bounds(machine.axes[slow]))
+        return math.inf if f is None else ff.score(f)
+    if score(low) >= score(sync.designs[slow]):
+        return members, sync
+    members = {**members, slow: dataclasses.replace(c, box=notched)}
+    designs = {**sync.designs, slow: dataclasses.replace(low, method=sync.designs[slow].method)}
+    return members, dataclasses.replace(sync, designs=designs)
+
+
+def _notched_box(machine: Machine, name: str, cand: "tune.Candidate") -> "tune.Box | None":
+    """``cand``'s box with a notch at its table mode added to its filters (NOTCH_TRIES), or None
+    where the axis has no table mode inside the allowed filter band or no room for a filter."""
     ax = machine.axes[name]
     fr = ff.table_mode_hz(cand.drive)
     lo, hi = filter_freq_bounds(ax, machine.machine.sample_rate_hz)
     if fr is None or not lo <= fr <= hi or len(cand.box.filters) >= ax.bounds.max_filters:
-        return cand
-    best, bw = cand, cand.tuning.best().bw_hz
-    for width, depth in NOTCH_TRIES:
-        notch = Notch(freq_hz=fr, bandwidth_hz=width * fr, depth_db=depth)
-        box = dataclasses.replace(cand.box, filters=cand.box.filters + (notch,))
-        tuning = tune.tune_axis(cand.drive, box, lim)
-        d = tuning.best()
-        if d.feasible and d.bw_hz > 1.01 * bw:
-            best, bw = tune.Candidate(cand.drive, box, tuning, cand.before), d.bw_hz
-    return best
-
-
-def _full_sync(machine: Machine, members: dict, method: str, test: circ.CircleTest
-               ) -> tuple[dict, "tune.Synchronised"]:
-    """The full structure's synchronisation: the axis that limits the group re-tuned with a notch
-    at its table mode (:func:`_with_notch`); the group then runs at the bandwidth the notch
-    allows, or at the one it had without it (the p-pi design's) where the limiting axis's
-    feedforward tracks the circle test better there (its gains then keep margins to spare, which
-    the feedforward uses: docs/tuning.md)."""
-    chosen = {a: c.tuning.best(method) for a, c in members.items()}
-    slow = min(chosen, key=lambda a: chosen[a].bw_hz)
-    bw0 = chosen[slow].bw_hz
-    t = machine.tuning_for(slow)
-    c = _with_notch(machine, slow, members[slow], tune.Constraints.from_tuning(t))
-    members = {**members, slow: c}
-    chosen[slow] = c.tuning.best(method)
-    bw1 = min(x.bw_hz for x in chosen.values())
-    if len(members) < 2 or bw1 <= bw0 * (1 + 1e-3) or not all(x.gains for x in chosen.values()):
-        return members, tune.synchronise(members, method)
-    base = chosen[slow].method
-    high = chosen[slow] if chosen[slow].bw_hz <= bw1 * (1 + 1e-3) else \
-        tune.redesign_at(c.drive, c.box, c.tuning.limits, bw1, base, c.tuning.relaxed)[0]
-    low = tune.redesign_at(c.drive, c.box, c.tuning.limits, bw0, base, c.tuning.relaxed)[0]
-
-    def score(design) -> float:   # the limiting axis's feedforward objective on the circle test
-        f = ff.design(c.drive, Gains(**design.gains), test,
-                      t.tracking_peak_db, ff_bounds(machine.axes[slow]))
-        return math.inf if f is None else ff.score(f)
-    if low is None or high is None or score(low) >= score(high):
-        return members, tune.synchronise(members, method)
-    designs = {slow: dataclasses.replace(low, method=f"{base}, synchronised")}
-    for a, m in members.items():
-        x = chosen[a]
-        if a != slow and x.bw_hz > bw0 * (1 + 1e-3):
-            redo, _ = tune.redesign_at(m.drive, m.box, m.tuning.limits, bw0, x.method, m.tuning.relaxed)
-            x = dataclasses.replace(redo, method=f"{x.method}, synchronised") if redo is not None else x
-        designs.setdefault(a, x)
-    return members, tune.Synchronised(designs=designs, bw_hz=bw0, limited_by=slow)
+        return None
+    width, depth = NOTCH_TRIES[0]
+    notch = Notch(freq_hz=fr, bandwidth_hz=width * fr, depth_db=depth)
+    return dataclasses.replace(cand.box, filters=cand.box.filters + (notch,))
 
 
 def _friction(machine: Machine, name: str, ident) -> float:

@@ -89,12 +89,19 @@ class _Problem:
     limit: float          # largest allowed |T| on the grid (linear)
 
     def evaluate(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(peak |T| on the grid, objective µm, T at the test) of candidates x (n, 4) = (v, a, b, τ)."""
-        v, a, b, tau = (x[:, i:i + 1] for i in range(4))
-        t = self.t0 + (v * self.k[0] + a * self.k[1] + b * self.k[2]) / (1 + tau * self.s)
-        x0 = x[:, 0] * self.k_test[0] + x[:, 1] * self.k_test[1] + x[:, 2] * self.k_test[2]
-        tt = self.t0_test + x0 / (1 + x[:, 3] * self.s_test)
-        return np.abs(t).max(axis=-1), objective(tt, self.target, self.radius_m), tt
+        """(peak |T| on the grid, objective µm, T at the test) of candidates x (n, 4) = (v, a, b, τ).
+        Per distinct τ the response is a real matrix product: [Re T, Im T] = [v a b]·[Re, Im](K·P)."""
+        taus, inv = np.unique(x[:, 3], return_inverse=True)
+        f = self.s.size
+        t0 = np.concatenate([self.t0.real, self.t0.imag])
+        peak = np.empty(len(x))
+        for u, tau in enumerate(taus):
+            sel = inv == u
+            m = self.k / (1 + tau * self.s)
+            t = x[sel, :3] @ np.concatenate([m.real, m.imag], axis=1) + t0
+            peak[sel] = np.sqrt((t[:, :f] ** 2 + t[:, f:] ** 2).max(axis=-1))
+        tt = self.t0_test + (x[:, :3] @ self.k_test) / (1 + x[:, 3] * self.s_test)
+        return peak, objective(tt, self.target, self.radius_m), tt
 
 
 def objective(t, target: complex, radius_m: float):

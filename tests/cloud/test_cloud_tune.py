@@ -246,10 +246,11 @@ def test_full_design_cuts_the_circle_errors(full_and_ppi):
     full, ppi = full_and_ppi
     for a, b in zip(full.axes, ppi.axes):
         f, p = a.predicted["tracking"], b.predicted["tracking"]
-        assert f.circle_radial_um < p.circle_radial_um / 3, a.axis
-        assert f.following_um < p.following_um / 2, a.axis
+        assert f.circle_radial_um < p.circle_radial_um / 10, a.axis   # issue 14's targets
+        assert f.following_um < p.following_um / 3, a.axis
     notched = [a.axis for a in full.axes if a.after.filters]
-    assert notched == ["Y"], notched   # Y's table mode (54 Hz) bound its bandwidth: the notch lifts it
+    assert notched == ["Y"], notched   # Y's table mode (54 Hz) bounds the group: with the notch its
+    # gains keep margins at the group bandwidth, which its feedforward uses
 
 
 def test_feedforward_of_an_ideal_rigid_axis_is_the_inverse_model():
@@ -267,7 +268,7 @@ def test_feedforward_of_an_ideal_rigid_axis_is_the_inverse_model():
 
 def test_full_design_draws_a_rounder_circle_on_the_simulator(full_and_ppi):
     """Matched tracking: on the simulated TNC640 (friction, quantisation, noise) the XY circle of
-    R 10 mm at 6000 mm/min is rounder than with the p-pi gains (measured: 369 -> 61 um)."""
+    R 10 mm at 6000 mm/min is rounder than with the p-pi gains (measured: 368 -> 4 um)."""
     from machdr.simulator.cli import virtual_circle
     full, ppi = full_and_ppi
     roundness = {}
@@ -275,4 +276,4 @@ def test_full_design_draws_a_rounder_circle_on_the_simulator(full_and_ppi):
         g = {a.axis: a.after for a in doc.axes if a.axis in "XY"}
         roundness[name] = virtual_circle(M, "XY", g, radius_mm=10.0, feed_mm_min=6000.0, periods=1,
                                          seed=1)["roundness_um"]
-    assert roundness["full"] < roundness["p-pi"] / 3, roundness
+    assert roundness["full"] < roundness["p-pi"] / 10, roundness
