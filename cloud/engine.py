@@ -208,16 +208,17 @@ def tune_machine(machine: Machine, models: "list[Identification] | None" = None,
         if not members:
             continue
         if structure == "full":   # a notch on the axis that limits the group, where it lifts it
-            members, sync = _full_sync(machine, members, method, circle_test)
+            members, sync, known = _full_sync(machine, members, method, circle_test)
         else:
-            sync = tune.synchronise(members, method)
+            sync, known = tune.synchronise(members, method), {}
         args = {a: (machine, a, members[a], design, structure, circle_test,
-                    _friction(machine, a, plant[a][1])) for a, design in sync.designs.items()}
-        after = {a: _settings(*x) for a, x in args.items()}
+                    _friction(machine, a, plant[a][1]), 1.0, known.get(a)) for a, design in sync.designs.items()}
+        after = dict(zip(args, _map(lambda x: _settings(*x), args.values())))
         if structure == "full":
             after = _matched(machine, members, after, args, circle_test)
-        for a, design in sync.designs.items():
-            axes[a] = _axis_design(a, plant[a], members[a], design, verify, circle_test, after[a])
+        jobs = [(a, plant[a], members[a], design, verify, circle_test, after[a])
+                for a, design in sync.designs.items()]
+        axes.update(zip(sync.designs, _map(lambda x: _axis_design(*x), jobs)))
         groups.append(GroupDesign(axes=list(members), bw_hz=sync.bw_hz, limited_by=sync.limited_by))
     out = [axes[a] for a in machine.axes if a in axes]
     return MachineDesign(machine=machine.id, method=method, groups=groups, axes=out,
@@ -250,32 +251,33 @@ NOTCH_TRIES = ((0.3, -20.0),)   # (bandwidth as a fraction of the mode, depth dB
 
 
 def _full_sync(machine: Machine, members: dict, method: str, test: circ.CircleTest
-               ) -> tuple[dict, "tune.Synchronised"]:
+               ) -> tuple[dict, "tune.Synchronised", dict]:
     """The full structure's synchronisation at the p-pi design's bandwidth (the slowest axis's
     best without filters added), where the slowest linear axis takes a notch at its table mode
     if, re-designed with it at that bandwidth (largest margins), its feedforward tracks the circle
     test better: its gains then keep margins to spare, which the feedforward uses. The bandwidth
-    the notch would lift the axis to is reported by bench/bench_feedforward.py (docs/tuning.md)."""
+    the notch would lift the axis to is reported by bench/bench_feedforward.py (docs/tuning.md).
+    Also {axis: its Feedforward} where designed on the way (the slowest axis's)."""
     sync = tune.synchronise(members, method)
     slow = sync.limited_by
     c, t = members[slow], machine.tuning_for(slow)
     notched = _notched_box(machine, slow, c)
     if notched is None or not sync.designs[slow].gains:
-        return members, sync
+        return members, sync, {}
     base = sync.designs[slow].method.split(",")[0]
     low = tune.redesign_at(c.drive, notched, c.tuning.limits, sync.bw_hz, base, c.tuning.relaxed)[0]
     if low is None or not low.feasible and sync.designs[slow].feasible:
-        return members, sync
+        return members, sync, {}
 
-    def score(design) -> float:   # the slowest axis's feedforward objective on the circle test
-        f = ff.design(c.drive, Gains(**design.gains), test, t.tracking_peak_db,
-                      ff_bounds(machine.axes[slow]))
+    def score(f) -> float:   # the slowest axis's feedforward objective on the circle test
         return math.inf if f is None else ff.score(f)
-    if score(low) >= score(sync.designs[slow]):
-        return members, sync
+    f_low, f_sync = (ff.design(c.drive, Gains(**x.gains), test, t.tracking_peak_db, ff_bounds(machine.axes[slow]))
+                     for x in (low, sync.designs[slow]))
+    if score(f_low) >= score(f_sync):
+        return members, sync, {}
     members = {**members, slow: dataclasses.replace(c, box=notched)}
     designs = {**sync.designs, slow: dataclasses.replace(low, method=sync.designs[slow].method)}
-    return members, dataclasses.replace(sync, designs=designs)
+    return members, dataclasses.replace(sync, designs=designs), {slow: f_low}
 
 
 def _notched_box(machine: Machine, name: str, cand: "tune.Candidate") -> "tune.Box | None":
@@ -309,8 +311,9 @@ def _matched(machine: Machine, members: dict, after: dict[str, Gains], args: dic
     w = circ.omega_rad_s(test.radius_m, test.feed_m_s)
     t = {a: circ.tracking_response(members[a].drive, after[a], w) for a in lin}
     ref = max(lin, key=lambda a: abs(1 - t[a]))
-    return {a: _retarget(machine, a, members[a].drive, g, test, t[ref]) if a in lin and a != ref else g
-            for a, g in after.items()}
+    redo = [a for a in lin if a != ref]
+    new = _map(lambda a: _retarget(machine, a, members[a].drive, after[a], test, t[ref]), redo)
+    return {**after, **dict(zip(redo, new))}
 
 
 def _retarget(machine: Machine, name: str, d: Drive, g: Gains, test: circ.CircleTest,
@@ -324,7 +327,7 @@ def _retarget(machine: Machine, name: str, d: Drive, g: Gains, test: circ.Circle
 
 def _settings(machine: Machine, name: str, cand: "tune.Candidate", design: "tune.Design",
               structure: str, test: circ.CircleTest, friction: float = 0.0,
-              target: complex = 1.0) -> Gains:
+              target: complex = 1.0, known: "ff.Feedforward | None" = None) -> Gains:
     """The recommended settings of one axis: its synchronised gains, and per ``structure`` no
     filters or feedforward (p-pi), the axis's own held (held), or designed (full: with the
     Coulomb feedforward cancelling ``friction``)."""
@@ -339,7 +342,7 @@ def _settings(machine: Machine, name: str, cand: "tune.Candidate", design: "tune
     filters, f = ff.design_with_filters(
         cand.drive, held.update(**{n: 0.0 for n in FF_NAMES}), test, t.tracking_peak_db,
         ff_bounds(ax), tune.Constraints.from_tuning(t),
-        filter_freq_bounds(ax, machine.machine.sample_rate_hz), ax.bounds.max_filters, target)
+        filter_freq_bounds(ax, machine.machine.sample_rate_hz), ax.bounds.max_filters, target, known)
     return held.update(filters=filters, **(f.settings() if f else {n: 0.0 for n in FF_NAMES if n != "coulomb_ff"}),
                        coulomb_ff=ff.coulomb(cand.drive, friction, ff_bounds(ax)))
 

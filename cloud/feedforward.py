@@ -172,6 +172,13 @@ def design(d: Drive, g: Gains, test: circ.CircleTest, peak_db: float,
     feedforward exceeds the peak (then the feedback alone decides). With ``target`` another
     axis's T(jω) on the test, the one whose tracking matches it best (synchronised axes that
     track alike draw a round contour); ``following_um`` is then that mismatch."""
+    return _design(d, g, test, peak_db, bounds, grid_hz, target)
+
+
+def _design(d: Drive, g: Gains, test: circ.CircleTest, peak_db: float,
+            bounds: dict[str, tuple[float, float]], grid_hz: np.ndarray | None = None,
+            target: complex = 1.0) -> Feedforward | None:
+    """The uncached :func:`design`."""
     grid_hz = search_grid_hz(d) if grid_hz is None else np.asarray(grid_hz, float)
     w, wt, R = 2 * math.pi * grid_hz, circ.omega_rad_s(test.radius_m, test.feed_m_s), test.radius_m
     acc, vis = ideal(d)
@@ -255,11 +262,14 @@ def _no_worse(d: Drive, g: Gains, base: dict, limits) -> bool:
 def design_with_filters(d: Drive, g: Gains, test: circ.CircleTest, peak_db: float,
                         bounds: dict[str, tuple[float, float]], limits,
                         freq_range_hz: tuple[float, float] = (10.0, math.inf), max_filters: int = 4,
-                        target: complex = 1.0) -> tuple[tuple, Feedforward | None]:
+                        target: complex = 1.0, known: Feedforward | None = None
+                        ) -> tuple[tuple, Feedforward | None]:
     """(filters, feedforward): the axis's own filters, plus a notch at the table mode (where it
     has none near it) if that lets the feedforward track the circle better under the peak while
-    every feedback constraint stays met (or no worse than without it); the gains are held."""
-    best_f, best_filters = design(d, g, test, peak_db, bounds, target=target), g.filters
+    every feedback constraint stays met (or no worse than without it); the gains are held.
+    ``known``: :func:`design` of ``g`` itself where the caller has it already."""
+    best_f = known if known is not None else design(d, g, test, peak_db, bounds, target=target)
+    best_filters = g.filters
     fr = table_mode_hz(d)
     if (fr is None or len(g.filters) >= max_filters or not freq_range_hz[0] <= fr <= freq_range_hz[1]
             or any(abs(f.freq_hz / fr - 1) < NOTCH[0] for f in g.filters)):
