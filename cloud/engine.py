@@ -216,8 +216,9 @@ def tune_machine(machine: Machine, models: "list[Identification] | None" = None,
         after = dict(zip(args, _map(lambda x: _settings(*x), args.values())))
         if structure == "full":
             after = _matched(machine, members, after, args, circle_test)
+        designs = {a: _refiltered(members[a], x, after[a]) for a, x in sync.designs.items()}
         jobs = [(a, plant[a], members[a], design, verify, circle_test, after[a])
-                for a, design in sync.designs.items()]
+                for a, design in designs.items()]
         axes.update(zip(sync.designs, _map(lambda x: _axis_design(*x), jobs)))
         groups.append(GroupDesign(axes=list(members), bw_hz=sync.bw_hz, limited_by=sync.limited_by))
     out = [axes[a] for a in machine.axes if a in axes]
@@ -291,6 +292,16 @@ def _notched_box(machine: Machine, name: str, cand: "tune.Candidate") -> "tune.B
     width, depth = NOTCH_TRIES[0]
     notch = Notch(freq_hz=fr, bandwidth_hz=width * fr, depth_db=depth)
     return dataclasses.replace(cand.box, filters=cand.box.filters + (notch,))
+
+
+def _refiltered(cand: "tune.Candidate", design: "tune.Design", after: Gains) -> "tune.Design":
+    """``design`` with its loop metrics recomputed where the feedforward step added a filter (so
+    the prediction and python-control's check see the loops as they will run)."""
+    if tuple(after.filters) == tuple(cand.box.filters):
+        return design
+    g = Gains(kpp=after.kpp, kvp=after.kvp, kvi=after.kvi, filters=after.filters)
+    box = dataclasses.replace(cand.box, filters=after.filters)
+    return tune._design(cand.drive, cand.tuning.limits, box, design.method, g, cand.tuning.relaxed)
 
 
 def _friction(machine: Machine, name: str, ident) -> float:

@@ -116,3 +116,20 @@ def test_the_synchronised_group_still_meets_every_constraint_with_the_notch(full
                 assert m["peak_db"] <= getattr(lim, f"{key}_peak_db") + 0.01, (a.axis, loop)
             assert m["gm_db"] is None or m["gm_db"] >= getattr(lim, f"{key}_gm_db") - 0.1, (a.axis, loop)
             assert m["pm_deg"] is None or m["pm_deg"] >= getattr(lim, f"{key}_pm_deg") - 0.5, (a.axis, loop)
+
+
+def test_a_notch_added_for_the_feedforward_is_in_the_predicted_loops():
+    """On a machine whose tables are heavier on softer couplings the feedforward step adds
+    notches to axes it does not re-tune: their predicted loop metrics include them, so
+    python-control's check (with the filters) agrees."""
+    axes = {n: a.model_copy(update={"plant": a.plant.model_copy(update={"mt": 1.6 * a.plant.mt,
+                                                                       "k": 0.6 * a.plant.k})})
+            if a.kind == "linear" else a for n, a in M.axes.items()}
+    m = M.model_copy(update={"axes": axes})
+    full = engine.tune_machine(m, None, verify=True, circle=False, structure="full")
+    notched = [a.axis for a in full.axes if a.after.filters]
+    assert len(notched) >= 2, notched   # Y's for the bandwidth choice, another for its feedforward
+    for a in full.axes:
+        assert a.verified["agree"], (a.axis, a.verified["diff"])
+        pos = margins.loop_metrics(a.model.drive(), a.after, "position").as_dict()
+        assert a.predicted["position"].peak_db == pytest.approx(pos["peak_db"], abs=1e-6), a.axis
