@@ -102,7 +102,7 @@ def notch_gain(m, full) -> None:
     print(f"notch on {a.axis} ({a.after.filters[0].freq_hz:.1f} Hz): attainable bandwidth {without:.3f} -> "
           f"{high.bw_hz:.3f} Hz; {a.axis}'s feedforward follows {f_lo.following_um:.0f} um (radial "
           f"{f_lo.radial_um:.1f}) at the group's {g.bw_hz:.3f} Hz, {f_hi.following_um:.0f} um (radial "
-          f"{f_hi.radial_um:.1f}) at {high.bw_hz:.3f} Hz: the design keeps the first")
+          f"{f_hi.radial_um:.1f}) at {high.bw_hz:.3f} Hz (the design keeps the p-pi bandwidth)")
 
 
 def tradeoff(m) -> None:
