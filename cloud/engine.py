@@ -275,7 +275,7 @@ def _full_sync(machine: Machine, members: dict, method: str, test: circ.CircleTe
     f_low, f_sync = (ff.design(c.drive, Gains(**x.gains), test, t.tracking_peak_db, ff_bounds(machine.axes[slow]))
                      for x in (low, sync.designs[slow]))
     if score(f_low) >= score(f_sync):
-        return members, sync, {}
+        return members, sync, {slow: f_sync}
     members = {**members, slow: dataclasses.replace(c, box=notched)}
     designs = {**sync.designs, slow: dataclasses.replace(low, method=sync.designs[slow].method)}
     return members, dataclasses.replace(sync, designs=designs), {slow: f_low}
