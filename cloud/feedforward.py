@@ -29,7 +29,6 @@ ACC = np.array([0.0, 0.4, 1.0, 1.5])
 VIS = np.array([0.0, 1.0, 2.0])
 TAU_S = np.array([0.0, 5e-4, 2e-3, 6e-3, 1.5e-2, 3e-2])
 STARTS, ZOOMS = 3, 14
-PRUNE_AFTER, PRUNE_RATIO = 4, 1.1
 RADIAL_WEIGHT = 10.0   # a radial error counts ten times a lag (docs/tuning.md, "Feedforward")
 
 
@@ -131,10 +130,7 @@ def _search(p: _Problem, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     step = np.tile(np.array([0.15, 0.25, 0.5, 0.0]) * np.maximum(hi, 1e-12), (len(centres), 1))
     step[:, 3] = np.maximum(0.5 * centres[:, 3], 2.5e-4)
     best = np.full(len(centres), np.inf)
-    for it in range(ZOOMS):
-        if it == PRUNE_AFTER:   # from here on only the basins near the best one
-            keep = best <= PRUNE_RATIO * best.min()
-            centres, step, best = centres[keep], step[keep], best[keep]
+    for _ in range(ZOOMS):
         cand = np.clip(centres[:, None, :] + OFFSETS[None] * step[:, None, :], 0, hi).reshape(-1, 4)
         pk, j, _ = p.evaluate(cand)
         j = np.where(pk <= p.limit, j, np.inf).reshape(len(centres), -1)
