@@ -211,11 +211,15 @@ def tune_machine(machine: Machine, models: "list[Identification] | None" = None,
             members, sync, known = _full_sync(machine, members, method, circle_test)
         else:
             sync, known = tune.synchronise(members, method), {}
+        lin = [a for a in sync.designs if machine.axes[a].kind == "linear"]
+        matched = structure == "full" and len(lin) > 1   # the notch for the feedforward: see _matched
         args = {a: (machine, a, members[a], design, structure, circle_test,
-                    _friction(machine, a, plant[a][1]), 1.0, known.get(a)) for a, design in sync.designs.items()}
-        after = dict(zip(args, _map(lambda x: _settings(*x), args.values())))
-        if structure == "full":
-            after = _matched(machine, members, after, args, circle_test)
+                    _friction(machine, a, plant[a][1]), 1.0, known.get(a), not (matched and a in lin))
+                for a, design in sync.designs.items()}
+        first = dict(zip(args, _map(lambda x: _settings(*x), args.values())))
+        after = {a: g for a, (g, _) in first.items()}
+        if matched:
+            after = _matched(machine, members, first, args, circle_test)
         designs = {a: _refiltered(members[a], x, after[a]) for a, x in sync.designs.items()}
         jobs = [(a, plant[a], members[a], design, verify, circle_test, after[a])
                 for a, design in designs.items()]
@@ -311,20 +315,23 @@ def _friction(machine: Machine, name: str, ident) -> float:
     return float(fr) if fr is not None else float(machine.axes[name].realism.coulomb_friction)
 
 
-def _matched(machine: Machine, members: dict, after: dict[str, Gains], args: dict,
+def _matched(machine: Machine, members: dict, first: dict, args: dict,
              test: circ.CircleTest) -> dict[str, Gains]:
-    """Matched tracking of a group's linear axes: every one's feedforward re-designed to track
-    the circle test as the one that follows it worst does (its T(jω)); axes that track alike
-    draw a round contour, axes that each follow as well as they can draw an ellipse."""
-    lin = [a for a in after if machine.axes[a].kind == "linear"]
-    if len(lin) < 2:
-        return after
+    """Matched tracking of a group's linear axes: the one that follows the circle test worst
+    (its first design) gets the notch for its feedforward where one helps
+    (:func:`machdr.cloud.feedforward.design_with_filters`), then every other one's feedforward
+    is re-designed to track the test as it does (its T(jω)), filters held; axes that track alike
+    draw a round contour, axes that each follow as well as they can draw an ellipse. ``first``:
+    {axis: (settings, Feedforward)} of the first designs."""
+    lin = [a for a in first if machine.axes[a].kind == "linear"]
     w = circ.omega_rad_s(test.radius_m, test.feed_m_s)
-    t = {a: circ.tracking_response(members[a].drive, after[a], w) for a in lin}
-    ref = max(lin, key=lambda a: abs(1 - t[a]))
+    ref = max(lin, key=lambda a: abs(1 - circ.tracking_response(members[a].drive, first[a][0], w)))
+    x = args[ref]
+    g_ref, _ = _settings(*x[:8], first[ref][1], True)
+    t_ref = circ.tracking_response(members[ref].drive, g_ref, w)
     redo = [a for a in lin if a != ref]
-    new = _map(lambda a: _retarget(machine, a, members[a].drive, after[a], test, t[ref]), redo)
-    return {**after, **dict(zip(redo, new))}
+    new = _map(lambda a: _retarget(machine, a, members[a].drive, first[a][0], test, t_ref), redo)
+    return {**{a: g for a, (g, _) in first.items()}, ref: g_ref, **dict(zip(redo, new))}
 
 
 def _retarget(machine: Machine, name: str, d: Drive, g: Gains, test: circ.CircleTest,
@@ -338,24 +345,33 @@ def _retarget(machine: Machine, name: str, d: Drive, g: Gains, test: circ.Circle
 
 def _settings(machine: Machine, name: str, cand: "tune.Candidate", design: "tune.Design",
               structure: str, test: circ.CircleTest, friction: float = 0.0,
-              target: complex = 1.0, known: "ff.Feedforward | None" = None) -> Gains:
-    """The recommended settings of one axis: its synchronised gains, and per ``structure`` no
-    filters or feedforward (p-pi), the axis's own held (held), or designed (full: with the
-    Coulomb feedforward cancelling ``friction``)."""
+              target: complex = 1.0, known: "ff.Feedforward | None" = None,
+              notch: bool = True) -> tuple[Gains, "ff.Feedforward | None"]:
+    """The recommended settings of one axis, and its designed feedforward (full) or None: its
+    synchronised gains, and per ``structure`` no filters or feedforward (p-pi), the axis's own
+    held (held), or designed (full: with the Coulomb feedforward cancelling ``friction``; a notch
+    for the feedforward tried where ``notch``; ``known`` the design of the held gains if the
+    caller has it)."""
     gains = Gains(**design.gains)
     if structure == "p-pi":
-        return gains
+        return gains, None
     held = Gains(**{**design.gains, **{n: getattr(cand.before, n) for n in FF_NAMES},
                     "filters": cand.box.filters})
     if structure == "held":
-        return held
+        return held, None
     ax, t = machine.axes[name], machine.tuning_for(name)
-    filters, f = ff.design_with_filters(
-        cand.drive, held.update(**{n: 0.0 for n in FF_NAMES}), test, t.tracking_peak_db,
-        ff_bounds(ax), tune.Constraints.from_tuning(t),
-        filter_freq_bounds(ax, machine.machine.sample_rate_hz), ax.bounds.max_filters, target, known)
-    return held.update(filters=filters, **(f.settings() if f else {n: 0.0 for n in FF_NAMES if n != "coulomb_ff"}),
-                       coulomb_ff=ff.coulomb(cand.drive, friction, ff_bounds(ax)))
+    base = held.update(**{n: 0.0 for n in FF_NAMES})
+    if notch:
+        filters, f = ff.design_with_filters(
+            cand.drive, base, test, t.tracking_peak_db, ff_bounds(ax), tune.Constraints.from_tuning(t),
+            filter_freq_bounds(ax, machine.machine.sample_rate_hz), ax.bounds.max_filters, target, known)
+    else:
+        filters = held.filters
+        f = known if known is not None else ff.design(cand.drive, base, test, t.tracking_peak_db, ff_bounds(ax),
+                                                      target=target)
+    out = held.update(filters=filters, **(f.settings() if f else {n: 0.0 for n in FF_NAMES if n != "coulomb_ff"}),
+                      coulomb_ff=ff.coulomb(cand.drive, friction, ff_bounds(ax)))
+    return out, f
 
 
 def _axis_design(name: str, plant, cand: "tune.Candidate", design: "tune.Design",

@@ -119,17 +119,19 @@ def test_the_synchronised_group_still_meets_every_constraint_with_the_notch(full
 
 
 def test_a_notch_added_for_the_feedforward_is_in_the_predicted_loops():
-    """On a machine whose tables are heavier on softer couplings the feedforward step adds
-    notches to axes it does not re-tune: their predicted loop metrics include them, so
-    python-control's check (with the filters) agrees."""
-    axes = {n: a.model_copy(update={"plant": a.plant.model_copy(update={"mt": 1.6 * a.plant.mt,
-                                                                       "k": 0.6 * a.plant.k})})
-            if a.kind == "linear" else a for n, a in M.axes.items()}
-    m = M.model_copy(update={"axes": axes})
-    full = engine.tune_machine(m, None, verify=True, circle=False, structure="full")
-    notched = [a.axis for a in full.axes if a.after.filters]
-    assert len(notched) >= 2, notched   # Y's for the bandwidth choice, another for its feedforward
-    for a in full.axes:
-        assert a.verified["agree"], (a.axis, a.verified["diff"])
-        pos = margins.loop_metrics(a.model.drive(), a.after, "position").as_dict()
-        assert a.predicted["position"].peak_db == pytest.approx(pos["peak_db"], abs=1e-6), a.axis
+    """Where the feedforward step adds a notch to an axis it does not re-tune, the axis's
+    predicted loop metrics are recomputed with it, so python-control's check (with the filters)
+    agrees with them."""
+    ax, t = M.axes["X"], M.tuning_for("X")
+    d, box, lim = _plant("X"), tune.Box.of(ax, t), tune.Constraints.from_tuning(t)
+    cand = tune.Candidate(d, box, tune.tune_axis(d, box, lim), ax.gains)
+    design = cand.tuning.best()
+    fr = ff.table_mode_hz(d)
+    after = engine.Gains(**design.gains).update(
+        filters=(Notch(freq_hz=fr, bandwidth_hz=0.3 * fr, depth_db=-20.0),), vel_ff=0.8)
+    assert not engine.check_with_control(d, after, design)["agree"]    # the stale prediction
+    redone = engine._refiltered(cand, design, after)
+    assert engine.check_with_control(d, after, redone)["agree"]
+    pos = margins.loop_metrics(d, after, "position").as_dict()
+    assert redone.position["peak_db"] == pytest.approx(pos["peak_db"], abs=1e-9)
+    assert engine._refiltered(cand, design, engine.Gains(**design.gains)) is design
