@@ -252,49 +252,57 @@ def _tracking(d: Drive, g: Gains, test: circ.CircleTest) -> TrackingPrediction:
                               radius_mm=spec["radius_mm"], feed_mm_min=spec["feed_mm_min"])
 
 
-NOTCH_TRIES = ((0.3, -20.0),)   # (bandwidth as a fraction of the mode, depth dB)
+NOTCH_TRIES = ((0.6, -10.0), (0.6, -20.0))   # (bandwidth as a fraction of the mode, depth dB)
 
 
 def _full_sync(machine: Machine, members: dict, method: str, test: circ.CircleTest
                ) -> tuple[dict, "tune.Synchronised", dict]:
     """The full structure's synchronisation at the p-pi design's bandwidth (the slowest axis's
     best without filters added), where the slowest linear axis takes a notch at its table mode
-    if, re-designed with it at that bandwidth (largest margins), its feedforward tracks the circle
-    test better: its gains then keep margins to spare, which the feedforward uses. The bandwidth
-    the notch would lift the axis to is reported by bench/bench_feedforward.py (docs/tuning.md).
-    Also {axis: its Feedforward} where designed on the way (the slowest axis's)."""
+    (the best of NOTCH_TRIES) if, re-designed with it at that bandwidth (largest margins), its
+    feedforward tracks the circle test better: its gains then keep margins to spare, which the
+    feedforward uses. The bandwidth the notch would lift the axis to is reported by
+    bench/bench_feedforward.py (docs/tuning.md). Also {axis: its Feedforward} where designed on
+    the way (the slowest axis's)."""
     sync = tune.synchronise(members, method)
     slow = sync.limited_by
     c, t = members[slow], machine.tuning_for(slow)
-    notched = _notched_box(machine, slow, c)
-    if notched is None or not sync.designs[slow].gains:
+    if not sync.designs[slow].gains or _notched_box(machine, slow, c, *NOTCH_TRIES[0]) is None:
         return members, sync, {}
-    base = sync.designs[slow].method.split(",")[0]
-    low = tune.redesign_at(c.drive, notched, c.tuning.limits, sync.bw_hz, base, c.tuning.relaxed)[0]
-    if low is None or not low.feasible and sync.designs[slow].feasible:
-        return members, sync, {}
+    bounds = ff_bounds(machine.axes[slow])
 
     def score(f) -> float:   # the slowest axis's feedforward objective on the circle test
         return math.inf if f is None else ff.score(f)
-    f_low, f_sync = (ff.design(c.drive, Gains(**x.gains), test, t.tracking_peak_db, ff_bounds(machine.axes[slow]))
-                     for x in (low, sync.designs[slow]))
-    if score(f_low) >= score(f_sync):
-        return members, sync, {slow: f_sync}
-    members = {**members, slow: dataclasses.replace(c, box=notched)}
+    best = (None, sync.designs[slow], ff.design(c.drive, Gains(**sync.designs[slow].gains), test,
+                                                 t.tracking_peak_db, bounds))
+    base = sync.designs[slow].method.split(",")[0]
+    for width, depth in NOTCH_TRIES:
+        box = _notched_box(machine, slow, c, width, depth)
+        low = tune.redesign_at(c.drive, box, c.tuning.limits, sync.bw_hz, base, c.tuning.relaxed)[0]
+        if low is None or not low.feasible and sync.designs[slow].feasible:
+            continue
+        f = ff.design(c.drive, Gains(**low.gains), test, t.tracking_peak_db, bounds)
+        if score(f) < score(best[2]):
+            best = (box, low, f)
+    box, low, f = best
+    if box is None:
+        return members, sync, {slow: f}
+    members = {**members, slow: dataclasses.replace(c, box=box)}
     designs = {**sync.designs, slow: dataclasses.replace(low, method=sync.designs[slow].method)}
-    return members, dataclasses.replace(sync, designs=designs), {slow: f_low}
+    return members, dataclasses.replace(sync, designs=designs), {slow: f}
 
 
-def _notched_box(machine: Machine, name: str, cand: "tune.Candidate") -> "tune.Box | None":
-    """``cand``'s box with a notch at its table mode added to its filters (NOTCH_TRIES), or None
-    where the axis has no table mode inside the allowed filter band or no room for a filter."""
+def _notched_box(machine: Machine, name: str, cand: "tune.Candidate", width: float,
+                 depth_db: float) -> "tune.Box | None":
+    """``cand``'s box with a notch at its table mode (bandwidth ``width``·f_t, ``depth_db``) added
+    to its filters, or None where the axis has no table mode inside the allowed filter band or
+    no room for a filter."""
     ax = machine.axes[name]
     fr = ff.table_mode_hz(cand.drive)
     lo, hi = filter_freq_bounds(ax, machine.machine.sample_rate_hz)
     if fr is None or not lo <= fr <= hi or len(cand.box.filters) >= ax.bounds.max_filters:
         return None
-    width, depth = NOTCH_TRIES[0]
-    notch = Notch(freq_hz=fr, bandwidth_hz=width * fr, depth_db=depth)
+    notch = Notch(freq_hz=fr, bandwidth_hz=width * fr, depth_db=depth_db)
     return dataclasses.replace(cand.box, filters=cand.box.filters + (notch,))
 
 
@@ -325,13 +333,14 @@ def _matched(machine: Machine, members: dict, first: dict, args: dict,
     {axis: (settings, Feedforward)} of the first designs."""
     lin = [a for a in first if machine.axes[a].kind == "linear"]
     w = circ.omega_rad_s(test.radius_m, test.feed_m_s)
-    ref = max(lin, key=lambda a: abs(1 - circ.tracking_response(members[a].drive, first[a][0], w)))
-    x = args[ref]
-    g_ref, _ = _settings(*x[:8], first[ref][1], True)
-    t_ref = circ.tracking_response(members[ref].drive, g_ref, w)
+    track = lambda a, g: circ.tracking_response(members[a].drive, g, w)  # noqa: E731
+    ref = max(lin, key=lambda a: abs(1 - track(a, first[a][0])))
+    g_ref, _ = _settings(*args[ref][:8], first[ref][1], True)
+    t_ref = track(ref, g_ref)
     redo = [a for a in lin if a != ref]
-    new = _map(lambda a: _retarget(machine, a, members[a].drive, first[a][0], test, t_ref), redo)
-    return {**{a: g for a, (g, _) in first.items()}, ref: g_ref, **dict(zip(redo, new))}
+    new = dict(zip(redo, _map(lambda a: _retarget(machine, a, members[a].drive, first[a][0], test, t_ref),
+                              redo)))
+    return {**{a: g for a, (g, _) in first.items()}, ref: g_ref, **new}
 
 
 def _retarget(machine: Machine, name: str, d: Drive, g: Gains, test: circ.CircleTest,
