@@ -268,7 +268,7 @@ def test_feedforward_of_an_ideal_rigid_axis_is_the_inverse_model():
 
 def test_full_design_draws_a_rounder_circle_on_the_simulator(full_and_ppi):
     """Matched tracking: on the simulated TNC640 (friction, quantisation, noise) the XY circle of
-    R 10 mm at 6000 mm/min is rounder than with the p-pi gains (measured: 368 -> 4 um)."""
+    R 10 mm at 6000 mm/min is rounder than with the p-pi gains (measured: 368 -> 11 um)."""
     from machdr.simulator.cli import virtual_circle
     full, ppi = full_and_ppi
     roundness = {}
