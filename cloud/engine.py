@@ -204,10 +204,7 @@ def tune_machine(machine: Machine, models: "list[Identification] | None" = None,
             box = box.within_step(before, max_step_ratio)
         d = am.drive()
         lim = tune.Constraints.from_tuning(t)
-        cand = tune.Candidate(d, box, tune.tune_axis(d, box, lim), before)
-        if structure == "full":   # a notch at the table mode, where it lifts the axis's bandwidth
-            cand = _with_notch(machine, name, cand, lim)
-        return cand
+        return tune.Candidate(d, box, tune.tune_axis(d, box, lim), before)
 
     found = dict(zip(plant, _map(one, plant)))
     axes, groups = {}, []
@@ -215,14 +212,23 @@ def tune_machine(machine: Machine, models: "list[Identification] | None" = None,
         members = {a: found[a] for a in grp if a in found}
         if not members:
             continue
-        sync = tune.synchronise(members, method)
+        if structure == "full":   # a notch on the axis that limits the group, where it lifts it
+            members, sync, known = _full_sync(machine, members, method, circle_test)
+        else:
+            sync, known = tune.synchronise(members, method), {}
+        lin = [a for a in sync.designs if machine.axes[a].kind == "linear"]
+        matched = structure == "full" and len(lin) > 1   # the notch for the feedforward: see _matched
         args = {a: (machine, a, members[a], design, structure, circle_test,
-                    _friction(machine, a, plant[a][1])) for a, design in sync.designs.items()}
-        after = {a: _settings(*x) for a, x in args.items()}
-        if structure == "full":
-            after = _matched(machine, members, after, args, circle_test)
-        for a, design in sync.designs.items():
-            axes[a] = _axis_design(a, plant[a], members[a], design, verify, circle_test, after[a])
+                    _friction(machine, a, plant[a][1]), 1.0, known.get(a), not (matched and a in lin))
+                for a, design in sync.designs.items()}
+        first = dict(zip(args, _map(lambda x: _settings(*x), args.values())))
+        after = {a: g for a, (g, _) in first.items()}
+        if matched:
+            after = _matched(machine, members, first, args, circle_test)
+        designs = {a: _refiltered(members[a], x, after[a]) for a, x in sync.designs.items()}
+        jobs = [(a, plant[a], members[a], design, verify, circle_test, after[a])
+                for a, design in designs.items()]
+        axes.update(zip(sync.designs, _map(lambda x: _axis_design(*x), jobs)))
         groups.append(GroupDesign(axes=list(members), bw_hz=sync.bw_hz, limited_by=sync.limited_by))
     out = [axes[a] for a in machine.axes if a in axes]
     return MachineDesign(machine=machine.id, method=method, groups=groups, axes=out,
@@ -251,26 +257,68 @@ def _tracking(d: Drive, g: Gains, test: circ.CircleTest) -> TrackingPrediction:
                               radius_mm=spec["radius_mm"], feed_mm_min=spec["feed_mm_min"])
 
 
-NOTCH_TRIES = ((0.3, -20.0), (0.6, -20.0))   # (bandwidth as a fraction of the mode, depth dB)
+NOTCH_TRIES = ((0.6, -10.0), (0.6, -20.0))   # (bandwidth as a fraction of the mode, depth dB)
 
 
-def _with_notch(machine: Machine, name: str, cand: "tune.Candidate", lim) -> "tune.Candidate":
-    """``cand`` re-tuned with a notch at its table mode added to its filters, if that lifts its
-    best feasible position bandwidth by more than 1 % (else ``cand`` as it is)."""
+def _full_sync(machine: Machine, members: dict, method: str, test: circ.CircleTest
+               ) -> tuple[dict, "tune.Synchronised", dict]:
+    """The full structure's synchronisation at the p-pi design's bandwidth (the slowest axis's
+    best without filters added), where the slowest linear axis takes a notch at its table mode
+    (the best of NOTCH_TRIES) if, re-designed with it at that bandwidth (largest margins), its
+    feedforward tracks the circle test better: its gains then keep margins to spare, which the
+    feedforward uses. The bandwidth the notch would lift the axis to is reported by
+    bench/bench_feedforward.py (docs/tuning.md). Also {axis: its Feedforward} where designed on
+    the way (the slowest axis's)."""
+    sync = tune.synchronise(members, method)
+    slow = sync.limited_by
+    c, t = members[slow], machine.tuning_for(slow)
+    if not sync.designs[slow].gains or _notched_box(machine, slow, c, *NOTCH_TRIES[0]) is None:
+        return members, sync, {}
+    bounds = ff_bounds(machine.axes[slow])
+
+    def score(f) -> float:   # the slowest axis's feedforward objective on the circle test
+        return math.inf if f is None else ff.score(f)
+    best = (None, sync.designs[slow], ff.design(c.drive, Gains(**sync.designs[slow].gains), test,
+                                                 t.tracking_peak_db, bounds))
+    base = sync.designs[slow].method.split(",")[0]
+    for width, depth in NOTCH_TRIES:
+        box = _notched_box(machine, slow, c, width, depth)
+        low = tune.redesign_at(c.drive, box, c.tuning.limits, sync.bw_hz, base, c.tuning.relaxed)[0]
+        if low is None or not low.feasible and sync.designs[slow].feasible:
+            continue
+        f = ff.design(c.drive, Gains(**low.gains), test, t.tracking_peak_db, bounds)
+        if score(f) < score(best[2]):
+            best = (box, low, f)
+    box, low, f = best
+    if box is None:
+        return members, sync, {slow: f}
+    members = {**members, slow: dataclasses.replace(c, box=box)}
+    designs = {**sync.designs, slow: dataclasses.replace(low, method=sync.designs[slow].method)}
+    return members, dataclasses.replace(sync, designs=designs), {slow: f}
+
+
+def _notched_box(machine: Machine, name: str, cand: "tune.Candidate", width: float,
+                 depth_db: float) -> "tune.Box | None":
+    """``cand``'s box with a notch at its table mode (bandwidth ``width``·f_t, ``depth_db``) added
+    to its filters, or None where the axis has no table mode inside the allowed filter band or
+    no room for a filter."""
     ax = machine.axes[name]
     fr = ff.table_mode_hz(cand.drive)
     lo, hi = filter_freq_bounds(ax, machine.machine.sample_rate_hz)
     if fr is None or not lo <= fr <= hi or len(cand.box.filters) >= ax.bounds.max_filters:
-        return cand
-    best, bw = cand, cand.tuning.best().bw_hz
-    for width, depth in NOTCH_TRIES:
-        notch = Notch(freq_hz=fr, bandwidth_hz=width * fr, depth_db=depth)
-        box = dataclasses.replace(cand.box, filters=cand.box.filters + (notch,))
-        tuning = tune.tune_axis(cand.drive, box, lim)
-        d = tuning.best()
-        if d.feasible and d.bw_hz > 1.01 * bw:
-            best, bw = tune.Candidate(cand.drive, box, tuning, cand.before), d.bw_hz
-    return best
+        return None
+    notch = Notch(freq_hz=fr, bandwidth_hz=width * fr, depth_db=depth_db)
+    return dataclasses.replace(cand.box, filters=cand.box.filters + (notch,))
+
+
+def _refiltered(cand: "tune.Candidate", design: "tune.Design", after: Gains) -> "tune.Design":
+    """``design`` with its loop metrics recomputed where the feedforward step added a filter (so
+    the prediction and python-control's check see the loops as they will run)."""
+    if tuple(after.filters) == tuple(cand.box.filters):
+        return design
+    g = Gains(kpp=after.kpp, kvp=after.kvp, kvi=after.kvi, filters=after.filters)
+    box = dataclasses.replace(cand.box, filters=after.filters)
+    return tune._design(cand.drive, cand.tuning.limits, box, design.method, g, cand.tuning.relaxed)
 
 
 def _friction(machine: Machine, name: str, ident) -> float:
@@ -280,41 +328,64 @@ def _friction(machine: Machine, name: str, ident) -> float:
     return float(fr) if fr is not None else float(machine.axes[name].realism.coulomb_friction)
 
 
-def _matched(machine: Machine, members: dict, after: dict[str, Gains], args: dict,
+def _matched(machine: Machine, members: dict, first: dict, args: dict,
              test: circ.CircleTest) -> dict[str, Gains]:
-    """Matched tracking of a group's linear axes: every one's feedforward re-designed to track
-    the circle test as the one that follows it worst does (its T(jω)); axes that track alike
-    draw a round contour, axes that each follow as well as they can draw an ellipse."""
-    lin = [a for a in after if machine.axes[a].kind == "linear"]
-    if len(lin) < 2:
-        return after
+    """Matched tracking of a group's linear axes: the one that follows the circle test worst
+    (its first design) gets the notch for its feedforward where one helps
+    (:func:`machdr.cloud.feedforward.design_with_filters`), then every other one's feedforward
+    is re-designed to track the test as it does (its T(jω)), filters held; axes that track alike
+    draw a round contour, axes that each follow as well as they can draw an ellipse. ``first``:
+    {axis: (settings, Feedforward)} of the first designs."""
+    lin = [a for a in first if machine.axes[a].kind == "linear"]
     w = circ.omega_rad_s(test.radius_m, test.feed_m_s)
-    t = {a: circ.tracking_response(members[a].drive, after[a], w) for a in lin}
-    ref = max(lin, key=lambda a: abs(1 - t[a]))
-    return {a: _settings(*args[a], target=t[ref]) if a in lin and a != ref else g
-            for a, g in after.items()}
+    track = lambda a, g: circ.tracking_response(members[a].drive, g, w)  # noqa: E731
+    ref = max(lin, key=lambda a: abs(1 - track(a, first[a][0])))
+    g_ref, _ = _settings(*args[ref][:8], first[ref][1], True)
+    t_ref = track(ref, g_ref)
+    redo = [a for a in lin if a != ref]
+    new = dict(zip(redo, _map(lambda a: _retarget(machine, a, members[a].drive, first[a][0], test, t_ref),
+                              redo)))
+    return {**{a: g for a, (g, _) in first.items()}, ref: g_ref, **new}
+
+
+def _retarget(machine: Machine, name: str, d: Drive, g: Gains, test: circ.CircleTest,
+              target: complex) -> Gains:
+    """``g`` with its feedforward re-designed to track ``test`` as ``target`` (T(jω) of another
+    axis) does, its gains and filters held; ``g`` itself if none stays under the peak."""
+    f = ff.design(d, g.update(**{n: 0.0 for n in FF_NAMES}), test, machine.tuning_for(name).tracking_peak_db,
+                  ff_bounds(machine.axes[name]), target=target)
+    return g if f is None else g.update(**f.settings())
 
 
 def _settings(machine: Machine, name: str, cand: "tune.Candidate", design: "tune.Design",
               structure: str, test: circ.CircleTest, friction: float = 0.0,
-              target: complex = 1.0) -> Gains:
-    """The recommended settings of one axis: its synchronised gains, and per ``structure`` no
-    filters or feedforward (p-pi), the axis's own held (held), or designed (full: with the
-    Coulomb feedforward cancelling ``friction``)."""
+              target: complex = 1.0, known: "ff.Feedforward | None" = None,
+              notch: bool = True) -> tuple[Gains, "ff.Feedforward | None"]:
+    """The recommended settings of one axis, and its designed feedforward (full) or None: its
+    synchronised gains, and per ``structure`` no filters or feedforward (p-pi), the axis's own
+    held (held), or designed (full: with the Coulomb feedforward cancelling ``friction``; a notch
+    for the feedforward tried where ``notch``; ``known`` the design of the held gains if the
+    caller has it)."""
     gains = Gains(**design.gains)
     if structure == "p-pi":
-        return gains
+        return gains, None
     held = Gains(**{**design.gains, **{n: getattr(cand.before, n) for n in FF_NAMES},
                     "filters": cand.box.filters})
     if structure == "held":
-        return held
+        return held, None
     ax, t = machine.axes[name], machine.tuning_for(name)
-    filters, f = ff.design_with_filters(
-        cand.drive, held.update(**{n: 0.0 for n in FF_NAMES}), test, t.tracking_peak_db,
-        ff_bounds(ax), tune.Constraints.from_tuning(t),
-        filter_freq_bounds(ax, machine.machine.sample_rate_hz), ax.bounds.max_filters, target)
-    return held.update(filters=filters, **(f.settings() if f else {n: 0.0 for n in FF_NAMES}),
-                       coulomb_ff=ff.coulomb(cand.drive, friction, ff_bounds(ax)))
+    base = held.update(**{n: 0.0 for n in FF_NAMES})
+    if notch:
+        filters, f = ff.design_with_filters(
+            cand.drive, base, test, t.tracking_peak_db, ff_bounds(ax), tune.Constraints.from_tuning(t),
+            filter_freq_bounds(ax, machine.machine.sample_rate_hz), ax.bounds.max_filters, target, known)
+    else:
+        filters = held.filters
+        f = known if known is not None else ff.design(cand.drive, base, test, t.tracking_peak_db, ff_bounds(ax),
+                                                      target=target)
+    out = held.update(filters=filters, **(f.settings() if f else {n: 0.0 for n in FF_NAMES if n != "coulomb_ff"}),
+                      coulomb_ff=ff.coulomb(cand.drive, friction, ff_bounds(ax)))
+    return out, f
 
 
 def _axis_design(name: str, plant, cand: "tune.Candidate", design: "tune.Design",
