@@ -50,6 +50,7 @@ class AxisDesign(_Result):
     limits: dict[str, float] = {}
     methods: dict[str, MethodSummary] = {}
     verified: dict | None = None          # python-control's cross-check of the design
+    cases: list[dict] = []                # the plants the design holds on besides the nominal
 
 
 class GroupDesign(_Result):

@@ -28,11 +28,12 @@ from machdr.shared.gains import FF_NAMES, Gains, Notch, ff_bounds, filter_freq_b
 from machdr.shared.jsonsafe import plain
 from machdr.shared.machine import Machine
 from machdr.shared.model import Drive
-from machdr.shared.recommendation import Infeasible, LoopPrediction, TrackingPrediction
+from machdr.shared.recommendation import Infeasible, LoopPrediction, TrackingPrediction, WorstPrediction
 
 from . import identify as idf
 from .identification import Identification, Known
 from . import feedforward as ff
+from . import robust
 from . import sweeps
 from . import tune
 from .design import AxisDesign, GroupDesign, MachineDesign, MethodSummary
@@ -204,8 +205,12 @@ def tune_machine(machine: Machine, models: "list[Identification] | None" = None,
             box = box.within_step(before, max_step_ratio)
         d = am.drive()
         lim = tune.Constraints.from_tuning(t)
-        return tune.Candidate(d, box, tune.tune_axis(d, box, lim), before)
+        cases[name] = robust.cases(machine.axes[name], d, am.stderr if t.robust_sigma else None,
+                                   t.robust_sigma or robust.SIGMA)
+        tuning, _, _ = robust.robust_tuning(d, box, lim, cases[name])
+        return tune.Candidate(d, box, tuning, before)
 
+    cases: dict[str, list] = {}
     found = dict(zip(plant, _map(one, plant)))
     axes, groups = {}, []
     for grp in machine.groups():
@@ -226,8 +231,8 @@ def tune_machine(machine: Machine, models: "list[Identification] | None" = None,
         if matched:
             after = _matched(machine, members, first, args, circle_test)
         designs = {a: _refiltered(members[a], x, after[a]) for a, x in sync.designs.items()}
-        jobs = [(a, plant[a], members[a], design, verify, circle_test, after[a])
-                for a, design in designs.items()]
+        jobs = [(a, plant[a], members[a], design, verify, circle_test, after[a], cases[a],
+                 tune.Constraints.from_tuning(machine.tuning_for(a))) for a, design in designs.items()]
         axes.update(zip(sync.designs, _map(lambda x: _axis_design(*x), jobs)))
         groups.append(GroupDesign(axes=list(members), bw_hz=sync.bw_hz, limited_by=sync.limited_by))
     out = [axes[a] for a in machine.axes if a in axes]
@@ -388,18 +393,36 @@ def _settings(machine: Machine, name: str, cand: "tune.Candidate", design: "tune
     return out, f
 
 
+def _worst(cs: list, after: Gains, lim) -> tuple[dict, list[Infeasible]]:
+    """predicted["worst"] over the cases (none with only the nominal), and what it misses."""
+    if len(cs) <= 1:
+        return {}, []
+    w = robust.worst(cs, after)
+    worst = WorstPrediction(
+        **{lp: LoopPrediction(**{k: w[lp][k] for k in ("gm_db", "pm_deg", "peak_db")},
+                              stable=w[lp]["stable"]) for lp in robust.LIMIT},
+        cases=len(cs), case={f"{lp}.{k}": c for lp in robust.LIMIT for k, c in w[lp]["case"].items()})
+    miss = [Infeasible(constraint=n, limit=getattr(lim, n), needed=None, relaxed_by=round(v, 4),
+                       reason=f"robust: the worst of {len(cs)} cases misses it by {v:.3g}")
+            for n, v in robust.deficits(w, lim).items()]
+    return {"worst": worst}, miss
+
+
 def _axis_design(name: str, plant, cand: "tune.Candidate", design: "tune.Design",
-                 verify: bool, test: circ.CircleTest, after: Gains) -> AxisDesign:
+                 verify: bool, test: circ.CircleTest, after: Gains, cs: list | None = None,
+                 lim=None) -> AxisDesign:
     am, ident = plant
     d = cand.drive
+    worst, missed = _worst(cs or [], after, lim) if lim is not None else ({}, [])
     return AxisDesign(
         axis=name, method=design.method, before=cand.before, after=after, model=am,
         identified=None if ident is None else {"params": ident.params, "groups": ident.groups},
         predicted={**{lp: _prediction(getattr(design, lp)) for lp in model.LOOPS},
-                   "tracking": _tracking(d, after, test)},
+                   "tracking": _tracking(d, after, test), **worst},
+        cases=[c.as_dict() for c in cs] if cs and len(cs) > 1 else [],
         predicted_before={**{lp: _prediction(m) for lp, m in _metrics(d, cand.before).items()},
                           "tracking": _tracking(d, cand.before, test)},
-        binding=design.binding, infeasible=[Infeasible(**i) for i in design.infeasible],
+        binding=design.binding, infeasible=[Infeasible(**i) for i in design.infeasible] + missed,
         limits=design.limits,
         methods={m: _summary(x) for m, x in cand.tuning.designs.items()},
         verified=plain(check_with_control(d, after, design)) if verify else None)

@@ -8,7 +8,7 @@ import math
 import pytest
 
 from machdr.cloud import robust, tune
-from machdr.shared import margins
+from machdr.shared import machine, margins
 from machdr.shared.gains import Gains
 from machdr.shared.model import Drive
 
@@ -78,3 +78,39 @@ def test_one_case_is_the_plain_tuning():
     assert rounds == 0 and w is None
     assert tuning.best().gains == tune.tune_axis(d, box, lim).best().gains
     assert math.isfinite(tuning.best().bw_hz)
+
+
+def test_tune_machine_holds_every_limit_on_every_case_and_says_so():
+    from machdr.cloud import engine
+    d = engine.tune_machine(VARIED, None, verify=False, circle=False, structure="full")
+    y = next(a for a in d.axes if a.axis == "Y")
+    w = y.predicted["worst"]
+    lim = tune.Constraints.from_tuning(VARIED.tuning_for("Y"))
+    assert w.cases == len(y.cases) == 6 and y.cases[0]["label"] == "nominal"
+    assert w.position.gm_db >= lim.pos_gm_db - 0.01 and w.velocity.gm_db >= lim.vel_gm_db - 0.01
+    assert w.position.peak_db <= lim.pos_peak_db + 0.01 and w.velocity.peak_db <= lim.vel_peak_db + 0.01
+    assert w.position.pm_deg >= lim.pos_pm_deg - 0.1 and w.velocity.pm_deg >= lim.vel_pm_deg - 0.1
+    assert w.case["position.gm_db"] in {c["label"] for c in y.cases}
+    # the same, checked independently on the plants the cases stand for, at the final settings
+    for c in robust.cases(VARIED.axes["Y"], Drive.from_axis(VARIED.axes["Y"])):
+        m = margins.loop_metrics(c.drive, y.after, "position").as_dict()
+        assert m["gm_db"] >= lim.pos_gm_db - 0.01, c.label
+    # axes without k_at or a payload carry no worst case: their results are the plain design's
+    assert all("worst" not in a.predicted and not a.cases for a in d.axes if a.axis != "Y")
+
+
+def test_robust_sigma_adds_the_models_errors_as_cases(tmp_path):
+    from machdr.cloud import engine
+    from tests.cloud.tunekit import capture
+    m = MCU5X
+    ident = engine.identify_captures(m, [capture(m, "X", tmp_path).written.capture])
+    data = m.model_dump()
+    data["tuning"] = {**(data.get("tuning") or {}), "robust_sigma": 2.0}
+    sig = machine.parse(data, "<robust>")
+    x = next(a for a in engine.tune_machine(sig, ident, verify=False, circle=False,
+                                              structure="p-pi").axes if a.axis == "X")
+    labels = {c["label"] for c in x.cases}
+    assert {"jm+2σ", "jm-2σ", "k+2σ", "k-2σ"} <= labels and "worst" in x.predicted
+    plain = next(a for a in engine.tune_machine(m, ident, verify=False, circle=False,
+                                                structure="p-pi").axes if a.axis == "X")
+    assert not plain.cases                        # off by default

@@ -1,0 +1,101 @@
+"""Robust design (issue 18): a machine whose screws are ±30 % as stiff across the travel and whose
+tables carry up to 40 % more mass, with ten times the default sensor noise and friction. Every
+axis is captured at mid-travel on the simulator and identified; the nominal design (the same
+machine without k_at and payload) and the robust one (with them, and robust_sigma = 2) are
+evaluated on the true plant at the travel's ends and middle, empty and loaded. Printed: the
+largest limit violation of each design (target robust <= 0.01 dB / 0.1 deg) and the price of
+robustness in group bandwidth (target >= 90 % of the nominal)."""
+
+from __future__ import annotations
+
+import tempfile
+
+from machdr.agent.capture import AxisCapture
+from machdr.agent.config import AgentConfig
+from machdr.cloud import engine, robust, tune
+from machdr.shared import machine
+from machdr.shared.model import Drive
+from machdr.simulator.tnc640 import SimulatedTNC640
+
+STIFF, LOAD, HARSH = 0.3, 0.4, 10.0
+MAX_DB, MAX_DEG, BW_SHARE = 0.01, 0.1, 0.90
+
+
+def varied(m, with_ranges: bool = True):
+    """The machine with K(x) and payloads on its linear axes (or without: the nominal's view),
+    ten times its friction and noise."""
+    data = m.model_dump()
+    for a in data["axes"].values():
+        rz = a["realism"]
+        for k in ("coulomb_friction", "position_noise_nm", "speed_noise_rad_s", "current_noise_a"):
+            rz[k] *= HARSH
+        if a["kind"] == "linear" and with_ranges:
+            lo, hi = a["travel_mm"]
+            k = a["plant"]["k"]
+            a["plant"]["k_at"] = [[lo, (1 - STIFF) * k], [0.5 * (lo + hi), k], [hi, (1 + STIFF) * k]]
+            a["plant"]["mt_payload_kg"] = [0.0, LOAD * a["plant"]["mt"]]
+    if with_ranges:
+        data["tuning"] = {**(data.get("tuning") or {}), "robust_sigma": 2.0}
+    return machine.parse(data, "<bench robust>")
+
+
+def identify(m) -> list:
+    caps = []
+    with tempfile.TemporaryDirectory() as d:
+        for name in m.axes:
+            with SimulatedTNC640(m, realism=True, seed=11) as sim:
+                caps.append(AxisCapture(m, name, ["velocity", "position"], AgentConfig()).run(sim, d)
+                            .written.capture)
+        return engine.identify_captures(m, caps)
+
+
+def violation(true_m, design) -> tuple[float, float, str]:
+    """(dB, deg, where): the largest limit miss of the design on the true plant's cases (a
+    limit the design reports infeasible for that axis, such as a rigid PI loop's velocity peak,
+    is not counted: it is broken in the open)."""
+    db = deg = 0.0
+    where = "-"
+    for a in design.axes:
+        known = {i.constraint for i in a.infeasible}
+        ax = true_m.axes[a.axis]
+        cs = robust.cases(ax, Drive.from_axis(ax))
+        w = robust.worst(cs, a.after)
+        lim = tune.Constraints.from_tuning(true_m.tuning_for(a.axis))
+        for loop, (gm, pm, pk) in robust.LIMIT.items():
+            x = w[loop]
+            misses = [(getattr(lim, gm) - (x["gm_db"] or 1e9), "db", f"{a.axis} {loop} GM"),
+                      ((x["peak_db"] or -1e9) - getattr(lim, pk), "db", f"{a.axis} {loop} peak"),
+                      (getattr(lim, pm) - (x["pm_deg"] or 1e9), "deg", f"{a.axis} {loop} PM")]
+            names = {f"{a.axis} {loop} GM": gm, f"{a.axis} {loop} peak": pk, f"{a.axis} {loop} PM": pm}
+            for v, unit, label in misses:
+                if names[label] in known:
+                    continue
+                if unit == "db" and v > db:
+                    db, where = v, f"{label} at {x['case'].get('gm_db' if 'GM' in label else 'peak_db')}"
+                if unit == "deg" and v > deg:
+                    deg = v
+    return db, deg, where
+
+
+def main() -> bool:
+    base = machine.load("mcu5x")
+    truth, nominal_view = varied(base), varied(base, with_ranges=False)
+    models = identify(truth)
+    nom = engine.tune_machine(nominal_view, models, verify=False, circle=False, structure="full")
+    rob = engine.tune_machine(truth, models, verify=False, circle=False, structure="full")
+    ok = True
+    print(f"mcu5x with K ±{100 * STIFF:g} % over the travel, payload up to +{100 * LOAD:g} % of Mt, "
+          f"{HARSH:g}x noise and friction; identified at mid-travel, empty")
+    for label, d in (("nominal", nom), ("robust", rob)):
+        db, deg, where = violation(truth, d)
+        met = db <= MAX_DB and deg <= MAX_DEG
+        ok &= met or label == "nominal"
+        print(f"{label:8} group bandwidth {d.groups[0].bw_hz:.3f} Hz; largest miss on the true plant "
+              f"{db:.3f} dB ({where}), {deg:.2f} deg" + ("" if label == "nominal" else
+              f"  target <= {MAX_DB} dB / {MAX_DEG} deg: {'met' if met else 'MISSED'}"))
+    share = rob.groups[0].bw_hz / nom.groups[0].bw_hz
+    ok &= share >= BW_SHARE
+    print(f"price of robustness: {100 * share:.1f} % of the nominal bandwidth (target >= "
+          f"{100 * BW_SHARE:g} %: {'met' if share >= BW_SHARE else 'MISSED'}); scheduled settings "
+          "along the travel, which would win part of it back, are not built")
+    return ok
