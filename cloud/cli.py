@@ -110,6 +110,44 @@ def identify(files: Annotated[list[Path], typer.Argument(help="Capture files (.m
             typer.echo(f"     ! {w}")
 
 
+@app.command()
+def stiffness(files: Annotated[list[Path], typer.Argument(help="Captures of one linear axis at several positions.")],
+              machine: MachineOpt = "mcu5x",
+              json_: JsonOpt = False) -> None:
+    """Fit the screw's stiffness along the travel from captures taken at several positions
+    (`machdr-agent capture --position-mm`): each identified alone, K/Mt against position, and
+    support points for the machine file's plant.k_at (K from its table mass)."""
+    from machdr.shared import capturefile
+    from machdr.shared import machine as machines
+
+    from . import engine
+    from . import stiffness as stf
+    m = machines.load(machine)
+    caps = [capturefile.read(p) for p in files]
+    axes = sorted({c.meta.axis.upper() for c in caps})
+    if len(axes) != 1:
+        raise ConfigError(f"captures of axes {', '.join(axes)}", hint="give captures of one axis")
+    axis = axes[0]
+    ax = m.axis(axis)
+    if ax.kind != "linear":
+        raise ConfigError(f"axis {axis} is rotary: it has no screw", hint="give a linear axis")
+    pts = [stf.point(engine.identify_captures(m, [c], {axis: ax.plant.mt})[0], c.meta.start_position,
+                     c.meta.capture_id) for c in caps]
+    f = stf.fit(axis, pts, ax.plant.mt)
+    lo, hi = ax.travel_mm or (min(p.position_mm for p in pts), max(p.position_mm for p in pts))
+    doc = {**f.as_dict(), "variation_over_travel": f.variation(lo, hi),
+           "k_at": f.k_at([lo, 0.5 * (lo + hi), hi])}
+    if json_:
+        emit_json(doc)
+        return
+    for p in f.points:
+        typer.echo(f"{axis} at {p.position_mm:9.2f} mm: K/Mt {p.k_mt:.6g} ± {p.k_mt_stderr:.2g} 1/s²")
+    typer.echo(f"K/Mt = {f.k_mt_0:.6g} (± {f.k_mt_0_stderr:.2g}) + {f.k_mt_slope:.4g} (± "
+               f"{f.k_mt_slope_stderr:.2g})·x/mm: {100 * doc['variation_over_travel']:+.1f} % over the travel")
+    if doc["k_at"]:
+        typer.echo("machine file: k_at = " + json.dumps([[round(x, 3), float(f"{k:.5g}")] for x, k in doc["k_at"]]))
+
+
 def _load_models(path: Path) -> list:
     try:
         docs = json.loads(Path(path).read_text(encoding="utf-8"))

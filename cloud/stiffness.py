@@ -1,0 +1,90 @@
+"""The screw's stiffness along the travel (issue 18), from captures of one axis at several
+positions: each identified alone, its table mode giving K/Mt (and K where Mt is known), then a
+straight line K(x) = K0 + K1·x fitted by weighted least squares with its standard errors, and
+support points for the machine file's ``plant.k_at``. Pure numerics on identifications."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from machdr.shared.errors import ModelError
+
+
+@dataclass(frozen=True)
+class Point:
+    """One capture's identified table at one position."""
+
+    position_mm: float
+    k_mt: float              # K/Mt, 1/s²
+    k_mt_stderr: float
+    k: float | None          # N/m where Mt was given or fitted
+    capture_id: str = ""
+
+
+@dataclass(frozen=True)
+class Fit:
+    """K/Mt (and K) along the travel: at x_mm, value0 + slope·x_mm, with 1-σ errors."""
+
+    axis: str
+    points: list[Point]
+    k_mt_0: float            # at x = 0
+    k_mt_slope: float        # per mm
+    k_mt_0_stderr: float
+    k_mt_slope_stderr: float
+    mt: float | None         # the table mass used to turn K/Mt into K (None: unknown)
+
+    def k_mt_at(self, x_mm: float) -> float:
+        return self.k_mt_0 + self.k_mt_slope * x_mm
+
+    def variation(self, lo_mm: float, hi_mm: float) -> float:
+        """Relative change of K over [lo, hi] about its middle: (K(hi) − K(lo)) / K(mid)."""
+        mid = self.k_mt_at(0.5 * (lo_mm + hi_mm))
+        return (self.k_mt_at(hi_mm) - self.k_mt_at(lo_mm)) / mid
+
+    def k_at(self, xs_mm) -> list[list[float]] | None:
+        """Support points [[x_mm, K N/m], ...] for the machine file (None without Mt)."""
+        if self.mt is None:
+            return None
+        return [[float(x), float(self.mt * self.k_mt_at(x))] for x in xs_mm]
+
+    def as_dict(self) -> dict:
+        return {"axis": self.axis, "k_mt_0": self.k_mt_0, "k_mt_slope_per_mm": self.k_mt_slope,
+                "k_mt_0_stderr": self.k_mt_0_stderr, "k_mt_slope_stderr": self.k_mt_slope_stderr,
+                "mt": self.mt,
+                "points": [{"position_mm": p.position_mm, "k_mt": p.k_mt, "k_mt_stderr": p.k_mt_stderr,
+                            "k": p.k, "capture_id": p.capture_id} for p in self.points]}
+
+
+def point(ident, position_m: float, capture_id: str = "") -> Point:
+    """The table of one identification (of a linear axis with its table mode resolved)."""
+    g = ident.groups or {}
+    if "k_mt" not in g:
+        raise ModelError(f"axis {ident.axis}: no table mode identified at {1e3 * position_m:g} mm",
+                         hint="capture both loops of a linear axis")
+    return Point(position_mm=1e3 * position_m, k_mt=float(g["k_mt"]),
+                 k_mt_stderr=float(g.get("k_mt_stderr") or 0.0),
+                 k=ident.params.get("k"), capture_id=capture_id)
+
+
+def fit(axis: str, points: list[Point], mt: float | None = None) -> Fit:
+    """Weighted least squares of K/Mt against position (weights 1/σ², a floor of 0.1 % of the
+    value so a point with a vanishing error cannot take the whole fit); at least two positions."""
+    xs = sorted({round(p.position_mm, 6) for p in points})
+    if len(xs) < 2:
+        raise ModelError(f"axis {axis}: captures at {len(xs)} position(s); K along the travel "
+                         "needs at least two", hint="capture at other positions: --position-mm")
+    x = np.array([p.position_mm for p in points])
+    y = np.array([p.k_mt for p in points])
+    s = np.maximum([p.k_mt_stderr for p in points], 1e-3 * np.abs(y))
+    a = np.column_stack([np.ones_like(x), x]) / s[:, None]
+    coef, *_ = np.linalg.lstsq(a, y / s, rcond=None)
+    cov = np.linalg.inv(a.T @ a)
+    dof = len(points) - 2
+    if dof > 0:   # scale by the scatter the line leaves, where there is some to see
+        r = (y - (coef[0] + coef[1] * x)) / s
+        cov = cov * max(float(r @ r) / dof, 1.0)
+    return Fit(axis=axis, points=list(points), k_mt_0=float(coef[0]), k_mt_slope=float(coef[1]),
+               k_mt_0_stderr=math.sqrt(cov[0, 0]), k_mt_slope_stderr=math.sqrt(cov[1, 1]), mt=mt)
