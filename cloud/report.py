@@ -189,9 +189,11 @@ def _position_figure(store: Store, data_dir: Path, m: Machine, part: AxisPart,
         if got is not None:
             curves.append(plots.Curve("measured, after (verification)", got[0].freq_hz, got[0].h,
                                       color=plots.AFTER))
-    for label, key, col in (("model, before", "before", plots.BEFORE),
-                            ("model, after (predicted)", "after", plots.AFTER)):
-        h = model.tracking(d, _gains(t[key]), w)
+    g0 = _before_gains(t, meas)
+    for label, g, col in (("model, before (at the capture's gains)" if "position" in meas
+                           else "model, before", g0, plots.BEFORE),
+                          ("model, after (predicted)", _gains(t["after"]), plots.AFTER)):
+        h = model.tracking(d, g, w)
         curves.append(plots.Curve(label, f, h, style="model", color=col))
     bw = {"before": (t.get("predicted_before") or {}).get("position", {}).get("bw_hz"),
           "after": (t.get("predicted") or {}).get("position", {}).get("bw_hz")}
@@ -202,6 +204,127 @@ def _position_figure(store: Store, data_dir: Path, m: Machine, part: AxisPart,
                + ".")
     return Figure(f"position_loop_{part.axis}.png", caption,
                   plots.closed_position(part.axis, curves, bw))
+
+
+def _before_gains(t: dict, meas: dict) -> Gains:
+    """The gains "before" is drawn at: those the measured position-loop capture ran with (so the
+    model and the measurement are compared at the same gains), else the recommendation's."""
+    got = meas.get("position")
+    if got is not None:
+        return got[1]
+    return _gains(t["before"])
+
+
+def _db(h) -> list[float]:
+    import numpy as np
+    return [float(v) for v in 20 * np.log10(np.maximum(np.abs(h), 1e-12))]
+
+
+def _deg(h) -> list[float]:
+    import numpy as np
+    return [float(v) for v in np.degrees(np.unwrap(np.angle(h)))]
+
+
+def _curve(f, h, coherence=None) -> dict:
+    out = {"freq_hz": [float(x) for x in f], "mag_db": _db(h), "phase_deg": _deg(h)}
+    if coherence is not None:
+        out["coherence"] = [float(x) for x in coherence]
+    return out
+
+
+def _crossings(f, L) -> dict:
+    """Where the open loop crosses 0 dB (phase margin) and −180° (gain margin), in Hz."""
+    import numpy as np
+    mag, ph = np.abs(L), np.unwrap(np.angle(L))
+    out = {"gain_crossover_hz": None, "phase_crossover_hz": None}
+    i = np.nonzero((mag[:-1] >= 1) & (mag[1:] < 1))[0]
+    if i.size:
+        out["gain_crossover_hz"] = float(f[i[-1]])
+    j = np.nonzero(((ph[:-1] + np.pi) * (ph[1:] + np.pi)) <= 0)[0]
+    if j.size:
+        out["phase_crossover_hz"] = float(f[j[0]])
+    return out
+
+
+def axis_plot_data(store: Store, data_dir: Path, m: Machine, axis: str) -> dict | None:
+    """The axis's plots as data for the dashboard's interactive plots: per loop the measured
+    FRF with coherence and the identified model at the same gains (the capture's); the open
+    loops before and after with their crossovers; the closed position loop before/after,
+    modelled and measured (the verification capture when there is one). Hz, dB, degrees."""
+    import numpy as np
+
+    from machdr.shared import model
+    from .identification import Identification, Known
+    part = AxisPart(axis=axis, kind=m.axes[axis].kind)
+    part.model = store.latest_models(m.id).get(axis)
+    part.rec, part.tuned = _latest_rec(store, m.id, axis)
+    if part.model is None:
+        return None
+    meas = _measured(store, data_dir, m, part, part.model["capture_ids"])
+    d_id = Identification.parse(part.model["model"], "history").axis_model(
+        Known.from_axis(m.axis(axis))).drive()
+    out = {"axis": axis, "kind": part.kind, "model_id": part.model["model_id"],
+           "capture_ids": part.model["capture_ids"], "bode": {}, "notes": part.notes}
+    for loop, (frf, g, fs, row) in meas.items():
+        f = _grid(frf)
+        out["bode"][loop] = {"capture_id": row["capture_id"], "gains": g.model_dump(mode="json"),
+                             "measured": _curve(frf.freq_hz, frf.h, frf.coherence),
+                             "model": _curve(f, model.measured(d_id, _pi_as_run(g, fs), loop, 2 * math.pi * f))}
+    t = part.tuned
+    if t is None:
+        return out
+    d = _tuned_drive(t["model"])
+    frf0 = meas.get("position", (None,))[0]
+    f = _grid(frf0) if frf0 is not None else np.geomspace(0.5, 500.0, MODEL_POINTS)
+    w = 2 * math.pi * f
+    g0, g1 = _before_gains(t, meas), _gains(t["after"])
+    out["rec_id"] = part.rec["rec_id"]
+    out["open_loop"] = {}
+    for loop, fn in (("velocity", model.velocity_open), ("position", model.position_open)):
+        out["open_loop"][loop] = {}
+        for key, g, pr in (("before", g0, t.get("predicted_before")), ("after", g1, t.get("predicted"))):
+            L = fn(d, g, w)
+            p = (pr or {}).get(loop) or {}
+            out["open_loop"][loop][key] = {**_curve(f, L), **_crossings(f, L),
+                                           "gm_db": p.get("gm_db"), "pm_deg": p.get("pm_deg")}
+    pos = {"model_before": _curve(f, model.tracking(d, g0, w)),
+           "model_after": _curve(f, model.tracking(d, g1, w)),
+           "bw_hz": {"before": (t.get("predicted_before") or {}).get("position", {}).get("bw_hz"),
+                     "after": (t.get("predicted") or {}).get("position", {}).get("bw_hz")}}
+    if frf0 is not None:
+        pos["measured_before"] = _curve(frf0.freq_hz, frf0.h, meas["position"][0].coherence)
+    row = _after_captures(store, m, part)
+    if row is not None:
+        got = _measured(store, data_dir, m, part, [row["capture_id"]]).get("position")
+        if got is not None:
+            pos["measured_after"] = _curve(got[0].freq_hz, got[0].h, got[0].coherence)
+            pos["after_capture_id"] = row["capture_id"]
+    out["position"] = pos
+    return out
+
+
+def circle_plot_data(m: Machine, rec: dict | None) -> dict:
+    """Per plane the circle test before and after as polar data: angle [deg] and radial error
+    e = r − R [µm] (the dashboard magnifies it when it draws)."""
+    import numpy as np
+    doc = (rec or {}).get("design") or {}
+    out = {}
+    for c in doc.get("circle", []):
+        plane = c["plane"]
+        radius_m, freq_hz = c["radius_mm"] * 1e-3, c["freq_hz"]
+        p = {}
+        for w in ("before", "after"):
+            xy = _circle_model(doc, plane[0], plane[1], w, radius_m, freq_hz)
+            idx = np.linspace(0, len(xy) - 1, min(len(xy), 360)).round().astype(int)
+            xy = xy[idx]
+            r = np.hypot(xy[:, 0], xy[:, 1])
+            p[w] = {"angle_deg": [float(x) for x in np.degrees(np.arctan2(xy[:, 1], xy[:, 0]))],
+                    "error_um": [float(x) for x in 1e6 * (r - radius_m)],
+                    "max_abs_um": float(1e6 * np.max(np.abs(r - radius_m))),
+                    "roundness_um": float(1e6 * np.ptp(r))}
+        out[plane] = {"plane": plane, "radius_mm": c["radius_mm"], "freq_hz": freq_hz,
+                      "feed_mm_min": c.get("feed_mm_min"), "rec_id": rec["rec_id"], **p}
+    return out
 
 
 def axis_part(store: Store, data_dir: Path, m: Machine, axis: str) -> AxisPart:
@@ -330,11 +453,13 @@ def write_report(store: Store, data_dir: str | Path, machine_id: str, out_dir: s
     figs = [f for p in parts for f in p.figures] + cfigs
     for f in figs:
         (out / f.name).write_bytes(f.data)
+    from .dashboard.approval import verdicts
     html = reportpage.page(m, parts, cfigs, crows, store.history(machine_id),
                            store.captures(machine_id), store.models(machine_id),
                            store.recommendations(machine_id),
                            generated_utc=reportpage.utc(time.time()),
-                           seconds=time.monotonic() - t0)
+                           seconds=time.monotonic() - t0,
+                           verdicts=verdicts(store, machine_id, list(m.axes)))
     path = out / HTML_NAME
     path.write_text(html, encoding="utf-8")
     return path

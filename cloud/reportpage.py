@@ -74,6 +74,8 @@ figcaption{font-size:13px;color:#444}
 .warn{background:#fff4e0;border-left:4px solid #e69500;padding:4px 10px;margin:4px 0;
 font-size:13px}.note{color:#555;font-size:13px}.meta{color:#555;font-size:13px}
 nav a{margin-right:12px}code{font-size:12px}
+ul.verdicts{list-style:none;padding:0}li.verdict{border-left:4px solid #888;padding:3px 9px;margin:3px 0}
+li.verdict.ok{border-color:#1a7a36}li.verdict.warn{border-color:#e69500}li.verdict.bad{border-color:#b3261e;background:#fdecea}
 """
 
 
@@ -144,6 +146,21 @@ def _pred(pr: dict, loop: str, key: str, fmt: str) -> str:
     return _n(((pr or {}).get(loop) or {}).get(key), fmt)
 
 
+def _peak(pr: dict, loop: str) -> str:
+    """A closed-loop peak; 0 dB to rounding is none (the response never rises above DC)."""
+    v = ((pr or {}).get(loop) or {}).get("peak_db")
+    return "–" if v is None else "none" if v < 0.005 else _n(v, ".2f")
+
+
+def _verdicts_html(verdicts: list[dict]) -> str:
+    """One line per axis: applied or not, verified by how much, what binds (plain words)."""
+    icon = {"ok": "✔", "warn": "⚠", "bad": "✖", "note": "ℹ"}
+    items = "".join(f'<li class="verdict {esc(v["level"])}" data-axis="{esc(v["axis"])}">'
+                    f'{icon.get(v["level"], "•")} <b>{esc(v["axis"])}:</b> {esc(v["text"])}</li>'
+                    for v in verdicts)
+    return f'<ul class="verdicts">{items}</ul>'
+
+
 def _tuning_table(t: dict) -> str:
     rows = []
     for label, g, pr in (("before", t["before"], t.get("predicted_before")),
@@ -152,9 +169,9 @@ def _tuning_table(t: dict) -> str:
                      _pred(pr, "position", "bw_hz", ".2f"), _pred(pr, "velocity", "bw_hz", ".1f"),
                      _pred(pr, "velocity", "gm_db", ".1f"), _pred(pr, "velocity", "pm_deg", ".1f"),
                      _pred(pr, "position", "gm_db", ".1f"), _pred(pr, "position", "pm_deg", ".1f"),
-                     _pred(pr, "position", "peak_db", ".2f")])
+                     _peak(pr, "velocity"), _peak(pr, "position")])
     head = ["gains", "Kpp [1/s]", "Kvp [A·s/rad]", "Kvi [A/rad]", "BW pos [Hz]", "BW vel [Hz]",
-            "GM vel [dB]", "PM vel [°]", "GM pos [dB]", "PM pos [°]", "peak pos [dB]"]
+            "GM vel [dB]", "PM vel [°]", "GM pos [dB]", "PM pos [°]", "peak vel [dB]", "peak pos [dB]"]
     return _table(head, rows, ["", "after"]) + _tracking_table(t)
 
 
@@ -192,16 +209,21 @@ def _axis_html(part: AxisPart) -> str:
                        f'previous model: {esc(drift["message"])}</div>')
         out.append("<h3>Identified parameters</h3>" + _params_table(md))
     if part.tuned:
+        from .dashboard.approval import constraint_words
         t, r = part.tuned, part.rec
+        lim = t.get("limits") or {}
+        words = "; ".join(constraint_words(b, lim.get(b)) for b in t.get("binding") or [])
         out.append(f"<h3>Gains before and after tuning</h3><p class=\"meta\">recommendation "
-                   f"<code>{esc(r['rec_id'])}</code> of {esc(utc(r['created_at']))}, status "
-                   f"<b>{esc(r['status'])}</b>, method {esc(t.get('method'))}; binding: "
-                   f"{esc(', '.join(map(str, t.get('binding') or [])) or 'none')}.</p>")
+                   f"seq {esc(r.get('seq'))} <code>{esc(r['rec_id'])}</code> of {esc(utc(r['created_at']))}, status "
+                   f"<b>{esc(r['status'])}</b>, method {esc(t.get('method'))}; limited by: "
+                   f"{esc(words or 'no constraint binds')}.</p>")
         out.append(_tuning_table(t))
         for x in t.get("infeasible") or []:
-            text = x.get("reason", x) if isinstance(x, dict) else x
-            out.append(f'<div class="warn">⚠ infeasible {esc(x.get("constraint", "") if isinstance(x, dict) else "")}: '
-                       f"{esc(text)}</div>")
+            x = x if isinstance(x, dict) else {"reason": str(x)}
+            what = constraint_words(x.get("constraint", ""), x.get("limit"))
+            out.append(f'<div class="warn">⚠ could not meet {esc(what)}'
+                       f': {esc(x.get("reason", ""))} The design relaxed it, and the agent\'s check does not hold '
+                       "a peak the cloud reports infeasible: it passing is not a contradiction.</div>")
         v = t.get("verified") or {}
         if v and not v.get("agree", True):
             out.append('<div class="warn">⚠ python-control disagrees with the engine\'s '
@@ -250,7 +272,10 @@ def _circle_html(figs: list[Figure], rows: list[dict]) -> str:
                      _n(r["roundness_um"]["before"], ".2f"), _n(r["roundness_um"]["after"], ".2f"),
                      f"×{r['magnification']:g}"])
     out.append('<p class="meta">Predicted by the recommendation (analytic steady state) and '
-               f"as drawn ({esc(rows[0]['source'])}). Radial errors e = r − R and roundness (max r − min r) in µm.</p>")
+               f"as drawn ({esc(rows[0]['source'])}). Radial errors e = r − R and roundness (max r − min r) in µm. "
+               "max |e| counts the whole circle shrinking (the mean e, a lag both axes share) as well as its "
+               "distortion; roundness is what matching the axes improves, so a better roundness can come with "
+               "a larger max |e|.</p>")
     out.append(_table(["plane", "R [mm]", "f [Hz]", "max |e| before", "max |e| after",
                        "mean e before", "mean e after", "drawn: max before", "drawn: max after",
                        "roundness before", "roundness after", "magnification"], body))
@@ -310,13 +335,16 @@ def _history_html(events: list[dict], captures: list[dict], models: list[dict],
 
 def page(m: Machine, parts: list[AxisPart], cfigs: list[Figure], crows: list[dict],
           events: list[dict], captures: list[dict], models: list[dict], recs: list[dict],
-          generated_utc: str, seconds: float) -> str:
+          generated_utc: str, seconds: float, verdicts: list[dict] | None = None) -> str:
     nav = " ".join([f'<a href="#axis-{esc(p.axis)}">{esc(p.axis)}</a>' for p in parts]
                    + ['<a href="#circle">circle test</a>', '<a href="#history">history</a>'])
     body = [f"<h1>Machine Dr. report: {esc(m.machine.name)} (<code>{esc(m.id)}</code>)</h1>",
             f'<p class="meta">generated {esc(generated_utc)}; {len(captures)} captures, '
             f"{len(models)} models, {len(recs)} recommendations in the history.</p>",
-            f"<nav>{nav}</nav>", "<h2>Summary</h2>", _summary(parts)]
+            f"<nav>{nav}</nav>"]
+    if verdicts:
+        body += ['<h2 id="verdicts">Verdict per axis</h2>', _verdicts_html(verdicts)]
+    body += ["<h2>Summary</h2>", _summary(parts)]
     body += [_axis_html(p) for p in parts]
     body.append(_circle_html(cfigs, crows))
     body.append(_history_html(events, captures, models, recs))

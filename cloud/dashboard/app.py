@@ -22,7 +22,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field
 
-from . import views
+from . import approval, trends as trend_series, views
 from .actions import AgentUnreachable, RequestLog, ask_agent
 from .figures import Figures
 from .live import Hub
@@ -109,7 +109,7 @@ def _headers(resp: Response, path: str) -> None:
     resp.headers.setdefault("Content-Security-Policy", CSP)
     resp.headers.setdefault("X-Content-Type-Options", "nosniff")
     resp.headers.setdefault("Referrer-Policy", "no-referrer")
-    if path.startswith("/api/") and "/figures/" not in path:
+    if path.startswith("/api/") and "/figures/" not in path and "/plots/" not in path:
         resp.headers.setdefault("Cache-Control", "no-store")
 
 
@@ -191,19 +191,20 @@ def create_app(ctx: Context) -> FastAPI:
     def machines():
         """Alive (liveliness when live, else the history's last word), last capture, last
         recommendation and whether it was applied, drift flags, live monitoring summaries."""
-        return views.fleet(ctx.store, ctx.snapshot())
+        return views.fleet(ctx.store, ctx.snapshot(), ctx.machine_of)
 
     @app.get("/api/machines/{mid}", tags=["read"], summary="One machine", dependencies=[only()])
     def machine_one(mid: MachineId):
         machine(mid)
-        return next(r for r in views.fleet(ctx.store, ctx.snapshot()) if r["machine_id"] == mid)
+        return next(r for r in views.fleet(ctx.store, ctx.snapshot(), ctx.machine_of) if r["machine_id"] == mid)
 
     def status_of(mid: str) -> dict:
+        """The agent's gains and pending ids: live when Zenoh is, else its last word stored."""
         snap = (ctx.snapshot() or {}).get("machines", {}).get(mid) or {}
         if snap.get("gains"):
-            return {"gains": snap["gains"], "pending": snap.get("pending") or []}
+            return {"gains": snap["gains"], "pending": snap.get("pending") or [], "live": True}
         row = next((r for r in ctx.store.machines() if r["machine_id"] == mid), {})
-        return row.get("info") or {}
+        return {**(row.get("info") or {}), "live": False}
 
     @app.get("/api/machines/{mid}/tuning", tags=["read"], dependencies=[only()],
              summary="Tuning view: models, gains, predictions, constraints, figures")
@@ -212,7 +213,32 @@ def create_app(ctx: Context) -> FastAPI:
         Kpp/Kvp/Kvi, predicted bandwidths and margins before/after, binding and infeasible
         constraints, and the URLs of its figures; per plane the circular test."""
         machine(mid)
-        return views.tuning(ctx.store, ctx.machine_of(mid), mid, status_of(mid))
+        st = status_of(mid)
+        return views.tuning(ctx.store, ctx.machine_of(mid), mid, st, live=st["live"])
+
+    @app.get("/api/machines/{mid}/trends", tags=["read"], dependencies=[only()],
+             summary="Per axis over time: identified parameters ±1σ, settings, predicted margins, "
+                     "verification error, applied")
+    def trends(mid: MachineId):
+        """``axes``: one list per axis of points ``{at, utc, kind, model_id | rec_id, values,
+        stderr}``; kinds ``model``, ``recommendation``, ``applied``, ``verification``."""
+        machine(mid)
+        return trend_series.trends(ctx.store, mid)
+
+    @app.get("/api/machines/{mid}/plots/{what}", tags=["read"],
+             summary="An axis's plots (or the circle tests) as data for the interactive plots")
+    def plot_data(mid: MachineId, what: Annotated[str, PathParam(
+            pattern=r"^([A-Za-z]{1,4}|circle)$", description="An axis letter, or circle")],
+                  v: Annotated[Optional[str], Query(max_length=80, description="cache key")] = None):
+        """Per loop the measured FRF with coherence and the model at the capture's gains; the
+        open loops before/after with GM/PM and their crossovers; the closed position loop
+        before/after (model, measured, −3 dB bandwidths). ``circle``: per plane the radial error
+        [µm] over the angle [deg], before and after."""
+        machine(mid)
+        out = figures.data(mid, what if what == "circle" else what.upper())
+        if out is None:
+            raise HTTPException(404, f"no plots of {what} for {mid} (not identified or tuned yet?)")
+        return JSONResponse(views.clean(out), headers={"Cache-Control": "private, max-age=3600"})
 
     @app.get("/api/machines/{mid}/figures/{name}", tags=["read"],
              summary="A figure of the report as PNG",
@@ -258,8 +284,10 @@ def create_app(ctx: Context) -> FastAPI:
         p = (root / c["path"]).resolve()
         if root not in p.parents or not p.is_file():
             raise HTTPException(404, f"the file of capture {capture_id} is missing")
+        # Foxglove's web app ("open in Foxglove") reads the file from the user's browser
         return FileResponse(p, media_type="application/octet-stream",
-                            filename=f"{capture_id}.mcap")
+                            filename=f"{capture_id}.mcap",
+                            headers={"Access-Control-Allow-Origin": "https://app.foxglove.dev"})
 
     @app.get("/api/machines/{mid}/requests", tags=["read"], dependencies=[only()],
              summary="The dashboard's actions on this machine (who, what, outcome)")
@@ -325,8 +353,21 @@ def create_app(ctx: Context) -> FastAPI:
                          413: {}, 503: {}, 504: {"description": "no agent answered"}})
     def approve(mid: MachineId, body: ApproveRequest,
                 client: Annotated[str, Depends(authorised)]):
+        """Refused here (409, recorded, not forwarded) when the history shows the
+        recommendation superseded by a newer one, already applied/refused/rolled back, or
+        computed from other gains than the agent reports now."""
         machine(mid)
-        return act(mid, "apply", "approve", body.model_dump(), client)
+        req = body.model_dump()
+        st = status_of(mid)
+        why = approval.refusal(ctx.store.recommendations(mid), ctx.store.changes(mid), req["rec_id"],
+                               st.get("pending") or [], st.get("gains") or {})
+        if why is not None:
+            who = f"dashboard:{req.pop('who', None) or 'anonymous'}"
+            rec = ctx.requests.add(mid, "approve", who, client, req, "refused", why)
+            log.info("dashboard: approve %s of %s by %s refused: %s", req, mid, who, why)
+            return JSONResponse(views.clean({"ok": False, "outcome": "refused", "request": rec,
+                                             "detail": why}), status_code=409)
+        return act(mid, "apply", "approve", req, client)
 
     @app.post("/api/machines/{mid}/capture", tags=["actions"],
               summary="Ask the agent for a capture of one axis (excites the machine)",

@@ -25,10 +25,39 @@ class Figures:
         self._drawing: dict[tuple, threading.Lock] = {}
 
     def _key(self, mid: str, what: str) -> tuple:
+        """What a figure depends on: the models, the newest recommendation and its status, and
+        the captures (their ids, not only how many: a verification capture redraws)."""
         recs = self.store.recommendations(mid)
         models = self.store.latest_models(mid)
+        caps = tuple(c["capture_id"] for c in self.store.captures(mid))
         return (mid, what, tuple(sorted((a, m["model_id"]) for a, m in models.items())),
-                recs[-1]["rec_id"] if recs else None, len(self.store.captures(mid)))
+                (recs[-1]["rec_id"], recs[-1]["status"]) if recs else None, caps)
+
+    def data(self, mid: str, what: str) -> dict | None:
+        """The plots of an axis (``what`` = its letter) or the circle tests (``circle``) as JSON
+        for the browser's interactive plots; cached like the PNGs."""
+        key = ("data",) + self._key(mid, what)
+        with self._lock:
+            if key in self._cache:
+                self._cache.move_to_end(key)
+                return self._cache[key].get("data")
+        from machdr.cloud import report
+        machine = self.machine_of(mid)
+        if machine is None:
+            return None
+        if what == "circle":
+            rec = next((r for r in reversed(self.store.recommendations(mid))
+                        if (r["design"] or {}).get("circle")), None)
+            out = report.circle_plot_data(machine, rec) if rec else None
+        elif what in machine.axes:
+            out = report.axis_plot_data(self.store, self.data_dir, machine, what)
+        else:
+            out = None
+        with self._lock:
+            self._cache[key] = {"data": out}
+            while len(self._cache) > KEEP:
+                self._cache.popitem(last=False)
+        return out
 
     def get(self, mid: str, name: str) -> bytes | None:
         """PNG bytes of ``name`` (bode_X.png, position_loop_X.png, circle_XY.png) or None."""

@@ -72,21 +72,21 @@ async function act(path, body) {
 }
 
 function authPanel(onSaved) {
-  const token = el("input", { type: "password", id: "token", size: 24, placeholder: "[http] token",
-                              autocomplete: "off" });
-  const who = el("input", { type: "text", id: "who", size: 12, placeholder: "your name" });
+  const token = el("input", { type: "password", id: "token", size: 18, placeholder: "[http] token",
+                              autocomplete: "off", "aria-label": "action token ([http] token)" });
+  const who = el("input", { type: "text", id: "who", size: 10, placeholder: "your name", "aria-label": "your name (recorded with each action)" });
   token.value = auth.token(); who.value = auth.who();
   const save = el("button", { id: "save-token", onclick: () => {
     auth.save(token.value.trim(), who.value.trim()); state.textContent = auth.token() ? "token set" : "read-only";
     if (onSaved) onSaved(); } }, "Use");
-  const state = el("span", { class: "muted", id: "token-state" }, auth.token() ? "token set" : "read-only");
-  return el("span", {}, el("label", {}, "Actions: "), token, " ", who, " ", save, " ", state);
+  const state = el("span", { class: "muted", id: "token-state", role: "status" }, auth.token() ? "token set" : "read-only");
+  return el("span", {}, el("label", { for: "token" }, "Actions: "), token, " ", who, " ", save, " ", state);
 }
 
 function message(text, ok) {
   const m = document.getElementById("msg");
   if (!m) return;
-  m.textContent = text; m.className = ok ? "ok" : "err";
+  m.textContent = (ok ? "✔ " : "✖ ") + text; m.className = ok ? "ok" : "err";
 }
 
 // Server-sent events bridged from Zenoh; reconnects by itself (EventSource does).
@@ -100,6 +100,9 @@ function live(params, handlers) {
     const h = JSON.parse(e.data);
     if (dot) { dot.className = "dot " + (h.live ? "on" : "off");
                dot.title = h.live ? "live (Zenoh)" : "history only: no Zenoh connection"; }
+    const txt = document.getElementById("live-text");
+    if (txt) txt.textContent = h.live ? "live" : "history only";
+    if (handlers.hello) { try { handlers.hello(h); } catch (err) { window.__machdr.errors.push(String(err)); } }
   });
   for (const name of ["alive", "status", "recommendation", "audit", "monitor"]) {
     src.addEventListener(name, (e) => {

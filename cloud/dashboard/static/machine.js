@@ -2,14 +2,17 @@
 "use strict";
 const MID = decodeURIComponent(location.pathname.split("/").filter(Boolean)[1] || "");
 const base = "/api/machines/" + encodeURIComponent(MID);
-const views = { tuning: Tuning, monitoring: Monitoring, history: History };
+const views = { tuning: Tuning, monitoring: Monitoring, history: History, trends: Trends };
 
 function show() {
   const name = (location.hash || "#tuning").slice(1);
   const v = views[name] ? name : "tuning";
   for (const k of Object.keys(views)) {
     document.getElementById("view-" + k).hidden = k !== v;
-    document.querySelector('nav.tabs a[data-view="' + k + '"]').className = k === v ? "active" : "";
+    const tab = document.querySelector('nav.tabs a[data-view="' + k + '"]');
+    tab.className = k === v ? "active" : "";
+    tab.setAttribute("aria-selected", k === v ? "true" : "false");
+    tab.tabIndex = k === v ? 0 : -1;
   }
   window.__machdr.view = v;
   views[v].shown();
@@ -19,8 +22,10 @@ async function header() {
   try {
     const m = await api(base);
     document.getElementById("alive").className = "dot " + (m.alive ? "on" : "off");
-    document.getElementById("alive-text").textContent = m.alive ? "alive" : "gone";
+    document.getElementById("alive-text").textContent = m.alive ? "✔ alive" :
+      m.alive_source === "live" ? "✖ agent offline" : "last seen " + when(m.last_seen) + " (" + ago(m.last_seen) + ")";
     document.title = "Machine Dr. — " + MID;
+    if (!Monitoring.axes.length) Monitoring.setAxes(m.axis_info);
     return m;
   } catch (e) { message(e.message, false); return null; }
 }
@@ -32,10 +37,11 @@ document.addEventListener("DOMContentLoaded", () => {
   window.addEventListener("hashchange", show);
   header();
   show();
-  const changed = debounce(() => { header(); Tuning.refresh(); History.refresh(); }, 300);
+  const changed = debounce(() => { header(); Tuning.refresh(); History.refresh(); Trends.refresh(); }, 300);
   live({ machine: MID, monitor: "true" }, {
+    hello: (h) => Monitoring.hello(h),
     alive: (d) => { document.getElementById("alive").className = "dot " + (d.alive ? "on" : "off");
-                    document.getElementById("alive-text").textContent = d.alive ? "alive" : "gone"; },
+                    document.getElementById("alive-text").textContent = d.alive ? "✔ alive" : "✖ agent offline"; },
     status: (d) => { Tuning.status(d.status); },
     recommendation: changed, audit: changed,
     monitor: (d) => Monitoring.block(d),

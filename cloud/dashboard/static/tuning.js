@@ -9,6 +9,16 @@ const PARAM = {
   coulomb: ["Coulomb friction", ""],
 };
 
+// a closed-loop peak of 0 dB (to rounding) is no peak: the response never rises above DC
+function peak(pr, loop) {
+  const v = ((pr || {})[loop] || {}).peak_db;
+  return v === null || v === undefined ? "–" : v < 0.005 ? "none" : fixed(v, 2);
+}
+
+function statusIcon(s) {
+  return { applied: "✔", pending: "…", refused: "✖", rolled_back: "↩", published: "•", no_change: "=" }[s] || "•";
+}
+
 const Tuning = {
   id: "tuning", root: null, doc: null, pending: [],
   init(root) { this.root = root; },
@@ -29,7 +39,7 @@ const Tuning = {
 
   render() {
     const d = this.doc, r = d.recommendation;
-    const out = [el("h2", {}, "Recommendation")];
+    const out = [el("h2", {}, "Verdict per axis"), this.verdicts(), el("h2", {}, "Recommendation")];
     if (!r) out.push(el("p", { class: "note" }, "No recommendation yet: capture every axis first."));
     else out.push(el("p", {}, el("code", { id: "rec-id" }, r.rec_id), " ",
       el("span", { class: "badge " + r.status, id: "rec-status" }, r.status), " — ",
@@ -37,40 +47,112 @@ const Tuning = {
                              num(g.bw_hz, 4, "Hz") + " (set by " + g.limited_by + ")").join("; "),
       el("div", { class: "muted" }, "created " + when(r.created_at) + "; reason: " + (r.reason || "–"))));
     out.push(this.pendingPanel());
+    out.push(this.confirmBox = el("div", { id: "confirm", hidden: true }));
+    out.push(this.afterBox = el("div", { id: "after-apply", role: "status", "aria-live": "polite" }));
     out.push(el("h2", {}, "Axes"));
     out.push(this.summary());
     for (const a of d.axes) out.push(this.axis(a));
     out.push(this.circle());
+    Plot.clear();
     this.root.replaceChildren(...out);
     window.__machdr.tuning = { axes: d.axes.map((a) => ({ axis: a.axis, recommended: a.recommended && a.recommended.after,
                                                           figures: a.figures.length })) };
   },
 
+  verdicts() {
+    const icon = { ok: "✔", warn: "⚠", bad: "✖", note: "ℹ" };
+    return el("ul", { id: "verdicts", class: "verdicts" }, (this.doc.verdicts || []).map((v) =>
+      el("li", { class: "verdict " + v.level, "data-axis": v.axis, "data-state": v.state },
+        el("span", { class: "icon", "aria-hidden": "true" }, icon[v.level] || "•"), " ",
+        el("b", {}, v.axis + ": "), v.text)));
+  },
+
+  // every recommendation with its seq, time and place; only an approvable one has a button
   pendingPanel() {
-    const p = el("div", { class: "panel", id: "pending" }, el("b", {}, "Pending on the machine: "));
-    if (!this.pending.length) { p.append("none"); return p; }
-    for (const id of this.pending) {
-      p.append(el("code", {}, id.slice(0, 12)), " ",
-        el("button", { class: "approve", "data-rec": id, onclick: (e) => this.approve(id, e.target) },
-           "Approve and apply"), " ");
-    }
-    p.append(el("span", { class: "muted" }, " the agent checks it again before it writes anything"));
+    const recs = this.doc.recommendations || [];
+    const p = el("div", { class: "panel", id: "pending" }, el("b", {}, "Recommendations (newest first)"));
+    if (!recs.length) { p.append(el("p", { class: "note" }, "none yet")); return p; }
+    const rows = recs.map((r) => el("tr", { "data-rec": r.rec_id, "data-state": r.state, "data-status": r.status,
+        class: r.approvable ? "approvable" : "" },
+      el("td", {}, "seq " + r.seq), el("td", { class: "l" }, r.created_utc),
+      el("td", { class: "l" }, el("code", {}, r.rec_id.slice(0, 12))),
+      el("td", { class: "l" }, el("span", { class: "badge " + r.status }, statusIcon(r.status) + " " + r.status), " ",
+        el("span", { class: "badge " + r.state }, r.state), r.pending_on_agent ? el("span", { class: "badge pending" }, "pending on the agent") : null),
+      el("td", { class: "l" }, r.approvable
+        ? el("button", { class: "approve", "data-rec": r.rec_id, onclick: () => this.review(r) }, "Review and approve…")
+        : el("span", { class: "muted not-approvable" }, "not approvable: " + r.not_approvable))));
+    p.append(el("div", { class: "scroll" }, el("table", { id: "recs" }, el("thead", {}, el("tr", {},
+      ...["seq", "created (UTC)", "id", "state", "action"].map((h) => el("th", { class: "l" }, h)))), el("tbody", {}, rows))),
+      el("div", { class: "muted" }, "the agent checks a recommendation again before it writes anything"));
     return p;
   },
 
-  async approve(id, button) {
+  // the confirmation: what approving would change, the predictions against their limits, checks
+  review(r) {
+    const box = this.confirmBox;
+    const pct = (c) => c.change_pct === null ? (c.before === c.after ? "0 %" : "new") : (c.change_pct >= 0 ? "+" : "") + fixed(c.change_pct, 1) + " %";
+    const axes = r.axes.map((a) => el("div", { class: "confirm-axis", "data-axis": a.axis },
+      el("h4", {}, "Axis " + a.axis + (a.stale ? " — STALE" : "")),
+      el("div", { class: "scroll" }, el("table", { class: "changes" }, el("thead", {}, el("tr", {},
+        ...["setting", "before", "after", "change", "unit"].map((h, i) => el("th", { class: i ? "" : "l" }, h)))),
+        el("tbody", {}, a.changes.map((c) => el("tr", { class: c.large ? "large" : "", "data-setting": c.setting },
+          el("td", { class: "l" }, c.words), el("td", {}, num(c.before, 5)), el("td", {}, num(c.after, 5)),
+          el("td", { class: "pct" }, (c.large ? "⚠ " : "") + pct(c)), el("td", { class: "l" }, c.unit || "–")))))),
+      el("div", { class: "scroll" }, el("table", { class: "margins" }, el("thead", {}, el("tr", {},
+        ...["predicted", "limit", "before", "after", ""].map((h, i) => el("th", { class: i ? "" : "l" }, h)))),
+        el("tbody", {}, a.margins.map((m) => el("tr", { class: m.ok === false ? "fails" : "", "data-constraint": m.constraint },
+          el("td", { class: "l" }, m.words), el("td", {}, (m.sense === ">=" ? "≥ " : "≤ ") + num(m.limit, 3) + " " + m.unit),
+          el("td", {}, fixed(m.before, 2)), el("td", {}, fixed(m.after, 2)),
+          el("td", { class: "l" }, m.ok === false ? "✖ violated" : m.infeasible ? "⚠ relaxed" : "✔ holds")))))),
+      a.binding.length ? el("div", {}, "binding: " + a.binding.map((b) => b.words).join("; ")) : null,
+      a.infeasible.map((x) => el("div", { class: "bad infeasible", role: "alert" }, "✖ infeasible: " + x.words +
+        (x.needed !== null && x.needed !== undefined ? " — the design needs " + num(x.needed, 3) : "") + (x.reason ? "; " + x.reason : "")))));
+    const ag = r.agent;
+    const large = r.axes.reduce((n, a) => n + a.changes.filter((c) => c.large).length, 0);
+    box.replaceChildren(el("div", { class: "panel confirm", role: "dialog", "aria-modal": "false", "aria-labelledby": "confirm-title" },
+      el("h3", { id: "confirm-title" }, "Approve seq " + r.seq + " (" + r.rec_id.slice(0, 12) + "), created " + r.created_utc + "?"),
+      large ? el("p", { class: "warn" }, "⚠ " + large + " setting(s) change by " + 50 + " % or more: look twice") : null,
+      axes,
+      el("h4", {}, "The agent's checks"),
+      el("p", {}, ag.passed ? "✔ passed when the agent received it; it runs them again before writing:" :
+        "the agent runs these before writing:"),
+      el("ul", {}, ag.checks.map((c) => el("li", {}, c))),
+      ag.refused.length ? ag.refused.map((x) => el("div", { class: "bad" }, "✖ refused: " + x)) : null,
+      el("div", { class: "muted" }, "agent log: " + (ag.log.map((l) => l.utc + " " + l.action + (l.reason ? " (" + l.reason + ")" : "")).join("; ") || "–")),
+      el("div", { class: "actions" },
+        el("button", { class: "confirm", "data-rec": r.rec_id, onclick: (e) => this.approve(r, e.target) }, "Apply seq " + r.seq + " to the machine"), " ",
+        el("button", { class: "cancel secondary", onclick: () => { box.hidden = true; window.__machdr.confirming = null; } }, "Cancel"))));
+    box.hidden = false;
+    window.__machdr.confirming = r.rec_id;
+    box.scrollIntoView({ block: "start" });
+  },
+
+  async approve(r, button) {
     button.disabled = true;
-    message("approving " + id.slice(0, 12) + "…", true);
+    message("approving seq " + r.seq + "…", true);
     try {
-      const r = await act(base + "/approve", { rec_id: id });
-      message("applied: " + (r.agent.axes || []).join(", ") + " (" + r.request.who + ")", true);
-      window.__machdr.lastAction = { ok: true, status: 200, body: r };
+      const res = await act(base + "/approve", { rec_id: r.rec_id });
+      message("applied seq " + r.seq + ": " + (res.agent.axes || []).join(", ") + " (" + res.request.who + ")", true);
+      window.__machdr.lastAction = { ok: true, status: 200, body: res };
+      this.showVerification(r, res.agent.verification);
+      this.confirmBox.hidden = true;
     } catch (e) {
       message("not applied — " + e.message, false);
       window.__machdr.lastAction = { ok: false, status: e.status, body: e.body };
     }
     button.disabled = false;
     this.refresh(); History.refresh();
+  },
+
+  // after apply: the agent's verification per axis (when its [daemon] verify is on)
+  showVerification(r, ver) {
+    const byAxis = {};
+    for (const x of (ver && ver.axes) || []) byAxis[x.axis] = x;
+    this.afterBox.replaceChildren(el("div", { class: "panel" }, el("b", {}, "Verification of seq " + r.seq + " per axis"),
+      el("ul", {}, r.axes.map((a) => { const v = byAxis[a.axis];
+        return el("li", { "data-axis": a.axis, class: v ? (v.ok ? "ok" : "bad") : "note" }, a.axis + ": " + (v ?
+          (v.ok ? "✔ " : "✖ ") + (v.max_error_db !== null && v.max_error_db !== undefined ? "max " + fixed(v.max_error_db, 2) + " dB from the prediction" : v.reason || "") :
+          "ℹ not verified by the agent (its [daemon] verify is off): capture the position loop to check")); }))));
   },
 
   summary() {
@@ -114,13 +196,13 @@ const Tuning = {
       el("td", {}, pr ? p(pr, "position", "bw_hz", 2) : ""), el("td", {}, pr ? p(pr, "velocity", "bw_hz", 1) : ""),
       el("td", {}, pr ? p(pr, "velocity", "gm_db", 1) : ""), el("td", {}, pr ? p(pr, "velocity", "pm_deg", 1) : ""),
       el("td", {}, pr ? p(pr, "position", "gm_db", 1) : ""), el("td", {}, pr ? p(pr, "position", "pm_deg", 1) : ""),
-      el("td", {}, pr ? p(pr, "position", "peak_db", 2) : ""));
+      el("td", {}, pr ? peak(pr, "velocity") : ""), el("td", {}, pr ? peak(pr, "position") : ""));
     const rows = [line("current (" + (a.current_source || "–") + ")", "current", a.current, null)];
     if (t) { rows.push(line("before", "", t.before, t.predicted_before));
              rows.push(line("recommended", "after", t.after, t.predicted)); }
     return el("table", { class: "gains" }, el("thead", {}, el("tr", {}, ...["gains", "Kpp [1/s]",
       "Kvp [A·s/rad]", "Kvi [A/rad]", "BW pos [Hz]", "BW vel [Hz]", "GM vel [dB]", "PM vel [°]",
-      "GM pos [dB]", "PM pos [°]", "peak pos [dB]"].map((h, i) => el("th", { class: i ? "" : "l" }, h)))),
+      "GM pos [dB]", "PM pos [°]", "peak vel [dB]", "peak pos [dB]"].map((h, i) => el("th", { class: i ? "" : "l" }, h)))),
       el("tbody", {}, rows));
   },
 
@@ -157,34 +239,85 @@ const Tuning = {
     }
     const right = el("div", {}, this.gains(a), this.tracking(a));
     if (t) {
-      right.append(el("div", {}, "binding constraints: ", el("b", { class: "binding" }, (t.binding || []).join(", ") || "none"),
+      right.append(el("div", {}, "limited by: ", el("b", { class: "binding", title: (t.binding || []).join(", ") },
+        (t.binding_words || []).join("; ") || "no constraint binds"),
         "; method " + (t.method || "–") + (t.verified === false ? "; python-control disagrees!" : "")));
       for (const x of t.infeasible || []) right.append(el("div", { class: "bad infeasible" },
-        "infeasible " + (x.constraint || "") + " (limit " + x.limit + "): " + (x.reason || JSON.stringify(x))));
+        "✖ could not meet " + (x.constraint || "") + " (limit " + x.limit + (x.needed !== null && x.needed !== undefined ? ", needs " + num(x.needed, 3) : "") +
+        "): " + (x.reason || "") + " — the design relaxed it; the agent does not hold the peak it was told is infeasible"));
     }
     cols.append(right);
     box.append(cols);
-    const figs = el("div", { class: "cols" });
-    for (const f of a.figures) figs.append(el("figure", { class: "half" },
-      el("img", { src: f.url, alt: f.title, "data-figure": f.name, loading: "eager" }),
-      el("figcaption", {}, f.title, " ", el("a", { href: f.url, download: f.name }, "PNG"))));
-    box.append(figs);
+    if (a.plots) {
+      const plots = el("div", { class: "plots", "data-axis": a.axis, "data-src": a.plots });
+      box.append(el("h4", {}, "Plots (drag to zoom, double-click to reset; hover for values)"), plots,
+        el("div", { class: "muted" }, "as PNG: ", a.figures.flatMap((f) => [el("a", { href: f.url, download: f.name, "data-figure": f.name }, f.name), " "])));
+      this.drawPlots(a, plots);
+    }
     return box;
+  },
+
+  async drawPlots(a, box) {
+    let d;
+    try { d = await api(a.plots); } catch (e) { box.replaceChildren(el("p", { class: "bad" }, "plots: " + e.message)); return; }
+    const cell = (name) => { const c = el("div", { class: "plot", "data-plot": name }); box.append(c); return c; };
+    box.classList.add("cols");
+    const g = (x) => "Kpp " + num(x.kpp, 4) + ", Kvp " + num(x.kvp, 4) + ", Kvi " + num(x.kvi, 4);
+    for (const [loop, b] of Object.entries(d.bode || {})) {
+      const ratio = loop === "velocity" ? "θ'/ω_cmd" : (a.kind === "rotary" ? "θ/θ_ref" : "x/x_ref");
+      const t = a.axis + " " + loop + " loop " + ratio + ": measured vs model at the capture's gains (" + g(b.gains) + ")";
+      Plot.freq(cell("bode-" + loop), t, "|H| [dB]", [
+        { label: "measured", x: b.measured.freq_hz, y: b.measured.mag_db, color: PALETTE.measured },
+        { label: "model", x: b.model.freq_hz, y: b.model.mag_db, color: PALETTE.model, dash: [6, 4] },
+        { label: "coherence γ²", x: b.measured.freq_hz, y: b.measured.coherence, color: PALETTE.coherence, width: 1, scale: "y2" }],
+        { y: [[-3, "−3 dB"]] }, { y2: { label: "γ²", range: [0, 1] } });
+      Plot.freq(cell("phase-" + loop), a.axis + " " + loop + " loop phase", "phase [°]", [
+        { label: "measured", x: b.measured.freq_hz, y: b.measured.phase_deg, color: PALETTE.measured },
+        { label: "model", x: b.model.freq_hz, y: b.model.phase_deg, color: PALETTE.model, dash: [6, 4] }], {}, { height: 170 });
+    }
+    for (const [loop, ol] of Object.entries(d.open_loop || {})) {
+      const mk = (k, col) => { const o = ol[k] || {}; return [[o.gain_crossover_hz, k + " PM " + fixed(o.pm_deg, 1) + "°", col],
+                                                         [o.phase_crossover_hz, k + " GM " + fixed(o.gm_db, 1) + " dB", col]]; };
+      const b = ol.before || {}, af = ol.after || {};
+      Plot.freq(cell("open-" + loop), a.axis + " open " + loop + " loop: before GM " + fixed(b.gm_db, 1) + " dB / PM " + fixed(b.pm_deg, 1) +
+        "°, after GM " + fixed(af.gm_db, 1) + " dB / PM " + fixed(af.pm_deg, 1) + "°", "|L| [dB]", [
+        { label: "before", x: b.freq_hz, y: b.mag_db, color: PALETTE.before },
+        { label: "after", x: af.freq_hz, y: af.mag_db, color: PALETTE.after }],
+        { x: mk("before", PALETTE.before).concat(mk("after", PALETTE.after)), y: [[0, "0 dB"]] });
+    }
+    if (d.position) {
+      const p = d.position, c = [
+        { label: "model before", x: p.model_before.freq_hz, y: p.model_before.mag_db, color: PALETTE.before, dash: [6, 4] },
+        { label: "model after (predicted)", x: p.model_after.freq_hz, y: p.model_after.mag_db, color: PALETTE.after, dash: [6, 4] }];
+      if (p.measured_before) c.push({ label: "measured before", x: p.measured_before.freq_hz, y: p.measured_before.mag_db, color: PALETTE.before });
+      if (p.measured_after) c.push({ label: "measured after (verification)", x: p.measured_after.freq_hz, y: p.measured_after.mag_db, color: PALETTE.verify });
+      Plot.freq(cell("closed-position"), a.axis + " closed position loop before/after" + (p.measured_after ? "" : " (no verification capture yet)"),
+        "|T| [dB]", c, { y: [[-3, "−3 dB"]], x: [[p.bw_hz.before, "BW before " + fixed(p.bw_hz.before, 2) + " Hz", PALETTE.before],
+                                                   [p.bw_hz.after, "BW after " + fixed(p.bw_hz.after, 2) + " Hz", PALETTE.after]] });
+    }
+    box.dataset.drawn = String((Number(box.dataset.drawn) || 0) + 1);
+    window.__machdr.plotAxes = (window.__machdr.plotAxes || 0) + 1;
   },
 
   circle() {
     const c = this.doc.circle || [];
     const box = el("div", { class: "axis", id: "circle" }, el("h3", {}, "Virtual circular test, before vs after"));
     if (!c.length) { box.append(el("p", { class: "note" }, "no recommendation with a circular test yet")); return box; }
-    box.append(el("table", {}, el("thead", {}, el("tr", {}, ...["plane", "R [mm]", "f [Hz]", "max |e| before [µm]",
+    box.append(el("p", { class: "muted" }, "e = r − R: max |e| counts the whole circle shrinking (the mean e, a lag both axes share) " +
+      "as well as its distortion; roundness (max r − min r, in the plots) is what matching the axes improves, so a better roundness can come with a larger max |e|."));
+    box.append(el("div", { class: "scroll" }, el("table", {}, el("thead", {}, el("tr", {}, ...["plane", "R [mm]", "f [Hz]", "max |e| before [µm]",
       "max |e| after [µm]", "mean e before [µm]", "mean e after [µm]"].map((h) => el("th", {}, h)))),
       el("tbody", {}, c.map((x) => el("tr", {}, el("td", {}, x.plane), el("td", {}, num(x.radius_mm, 3)),
         el("td", {}, num(x.freq_hz, 3)), el("td", {}, fixed(x.before.radial_error_um_max_abs)),
         el("td", {}, fixed(x.after.radial_error_um_max_abs)), el("td", {}, fixed(x.before.radial_error_um_mean)),
-        el("td", {}, fixed(x.after.radial_error_um_mean)))))));
-    const figs = el("div", { class: "cols" });
-    for (const x of c) figs.append(el("figure", { class: "half" }, el("img", { src: x.figure.url,
-      alt: "circle " + x.plane, "data-figure": x.figure.name, loading: "eager" }), el("figcaption", {}, "Circle test " + x.plane)));
+        el("td", {}, fixed(x.after.radial_error_um_mean))))))));
+    const figs = el("div", { class: "cols", id: "circle-plots" });
+    figs.append(...c.map((x) => el("figure", { class: "half" }, el("div", { class: "plot", "data-plot": "circle-" + x.plane }),
+      el("figcaption", {}, "Circle test " + x.plane + " (polar, radial error magnified) ",
+        el("a", { href: x.figure.url, download: x.figure.name, "data-figure": x.figure.name }, "PNG")))));
+    if (c.length) api(c[0].plot).then((d) => {
+      for (const x of c) if (d[x.plane]) Plot.polar(figs.querySelector('[data-plot="circle-' + x.plane + '"]'), d[x.plane]);
+    }).catch((e) => figs.append(el("p", { class: "bad" }, "circle plots: " + e.message)));
     box.append(figs);
     return box;
   },

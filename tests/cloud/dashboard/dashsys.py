@@ -138,12 +138,26 @@ class System:
             self.capture("X", "fixture")
         return self.wait_pending()
 
+    def supersede(self) -> tuple[str, str]:
+        """(older, newer): a recommendation pending, then a newer one for the same group (one
+        axis captured again), both pending on the agent: the older is superseded."""
+        old = self.ensure_pending()
+        seen = set(self.pending())
+        self.capture("X", "fixture")
+        new = wait_for(lambda: sorted(set(self.pending()) - seen), 90,
+                       "a newer pending recommendation on the agent")[-1]
+        wait_for(lambda: new in self.api("/api/machines/mcu5x")["pending"], 30,
+                 f"the dashboard to show {new} pending")
+        return old, new
+
     def wait_pending(self) -> str:
-        """Wait until a recommendation is pending on the agent and the dashboard shows it."""
+        """Wait until a recommendation is pending on the agent and the dashboard shows it; the
+        newest of them (the agent lists its pending ids by name, not by age)."""
         want = wait_for(lambda: self.pending(), 90, "a pending recommendation on the agent")
-        wait_for(lambda: self.api("/api/machines/mcu5x")["pending"] == want, 30,
+        wait_for(lambda: sorted(self.api("/api/machines/mcu5x")["pending"]) == sorted(want), 30,
                  f"the dashboard to show {want} pending")
-        return want[-1]
+        order = [r["rec_id"] for r in self.api("/api/machines/mcu5x/tuning")["recommendations"]]
+        return min(want, key=lambda r: order.index(r) if r in order else len(order))
 
 
 def bring_up(root: Path, endpoint: str) -> System:

@@ -45,16 +45,16 @@ def test_pages_fetch_nothing_from_elsewhere(dash):
 def test_fleet_lists_the_machine_with_its_pending_recommendation(dash, pending):
     (m,) = [x for x in dash.api("/api/machines") if x["machine_id"] == "mcu5x"]
     assert m["alive"] and m["alive_source"] == "live" and m["policy"] == "manual"
-    assert m["pending"] == dash.pending()
+    assert sorted(m["pending"]) == sorted(dash.pending())
     assert m["last_capture"]["axis"] in AXES
-    assert m["last_recommendation"]["rec_id"] == m["pending"][-1] == pending
+    assert m["last_recommendation"]["rec_id"] == pending and pending in m["pending"]
     assert m["last_recommendation"]["status"] == "pending" and not m["last_recommendation"]["applied"]
     assert set(m["axes"]) == set(AXES)
 
 
 def test_tuning_has_every_axis_with_model_gains_and_figures(dash, pending):
     t = dash.api(M + "/tuning")
-    assert t["pending"] == dash.pending()
+    assert sorted(t["pending"]) == sorted(dash.pending())
     assert [a["axis"] for a in t["axes"]] == AXES
     current = dash.gains()
     for a in t["axes"]:
@@ -62,7 +62,7 @@ def test_tuning_has_every_axis_with_model_gains_and_figures(dash, pending):
         assert all(p["value"] is not None for p in a["model"]["params"])
         assert any(p["stderr"] is not None for p in a["model"]["params"])
         rec = a["recommended"]
-        assert rec["rec_id"] == t["pending"][-1] == pending and rec["status"] == "pending"
+        assert rec["rec_id"] == pending and pending in t["pending"] and rec["status"] == "pending"
         assert set(rec["after"]) == {"kpp", "kvp", "kvi"}
         assert rec["predicted"]["position"]["bw_hz"] > 0
         assert rec["predicted_before"]["velocity"]["pm_deg"] is not None
@@ -207,6 +207,34 @@ def test_a_refusal_by_the_agent_is_a_409_with_its_reason_and_recorded(dash):
     assert after["requests"] == before["requests"] + [out["request"]["request_id"]]
     ev = [e for e in dash.api(M + "/history?kind=request") if e["id"] == out["request"]["request_id"]]
     assert ev and "no pending recommendation" in ev[0]["detail"]["reason"]
+
+
+def test_a_superseded_recommendation_is_refused_409_not_forwarded_and_recorded(dash):
+    """Two pending: the older one, superseded, is neither approvable in the tuning document nor
+    forwarded by the API; the newer is marked newest and is approvable, with its changes."""
+    old, new = dash.supersede()
+    t = dash.api(M + "/tuning")
+    recs = {r["rec_id"]: r for r in t["recommendations"]}
+    seqs = [r["seq"] for r in t["recommendations"]]
+    assert seqs == sorted(seqs, reverse=True) and t["recommendations"][0]["rec_id"] == new
+    assert recs[old]["state"] == "superseded" and not recs[old]["approvable"]
+    assert "superseded by seq" in recs[old]["not_approvable"]
+    assert recs[new]["newest"] and recs[new]["approvable"] and recs[new]["pending_on_agent"]
+    assert recs[new]["created_utc"].endswith("Z")
+    for a in recs[new]["axes"]:
+        assert {c["setting"] for c in a["changes"]} >= {"kpp", "kvp", "kvi"}
+        for c in a["changes"]:
+            assert c["change_pct"] == pytest.approx(100 * (c["after"] - c["before"]) / abs(c["before"]))
+        assert {m["constraint"] for m in a["margins"]} >= {"vel_gm_db", "pos_pm_deg"}
+    assert {v["axis"] for v in t["verdicts"]} == set(AXES)
+    before = _state(dash)
+    r = dash.post(M + "/approve", {"rec_id": old, "who": "tester"}, token=TOKEN)
+    assert r.status == 409, r
+    assert "superseded by seq" in r.json()["detail"] and r.json()["outcome"] == "refused"
+    after = _state(dash)
+    assert {k: after[k] for k in ("audit", "gains", "pending")} == \
+        {k: before[k] for k in ("audit", "gains", "pending")}
+    assert after["requests"] == before["requests"] + [r.json()["request"]["request_id"]]
 
 
 def test_events_stream_is_live_from_zenoh(dash):

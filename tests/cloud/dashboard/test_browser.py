@@ -68,7 +68,7 @@ def test_tuning_view_shows_every_axis_gains_and_its_plots(dash, pending, page, s
         for cell, k in zip(s["current"][1:4], ("kpp", "kvp", "kvi")):
             assert float(cell) == pytest.approx(a["current"][k], rel=1e-4), (s["axis"], k)
         assert s["params"] > 5
-        assert s["binding"] == (", ".join(a["recommended"]["binding"]) or "none")
+        assert s["binding"] == ("; ".join(a["recommended"]["binding_words"]) or "no constraint binds")
         tr = a["recommended"]["predicted"]["tracking"]   # the predicted tracking, as the API has it
         assert float(s["tracking"][3]) == pytest.approx(tr["circle_radial_um"], abs=0.051), s["axis"]
         assert float(s["tracking"][4]) == pytest.approx(tr["following_um"], abs=0.51), s["axis"]
@@ -105,35 +105,66 @@ def test_monitoring_plot_receives_updates(dash, page, shots):
     page.screenshot(shots / "monitoring.png", full=False)
 
 
-def test_approve_refused_without_token_then_applied_with_it(dash, pending, page, shots):
-    """Approving uses up the pending recommendation: later tests that need one get a new one."""
-    rec_id = pending
-    before = dash.gains()
+def test_approve_needs_review_and_confirmation_refuses_superseded_then_applies(dash, page, shots):
+    """Two pending: the superseded one has no button; the newest's button opens the review (no
+    request sent yet); confirming without the token, with a wrong one, then with the right one.
+    Approving uses up the pending recommendation: later tests that need one get a new one."""
+    old, rec_id = dash.supersede()
+    before, requests = dash.gains(), len(dash.api("/api/machines/mcu5x/requests"))
     page.goto(dash.base + "/machines/mcu5x#tuning")
-    page.wait("!!document.querySelector('button.approve')", 15, "the approve button")
+    page.wait(f"!!document.querySelector('button.approve[data-rec=\"{rec_id}\"]')", 15, "the approve button")
+    rows = page.js("""Array.from(document.querySelectorAll('#recs tbody tr')).map((r) => ({rec: r.dataset.rec,
+        state: r.dataset.state, seq: r.cells[0].textContent, time: r.cells[1].textContent,
+        button: !!r.querySelector('button.approve'), why: r.textContent}))""")
+    by = {r["rec"]: r for r in rows}
+    assert by[rec_id]["state"] == "newest" and by[rec_id]["button"] and by[rec_id]["time"].endswith("Z")
+    assert by[old]["state"] == "superseded" and not by[old]["button"] and "superseded by seq" in by[old]["why"]
+    assert all(not r["button"] for r in rows if r["rec"] != rec_id)
     page.js("sessionStorage.clear()")
-    page.js("document.querySelector('button.approve').click()")
+    page.js(f"document.querySelector('button.approve[data-rec=\"{rec_id}\"]').click()")
+    review = page.wait("""(() => { const b = document.getElementById('confirm');
+        return b && !b.hidden && {axes: Array.from(b.querySelectorAll('.confirm-axis')).map((a) => ({
+            axis: a.dataset.axis, changes: Array.from(a.querySelectorAll('table.changes tbody tr'))
+                                          .map((r) => [r.dataset.setting, r.cells[3].textContent]),
+            margins: a.querySelectorAll('table.margins tbody tr').length})),
+            checks: b.querySelectorAll('ul li').length, confirm: !!b.querySelector('button.confirm')}; })()""",
+                       10, "the review before approving")
+    assert [a["axis"] for a in review["axes"]] == AXES and review["confirm"] and review["checks"] >= 4
+    for a in review["axes"]:
+        assert {k for k, _ in a["changes"]} >= {"kpp", "kvp", "kvi"} and a["margins"] >= 6
+        assert all(p.endswith("%") for _, p in a["changes"]), a
+    # nothing was sent by opening the review
+    assert len(dash.api("/api/machines/mcu5x/requests")) == requests and dash.pending()[-1] == rec_id
+    page.screenshot(shots / "approve-review-1440.png", full=False)
+    page.js("document.querySelector('button.confirm').click()")
     act = page.wait("window.__machdr.lastAction", 15, "the refused approval")
     assert not act["ok"] and act["status"] == 401
     assert "not applied" in page.js("document.getElementById('msg').textContent")
-    assert dash.gains() == before and dash.pending() == [rec_id]
+    assert dash.gains() == before and rec_id in dash.pending()
     # a wrong token: refused as well, nothing changes
     page.js("""document.getElementById('token').value = 'not-the-token-at-all';
                document.getElementById('save-token').click();
-               window.__machdr.lastAction = null;
-               document.querySelector('button.approve').click()""")
+               window.__machdr.lastAction = null;""")
+    page.wait(f"!!document.querySelector('button.approve[data-rec=\"{rec_id}\"]')", 15, "the approve button")
+    page.js(f"document.querySelector('button.approve[data-rec=\"{rec_id}\"]').click();"
+            "document.querySelector('button.confirm').click()")
     act = page.wait("window.__machdr.lastAction", 15, "the second refused approval")
     assert act["status"] == 403 and dash.gains() == before
-    page.screenshot(shots / "approve-refused.png", full=False)
     # the right token, typed in as a person would
     page.js(f"""document.getElementById('token').value = {json.dumps(TOKEN)};
                 document.getElementById('who').value = 'alice';
                 document.getElementById('save-token').click();
-                window.__machdr.lastAction = null;
-                document.querySelector('button.approve[data-rec="{rec_id}"]').click()""")
+                window.__machdr.lastAction = null;""")
+    page.wait(f"!!document.querySelector('button.approve[data-rec=\"{rec_id}\"]')", 15, "the approve button")
+    page.js(f"document.querySelector('button.approve[data-rec=\"{rec_id}\"]').click();"
+            f"document.querySelector('button.confirm[data-rec=\"{rec_id}\"]').click()")
     act = page.wait("window.__machdr.lastAction", 60, "the approval")
     assert act["ok"], act
     assert act["body"]["request"]["who"] == "dashboard:alice"
+    # after apply: the verification result per axis (the test agent's verify is off: it says so)
+    ver = page.wait("""(() => { const l = document.querySelectorAll('#after-apply li[data-axis]');
+        return l.length && Array.from(l).map((x) => x.textContent); })()""", 10, "the verification")
+    assert len(ver) == len(AXES) and all("verif" in v for v in ver), ver
     tuned = {a["axis"]: a["recommended"]["after"] for a in dash.api("/api/machines/mcu5x/tuning")["axes"]}
     after = dash.gains()
     for a in AXES:
@@ -151,12 +182,16 @@ def test_approve_refused_without_token_then_applied_with_it(dash, pending, page,
     assert sum(1 for k, t in rows if k == "applied" and "dashboard:alice" in t) == len(AXES)
     assert any(k == "request" and "approve by dashboard:alice: done" in t for k, t in rows)
     page.screenshot(shots / "history.png", full=False)
-    # the tuning view now says applied, and nothing is pending
+    # the tuning view now says applied at the top of every axis, and nothing is approvable
     page.goto(dash.base + "/machines/mcu5x#tuning")
     page.wait("document.getElementById('rec-status') && "
               "document.getElementById('rec-status').textContent === 'applied'", 20,
               "the recommendation shown as applied")
     assert page.js("document.querySelectorAll('button.approve').length") == 0
+    verdicts = page.js("Array.from(document.querySelectorAll('#verdicts li'))"
+                       ".map((l) => [l.dataset.axis, l.textContent])")
+    assert [a for a, _ in verdicts] == AXES and all("applied" in t and ("limited by" in t or "no constraint binds" in t)
+                                                   for _, t in verdicts), verdicts
 
 
 def test_api_page_lists_the_endpoints(dash, page, shots):

@@ -108,6 +108,24 @@ def test_gains_and_bandwidths_are_the_recommendation(report, tuned):
         assert f"<td>{tr0['circle_radial_um']:.1f}</td>" in sec and f"<td>{tr1['following_um']:.0f}</td>" in sec
 
 
+def test_one_verdict_per_axis_at_the_top_in_plain_words(report, tuned):
+    """Applied, whether verified (this history has no verification by the agent), and what binds
+    in words; the velocity peak is in the gains table; an infeasible limit is explained."""
+    page = _html(report)
+    top = page.split('<h2 id="verdicts">', 1)[1].split("<h2>Summary</h2>", 1)[0]
+    assert page.index('id="verdicts"') < page.index("<h2>Summary</h2>")
+    items = re.findall(r'<li class="verdict (\w+)" data-axis="(\w)">(.*?)</li>', top)
+    assert [a for _, a, _ in items] == AXES
+    doc = {a["axis"]: a for a in tuned["store"].recommendations("mcu5x")[-1]["design"]["axes"]}
+    for level, axis, text in items:
+        assert "seq 1 applied" in text and "not verified yet" in text, text
+        if doc[axis]["binding"]:
+            assert "limited by the " in text or "limited by K" in text, text
+        assert "vel_" not in text and "pos_" not in text        # words, not constraint names
+        assert level in ("ok", "warn")
+    assert "peak vel [dB]" in page
+
+
 def test_position_loop_shows_the_verification_capture_where_there_is_one(report):
     page = _html(report)
     caption = lambda a: re.search(  # noqa: E731

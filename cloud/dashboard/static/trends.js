@@ -1,0 +1,86 @@
+// Trends view: per axis over time the identified parameters with ±1σ bands, the settings, the
+// predicted margins and the measured verification error, with "applied" marked on each plot
+// (from GET /api/machines/<id>/trends). Drawn with uPlot, time in UTC.
+"use strict";
+const Trends = {
+  id: "trends", root: null, doc: null, loaded: false,
+  init(root) { this.root = root; },
+  shown() { if (!this.loaded) this.refresh(); },
+
+  async refresh() {
+    if (!this.root || this.root.hidden && !this.loaded) return;
+    try { this.doc = await api(base + "/trends"); } catch (e) { this.root.replaceChildren(el("p", { class: "bad" }, e.message)); return; }
+    this.loaded = true;
+    this.render();
+  },
+
+  render() {
+    const out = [el("h2", {}, "Trends per axis"),
+      el("p", { class: "muted" }, "identified parameters relative to the first model (±1σ dashed), settings and predicted margins per recommendation, " +
+        "the agent's measured verification error; vertical lines: applied. Time in UTC.")];
+    const grids = [];
+    for (const [axis, pts] of Object.entries(this.doc.axes)) {
+      const box = el("div", { class: "cols", "data-axis": axis });
+      out.push(el("h3", {}, "Axis " + axis), box);
+      grids.push([axis, pts, box]);
+    }
+    this.root.replaceChildren(...out);
+    for (const [axis, pts, box] of grids) this.axis(axis, pts, box);
+    window.__machdr.trends = Object.fromEntries(Object.entries(this.doc.axes).map(([a, p]) => [a, p.length]));
+  },
+
+  chart(box, name, title, yLabel, series) {
+    const cell = el("div", { class: "plot", "data-plot": name }); box.append(cell);
+    const fg = cssVar("--fg", "#1b1b1b"), grid = cssVar("--line", "#d5d9e0");
+    const axis = { stroke: fg, grid: { stroke: grid, width: 1 }, ticks: { stroke: grid } };
+    const xs = Array.from(new Set(series.flatMap((s) => s.x))).sort((a, b) => a - b);
+    if (!xs.length) { cell.append(el("p", { class: "note" }, title + ": no data")); return; }
+    const idx = new Map(xs.map((x, i) => [x, i]));
+    const data = [xs].concat(series.map((s) => { const y = new Array(xs.length).fill(null); s.x.forEach((x, i) => { y[idx.get(x)] = s.y[i]; }); return y; }));
+    const applied = this.applied || [];
+    new uPlot({ title, width: Plot.width(cell), height: 190,
+      // points seconds apart (one session) still get a readable span
+      scales: { x: { time: true, range: (u, lo, hi) => { const pad = Math.max(30, 0.05 * (hi - lo)); return [lo - pad, hi + pad]; } } },
+      axes: [Object.assign({ values: (u, v) => v.map((t) => t === null ? "" : new Date(t * 1000).toISOString().slice(5, 19).replace("T", " ")) }, axis),
+             Object.assign({ label: yLabel, size: 60 }, axis)],
+      series: [{ label: "UTC", value: (u, v) => v === null ? "–" : when(v) }].concat(series.map((s) => ({
+        label: s.label, stroke: s.color, dash: s.dash, width: s.width || 1.6, spanGaps: true,
+        points: { show: true, size: 5 }, value: (u, v) => v === null ? "–" : num(v, 4) }))),
+      hooks: { draw: [(u) => { const g = u.ctx; g.save(); g.strokeStyle = "#2ca02c"; g.setLineDash([2, 3]); g.fillStyle = "#2ca02c";
+        g.font = "10px system-ui, sans-serif";
+        for (const a of applied) { const px = u.valToPos(a.at, "x", true);
+          if (px < u.bbox.left || px > u.bbox.left + u.bbox.width) continue;
+          g.beginPath(); g.moveTo(px, u.bbox.top); g.lineTo(px, u.bbox.top + u.bbox.height); g.stroke();
+          g.fillText("applied seq " + a.seq, px + 2, u.bbox.top + 10); }
+        g.restore(); window.__machdr.plots = (window.__machdr.plots || 0) + 1; }] } }, data, cell);
+  },
+
+  axis(axis, pts, box) {
+    const COL = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#17becf", "#7f7f7f"];
+    this.applied = pts.filter((p) => p.kind === "applied");
+    const models = pts.filter((p) => p.kind === "model"), recs = pts.filter((p) => p.kind === "recommendation");
+    const ver = pts.filter((p) => p.kind === "verification");
+    // identified parameters relative to the first model, so one scale fits all; ±1σ as bands
+    const names = models.length ? Object.keys(models[0].values).filter((k) => !["fit_error", "coherence_mean", "resonance_hz"].includes(k) &&
+                                                                     models[0].values[k]) : [];
+    const par = [];
+    names.slice(0, 4).forEach((k, i) => {
+      const v0 = models[0].values[k], x = models.map((p) => p.at), rel = (v) => 100 * (v / v0 - 1);
+      par.push({ label: k + " [%]", x, y: models.map((p) => rel(p.values[k])), color: COL[i] });
+      const se = models.map((p) => p.stderr[k]);
+      if (se.some((s) => s !== null && s !== undefined)) {
+        par.push({ label: k + " +1σ", x, y: models.map((p, j) => rel(p.values[k] + (se[j] || 0))), color: COL[i], dash: [3, 3], width: 1 });
+        par.push({ label: k + " −1σ", x, y: models.map((p, j) => rel(p.values[k] - (se[j] || 0))), color: COL[i], dash: [3, 3], width: 1 });
+      }
+    });
+    this.chart(box, "params", axis + ": identified parameters vs the first model", "change [%]", par);
+    const settings = recs.length ? Object.keys(recs[0].values).filter((k) => ["kpp", "kvp", "kvi", "vel_ff", "acc_ff", "vis_ff", "coulomb_ff"].includes(k)) : [];
+    this.chart(box, "settings", axis + ": recommended settings", "value", settings.map((k, i) => ({
+      label: k, x: recs.map((p) => p.at), y: recs.map((p) => p.values[k]), color: COL[i] })));
+    const margins = ["vel_gm_db", "pos_gm_db", "vel_pm_deg", "pos_pm_deg"];
+    this.chart(box, "margins", axis + ": predicted margins", "dB / °", margins.map((k, i) => ({
+      label: k, x: recs.map((p) => p.at), y: recs.map((p) => p.values[k] === undefined ? null : p.values[k]), color: COL[i] })));
+    this.chart(box, "verification", axis + ": measured verification error", "max |Δ| [dB]", [{
+      label: "measured vs predicted", x: ver.map((p) => p.at), y: ver.map((p) => p.values.max_error_db), color: "#d62728" }]);
+  },
+};
