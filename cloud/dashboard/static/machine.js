@@ -37,6 +37,14 @@ document.addEventListener("DOMContentLoaded", () => {
   window.addEventListener("hashchange", show);
   header();
   show();
+  // actions the dashboard cannot do are disabled, saying why (GET /api/health)
+  api("/api/health").then((h) => {
+    window.__machdr.health = h;
+    const why = !h.actions ? "actions are disabled on this dashboard (no [http] token)" :
+      !h.zenoh ? "no connection to the machines (history only): actions are off" : null;
+    if (why) { const b = document.getElementById("cap-go"); if (b) { b.disabled = true; b.title = why; }
+               document.getElementById("token-state").textContent = why; }
+  }).catch(() => null);
   const changed = debounce(() => { header(); Tuning.refresh(); History.refresh(); Trends.refresh(); }, 300);
   live({ machine: MID, monitor: "true" }, {
     hello: (h) => Monitoring.hello(h),

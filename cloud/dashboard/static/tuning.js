@@ -49,6 +49,7 @@ const Tuning = {
     out.push(this.pendingPanel());
     out.push(this.confirmBox = el("div", { id: "confirm", hidden: true }));
     out.push(this.afterBox = el("div", { id: "after-apply", role: "status", "aria-live": "polite" }));
+    if (this.applied) this.showVerification(this.applied.r, this.applied.ver);   // kept across refreshes
     out.push(el("h2", {}, "Axes"));
     out.push(this.summary());
     for (const a of d.axes) out.push(this.axis(a));
@@ -134,6 +135,7 @@ const Tuning = {
       const res = await act(base + "/approve", { rec_id: r.rec_id });
       message("applied seq " + r.seq + ": " + (res.agent.axes || []).join(", ") + " (" + res.request.who + ")", true);
       window.__machdr.lastAction = { ok: true, status: 200, body: res };
+      this.applied = { r, ver: res.agent.verification };
       this.showVerification(r, res.agent.verification);
       this.confirmBox.hidden = true;
     } catch (e) {

@@ -130,8 +130,18 @@ class Page:
     def send(self, method: str, params: dict | None = None, timeout_s: float = 30.0) -> dict:
         return self.b.send(method, params, self.session, timeout_s)
 
+    def size(self, width: int, height: int) -> None:
+        """The viewport's size in CSS pixels (one page per test: a background page draws no frames)."""
+        self.send("Emulation.setDeviceMetricsOverride",
+                  {"width": width, "height": height, "deviceScaleFactor": 1, "mobile": False})
+
     def goto(self, url: str) -> None:
-        self.send("Page.navigate", {"url": url})
+        """Load ``url`` afresh (the same URL with a #fragment would only scroll, not reload)."""
+        if self.js("location.href") == url:
+            self.send("Page.reload", {"ignoreCache": True})
+            time.sleep(0.2)
+        else:
+            self.send("Page.navigate", {"url": url})
         self.wait("document.readyState === 'complete'", 20, "the page to load")
 
     def js(self, expr: str, timeout_s: float = 30.0):

@@ -1,10 +1,15 @@
 """The dashboard as a person uses it, in Debian's headless Chromium driven over the DevTools
-protocol: fleet page, tuning view with every axis's gains and plots, live monitoring plot, and
-an approval refused without the token and applied with it. Screenshots of each view are kept."""
+protocol, at 1440×900 and 390×844 (a phone: nothing may overflow sideways): the fleet sorted by
+what needs attention, the tuning view with one verdict per axis, its gains and its interactive
+plots (redrawn after a new capture), the review that must be confirmed before an approval, a
+superseded recommendation not approvable, live monitoring strips per axis, the history grouped
+per recommendation and the trends. Screenshots of each view are kept (named at the end)."""
 
 from __future__ import annotations
 
 import json
+import threading
+import time
 
 import pytest
 
@@ -16,6 +21,15 @@ pytestmark = [pytest.mark.slow,
                                  reason="/usr/bin/chromium is not installed "
                                         "(apt-get install -y chromium)")]
 AXES = ["X", "Y", "Z", "A", "C"]
+SIZES = {"1440": (1440, 900), "390": (390, 844)}
+# layout facts of the page now: its width against the viewport's, and anything reaching past it
+# (a wide table scrolls inside its own box: its rows may, the table may not)
+LAYOUT = """(() => { const w = document.documentElement.clientWidth;
+    const wide = Array.from(document.querySelectorAll('body *')).filter((e) => {
+        const r = e.getBoundingClientRect(); return r.width > 0 && r.right > w + 1 &&
+            !(e.parentElement && e.parentElement.closest('.scroll, table')); })
+      .slice(0, 5).map((e) => e.tagName + '.' + e.className + '#' + e.id);
+    return {scroll: document.documentElement.scrollWidth, width: w, wide}; })()"""
 
 
 @pytest.fixture(scope="module")
@@ -30,29 +44,44 @@ def browser(tmp_path_factory):
 
 @pytest.fixture
 def page(browser):
-    p = browser.page()
+    p = browser.page(*SIZES["1440"])
     yield p
     p.close()
 
 
-def test_fleet_page_lists_the_machine_alive(dash, pending, page, shots):
-    page.goto(dash.base + "/")
-    page.wait("window.__machdr.ready", 15, "the fleet table")
-    page.wait("window.__machdr.events.hello >= 1", 10, "the live stream")
-    row = page.js("""(() => { const r = document.querySelector('tr[data-machine="mcu5x"]');
-        return r && {alive: r.querySelector('td.alive').textContent,
-                     link: r.querySelector('a').getAttribute('href'),
-                     text: r.textContent}; })()""")
-    assert row and row["link"] == "/machines/mcu5x" and "alive" in row["alive"]
-    assert "pending" in row["text"]
-    assert page.js("document.getElementById('live').className") == "dot on"
-    page.screenshot(shots / "fleet.png", full=False)
+def no_overflow(page) -> None:
+    got = page.js(LAYOUT)
+    assert got["scroll"] <= got["width"] and not got["wide"], got
 
 
-def test_tuning_view_shows_every_axis_gains_and_its_plots(dash, pending, page, shots):
+def test_fleet_sorted_by_attention_utc_and_fits_a_phone(dash, pending, page, shots):
+    for size in SIZES:
+        p = page
+        p.size(*SIZES[size])
+        p.goto(dash.base + "/")
+        p.wait("window.__machdr.ready", 15, "the fleet table")
+        p.wait("window.__machdr.events.hello >= 1", 10, "the live stream")
+        row = p.js("""(() => { const r = document.querySelector('tr[data-machine="mcu5x"]');
+            return r && {alive: r.querySelector('td.alive').textContent, score: Number(r.dataset.score),
+                         link: r.querySelector('a').getAttribute('href'), text: r.textContent,
+                         stale: r.classList.contains('stale')}; })()""")
+        assert row and row["link"] == "/machines/mcu5x" and "✔ alive" in row["alive"] and not row["stale"]
+        assert "waiting for approval" in row["alive"] and row["score"] >= 10      # icon + text
+        assert "Z" in p.js("document.getElementById('summary').textContent")        # UTC
+        assert p.js("document.getElementById('live').className") == "dot on"
+        no_overflow(p)
+        p.screenshot(shots / f"fleet-{size}.png", full=False)
+
+
+def test_tuning_verdicts_gains_and_interactive_plots_at_both_sizes(dash, pending, page, shots):
     api = dash.api("/api/machines/mcu5x/tuning")
     page.goto(dash.base + "/machines/mcu5x#tuning")
     page.wait("window.__machdr.tuning", 15, "the tuning view")
+    verdicts = page.js("Array.from(document.querySelectorAll('#verdicts li')).map((l) => "
+                       "[l.dataset.axis, l.textContent, l.querySelector('.icon').textContent])")
+    assert [v[0] for v in verdicts] == AXES and all(v[2] in "✔⚠✖ℹ" for v in verdicts)
+    for (_, text, _), v in zip(verdicts, api["verdicts"], strict=True):
+        assert v["text"] in text and "waiting for approval" in text
     shown = page.js("""Array.from(document.querySelectorAll('.axis[id^="axis-"]')).map((box) => {
         const cells = (sel) => Array.from(box.querySelectorAll(sel + ' td')).map((t) => t.textContent);
         return {axis: box.id.slice(5), after: cells('table.gains tr.after'),
@@ -60,58 +89,75 @@ def test_tuning_view_shows_every_axis_gains_and_its_plots(dash, pending, page, s
                 binding: (box.querySelector('.binding') || {}).textContent,
                 tracking: cells('table.tracking tr.after')}; })""")
     assert [s["axis"] for s in shown] == AXES
-    for s, a in zip(shown, api["axes"]):
+    for s, a in zip(shown, api["axes"], strict=True):
         after = a["recommended"]["after"]
         assert s["after"][0] == "recommended"
-        for cell, k in zip(s["after"][1:4], ("kpp", "kvp", "kvi")):
+        for cell, k in zip(s["after"][1:4], ("kpp", "kvp", "kvi"), strict=True):
             assert float(cell) == pytest.approx(after[k], rel=1e-4), (s["axis"], k)
-        for cell, k in zip(s["current"][1:4], ("kpp", "kvp", "kvi")):
+        for cell, k in zip(s["current"][1:4], ("kpp", "kvp", "kvi"), strict=True):
             assert float(cell) == pytest.approx(a["current"][k], rel=1e-4), (s["axis"], k)
         assert s["params"] > 5
         assert s["binding"] == ("; ".join(a["recommended"]["binding_words"]) or "no constraint binds")
         tr = a["recommended"]["predicted"]["tracking"]   # the predicted tracking, as the API has it
         assert float(s["tracking"][3]) == pytest.approx(tr["circle_radial_um"], abs=0.051), s["axis"]
         assert float(s["tracking"][4]) == pytest.approx(tr["following_um"], abs=0.51), s["axis"]
-    n = 2 * len(AXES) + len(api["circle"])
-    imgs = page.wait(f"""(() => {{ const im = Array.from(document.querySelectorAll('img[data-figure]'));
-        return im.length === {n} && im.every((i) => i.complete) &&
-               im.map((i) => ({{name: i.dataset.figure, w: i.naturalWidth, h: i.naturalHeight}})); }})()""",
-                     60, "every figure to load")
-    for im in imgs:
-        assert im["w"] > 500 and im["h"] > 300, im
-    assert {i["name"] for i in imgs} >= {f"bode_{a}.png" for a in AXES}
+    # the plots: drawn in the page from JSON (uPlot), per axis the Bode of each loop with its
+    # phase, both open loops and the closed position loop; the circle tests as polar plots
+    plots = page.wait("""(() => { const p = Array.from(document.querySelectorAll('.plots[data-axis]'));
+        return p.length === 5 && p.every((x) => x.dataset.drawn) && p.map((x) => ({axis: x.dataset.axis,
+            names: Array.from(x.querySelectorAll('.plot[data-plot]')).map((c) => c.dataset.plot),
+            canvases: x.querySelectorAll('.uplot canvas').length})); })()""", 60, "every axis's plots")
+    for p in plots:
+        assert {"bode-velocity", "bode-position", "phase-velocity", "open-velocity", "open-position",
+                "closed-position"} <= set(p["names"]), p
+        assert p["canvases"] >= len(p["names"]), p
+    ink = page.wait(f"""(() => {{ const c = Array.from(document.querySelectorAll('canvas.polar'));
+        return c.length === {len(api["circle"])} && c.map((cv) => {{ const d = cv.getContext('2d')
+            .getImageData(0, 0, cv.width, cv.height).data; let n = 0;
+            for (let i = 0; i < d.length; i += 4) if (d[i + 3] > 0) n++; return n; }}); }})()""",
+                    30, "the circle plots")
+    assert all(n > 2000 for n in ink), ink
+    # hover: the legend shows the values under the cursor
+    box = page.js("""(() => {
+        const e = document.querySelector('.plots[data-axis="X"] [data-plot="bode-velocity"] .u-over');
+        e.scrollIntoView({block: 'center'}); const o = e.getBoundingClientRect();
+        return {x: o.x + o.width / 2, y: o.y + o.height / 2}; })()""")
+    page.send("Input.dispatchMouseEvent", {"type": "mouseMoved", "x": box["x"], "y": box["y"]})
+    legend = page.wait("""(() => { const v = Array.from(document.querySelectorAll(
+        '.plots[data-axis="X"] [data-plot="bode-velocity"] .u-legend .u-value')).map((x) => x.textContent);
+        return v.length && v[0] !== '–' && v; })()""", 5, "hover values in the legend")
+    assert float(legend[0]) > 0                                    # the frequency under the cursor
+    png = next(iter(page.js("Array.from(document.querySelectorAll('a[data-figure]')).map((a) => a.href)")))
+    r = dash.get(png.split(str(dash.port), 1)[1])
+    assert r.status == 200 and r.body.startswith(b"\x89PNG")
     assert page.js("document.querySelectorAll('button.approve').length") == 1
-    page.screenshot(shots / "tuning.png", full=False)
-    page.screenshot(shots / "tuning-full.png")
-
-
-def test_monitoring_plot_receives_updates(dash, page, shots):
-    page.goto(dash.base + "/machines/mcu5x#monitoring")
-    page.wait("window.__machdr.monitorBlocks > 0", 15, "the first monitoring block")
-    import time
-    b0, d0 = page.js("[window.__machdr.monitorBlocks, window.__machdr.draws]")
-    time.sleep(2.0)
-    b1, d1 = page.js("[window.__machdr.monitorBlocks, window.__machdr.draws]")
-    assert (b1 - b0) / 2.0 >= 10 * len(AXES), f"{(b1 - b0) / 2.0:.0f} blocks/s for {len(AXES)} axes"
-    assert (d1 - d0) / 2.0 >= 10, f"{(d1 - d0) / 2.0:.0f} redraws/s"
-    # the curves are on the canvases (coloured pixels, not a blank plot) and memory is bounded
-    ink = page.js("""['plot-fe', 'plot-cur'].map((id) => { const c = document.getElementById(id);
-        const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data; let n = 0;
-        for (let i = 0; i < d.length; i += 4) if (d[i + 3] > 0 && Math.abs(d[i] - d[i + 2]) > 60) n++;
-        return n; })""")
-    assert all(n > 500 for n in ink), ink
-    sizes = page.js("Object.values(Monitoring.rings).map((r) => r.n)")
-    assert len(sizes) == len(AXES) and set(sizes) == {4096}
-    page.screenshot(shots / "monitoring.png", full=False)
+    page.screenshot(shots / "tuning-1440.png", full=False)
+    page.screenshot(shots / "tuning-full-1440.png")
+    page.size(*SIZES["390"])
+    page.goto(dash.base + "/machines/mcu5x#tuning")
+    page.wait("document.querySelectorAll('.plots[data-drawn]').length === 5", 60, "the plots on a phone")
+    widths = page.js("Array.from(document.querySelectorAll('.uplot')).map((u) => u.getBoundingClientRect().right)")
+    assert widths and max(widths) <= 390, max(widths)
+    no_overflow(page)
+    page.screenshot(shots / "tuning-390.png", full=False)
 
 
 def test_approve_needs_review_and_confirmation_refuses_superseded_then_applies(dash, page, shots):
     """Two pending: the superseded one has no button; the newest's button opens the review (no
     request sent yet); confirming without the token, with a wrong one, then with the right one.
     Approving uses up the pending recommendation: later tests that need one get a new one."""
-    old, rec_id = dash.supersede()
-    before, requests = dash.gains(), len(dash.api("/api/machines/mcu5x/requests"))
     page.goto(dash.base + "/machines/mcu5x#tuning")
+    src0 = page.wait("(document.querySelector('.plots[data-axis=\"X\"][data-drawn]') || {dataset: {}}).dataset.src",
+                     60, "X's plots")
+    old, rec_id = dash.supersede()     # X captured again: a new model, a newer recommendation
+    # the open page redraws X's plots from the new capture by itself (live events)
+    src1 = page.wait(f"""(() => {{ const p = document.querySelector('.plots[data-axis="X"][data-drawn]');
+        return p && p.dataset.src !== {json.dumps(src0)} && p.dataset.src; }})()""", 60, "X's plots redrawn")
+    assert "v=" in src1
+    wait_for(lambda: page.js("(document.querySelector('.plots[data-axis=\"X\"][data-drawn]') || {dataset: {}})"
+                             ".dataset.src") == dash.api("/api/machines/mcu5x/tuning")["axes"][0]["plots"],
+             30, "X's plots of the newest model and recommendation")
+    before, requests = dash.gains(), len(dash.api("/api/machines/mcu5x/requests"))
     page.wait(f"!!document.querySelector('button.approve[data-rec=\"{rec_id}\"]')", 15, "the approve button")
     rows = page.js("""Array.from(document.querySelectorAll('#recs tbody tr')).map((r) => ({rec: r.dataset.rec,
         state: r.dataset.state, seq: r.cells[0].textContent, time: r.cells[1].textContent,
@@ -134,7 +180,8 @@ def test_approve_needs_review_and_confirmation_refuses_superseded_then_applies(d
         assert {k for k, _ in a["changes"]} >= {"kpp", "kvp", "kvi"} and a["margins"] >= 6
         assert all(p.endswith("%") for _, p in a["changes"]), a
     # nothing was sent by opening the review
-    assert len(dash.api("/api/machines/mcu5x/requests")) == requests and dash.pending()[-1] == rec_id
+    assert len(dash.api("/api/machines/mcu5x/requests")) == requests and rec_id in dash.pending()
+    no_overflow(page)
     page.screenshot(shots / "approve-review-1440.png", full=False)
     page.js("document.querySelector('button.confirm').click()")
     act = page.wait("window.__machdr.lastAction", 15, "the refused approval")
@@ -192,6 +239,91 @@ def test_approve_needs_review_and_confirmation_refuses_superseded_then_applies(d
                        ".map((l) => [l.dataset.axis, l.textContent])")
     assert [a for a, _ in verdicts] == AXES and all("applied" in t and ("limited by" in t or "no constraint binds" in t)
                                                    for _, t in verdicts), verdicts
+
+
+def test_monitoring_strips_per_axis_with_units_stats_and_capturing(dash, page, shots):
+    page.goto(dash.base + "/machines/mcu5x#monitoring")
+    page.wait("window.__machdr.monitorBlocks > 0", 15, "the first monitoring block")
+    b0, d0 = page.js("[window.__machdr.monitorBlocks, window.__machdr.draws]")
+    time.sleep(2.0)
+    b1, d1 = page.js("[window.__machdr.monitorBlocks, window.__machdr.draws]")
+    assert (b1 - b0) / 2.0 >= 10 * len(AXES), f"{(b1 - b0) / 2.0:.0f} blocks/s for {len(AXES)} axes"
+    assert (d1 - d0) / 2.0 >= 10, f"{(d1 - d0) / 2.0:.0f} redraws/s"
+    strips = page.js("""Array.from(document.querySelectorAll('.strip')).map((s) => {
+        const c = s.querySelector('canvas'), d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+        let n = 0; for (let i = 0; i < d.length; i += 4)   // coloured (the curve), not grey (text, grid)
+            if (d[i + 3] > 0 && Math.max(d[i], d[i + 1], d[i + 2]) - Math.min(d[i], d[i + 1], d[i + 2]) > 40) n++;
+        return {axis: s.dataset.axis, unit: s.querySelector('.head .muted').textContent,
+                stats: s.querySelector('.stats').textContent, state: s.querySelector('.state').textContent,
+                ink: n}; })""")
+    assert [s["axis"] for s in strips] == AXES            # the machine file's axes, in its order
+    assert [s["unit"] for s in strips] == ["[µm]"] * 3 + ["[arcsec]"] * 2
+    for s in strips:
+        assert s["ink"] > 100 and "RMS" in s["stats"] and "peak" in s["stats"], s
+    sizes = page.js("Object.values(Monitoring.rings).map((r) => r.n)")
+    assert len(sizes) == len(AXES) and set(sizes) == {4096}
+    # while Y is excited its strip says so
+    t = threading.Thread(target=dash.capture, args=("Y", "monitor-test"))
+    t.start()
+    try:
+        page.wait("document.querySelector('.strip[data-axis=\"Y\"] .state').textContent.includes('capturing')",
+                  30, "Y shown capturing")
+        page.screenshot(shots / "monitoring-1440.png", full=False)
+    finally:
+        t.join(120)
+    page.wait("!document.querySelector('.strip[data-axis=\"Y\"] .state').textContent.includes('capturing')",
+              30, "Y no longer capturing")
+    page.size(*SIZES["390"])
+    page.goto(dash.base + "/machines/mcu5x#monitoring")
+    page.wait("window.__machdr.monitorBlocks > 20", 15, "monitoring on a phone")
+    no_overflow(page)
+    page.screenshot(shots / "monitoring-390.png", full=False)
+
+
+def test_history_grouped_per_recommendation_and_trends(dash, page, shots):
+    if not any(e["kind"] == "applied" for e in dash.api("/api/machines/mcu5x/history")):
+        rec = dash.ensure_pending()   # run alone: one recommendation applied, as the approval test does
+        assert dash.post("/api/machines/mcu5x/approve", {"rec_id": rec}, token=TOKEN).status == 200
+        wait_for(lambda: any(e["kind"] == "applied" for e in dash.api("/api/machines/mcu5x/history")), 30,
+                 "the applied changes in the history")
+    page.goto(dash.base + "/machines/mcu5x#history")
+    page.wait("document.querySelectorAll('#history-table tbody tr').length > 5", 15, "the history")
+    caps = page.js("""Array.from(document.querySelectorAll('#history-table tbody tr[data-kind="capture"]'))
+        .map((r) => ({id: r.dataset.id, mcap: (r.querySelector('a.mcap') || {}).href,
+                      fox: (r.querySelector('a.foxglove') || {}).href}))""")
+    stored = {c["capture_id"] for c in dash.api("/api/machines/mcu5x/captures")}
+    assert sorted(c["id"] for c in caps) == sorted(stored)          # one row per capture
+    for c in caps[:3]:
+        r = dash.get(c["mcap"].split(str(dash.port), 1)[1])
+        assert r.status == 200 and r.body.startswith(b"\x89MCAP0\r\n")
+        assert c["fox"].startswith("https://app.foxglove.dev/") and "ds.url=" in c["fox"]
+    assert page.js("document.querySelectorAll('#history-table tr[data-kind=\"applying\"]').length") == 0
+    groups = page.js("""Array.from(document.querySelectorAll('#rec-groups tbody tr')).map((r) =>
+        Array.from(r.querySelectorAll('[data-step]')).map((s) => s.dataset.step))""")
+    assert groups and all(g[0] == "recommendation" for g in groups)
+    assert any("applied" in g and g.index("applied") > g.index("pending") for g in groups), groups
+    no_overflow(page)
+    page.screenshot(shots / "history-1440.png", full=False)
+    page.size(*SIZES["390"])
+    page.goto(dash.base + "/machines/mcu5x#history")
+    page.wait("document.querySelectorAll('#rec-groups tbody tr').length > 0", 15, "the history on a phone")
+    no_overflow(page)
+    page.screenshot(shots / "history-390.png", full=False)
+    # trends: per axis its charts, with the applied recommendation marked (on a phone, then wide)
+    page.js("location.hash = '#trends'")
+    n = page.wait("""(() => { const a = document.querySelectorAll('#view-trends [data-axis]');
+        return a.length === 5 && Array.from(a).map((x) => x.querySelectorAll('.uplot').length); })()""",
+                  30, "the trends")
+    assert all(k >= 3 for k in n), n
+    t = dash.api("/api/machines/mcu5x/trends")
+    assert page.js("window.__machdr.trends") == {a: len(p) for a, p in t["axes"].items()}
+    assert any(p["kind"] == "applied" for p in t["axes"]["X"])
+    no_overflow(page)
+    page.screenshot(shots / "trends-390.png", full=False)
+    page.size(*SIZES["1440"])
+    page.goto(dash.base + "/machines/mcu5x#trends")
+    page.wait("document.querySelectorAll('#view-trends .uplot').length >= 15", 30, "the trends")
+    page.screenshot(shots / "trends-1440.png", full=False)
 
 
 def test_api_page_lists_the_endpoints(dash, page, shots):
