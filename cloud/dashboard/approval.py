@@ -37,6 +37,7 @@ AGENT_CHECKS = ("the gains it was computed from are the axis's gains now (not st
                 "every setting inside the machine file's bounds",
                 "each gain changes at most ×2 in one step",
                 "margins and peaks recomputed by the agent from the model the recommendation carries")
+_CLI = re.compile(r"`machdr-agent apply [0-9a-f]+` to apply")   # the agent's hint for its CLI
 _VERIFIED = re.compile(r"\b([XYZUVWABC]): (?:max ([0-9.eE+-]+) dB|([^;]*))")
 
 
@@ -191,7 +192,8 @@ def _one(r: dict, newer: dict | None, log: list[dict], pending: list[str],
             "method": doc.get("method"), "groups": doc.get("groups") or [], "axes": axes,
             "agent": {"checks": list(AGENT_CHECKS), "log": [
                 {"at": c["at"], "utc": utc(c["at"]), "action": c["action"], "axis": c.get("axis"),
-                 "reason": c.get("reason") or ""} for c in log if c["action"] != "applying"],
+                 "reason": _CLI.sub("approve it here", c.get("reason") or "")}
+                for c in log if c["action"] != "applying"],
                 "passed": status in ("pending", "applied") or any(c["action"] == "pending" for c in log),
                 "refused": [c.get("reason") or "" for c in log if c["action"] == "refused"]},
             "verification": ver}

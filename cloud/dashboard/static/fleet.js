@@ -18,7 +18,11 @@ function statusCell(m) {
 
 function row(m) {
   const lc = m.last_capture, lr = m.last_recommendation;
-  const fe = Object.entries(m.monitor || {}).map(([a, v]) => a + " " + fixed((v.fe_rms || 0) * 1e6, 2)).join("  ");
+  // following error RMS per axis (µm, arcsec on rotary axes) and its share of the axis's limit
+  const info = Object.fromEntries((m.axis_info || []).map((x) => [x.axis, x]));
+  const fe = Object.entries(m.monitor || {}).map(([a, v]) => { const i = info[a] || {}, rot = i.kind === "rotary";
+    const lim = i.max_following_error_si, share = lim && v.fe_max ? " (" + fixed(100 * v.fe_max / lim, 1) + " % of limit)" : "";
+    return a + " " + fixed((v.fe_rms || 0) * (rot ? 206264.806 : 1e6), 2) + (rot ? "″" : "") + share; }).join("; ");
   return el("tr", { "data-machine": m.machine_id, "data-score": m.attention_score, class: m.alive ? "" : "stale" },
     el("td", { class: "l" }, el("a", { href: "/machines/" + encodeURIComponent(m.machine_id) }, m.machine_id),
        m.name ? el("div", { class: "muted" }, m.name) : null),
@@ -31,7 +35,7 @@ function row(m) {
        "BW " + num(lr.bw_hz, 3, "Hz") + ", " + when(lr.created_at))] : "–"),
     el("td", { class: "l applied" }, lr ? (lr.applied ? "✔ yes" : "no") : "–"),
     el("td", { class: "l" }, (m.pending || []).length ? (m.pending || []).map((p) => el("code", {}, p.slice(0, 12) + " ")) : "–"),
-    el("td", {}, fe || "–"));
+    el("td", { class: "l fe" }, fe || "–"));
 }
 
 function render() {

@@ -19,7 +19,7 @@ class Ring {
 
 const Monitoring = {
   id: "monitoring", root: null, rings: {}, state: {}, seen: {}, strips: {}, axes: [], latest: 0, dirty: false,
-  stamps: [], live: null, ends: {},
+  stamps: [], live: null, ends: {}, capturingUntil: {},
   init(root) {
     this.root = root;
     this.rate = el("div", { id: "rate", class: "muted", role: "status", "aria-live": "polite" }, "connecting to the monitoring stream…");
@@ -96,8 +96,16 @@ const Monitoring = {
     const end = this.ends[b.axis], gap = end !== undefined && b.t0_s - end > Math.max(3 * dt, 0.05);
     for (let i = 0; i < n; i++) ring.push(b.t0_s + i * dt, b.following_error[i] * k, b.current_a[i], gap && i === 0);
     this.ends[b.axis] = b.t0_s + n * dt;
-    this.state[b.axis] = b.state === "exciting" || b.activity === "capture" || b.activity === "verify" ? "capturing" : (b.activity || b.state || "idle");
+    // "capturing" holds 2 s after the last excited block: blocks of one capture may interleave
+    const excited = b.state === "exciting" || b.activity === "capture" || b.activity === "verify";
+    if (excited) this.capturingUntil[b.axis] = performance.now() + 2000;
+    this.state[b.axis] = excited || performance.now() < (this.capturingUntil[b.axis] || 0) ? "capturing" : (b.activity || b.state || "idle");
+    if (excited) { const st = this.strips[b.axis].state; st.textContent = "● capturing"; st.className = "state state-capturing"; }
     this.seen[b.axis] = performance.now();
+    const sp = this.strips[b.axis];
+    if (sp.box.classList.contains("stale") && !excited) {   // back: say so now, not at the next tick
+      sp.box.classList.remove("stale"); sp.state.textContent = this.state[b.axis]; sp.state.className = "state";
+    }
     this.latest = Math.max(this.latest, b.t0_s + n * dt);
     this.stamps.push(performance.now());
     this.dirty = true;
@@ -114,7 +122,7 @@ const Monitoring = {
     else if (this.live) this.rate.textContent = "live, but no monitoring block yet (is the agent running?)";
     for (const [a, s] of Object.entries(this.strips)) {
       const fresh = this.seen[a] && now - this.seen[a] < 3000;
-      const st = !this.seen[a] ? "no data yet" : fresh ? this.state[a] : "no data for " + Math.round((now - this.seen[a]) / 1000) + " s (stream paused or agent stopped)";
+      const st = !this.seen[a] ? "no data yet" : now < (this.capturingUntil[a] || 0) ? "capturing" : fresh ? this.state[a] : "no data for " + Math.round((now - this.seen[a]) / 1000) + " s (stream paused or agent stopped)";
       s.state.textContent = (st === "capturing" ? "● capturing" : st);
       s.state.className = "state" + (st === "capturing" ? " state-capturing" : fresh ? "" : " state-offline");
       s.box.classList.toggle("stale", !fresh);

@@ -43,7 +43,11 @@ def pending(dash) -> str:
 
 @pytest.fixture(scope="session")
 def shots(tmp_path_factory) -> Path:
-    d = tmp_path_factory.mktemp("dashboard-screenshots")
+    """The screenshots' folder: $MACHDR_SCREENSHOTS if set (kept), else a pytest temporary one."""
+    import os
+    keep = os.environ.get("MACHDR_SCREENSHOTS")
+    d = Path(keep) if keep else tmp_path_factory.mktemp("dashboard-screenshots")
+    d.mkdir(parents=True, exist_ok=True)
     SHOTS["dir"] = d
     return d
 

@@ -127,6 +127,17 @@ def test_tuning_verdicts_gains_and_interactive_plots_at_both_sizes(dash, pending
         '.plots[data-axis="X"] [data-plot="bode-velocity"] .u-legend .u-value')).map((x) => x.textContent);
         return v.length && v[0] !== '–' && v; })()""", 5, "hover values in the legend")
     assert float(legend[0]) > 0                                    # the frequency under the cursor
+    # zoom: a drag across the plot narrows its frequency range
+    span = """(() => { const u = Plot.made.find((x) => x.root.closest(
+        '.plots[data-axis="X"] [data-plot="bode-velocity"]')); return [u.scales.x.min, u.scales.x.max]; })()"""
+    f0 = page.js(span)
+    mouse = [("mousePressed", -80), ("mouseMoved", -20), ("mouseMoved", 40), ("mouseReleased", 40)]
+    for kind, dx in mouse:
+        page.send("Input.dispatchMouseEvent", {"type": kind, "x": box["x"] + dx, "y": box["y"],
+                                               "button": "left", "buttons": 1, "clickCount": 1})
+    f1 = page.wait(f"(() => {{ const s = {span}; return s[0] > {f0[0]} && s[1] < {f0[1]} && s; }})()", 5,
+                   "the plot zoomed in")
+    assert f0[0] < f1[0] < f1[1] < f0[1]
     png = next(iter(page.js("Array.from(document.querySelectorAll('a[data-figure]')).map((a) => a.href)")))
     r = dash.get(png.split(str(dash.port), 1)[1])
     assert r.status == 200 and r.body.startswith(b"\x89PNG")
@@ -315,15 +326,42 @@ def test_history_grouped_per_recommendation_and_trends(dash, page, shots):
         return a.length === 5 && Array.from(a).map((x) => x.querySelectorAll('.uplot').length); })()""",
                   30, "the trends")
     assert all(k >= 3 for k in n), n
-    t = dash.api("/api/machines/mcu5x/trends")
-    assert page.js("window.__machdr.trends") == {a: len(p) for a, p in t["axes"].items()}
-    assert any(p["kind"] == "applied" for p in t["axes"]["X"])
+    # the same series as the API (a recommendation may still be arriving: then refreshed)
+    wait_for(lambda: page.js("Trends.refresh().then(() => window.__machdr.trends)") == {
+        a: len(p) for a, p in dash.api("/api/machines/mcu5x/trends")["axes"].items()}, 30, "the trends of the API")
+    assert any(p["kind"] == "applied" for p in dash.api("/api/machines/mcu5x/trends")["axes"]["X"])
     no_overflow(page)
     page.screenshot(shots / "trends-390.png", full=False)
     page.size(*SIZES["1440"])
     page.goto(dash.base + "/machines/mcu5x#trends")
     page.wait("document.querySelectorAll('#view-trends .uplot').length >= 15", 30, "the trends")
     page.screenshot(shots / "trends-1440.png", full=False)
+
+
+def test_a_stopped_agent_is_offline_and_its_stream_resumes_after_a_gap(dash, page, shots):
+    """The agent stopped: the machine page and the fleet say offline (live liveliness), the
+    strips say their data stopped; started again: the strips go on, the pause drawn as a gap."""
+    from machdr.agent import control
+    page.goto(dash.base + "/machines/mcu5x#monitoring")
+    page.wait("window.__machdr.monitorBlocks > 20", 15, "the monitoring stream")
+    assert page.js("Object.values(Monitoring.rings).every((r) => !r.gap.some((g) => g))")
+    assert dash.stop("agent") == 0
+    try:
+        page.wait("document.getElementById('alive-text').textContent.includes('offline')", 30, "agent offline")
+        page.wait("Array.from(document.querySelectorAll('.strip .state')).every((s) => "
+                  "s.textContent.startsWith('no data for'))", 15, "the strips' data stopped")
+        (m,) = [x for x in dash.api("/api/machines") if x["machine_id"] == "mcu5x"]
+        assert not m["alive"] and m["alive_source"] == "live" and m["attention"][0]["text"] == "agent offline"
+        page.screenshot(shots / "agent-stopped-1440.png", full=False)
+    finally:
+        dash.start("agent")
+        wait_for(lambda: control.daemon_running(dash.state), 30, "the agent's control socket")
+    page.wait("Object.values(Monitoring.rings).filter((r) => r.gap.some((g) => g)).length === 5", 30,
+              "the stream back, after a gap on every axis")
+    page.wait("document.getElementById('alive-text').textContent.includes('alive')", 30, "alive again")
+    wait_for(lambda: any(m["machine_id"] == "mcu5x" and m["alive"] for m in dash.api("/api/machines")), 30,
+             "mcu5x alive on the fleet")
+    page.screenshot(shots / "agent-back-gap-1440.png", full=False)
 
 
 def test_api_page_lists_the_endpoints(dash, page, shots):

@@ -10,6 +10,7 @@ import signal
 import subprocess
 import time
 import uuid
+from pathlib import Path
 
 import pytest
 
@@ -146,8 +147,9 @@ def test_history_only_in_the_browser_offline_not_alive_dark_and_narrow(hist, tmp
     assert not m["alive"] and m["alive_source"] == "history"
     assert m["attention"][0]["level"] == "bad" and "no live view" in m["attention"][0]["text"]
     base = f"http://127.0.0.1:{s.port}"
-    shots = hist["root"] / "screenshots"
-    shots.mkdir(exist_ok=True)
+    import os
+    shots = Path(os.environ.get("MACHDR_SCREENSHOTS") or hist["root"] / "screenshots")
+    shots.mkdir(parents=True, exist_ok=True)
     b = Browser(tmp_path / "profile", tmp_path / "chromium.log")
     try:
         p = b.page(*SIZES["390"])
@@ -178,3 +180,24 @@ def test_history_only_in_the_browser_offline_not_alive_dark_and_narrow(hist, tmp
         p.close()
     finally:
         b.close()
+
+
+def test_the_approval_rule_on_the_history_rows(hist):
+    """What the API refuses, on the stored rows: the newest pending is approvable when the agent
+    has it pending at its before gains; stale at other gains; refused once the agent refused it."""
+    from machdr.cloud.dashboard import approval
+    st, (_, second, third) = hist["store"], hist["ids"]
+    rows, changes = st.recommendations("mcu5x"), st.changes("mcu5x")
+    before = {a["axis"]: a["before"] for a in rows[-1]["design"]["axes"]}
+    top = approval.recommendations(rows, changes, [second, third], before, live=True)[0]
+    assert top["rec_id"] == third and top["approvable"] and not top["stale_axes"]
+    assert approval.refusal(rows, changes, third, [third], before) is None
+    moved = {**before, "X": {k: 1.01 * v for k, v in before["X"].items()}}
+    top = approval.recommendations(rows, changes, [third], moved, live=True)[0]
+    assert top["stale_axes"] == ["X"] and "other gains than X" in top["not_approvable"]
+    assert "other gains" in approval.refusal(rows, changes, third, [third], moved)
+    refused = rows[:-1] + [{**rows[-1], "status": "refused"}]
+    top = approval.recommendations(refused, changes, [third], before, live=True)[0]
+    assert not top["approvable"] and "was refused already" in top["not_approvable"]
+    assert "refused already" in approval.refusal(refused, changes, third, [third], before)
+    assert approval.refusal(rows, changes, "not-in-the-history", [], before) is None   # the agent answers
