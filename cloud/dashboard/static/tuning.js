@@ -15,6 +15,15 @@ function peak(pr, loop) {
   return v === null || v === undefined ? "–" : v < 0.005 ? "none" : fixed(v, 2);
 }
 
+// a constraint's short name for the summary table (the verdicts say it in full)
+function shortConstraint(c) {
+  const m = { vel_peak_db: "velocity peak", vel_gm_db: "velocity GM", vel_pm_deg: "velocity PM",
+              pos_peak_db: "position peak", pos_gm_db: "position GM", pos_pm_deg: "position PM",
+              bw_ratio: "bandwidth ratio", tracking_peak_db: "tracking peak" };
+  const b = /^(kpp|kvp|kvi)_(min|max)$/.exec(c);
+  return m[c] || (b ? { kpp: "Kpp", kvp: "Kvp", kvi: "Kvi" }[b[1]] + " at " + (b[2] === "min" ? "lower" : "upper") + " bound" : c);
+}
+
 function statusIcon(s) {
   return { applied: "✔", pending: "…", refused: "✖", rolled_back: "↩", published: "•", no_change: "=" }[s] || "•";
 }
@@ -166,12 +175,13 @@ const Tuning = {
         el("td", { class: "l" }, a.kind || "–"), el("td", { class: "l" }, a.model ? "identified" : "no model"),
         el("td", {}, g("kpp")), el("td", {}, g("kvp")), el("td", {}, g("kvi")),
         el("td", {}, t ? bw(t.predicted_before) + " → " + bw(t.predicted) : "–"),
-        el("td", { class: "l" }, t ? (t.binding || []).join(", ") || "none" : "–"));
+        el("td", { class: "l", title: t ? (t.binding_words || []).join("; ") : "" },
+           t ? (t.binding || []).map(shortConstraint).join(", ") || "none" : "–"));
     });
     return el("table", { id: "summary" }, el("thead", {}, el("tr", {}, el("th", { class: "l" }, "axis"),
       el("th", { class: "l" }, "kind"), el("th", { class: "l" }, "state"), el("th", {}, "Kpp [1/s]"),
       el("th", {}, "Kvp [A·s/rad]"), el("th", {}, "Kvi [A/rad]"), el("th", {}, "BW pos [Hz]"),
-      el("th", { class: "l" }, "binding"))), el("tbody", {}, rows));
+      el("th", { class: "l" }, "limited by"))), el("tbody", {}, rows));
   },
 
   params(m) {

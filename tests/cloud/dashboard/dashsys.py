@@ -1,6 +1,7 @@
 """The dashboard's test system with real processes on 127.0.0.1: an in-process Zenoh router, the
 cloud daemon serving its dashboard, and `machdr-agent run` on the simulated mcu5x with the manual
-policy (so a recommendation waits as pending until someone approves it).
+policy (so a recommendation waits as pending until someone approves it) and its verification
+after apply on (a 2 s position sweep per axis, compared with the prediction).
 
 The cloud is `machdr-cloud run` with `[http] enabled = true`.
 """
@@ -56,7 +57,7 @@ class System:
                        "max_request_bytes": MAX_BODY}
         self.cloud_toml.write_text(testkit.toml_text(doc))
         self.agent_toml.write_text(testkit.toml_text(testkit.agent_doc(
-            endpoint, policy="manual", monitor_block_s=0.05, verify=False)))
+            endpoint, policy="manual", monitor_block_s=0.05, verify=True, verify_duration_s=2.0)))
         self.procs: dict[str, subprocess.Popen] = {}
 
     def start(self, name: str) -> None:

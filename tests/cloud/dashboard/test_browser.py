@@ -219,10 +219,18 @@ def test_approve_needs_review_and_confirmation_refuses_superseded_then_applies(d
     act = page.wait("window.__machdr.lastAction", 60, "the approval")
     assert act["ok"], act
     assert act["body"]["request"]["who"] == "dashboard:alice"
-    # after apply: the verification result per axis (the test agent's verify is off: it says so)
+    # after apply: the agent's verification result per axis (it re-captured each position loop)
     ver = page.wait("""(() => { const l = document.querySelectorAll('#after-apply li[data-axis]');
-        return l.length && Array.from(l).map((x) => x.textContent); })()""", 10, "the verification")
-    assert len(ver) == len(AXES) and all("verif" in v for v in ver), ver
+        return l.length && Array.from(l).map((x) => [x.dataset.axis, x.className, x.textContent]); })()""",
+                    10, "the verification")
+    assert [a for a, _, _ in ver] == AXES, ver
+    reply = {x["axis"]: x for x in act["body"]["agent"]["verification"]["axes"]}
+    for a, cls, text in ver:
+        assert cls == ("ok" if reply[a]["ok"] else "bad"), (a, cls, reply[a])
+        if reply[a].get("max_error_db") is not None:
+            assert f"max {reply[a]['max_error_db']:.2f} dB" in text, text
+    page.js("document.getElementById('after-apply').scrollIntoView()")
+    page.screenshot(shots / "approve-verified-1440.png", full=False)
     tuned = {a["axis"]: a["recommended"]["after"] for a in dash.api("/api/machines/mcu5x/tuning")["axes"]}
     after = dash.gains()
     for a in AXES:
@@ -250,6 +258,15 @@ def test_approve_needs_review_and_confirmation_refuses_superseded_then_applies(d
                        ".map((l) => [l.dataset.axis, l.textContent])")
     assert [a for a, _ in verdicts] == AXES and all("applied" in t and ("limited by" in t or "no constraint binds" in t)
                                                    for _, t in verdicts), verdicts
+    # ...and each axis's verification as the agent reported it (its audit reached the cloud)
+    wait_for(lambda: page.js("Tuning.refresh().then(() => Tuning.doc.verdicts.every((v) => v.verified))"), 30,
+             "the verification in the verdicts")
+    for v in dash.api("/api/machines/mcu5x/tuning")["verdicts"]:
+        r = reply[v["axis"]]
+        assert v["verified"]["ok"] == r["ok"]
+        if r.get("max_error_db") is not None:
+            assert v["verified"]["max_error_db"] == pytest.approx(r["max_error_db"], abs=0.006)
+            assert "verified: measured within" in v["text"] or "FAILED" in v["text"]
 
 
 def test_monitoring_strips_per_axis_with_units_stats_and_capturing(dash, page, shots):
