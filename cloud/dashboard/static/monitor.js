@@ -34,7 +34,8 @@ const Monitoring = {
   // the axes of the machine file (with their kind), before any block arrives
   setAxes(info) {
     this.axes = info || [];
-    for (const a of this.axes) this.strip(a.axis);
+    // strips made by early blocks get their unit now, and every strip the file's order
+    for (const a of this.axes) { const s = this.strip(a.axis); s.unit.textContent = "[" + this.unit(a.axis) + "]"; this.box.append(s.box); }
     for (const a of this.axes) if (!this.axisSelect.querySelector('option[value="' + a.axis + '"]'))
       this.axisSelect.append(el("option", { value: a.axis }, a.axis));
     this.dirty = true;
@@ -48,9 +49,9 @@ const Monitoring = {
     const i = Object.keys(this.strips).length;
     const s = { canvas: el("canvas", { id: "strip-" + axis, class: "strip-canvas", width: 1100, height: 110,
                                        role: "img", "aria-label": "following error of axis " + axis }),
-                stats: el("span", { class: "stats" }, "–"), state: el("span", { class: "state" }, "no data yet"), color: COLORS[i % COLORS.length] };
+                stats: el("span", { class: "stats" }, "–"), unit: el("span", { class: "muted unit" }, "[" + this.unit(axis) + "]"), state: el("span", { class: "state" }, "no data yet"), color: COLORS[i % COLORS.length] };
     s.box = el("div", { class: "strip", "data-axis": axis },
-      el("div", { class: "head" }, el("b", {}, "Axis " + axis), el("span", { class: "muted" }, "[" + this.unit(axis) + "]"), s.state, s.stats), s.canvas);
+      el("div", { class: "head" }, el("b", {}, "Axis " + axis), s.unit, s.state, s.stats), s.canvas);
     this.box.append(s.box);
     this.strips[axis] = s;
     return s;
@@ -91,10 +92,10 @@ const Monitoring = {
     const ring = this.rings[b.axis] || (this.rings[b.axis] = new Ring(CAP));
     this.strip(b.axis);
     if (!this.axisSelect.querySelector('option[value="' + b.axis + '"]')) this.axisSelect.append(el("option", { value: b.axis }, b.axis));
-    const n = b.following_error.length, dt = n ? 1 / b.rate_hz : 0, k = this.scale(b.axis);
+    const n = b.following_error.length, dt = n ? 1 / b.rate_hz : 0;   // kept in SI, scaled when drawn
     // a block that does not start where the last one ended follows a pause: a gap
     const end = this.ends[b.axis], gap = end !== undefined && b.t0_s - end > Math.max(3 * dt, 0.05);
-    for (let i = 0; i < n; i++) ring.push(b.t0_s + i * dt, b.following_error[i] * k, b.current_a[i], gap && i === 0);
+    for (let i = 0; i < n; i++) ring.push(b.t0_s + i * dt, b.following_error[i], b.current_a[i], gap && i === 0);
     this.ends[b.axis] = b.t0_s + n * dt;
     // "capturing" holds 2 s after the last excited block: blocks of one capture may interleave
     const excited = b.state === "exciting" || b.activity === "capture" || b.activity === "verify";
@@ -143,10 +144,12 @@ const Monitoring = {
     const g = cv.getContext("2d"), W = cv.width, H = cv.height, L = 70, R = 8, T = 6, B = 18;
     g.clearRect(0, 0, W, H);
     const t1 = this.latest, t0 = t1 - WINDOW_S;
+    const k = this.scale(axis);
     let lo = Infinity, hi = -Infinity, ss = 0, n = 0, peak = 0, cs = 0;
     for (const it of ring.items()) if (it[0] >= t0) {
-      lo = Math.min(lo, it[1]); hi = Math.max(hi, it[1]); ss += it[1] * it[1]; cs += it[2] * it[2]; n++;
-      peak = Math.max(peak, Math.abs(it[1])); }
+      const v = it[1] * k;
+      lo = Math.min(lo, v); hi = Math.max(hi, v); ss += v * v; cs += it[2] * it[2]; n++;
+      peak = Math.max(peak, Math.abs(v)); }
     if (!isFinite(lo)) { lo = -1; hi = 1; }
     if (hi - lo < 1e-6) { hi += 0.5; lo -= 0.5; }
     const pad = 0.08 * (hi - lo); lo -= pad; hi += pad;
@@ -166,7 +169,7 @@ const Monitoring = {
     let first = true;
     for (const it of ring.items()) {
       if (it[0] < t0) continue;
-      if (first || it[3]) { g.moveTo(x(it[0]), y(it[1])); first = false; } else g.lineTo(x(it[0]), y(it[1]));
+      if (first || it[3]) { g.moveTo(x(it[0]), y(it[1] * k)); first = false; } else g.lineTo(x(it[0]), y(it[1] * k));
     }
     g.stroke();
   },

@@ -25,7 +25,7 @@ function aligned(curves) {
 }
 
 const Plot = {
-  made: [],
+  made: [], all: [], polars: [],
   // two plots a row on a wide screen, one on a phone (never wider than the page)
   width(box) {
     const w = (box.parentElement && box.parentElement.clientWidth) || box.clientWidth || 600;
@@ -72,11 +72,22 @@ const Plot = {
       }] },
     }, aligned(curves), box);
     this.made.push(u);
+    this.track(u, box);
     return u;
   },
 
   // the circle test in polar form: commanded circle, before and after with e magnified
-  polar(box, c) {
+  // every chart follows the page's width (a window resized, a phone turned)
+  track(u, box) { this.all.push([u, box]); },
+  resize() {
+    this.all = this.all.filter(([u]) => u.root.isConnected);
+    for (const [u, box] of this.all) { const w = this.width(box); if (w !== u.width) u.setSize({ width: w, height: u.height }); }
+    this.polars = this.polars.filter(([box]) => box.isConnected);
+    for (const [box, c] of this.polars) this.polar(box, c, true);
+  },
+
+  polar(box, c, again) {
+    if (!again) this.polars.push([box, c]);
     const W = Math.min(this.width(box), 420), H = W;
     const cv = el("canvas", { width: W, height: H, class: "polar", "data-plane": c.plane,
                               role: "img", "aria-label": "circle test " + c.plane + ", before and after" });
@@ -114,3 +125,5 @@ function niceDown(x) {
   const e = Math.pow(10, Math.floor(Math.log10(x))), m = x / e;
   return (m >= 5 ? 5 : m >= 2 ? 2 : 1) * e;
 }
+
+window.addEventListener("resize", debounce(() => Plot.resize(), 150));

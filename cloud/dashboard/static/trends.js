@@ -38,7 +38,7 @@ const Trends = {
     const idx = new Map(xs.map((x, i) => [x, i]));
     const data = [xs].concat(series.map((s) => { const y = new Array(xs.length).fill(null); s.x.forEach((x, i) => { y[idx.get(x)] = s.y[i]; }); return y; }));
     const applied = this.applied || [];
-    new uPlot({ title, width: Plot.width(cell), height: 190,
+    const u = new uPlot({ title, width: Plot.width(cell), height: 190,
       // points seconds apart (one session) still get a readable span
       scales: { x: { time: true, range: (u, lo, hi) => { const pad = Math.max(30, 0.05 * (hi - lo)); return [lo - pad, hi + pad]; } } },
       axes: [Object.assign({ values: (u, v) => v.map((t) => t === null ? "" : new Date(t * 1000).toISOString().slice(5, 19).replace("T", " ")) }, axis),
@@ -53,6 +53,7 @@ const Trends = {
           g.beginPath(); g.moveTo(px, u.bbox.top); g.lineTo(px, u.bbox.top + u.bbox.height); g.stroke();
           g.fillText("applied seq " + a.seq, px + 2, u.bbox.top + 10); }
         g.restore(); window.__machdr.plots = (window.__machdr.plots || 0) + 1; }] } }, data, cell);
+    Plot.track(u, cell);
   },
 
   axis(axis, pts, box) {

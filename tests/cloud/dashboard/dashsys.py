@@ -131,13 +131,20 @@ class System:
         assert r.json()["agent"]["published"], r.json()
 
     def ensure_pending(self) -> str:
-        """The id of a recommendation pending on the agent and shown as pending on the dashboard:
-        the one waiting, or, when a test has approved it, a new one, so that no test depends on
-        running before the one that approves. One axis captured again gives one new model, and
-        the cloud tunes the sync group (every axis) once more: exactly one new recommendation."""
-        if not self.pending():
+        """The id of a recommendation pending on the agent and approvable on the dashboard (the
+        newest, computed from the gains the axes have): the one waiting, or, when a test has
+        approved it (an older one left pending is stale then), a new one, so that no test
+        depends on running before the one that approves. One axis captured again gives one new
+        model, and the cloud tunes the sync group (every axis) once more: one new recommendation."""
+        if self.approvable() is None:
             self.capture("X", "fixture")
         return self.wait_pending()
+
+    def approvable(self) -> str | None:
+        if not self.pending():
+            return None
+        recs = self.api("/api/machines/mcu5x/tuning")["recommendations"]
+        return next((r["rec_id"] for r in recs if r["approvable"]), None)
 
     def supersede(self) -> tuple[str, str]:
         """(older, newer): a recommendation pending, then a newer one for the same group (one
@@ -147,18 +154,16 @@ class System:
         self.capture("X", "fixture")
         new = wait_for(lambda: sorted(set(self.pending()) - seen), 90,
                        "a newer pending recommendation on the agent")[-1]
-        wait_for(lambda: new in self.api("/api/machines/mcu5x")["pending"], 30,
-                 f"the dashboard to show {new} pending")
+        wait_for(lambda: self.approvable() == new, 30, f"the dashboard to offer {new} for approval")
         return old, new
 
     def wait_pending(self) -> str:
-        """Wait until a recommendation is pending on the agent and the dashboard shows it; the
-        newest of them (the agent lists its pending ids by name, not by age)."""
+        """Wait until a recommendation is pending on the agent, the dashboard shows what the
+        agent has pending, and one of them is approvable (the newest); its id."""
         want = wait_for(lambda: self.pending(), 90, "a pending recommendation on the agent")
         wait_for(lambda: sorted(self.api("/api/machines/mcu5x")["pending"]) == sorted(want), 30,
                  f"the dashboard to show {want} pending")
-        order = [r["rec_id"] for r in self.api("/api/machines/mcu5x/tuning")["recommendations"]]
-        return min(want, key=lambda r: order.index(r) if r in order else len(order))
+        return wait_for(self.approvable, 30, "an approvable recommendation on the dashboard")
 
 
 def bring_up(root: Path, endpoint: str) -> System:

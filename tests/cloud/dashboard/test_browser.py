@@ -49,8 +49,14 @@ def page(browser):
     p.close()
 
 
-def no_overflow(page) -> None:
-    got = page.js(LAYOUT)
+def no_overflow(page, settle_s: float = 3.0) -> None:
+    """Nothing reaches past the viewport (after a resize the plots follow within ``settle_s``)."""
+    end = time.monotonic() + settle_s
+    while True:
+        got = page.js(LAYOUT)
+        if (got["scroll"] <= got["width"] and not got["wide"]) or time.monotonic() > end:
+            break
+        time.sleep(0.2)
     assert got["scroll"] <= got["width"] and not got["wide"], got
 
 
@@ -194,6 +200,11 @@ def test_approve_needs_review_and_confirmation_refuses_superseded_then_applies(d
     assert len(dash.api("/api/machines/mcu5x/requests")) == requests and rec_id in dash.pending()
     no_overflow(page)
     page.screenshot(shots / "approve-review-1440.png", full=False)
+    page.size(*SIZES["390"])          # the same review on a phone
+    page.js("document.getElementById('confirm').scrollIntoView()")
+    no_overflow(page)
+    page.screenshot(shots / "approve-review-390.png", full=False)
+    page.size(*SIZES["1440"])
     page.js("document.querySelector('button.confirm').click()")
     act = page.wait("window.__machdr.lastAction", 15, "the refused approval")
     assert not act["ok"] and act["status"] == 401
