@@ -34,6 +34,7 @@ WHO = r"^[A-Za-z0-9_.@ -]{1,64}$"
 CSP = ("default-src 'self'; img-src 'self' data:; style-src 'self'; script-src 'self'; "
        "connect-src 'self'; frame-ancestors 'none'; base-uri 'none'; form-action 'none'")
 
+FOXGLOVE = "https://app.foxglove.dev"   # the origin allowed to read capture files ("open in Foxglove")
 MachineId = Annotated[str, PathParam(pattern=ID, description="Machine id, e.g. mcu5x.")]
 
 
@@ -286,8 +287,15 @@ def create_app(ctx: Context) -> FastAPI:
             raise HTTPException(404, f"the file of capture {capture_id} is missing")
         # Foxglove's web app ("open in Foxglove") reads the file from the user's browser
         return FileResponse(p, media_type="application/octet-stream",
-                            filename=f"{capture_id}.mcap",
-                            headers={"Access-Control-Allow-Origin": "https://app.foxglove.dev"})
+                            filename=f"{capture_id}.mcap", headers={"Access-Control-Allow-Origin": FOXGLOVE})
+
+    @app.options("/api/machines/{mid}/captures/{capture_id}.mcap", include_in_schema=False)
+    def capture_file_preflight(mid: MachineId, capture_id: Annotated[str, PathParam(pattern=ID)]):
+        """The browser's preflight before Foxglove's page reads a capture (on a loopback or LAN
+        dashboard Chrome asks for private-network access too). Read-only: GET, no credentials."""
+        return Response(status_code=204, headers={
+            "Access-Control-Allow-Origin": FOXGLOVE, "Access-Control-Allow-Methods": "GET",
+            "Access-Control-Allow-Private-Network": "true", "Access-Control-Max-Age": "600"})
 
     @app.get("/api/machines/{mid}/requests", tags=["read"], dependencies=[only()],
              summary="The dashboard's actions on this machine (who, what, outcome)")

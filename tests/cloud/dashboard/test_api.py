@@ -117,6 +117,13 @@ def test_history_lists_each_capture_once_and_every_mcap_link_resolves(dash):
     for url in links:
         r = dash.get(url)
         assert r.status == 200 and r.body.startswith(b"\x89MCAP0\r\n"), (url, r)
+        assert r.headers["access-control-allow-origin"] == "https://app.foxglove.dev"
+    # "open in Foxglove": the link hands Foxglove's web app the file's URL; its preflight passes
+    fox = next(e["foxglove"] for e in ev if e.get("download"))
+    assert fox.startswith("https://app.foxglove.dev/") and fox.endswith("ds.url=")
+    r = dash.request("OPTIONS", links[0], headers={"Origin": "https://app.foxglove.dev",
+                                                   "Access-Control-Request-Method": "GET"})
+    assert r.status == 204 and r.headers["access-control-allow-private-network"] == "true"
     r = subprocess.run([str(BIN / "machdr-cloud"), "history", "mcu5x", "--data-dir", str(dash.data),
                         "--json"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
