@@ -18,7 +18,17 @@ function aligned(curves) {
   const data = [xs];
   for (const c of curves) {
     const y = new Array(xs.length).fill(null);
-    c.x.forEach((x, i) => { y[at.get(x)] = c.y[i]; });
+    // every curve at every frequency of the plot (linear in log f between its own points, as it is
+    // drawn), so hovering reads the measurement and the model at the same frequency
+    if (c.x.length > 1) {
+      let k = 0;
+      xs.forEach((x, i) => {
+        if (x < c.x[0] || x > c.x[c.x.length - 1]) return;
+        while (k < c.x.length - 2 && c.x[k + 1] < x) k++;
+        const x0 = Math.log(c.x[k]), x1 = Math.log(c.x[k + 1]), w = x1 > x0 ? (Math.log(x) - x0) / (x1 - x0) : 0;
+        y[i] = c.y[k] + w * (c.y[k + 1] - c.y[k]);
+      });
+    } else c.x.forEach((x, i) => { y[at.get(x)] = c.y[i]; });
     data.push(y);
   }
   return data;

@@ -29,7 +29,7 @@ const Trends = {
     window.__machdr.trends = Object.fromEntries(Object.entries(this.doc.axes).map(([a, p]) => [a, p.length]));
   },
 
-  chart(box, name, title, yLabel, series) {
+  chart(box, name, title, yLabel, series, opts) {
     const cell = el("div", { class: "plot", "data-plot": name }); box.append(cell);
     const fg = cssVar("--fg", "#1b1b1b"), grid = cssVar("--line", "#d5d9e0");
     const axis = { stroke: fg, grid: { stroke: grid, width: 1 }, ticks: { stroke: grid } };
@@ -38,10 +38,13 @@ const Trends = {
     const idx = new Map(xs.map((x, i) => [x, i]));
     const data = [xs].concat(series.map((s) => { const y = new Array(xs.length).fill(null); s.x.forEach((x, i) => { y[idx.get(x)] = s.y[i]; }); return y; }));
     const applied = this.applied || [];
+    const span = xs[xs.length - 1] - xs[0], pad = Math.max(60, 0.05 * span);
     const u = new uPlot({ title, width: Plot.width(cell), height: 190,
-      // points seconds apart (one session) still get a readable span
-      scales: { x: { time: true, range: (u, lo, hi) => { const pad = Math.max(30, 0.05 * (hi - lo)); return [lo - pad, hi + pad]; } } },
-      axes: [Object.assign({ values: (u, v) => v.map((t) => t === null ? "" : new Date(t * 1000).toISOString().slice(5, 19).replace("T", " ")) }, axis),
+      // points seconds apart (one session) still get a readable span; labels short, few
+      scales: { x: { time: true, range: [xs[0] - pad, xs[xs.length - 1] + pad] },
+                y: (opts || {}).log ? { distr: 3, log: 10 } : {} },
+      axes: [Object.assign({ space: 120, values: (u, v) => v.map((t) => t === null ? "" :
+               new Date(t * 1000).toISOString().slice(span < 86400 ? 11 : 5, span < 86400 ? 19 : 16).replace("T", " ")) }, axis),
              Object.assign({ label: yLabel, size: 60 }, axis)],
       series: [{ label: "UTC", value: (u, v) => v === null ? "–" : when(v) }].concat(series.map((s) => ({
         label: s.label, stroke: s.color, dash: s.dash, width: s.width || 1.6, spanGaps: true,
@@ -54,6 +57,9 @@ const Trends = {
           g.fillText("applied seq " + a.seq, px + 2, u.bbox.top + 10); }
         g.restore(); window.__machdr.plots = (window.__machdr.plots || 0) + 1; }] } }, data, cell);
     Plot.track(u, cell);
+    // the ±1σ lines are drawn but not listed (the legend names each quantity once)
+    const rows = u.root.querySelectorAll(".u-legend .u-series");
+    series.forEach((sr, i) => { if (sr.band && rows[i + 1]) rows[i + 1].style.display = "none"; });
   },
 
   axis(axis, pts, box) {
@@ -62,22 +68,25 @@ const Trends = {
     const models = pts.filter((p) => p.kind === "model"), recs = pts.filter((p) => p.kind === "recommendation");
     const ver = pts.filter((p) => p.kind === "verification");
     // identified parameters relative to the first model, so one scale fits all; ±1σ as bands
-    const names = models.length ? Object.keys(models[0].values).filter((k) => !["fit_error", "coherence_mean", "resonance_hz"].includes(k) &&
-                                                                     models[0].values[k]) : [];
+    // parameters the fit determines (a value indistinguishable from 0 has no relative change)
+    const names = models.length ? Object.keys(models[0].values).filter((k) => {
+      const v = models[0].values[k], se = models[0].stderr[k];
+      return !["fit_error", "coherence_mean", "resonance_hz"].includes(k) && v && (se === null || se === undefined || Math.abs(se / v) < 0.5);
+    }) : [];
     const par = [];
     names.slice(0, 4).forEach((k, i) => {
       const v0 = models[0].values[k], x = models.map((p) => p.at), rel = (v) => 100 * (v / v0 - 1);
       par.push({ label: k + " [%]", x, y: models.map((p) => rel(p.values[k])), color: COL[i] });
       const se = models.map((p) => p.stderr[k]);
       if (se.some((s) => s !== null && s !== undefined)) {
-        par.push({ label: k + " +1σ", x, y: models.map((p, j) => rel(p.values[k] + (se[j] || 0))), color: COL[i], dash: [3, 3], width: 1 });
-        par.push({ label: k + " −1σ", x, y: models.map((p, j) => rel(p.values[k] - (se[j] || 0))), color: COL[i], dash: [3, 3], width: 1 });
+        par.push({ label: k + " +1σ", x, y: models.map((p, j) => rel(p.values[k] + (se[j] || 0))), color: COL[i], dash: [3, 3], width: 1, band: true });
+        par.push({ label: k + " −1σ", x, y: models.map((p, j) => rel(p.values[k] - (se[j] || 0))), color: COL[i], dash: [3, 3], width: 1, band: true });
       }
     });
     this.chart(box, "params", axis + ": identified parameters vs the first model", "change [%]", par);
     const settings = recs.length ? Object.keys(recs[0].values).filter((k) => ["kpp", "kvp", "kvi", "vel_ff", "acc_ff", "vis_ff", "coulomb_ff"].includes(k)) : [];
-    this.chart(box, "settings", axis + ": recommended settings", "value", settings.map((k, i) => ({
-      label: k, x: recs.map((p) => p.at), y: recs.map((p) => p.values[k]), color: COL[i] })));
+    this.chart(box, "settings", axis + ": recommended settings (log scale)", "value", settings.map((k, i) => ({
+      label: k, x: recs.map((p) => p.at), y: recs.map((p) => p.values[k] > 0 ? p.values[k] : null), color: COL[i] })), { log: true });
     const margins = ["vel_gm_db", "pos_gm_db", "vel_pm_deg", "pos_pm_deg"];
     this.chart(box, "margins", axis + ": predicted margins", "dB / °", margins.map((k, i) => ({
       label: k, x: recs.map((p) => p.at), y: recs.map((p) => p.values[k] === undefined ? null : p.values[k]), color: COL[i] })));

@@ -280,12 +280,12 @@ const Tuning = {
       const t = a.axis + " " + loop + " loop " + ratio + ": measured vs model at the capture's gains (" + g(b.gains) + ")";
       Plot.freq(cell("bode-" + loop), t, "|H| [dB]", [
         { label: "measured", x: b.measured.freq_hz, y: b.measured.mag_db, color: PALETTE.measured },
-        { label: "model", x: b.model.freq_hz, y: b.model.mag_db, color: PALETTE.model, dash: [6, 4] },
+        { label: "model", x: b.model.freq_hz, y: b.model.mag_db, color: PALETTE.model, dash: [6, 4], smooth: true },
         { label: "coherence γ²", x: b.measured.freq_hz, y: b.measured.coherence, color: PALETTE.coherence, width: 1, scale: "y2" }],
         { y: [[-3, "−3 dB"]] }, { y2: { label: "γ²", range: [0, 1] } });
       Plot.freq(cell("phase-" + loop), a.axis + " " + loop + " loop phase", "phase [°]", [
         { label: "measured", x: b.measured.freq_hz, y: b.measured.phase_deg, color: PALETTE.measured },
-        { label: "model", x: b.model.freq_hz, y: b.model.phase_deg, color: PALETTE.model, dash: [6, 4] }], {}, { height: 170 });
+        { label: "model", x: b.model.freq_hz, y: b.model.phase_deg, color: PALETTE.model, dash: [6, 4], smooth: true }], {}, { height: 170 });
     }
     for (const [loop, ol] of Object.entries(d.open_loop || {})) {
       const mk = (k, col) => { const o = ol[k] || {}; return [[o.gain_crossover_hz, k + " PM " + fixed(o.pm_deg, 1) + "°", col],
@@ -299,8 +299,8 @@ const Tuning = {
     }
     if (d.position) {
       const p = d.position, c = [
-        { label: "model before", x: p.model_before.freq_hz, y: p.model_before.mag_db, color: PALETTE.before, dash: [6, 4] },
-        { label: "model after (predicted)", x: p.model_after.freq_hz, y: p.model_after.mag_db, color: PALETTE.after, dash: [6, 4] }];
+        { label: "model before", x: p.model_before.freq_hz, y: p.model_before.mag_db, color: PALETTE.before, dash: [6, 4], smooth: true },
+        { label: "model after (predicted)", x: p.model_after.freq_hz, y: p.model_after.mag_db, color: PALETTE.after, dash: [6, 4], smooth: true }];
       if (p.measured_before) c.push({ label: "measured before", x: p.measured_before.freq_hz, y: p.measured_before.mag_db, color: PALETTE.before });
       if (p.measured_after) c.push({ label: "measured after (verification)", x: p.measured_after.freq_hz, y: p.measured_after.mag_db, color: PALETTE.verify });
       Plot.freq(cell("closed-position"), a.axis + " closed position loop before/after" + (p.measured_after ? "" : " (no verification capture yet)"),

@@ -133,6 +133,7 @@ def test_tuning_verdicts_gains_and_interactive_plots_at_both_sizes(dash, pending
         '.plots[data-axis="X"] [data-plot="bode-velocity"] .u-legend .u-value')).map((x) => x.textContent);
         return v.length && v[0] !== '–' && v; })()""", 5, "hover values in the legend")
     assert float(legend[0]) > 0                                    # the frequency under the cursor
+    assert legend[1] != "–" and legend[2] != "–", legend           # measured and model, same f
     # zoom: a drag across the plot narrows its frequency range
     span = """(() => { const u = Plot.made.find((x) => x.root.closest(
         '.plots[data-axis="X"] [data-plot="bode-velocity"]')); return [u.scales.x.min, u.scales.x.max]; })()"""
