@@ -217,18 +217,19 @@ def _before_gains(t: dict, meas: dict) -> Gains:
 
 def _db(h) -> list[float]:
     import numpy as np
-    return [float(v) for v in 20 * np.log10(np.maximum(np.abs(h), 1e-12))]
+    return [round(float(v), 3) for v in 20 * np.log10(np.maximum(np.abs(h), 1e-12))]
 
 
 def _deg(h) -> list[float]:
     import numpy as np
-    return [float(v) for v in np.degrees(np.unwrap(np.angle(h)))]
+    return [round(float(v), 2) for v in np.degrees(np.unwrap(np.angle(h)))]
 
 
 def _curve(f, h, coherence=None) -> dict:
-    out = {"freq_hz": [float(x) for x in f], "mag_db": _db(h), "phase_deg": _deg(h)}
+    """One curve for a browser's plot: 0.001 dB, 0.01° and 6 digits of frequency are plenty."""
+    out = {"freq_hz": [float(f"{x:.6g}") for x in f], "mag_db": _db(h), "phase_deg": _deg(h)}
     if coherence is not None:
-        out["coherence"] = [float(x) for x in coherence]
+        out["coherence"] = [round(float(x), 4) for x in coherence]
     return out
 
 
