@@ -37,9 +37,14 @@ def test_pages_fetch_nothing_from_elsewhere(dash):
         assert "default-src 'self'" in r.headers["content-security-policy"]
         assert b"http://" not in r.body and b"https://" not in r.body
     for name in ("common.js", "fleet.js", "tuning.js", "monitor.js", "history.js", "machine.js",
-                 "style.css"):
+                 "plots.js", "trends.js", "style.css", "vendor/uPlot.min.css"):
         r = dash.get(f"/static/{name}")
         assert r.status == 200 and b"https://" not in r.body and b"http://" not in r.body, name
+    # the vendored plotting library: its only address is its banner comment; its licence is served
+    r = dash.get("/static/vendor/uPlot.iife.min.js")
+    assert r.status == 200 and r.body.startswith(b"/*! https://github.com/leeoniya/uPlot (v1.6.32) */")
+    assert r.body.count(b"https://") == 1 and b"http://" not in r.body
+    assert b"MIT License" in dash.get("/static/vendor/uPlot.LICENSE").body
 
 
 def test_fleet_lists_the_machine_with_its_pending_recommendation(dash, pending):
