@@ -49,7 +49,8 @@ const Monitoring = {
     const i = Object.keys(this.strips).length;
     const s = { canvas: el("canvas", { id: "strip-" + axis, class: "strip-canvas", width: 1100, height: 110,
                                        role: "img", "aria-label": "following error of axis " + axis }),
-                stats: el("span", { class: "stats" }, "–"), unit: el("span", { class: "muted unit" }, "[" + this.unit(axis) + "]"), state: el("span", { class: "state" }, "no data yet"), color: COLORS[i % COLORS.length] };
+                stats: el("span", { class: "stats" }, "–"), unit: el("span", { class: "muted unit" }, "[" + this.unit(axis) + "]"), state: el("span", { class: "state" + (this.live === false ? " state-offline" : "") },
+                                              this.live === false ? "offline" : "no data yet"), color: COLORS[i % COLORS.length] };
     s.box = el("div", { class: "strip", "data-axis": axis },
       el("div", { class: "head" }, el("b", {}, "Axis " + axis), s.unit, s.state, s.stats), s.canvas);
     this.box.append(s.box);
