@@ -1,18 +1,24 @@
-"""Cloud history in SQLite (sqlite-utils): versioned migrations, WAL, idempotent writes.
+"""Cloud history: one interface, two backends (SQLite file, the default; PostgreSQL by URL).
 
 Tables: machines, captures, models, recommendations, changes (as reported back by agents),
-monitoring summaries, refusals (captures refused by ingest) and meta (the history epoch). Every
-read-modify-write runs inside ``BEGIN IMMEDIATE`` so two writers can
-never lose an update (``../shared/notes/stack.md`` §4).
+monitoring summaries, refusals (captures refused by ingest), jobs (the work queue) and meta (the
+history epoch). SQLite: versioned migrations m001.. below, WAL, every read-modify-write inside
+``BEGIN IMMEDIATE`` (one writer at a time: ``../shared/notes/stack.md`` §4). PostgreSQL: the same
+schema from cloud/store_pg.py's migrations; the same SQL, a per-machine advisory lock where
+SQLite's single writer already serialises (seq allocation), and ``FOR UPDATE SKIP LOCKED`` to
+claim jobs. Capture files stay files (under the shared data dir); the database holds their rows.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import re
+import socket
 import sqlite3
 import threading
 import time
+import zlib
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator
@@ -22,6 +28,8 @@ from sqlite_utils import Database, Migrations
 from machdr.shared.errors import MachdrError
 from machdr.shared.sqlitedb import open_db
 
+from . import store_pg
+
 migrations = Migrations("machdr.cloud")
 
 
@@ -29,6 +37,12 @@ class StoreError(MachdrError, RuntimeError):
     """The history database cannot be opened or written."""
 
     hint = "check that the data directory is writable and not full; `machdr-cloud run --help`"
+
+
+class JobLost(StoreError):
+    """A job's lease was lost (another worker holds it now): its effect was not committed."""
+
+    hint = "raise [store] lease_s if jobs outlive it while their worker is alive"
 
 
 @migrations()
@@ -111,6 +125,16 @@ def m005_epoch_refusals(db: Database) -> None:
     db["refusals"].create_index(["machine_id"])
 
 
+@migrations()
+def m006_job_claims(db: Database) -> None:
+    # Jobs are claimed by a process (claimed_by "host:pid:role") until lease_until (unix s); a
+    # claim that outlives its lease is taken by another worker (docs/daemons.md, roles).
+    db.execute("ALTER TABLE jobs ADD COLUMN claimed_by TEXT")
+    db.execute("ALTER TABLE jobs ADD COLUMN lease_until REAL")
+    db.execute("ALTER TABLE jobs ADD COLUMN attempts INTEGER DEFAULT 0")
+    db.execute("CREATE INDEX jobs_open ON jobs (state, created_at)")
+
+
 def _recommendation(r: dict) -> dict:
     """A recommendations row with its JSON columns parsed (``group`` for ``group_axes``)."""
     load = lambda v: json.loads(v) if v is not None else None  # noqa: E731
@@ -127,34 +151,94 @@ def _j(obj: Any) -> str:
     return json.dumps(obj, sort_keys=True, default=str)
 
 
-def _put(db: Database, table: str, row: dict, replace: bool = False) -> None:
-    """Raw INSERT inside our own transaction (sqlite-utils' writes would commit it early)."""
-    cols = ", ".join(f"[{k}]" for k in row)
-    marks = ", ".join("?" for _ in row)
-    verb = "INSERT OR REPLACE" if replace else "INSERT"
-    db.execute(f"{verb} INTO [{table}] ({cols}) VALUES ({marks})", list(row.values()))
+def _cols(row: dict) -> tuple[str, str]:
+    return ", ".join(f'"{k}"' for k in row), ", ".join("?" for _ in row)
+
+
+def _put(db, table: str, row: dict, returning: str | None = None):
+    """INSERT inside our own transaction (sqlite-utils' writes would commit it early)."""
+    cols, marks = _cols(row)
+    ret = f" RETURNING {returning}" if returning else ""
+    return db.execute(f'INSERT INTO {table} ({cols}) VALUES ({marks}){ret}', list(row.values()))
+
+
+def _upsert(db, table: str, row: dict, key: tuple[str, ...], keep: tuple[str, ...] = ()) -> None:
+    """INSERT, or UPDATE every column but ``key`` and ``keep`` (SQLite >= 3.24 and PostgreSQL)."""
+    cols, marks = _cols(row)
+    sets = ", ".join(f'"{k}" = excluded."{k}"' for k in row if k not in key + keep)
+    db.execute(f'INSERT INTO {table} ({cols}) VALUES ({marks}) ON CONFLICT '
+               f'({", ".join(key)}) DO UPDATE SET {sets}', list(row.values()))
+
+
+def _dicts(cur) -> list[dict]:
+    names = [d[0] for d in cur.description] if cur.description else []
+    return [dict(zip(names, r)) for r in cur.fetchall()]
+
+
+def claimer(role: str) -> str:
+    """Who holds a job: ``host:pid:role``."""
+    return f"{socket.gethostname()}:{os.getpid()}:{role}"
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 class Store:
-    """The cloud's history; safe to share between threads of one process and between processes."""
+    """The cloud's history; safe to share between threads of one process and between processes.
 
-    def __init__(self, path: str | Path):
-        self.path = Path(path)
+    ``Store(path)``: the SQLite file (created with its folder); ``Store("postgresql://...")``:
+    a PostgreSQL database (its migrations applied). ``lease_s``: how long a claimed job is held
+    without a renewal before another worker may take it.
+    """
+
+    def __init__(self, where: str | Path, *, lease_s: float = 30.0):
+        self.lease_s = float(lease_s)
         self._lock = threading.RLock()
-        self.db = open_db(self.path, migrations, StoreError, "history database")
+        self.url = str(where) if store_pg.is_url(where) else None
+        if self.url:
+            self.path = None
+            self.db = store_pg.connect(self.url, StoreError)
+        else:
+            self.path = Path(where)
+            self.db = open_db(self.path, migrations, StoreError, "history database")
+
+    @property
+    def backend(self) -> str:
+        return "postgresql" if self.url else "sqlite"
+
+    def where(self) -> str:
+        """The database for log lines (a URL without its password, or the file)."""
+        return store_pg.redact(self.url) if self.url else str(self.path)
+
+    def migrations_applied(self) -> list[str]:
+        with self._lock:
+            if self.url:
+                return store_pg.applied(self.db)
+            return [m.name for m in migrations.applied(self.db)]
 
     def close(self) -> None:
         with self._lock:
             self.db.conn.close()
 
     @contextmanager
-    def tx(self) -> Iterator[Database]:
-        """An immediate (write-locked) transaction: read-modify-write without lost updates."""
+    def tx(self) -> Iterator:
+        """A write transaction: read-modify-write without lost updates (SQLite: ``BEGIN
+        IMMEDIATE``, the single writer; PostgreSQL: ``BEGIN``, read committed, with row and
+        advisory locks where a read decides a write)."""
         with self._lock:
             try:
-                self.db.execute("BEGIN IMMEDIATE")
+                self.db.execute("BEGIN" if self.url else "BEGIN IMMEDIATE")
             except sqlite3.Error as exc:
                 raise StoreError(f"history database busy or read-only: {exc}") from None
+            except Exception as exc:
+                raise StoreError(f"history database unavailable: {exc}") from None
             try:
                 yield self.db
             except BaseException:
@@ -163,21 +247,53 @@ class Store:
             else:
                 self.db.execute("COMMIT")
 
-    def integrity_ok(self) -> bool:
+    def _rows(self, sql: str, args=()) -> list[dict]:
         with self._lock:
-            return self.db.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+            return _dicts(self.db.execute(sql, list(args)))
+
+    def _one(self, sql: str, args=()):
+        with self._lock:
+            return self.db.execute(sql, list(args)).fetchone()
+
+    def _lock_machine(self, db, machine_id: str) -> None:
+        """Serialise writers of one machine where a read decides the write (seq allocation):
+        SQLite's immediate transaction already does; PostgreSQL takes a transaction advisory
+        lock on the machine."""
+        if self.url:
+            db.execute("SELECT pg_advisory_xact_lock(?)", [zlib.crc32(machine_id.encode())])
+
+    @contextmanager
+    def publish_lock(self, machine_id: str) -> Iterator[None]:
+        """Held from storing a recommendation to publishing it, across processes, so that seq
+        n+1 never reaches the agent before n (PostgreSQL: a session advisory lock; SQLite: one
+        process writes at a time, its in-process lock is the caller's)."""
+        if not self.url:
+            yield
+            return
+        key = zlib.crc32(b"publish:" + machine_id.encode())
+        with self._lock:
+            self.db.execute("SELECT pg_advisory_lock(?)", [key])
+            try:
+                yield
+            finally:
+                self.db.execute("SELECT pg_advisory_unlock(?)", [key])
+
+    def integrity_ok(self) -> bool:
+        if self.url:
+            return self._one("SELECT 1")[0] == 1
+        return self._one("PRAGMA integrity_check")[0] == "ok"
 
     # --- history epoch --------------------------------------------------------------------
     def epoch(self) -> int:
         """The history epoch recommendations are signed with (unix us when it began)."""
-        with self._lock:
-            return int(self.db.execute("select value from meta where key = 'epoch'").fetchone()[0])
+        return int(self._one("select value from meta where key = 'epoch'")[0])
 
     def new_epoch(self) -> int:
         """Start a new epoch (now, and always above the current one); returns it. Agents then
         accept the next recommendation whatever its seq (after restoring an older backup)."""
         with self.tx() as db:
-            old = int(db.execute("select value from meta where key = 'epoch'").fetchone()[0])
+            old = int(db.execute("select value from meta where key = 'epoch' for update"
+                                 if self.url else "select value from meta where key = 'epoch'").fetchone()[0])
             new = max(now_us(), old + 1)
             db.execute("update meta set value = ? where key = 'epoch'", [str(new)])
             return new
@@ -185,52 +301,48 @@ class Store:
     # --- machines ---------------------------------------------------------------------------
     def seen(self, machine_id: str, *, alive: bool = True, name: str = "", info: dict | None = None) -> None:
         now = time.time()
+        # one statement: first_seen kept, name and info kept unless given
         with self.tx() as db:
-            row = db.execute("select first_seen, name, info from machines where machine_id = ?",
-                             [machine_id]).fetchone()
-            first = row[0] if row else now
-            _put(db, "machines", replace=True, row={"machine_id": machine_id, "name": name or (row[1] if row else ""),
-                                   "first_seen": first, "last_seen": now, "alive": int(alive),
-                                   "info": _j(info) if info is not None else (row[2] if row else "{}")},
-                                  )
+            db.execute("INSERT INTO machines (machine_id, name, first_seen, last_seen, alive, info) "
+                       "VALUES (?, ?, ?, ?, ?, ?) ON CONFLICT (machine_id) DO UPDATE SET "
+                       "last_seen = excluded.last_seen, alive = excluded.alive, "
+                       "name = CASE WHEN excluded.name <> '' THEN excluded.name ELSE machines.name END, "
+                       "info = CASE WHEN ? THEN excluded.info ELSE machines.info END",
+                       [machine_id, name, now, now, int(alive), _j(info) if info is not None else "{}",
+                        info is not None])
 
     def machine_ids(self) -> list[str]:
         """Every machine the history knows of: seen, or with captures."""
-        with self._lock:
-            rows = self.db.execute("SELECT machine_id FROM machines UNION "
-                                   "SELECT DISTINCT machine_id FROM captures").fetchall()
-        return sorted(r[0] for r in rows)
+        rows = self._rows("SELECT machine_id FROM machines UNION SELECT DISTINCT machine_id FROM captures")
+        return sorted(r["machine_id"] for r in rows)
 
     def machines(self) -> list[dict]:
-        with self._lock:
-            return [dict(r, info=json.loads(r["info"] or "{}"))
-                    for r in self.db["machines"].rows_where(order_by="machine_id")]
+        return [dict(r, info=json.loads(r["info"] or "{}"))
+                for r in self._rows("SELECT * FROM machines ORDER BY machine_id")]
 
     # --- captures ---------------------------------------------------------------------------
     def add_capture(self, capture_id: str, machine_id: str, axis: str, loops: list[str], sha256: str,
                     path: str, nbytes: int, aborted: bool, meta: dict) -> bool:
         """Record a stored capture; False (and nothing written) if it is already there."""
+        row = {"capture_id": capture_id, "machine_id": machine_id, "axis": axis,
+               "loops": _j(loops), "sha256": sha256, "path": path, "bytes": nbytes,
+               "aborted": int(aborted), "received_at": time.time(), "meta": _j(meta)}
+        cols, marks = _cols(row)
         with self.tx() as db:
-            if db.execute("select 1 from captures where capture_id = ?", [capture_id]).fetchone():
-                return False
-            _put(db, "captures", row={"capture_id": capture_id, "machine_id": machine_id, "axis": axis,
-                                   "loops": _j(loops), "sha256": sha256, "path": path,
-                                   "bytes": nbytes, "aborted": int(aborted),
-                                   "received_at": time.time(), "meta": _j(meta)})
-            return True
+            return db.execute(f"INSERT INTO captures ({cols}) VALUES ({marks}) ON CONFLICT "
+                              "(capture_id) DO NOTHING RETURNING capture_id",
+                              list(row.values())).fetchone() is not None
 
     def has_capture(self, capture_id: str) -> dict | None:
-        with self._lock:
-            rows = list(self.db["captures"].rows_where("capture_id = ?", [capture_id]))
+        rows = self._rows("SELECT * FROM captures WHERE capture_id = ?", [capture_id])
         return self._capture(rows[0]) if rows else None
 
     def captures(self, machine_id: str, axis: str | None = None) -> list[dict]:
         where, args = "machine_id = ?", [machine_id]
         if axis:
             where, args = where + " and axis = ?", args + [axis]
-        with self._lock:
-            return [self._capture(r) for r in
-                    self.db["captures"].rows_where(where, args, order_by="received_at")]
+        return [self._capture(r) for r in
+                self._rows(f"SELECT * FROM captures WHERE {where} ORDER BY received_at", args)]
 
     @staticmethod
     def _capture(r: dict) -> dict:
@@ -238,21 +350,34 @@ class Store:
 
     # --- models -----------------------------------------------------------------------------
     def add_model(self, machine_id: str, axis: str, capture_ids: list[str], model: dict,
-                  drift: dict | None = None) -> int:
+                  drift: dict | None = None, *, job: tuple[str, str] | None = None,
+                  done: bool = False) -> int:
+        """Store a model; returns its id. One model per input set: the id of the stored one if
+        these captures were modelled already (two workers identifying the same axis).
+
+        ``job`` (job id, claimer): written only while that claim holds (else :class:`JobLost`
+        and nothing written); with ``done`` the job is marked done in the same transaction.
+        """
+        ids = _j(capture_ids)
         with self.tx() as db:
-            _put(db, "models", row={"machine_id": machine_id, "axis": axis, "created_at": time.time(),
-                                 "capture_ids": _j(capture_ids), "model": _j(model),
-                                 "drift": _j(drift or {})})
-            return int(db.execute("select last_insert_rowid()").fetchone()[0])
+            self._lock_machine(db, machine_id)
+            self._fence(db, job, done)
+            row = db.execute("select model_id from models where machine_id = ? and axis = ? and "
+                             "capture_ids = ? order by model_id limit 1", [machine_id, axis, ids]).fetchone()
+            if row is not None:
+                return int(row[0])
+            return int(_put(db, "models", {"machine_id": machine_id, "axis": axis,
+                                           "created_at": time.time(), "capture_ids": ids,
+                                           "model": _j(model), "drift": _j(drift or {})},
+                            returning="model_id").fetchone()[0])
 
     def models(self, machine_id: str, axis: str | None = None) -> list[dict]:
         where, args = "machine_id = ?", [machine_id]
         if axis:
             where, args = where + " and axis = ?", args + [axis]
-        with self._lock:
-            rows = self.db["models"].rows_where(where, args, order_by="model_id")
-            return [dict(r, capture_ids=json.loads(r["capture_ids"]), model=json.loads(r["model"]),
-                         drift=json.loads(r["drift"])) for r in rows]
+        rows = self._rows(f"SELECT * FROM models WHERE {where} ORDER BY model_id", args)
+        return [dict(r, capture_ids=json.loads(r["capture_ids"]), model=json.loads(r["model"]),
+                     drift=json.loads(r["drift"])) for r in rows]
 
     def latest_models(self, machine_id: str) -> dict[str, dict]:
         """The newest model of each axis."""
@@ -264,20 +389,26 @@ class Store:
     # --- recommendations --------------------------------------------------------------------
     def add_recommendation(self, rec_id: str, machine_id: str, bw_hz: float | None, payload: dict,
                            status: str = "published", *, group: list[str] | None = None,
-                           model_ids: list | None = None, design: dict | None = None) -> int | None:
+                           model_ids: list | None = None, design: dict | None = None,
+                           job: tuple[str, str] | None = None) -> int | None:
         """Store a recommendation under the machine's next seq; returns that seq.
 
         ``payload`` is the wire message; ``design`` the tuner's result it was built from,
         ``group`` and ``model_ids`` the sync group and the models it was tuned from (columns of
         their own, not inside the message). The seq (``max(seq) + 1`` of the machine) is
-        allocated in the write transaction that inserts the row and is written into the stored
-        payload's ``seq``, so two overlapping tunes (two workers, two cloud processes) never share
-        one; the caller builds the message it publishes with the returned seq. None, and nothing
-        written, if ``rec_id`` is stored already or a recommendation of this machine was tuned
-        for the same group from the same models (one group tuned twice at once).
+        allocated in the write transaction that inserts the row (on PostgreSQL under the
+        machine's advisory lock) and is written into the stored payload's ``seq``, so two
+        overlapping tunes (two workers, two cloud processes) never share one; the caller builds
+        the message it publishes with the returned seq. None, and nothing written, if ``rec_id``
+        is stored already or a recommendation of this machine was tuned for the same group from
+        the same models (one group tuned twice at once). ``job`` (job id, claimer): the job is
+        marked done in the same transaction, and nothing is written if its claim was lost
+        (:class:`JobLost`).
         """
         g, ids = _compact(group), _compact(model_ids)
         with self.tx() as db:
+            self._lock_machine(db, machine_id)
+            self._fence(db, job, True)
             if db.execute("select 1 from recommendations where rec_id = ?", [rec_id]).fetchone():
                 return None
             if g is not None and ids is not None and db.execute(
@@ -286,20 +417,19 @@ class Store:
                 return None
             seq = int(db.execute("select coalesce(max(seq), 0) + 1 from recommendations "
                                  "where machine_id = ?", [machine_id]).fetchone()[0])
-            _put(db, "recommendations", row={"rec_id": rec_id, "machine_id": machine_id,
-                                          "created_at": time.time(), "status": status,
-                                          "bw_hz": bw_hz, "payload": _j({**payload, "seq": seq}),
-                                          "seq": seq, "group_axes": g, "model_ids": ids,
-                                          "design": _j(design) if design is not None else None})
+            _put(db, "recommendations", {"rec_id": rec_id, "machine_id": machine_id,
+                                         "created_at": time.time(), "status": status,
+                                         "bw_hz": bw_hz, "payload": _j({**payload, "seq": seq}),
+                                         "seq": seq, "group_axes": g, "model_ids": ids,
+                                         "design": _j(design) if design is not None else None})
             return seq
 
     def tuned_from(self, machine_id: str, group: list[str]) -> list | None:
         """The model ids the newest recommendation of this sync group was tuned from (None if the
         group has none); reads one row, not every stored design."""
-        with self._lock:
-            row = self.db.execute("select model_ids from recommendations where machine_id = ? and "
-                                  "group_axes = ? order by created_at desc, seq desc limit 1",
-                                  [machine_id, _compact(group)]).fetchone()
+        row = self._one("select model_ids from recommendations where machine_id = ? and "
+                        "group_axes = ? order by created_at desc, seq desc limit 1",
+                        [machine_id, _compact(group)])
         return json.loads(row[0]) if row and row[0] is not None else None
 
     def set_recommendation_status(self, rec_id: str, status: str) -> None:
@@ -307,10 +437,9 @@ class Store:
             db.execute("update recommendations set status = ? where rec_id = ?", [status, rec_id])
 
     def recommendations(self, machine_id: str) -> list[dict]:
-        with self._lock:
-            rows = self.db["recommendations"].rows_where("machine_id = ?", [machine_id],
-                                                         order_by="created_at, seq")
-            return [_recommendation(r) for r in rows]
+        rows = self._rows("SELECT * FROM recommendations WHERE machine_id = ? ORDER BY created_at, seq",
+                          [machine_id])
+        return [_recommendation(r) for r in rows]
 
     # --- changes reported by agents ---------------------------------------------------------
     def add_change(self, change: dict) -> bool:
@@ -318,19 +447,19 @@ class Store:
         row = {k: change.get(k) for k in ("change_id", "machine_id", "axis", "rec_id", "action",
                                           "reason", "at")}
         row["before"], row["after"] = _j(change.get("before")), _j(change.get("after"))
+        cols, marks = _cols(row)
         with self.tx() as db:
-            if db.execute("select 1 from changes where change_id = ?", [row["change_id"]]).fetchone():
+            if db.execute(f"INSERT INTO changes ({cols}) VALUES ({marks}) ON CONFLICT (change_id) "
+                          "DO NOTHING RETURNING change_id", list(row.values())).fetchone() is None:
                 return False
-            _put(db, "changes", row=row)
             if row["rec_id"] and row["action"] in ("applied", "refused", "rolled_back", "pending"):
                 db.execute("update recommendations set status = ? where rec_id = ?",
                            [row["action"], row["rec_id"]])
             return True
 
     def changes(self, machine_id: str) -> list[dict]:
-        with self._lock:
-            rows = self.db["changes"].rows_where("machine_id = ?", [machine_id], order_by="at")
-            return [dict(r, before=json.loads(r["before"]), after=json.loads(r["after"])) for r in rows]
+        rows = self._rows('SELECT * FROM changes WHERE machine_id = ? ORDER BY "at"', [machine_id])
+        return [dict(r, before=json.loads(r["before"]), after=json.loads(r["after"])) for r in rows]
 
     # --- refusals ---------------------------------------------------------------------------
     def add_refusal(self, machine_id: str, axis: str, item_id: str, reason: str, message: str,
@@ -338,44 +467,127 @@ class Store:
         """Record something refused on a machine's keys (a capture: unsigned, forged, another
         machine's key); shown by ``history``."""
         with self.tx() as db:
-            _put(db, "refusals", row={"machine_id": machine_id, "axis": axis, "item_id": item_id,
-                                      "what": what, "at": time.time(), "reason": reason,
-                                      "message": message, "key_expr": key_expr, "key_id": key_id})
-            return int(db.execute("select last_insert_rowid()").fetchone()[0])
+            return int(_put(db, "refusals", {"machine_id": machine_id, "axis": axis, "item_id": item_id,
+                                             "what": what, "at": time.time(), "reason": reason,
+                                             "message": message, "key_expr": key_expr, "key_id": key_id},
+                            returning="refusal_id").fetchone()[0])
 
     def refusals(self, machine_id: str) -> list[dict]:
-        with self._lock:
-            return list(self.db["refusals"].rows_where("machine_id = ?", [machine_id], order_by="at"))
+        return self._rows('SELECT * FROM refusals WHERE machine_id = ? ORDER BY "at"', [machine_id])
 
     # --- monitoring summaries ---------------------------------------------------------------
+    _MON = ("machine_id", "axis", "t0", "t1", "n", "fe_rms", "fe_max", "current_rms")
+
     def add_monitoring(self, machine_id: str, axis: str, t0: float, t1: float, n: int,
                        fe_rms: float, fe_max: float, current_rms: float) -> None:
-        with self.tx() as db:
-            _put(db, "monitoring", replace=True, row={"machine_id": machine_id, "axis": axis, "t0": t0, "t1": t1,
-                                     "n": n, "fe_rms": fe_rms, "fe_max": fe_max,
-                                     "current_rms": current_rms})
+        self.add_monitoring_many([(machine_id, axis, t0, t1, n, fe_rms, fe_max, current_rms)])
 
     def add_monitoring_many(self, rows: list[tuple]) -> int:
         """Many summaries (machine, axis, t0, t1, n, fe_rms, fe_max, current_rms) in one transaction."""
         with self.tx() as db:
             for r in rows:
-                db.execute("INSERT OR REPLACE INTO monitoring (machine_id, axis, t0, t1, n, fe_rms,"
-                           " fe_max, current_rms) VALUES (?, ?, ?, ?, ?, ?, ?, ?)", list(r))
+                _upsert(db, "monitoring", dict(zip(self._MON, r)), key=("machine_id", "axis", "t0"))
         return len(rows)
 
-    # --- jobs (crash-safe work queue) -------------------------------------------------------
+    def monitoring(self, machine_id: str) -> list[dict]:
+        """The stored monitoring summaries of a machine, oldest first."""
+        return self._rows("SELECT * FROM monitoring WHERE machine_id = ? ORDER BY t0, axis", [machine_id])
+
+    # --- jobs (crash-safe work queue, claimed with a lease) ---------------------------------
     def job(self, job_id: str, kind: str, machine_id: str, state: str, detail: dict | None = None) -> None:
+        """Write a job's state (unclaimed): created, or updated keeping its created_at."""
         now = time.time()
         with self.tx() as db:
-            row = db.execute("select created_at from jobs where job_id = ?", [job_id]).fetchone()
-            _put(db, "jobs", replace=True, row={"job_id": job_id, "kind": kind, "machine_id": machine_id,
-                               "state": state, "created_at": row[0] if row else now,
-                               "updated_at": now, "detail": _j(detail or {})})
+            _upsert(db, "jobs", {"job_id": job_id, "kind": kind, "machine_id": machine_id,
+                                 "state": state, "created_at": now, "updated_at": now,
+                                 "detail": _j(detail or {})}, key=("job_id",), keep=("created_at",))
+
+    def add_job(self, job_id: str, kind: str, machine_id: str, detail: dict | None = None, *,
+                claim: str | None = None) -> bool:
+        """Queue a job (False, nothing written, if that id exists); with ``claim`` (a
+        :func:`claimer`) it is queued already held by that process (which runs it next)."""
+        now = time.time()
+        row = {"job_id": job_id, "kind": kind, "machine_id": machine_id,
+               "state": "running" if claim else "queued", "created_at": now, "updated_at": now,
+               "detail": _j(detail or {}), "claimed_by": claim,
+               "lease_until": now + self.lease_s if claim else None, "attempts": 1 if claim else 0}
+        cols, marks = _cols(row)
+        with self.tx() as db:
+            return db.execute(f"INSERT INTO jobs ({cols}) VALUES ({marks}) ON CONFLICT (job_id) "
+                              "DO NOTHING RETURNING job_id", list(row.values())).fetchone() is not None
+
+    def claim_job(self, who: str, job_id: str | None = None) -> dict | None:
+        """Take the oldest open job (or ``job_id``): queued, or running past its lease (its
+        worker died or hung). PostgreSQL: ``SELECT ... FOR UPDATE SKIP LOCKED``, so concurrent
+        workers take different jobs without waiting; SQLite: the immediate transaction is the
+        single writer, stated. Returns the job (``attempts`` counts claims) or None."""
+        now = time.time()
+        where = "(state = 'queued' OR (state = 'running' AND (lease_until IS NULL OR lease_until < ?)))"
+        args: list = [now]
+        if job_id is not None:
+            where, args = where + " AND job_id = ?", args + [job_id]
+        lock = " FOR UPDATE SKIP LOCKED" if self.url else ""
+        with self.tx() as db:
+            row = db.execute(f"SELECT job_id FROM jobs WHERE {where} ORDER BY created_at LIMIT 1{lock}",
+                             args).fetchone()
+            if row is None:
+                return None
+            got = _dicts(db.execute("UPDATE jobs SET state = 'running', claimed_by = ?, lease_until = ?, "
+                                    "updated_at = ?, attempts = coalesce(attempts, 0) + 1 "
+                                    "WHERE job_id = ? RETURNING *", [who, now + self.lease_s, now, row[0]]))
+        return dict(got[0], detail=json.loads(got[0]["detail"] or "{}"))
+
+    def renew_jobs(self, who: str) -> int:
+        """Extend the lease of every job ``who`` holds; returns how many it holds."""
+        now = time.time()
+        with self.tx() as db:
+            return len(db.execute("UPDATE jobs SET lease_until = ? WHERE claimed_by = ? AND "
+                                  "state = 'running' RETURNING job_id", [now + self.lease_s, who]).fetchall())
+
+    def finish_job(self, job_id: str, who: str, state: str = "done", detail: dict | None = None) -> bool:
+        """Mark a held job done or failed; False if ``who`` no longer holds it."""
+        sets, args = "state = ?, updated_at = ?, lease_until = NULL", [state, time.time()]
+        if detail is not None:
+            sets, args = sets + ", detail = ?", args + [_j(detail)]
+        with self.tx() as db:
+            return db.execute(f"UPDATE jobs SET {sets} WHERE job_id = ? AND claimed_by = ? AND "
+                              "state = 'running' RETURNING job_id", args + [job_id, who]).fetchone() is not None
+
+    def release_dead(self, host: str | None = None) -> list[str]:
+        """Re-queue the running jobs of processes on this host that no longer exist (a restart
+        after SIGKILL resumes at once instead of after the lease); returns their ids. A job of
+        this very pid is a previous incarnation's (the process just started)."""
+        host = host or socket.gethostname()
+        out = []
+        for r in self._rows("SELECT job_id, claimed_by FROM jobs WHERE state = 'running'"):
+            parts = (r["claimed_by"] or "").split(":")
+            if len(parts) == 3 and parts[0] == host and parts[1].isdigit():
+                pid = int(parts[1])
+                if pid == os.getpid() or not _pid_alive(pid):
+                    out.append(r["job_id"])
+        for jid in out:
+            with self.tx() as db:
+                db.execute("UPDATE jobs SET state = 'queued', lease_until = NULL WHERE job_id = ? "
+                           "AND state = 'running'", [jid])
+        return out
+
+    def _fence(self, db, job: tuple[str, str] | None, done: bool) -> None:
+        """Inside a write: the job must still be held by its claimer (else JobLost, rollback)."""
+        if job is None:
+            return
+        sets = "state = 'done', lease_until = NULL, updated_at = ?" if done else "updated_at = ?"
+        if db.execute(f"UPDATE jobs SET {sets} WHERE job_id = ? AND claimed_by = ? AND "
+                      "state = 'running' RETURNING job_id", [time.time(), *job]).fetchone() is None:
+            raise JobLost(f"job {job[0]} is no longer held by {job[1]}; its result is not stored")
 
     def open_jobs(self) -> list[dict]:
-        with self._lock:
-            rows = self.db["jobs"].rows_where("state in ('queued', 'running')", order_by="created_at")
-            return [dict(r, detail=json.loads(r["detail"])) for r in rows]
+        rows = self._rows("SELECT * FROM jobs WHERE state in ('queued', 'running') ORDER BY created_at")
+        return [dict(r, detail=json.loads(r["detail"])) for r in rows]
+
+    def jobs(self) -> list[dict]:
+        """Every job, oldest first (who holds it, until when)."""
+        return [dict(r, detail=json.loads(r["detail"])) for r in
+                self._rows("SELECT * FROM jobs ORDER BY created_at")]
 
     def history(self, machine_id: str) -> list[dict]:
         """Captures, models, recommendations, changes and refusals of a machine in time order.

@@ -1,23 +1,38 @@
-"""Cloud history: migrations recorded, idempotent ingest, no lost updates across processes."""
+"""Cloud history: migrations recorded, idempotent ingest, no lost updates across processes, jobs
+claimed with a lease; the same suite on both backends (``where``: SQLite file, PostgreSQL URL)."""
 
 import json
 import multiprocessing as mp
 import sqlite3
+import time
 
 import pytest
 
-from machdr.cloud.store import Store, StoreError, migrations
+from machdr.cloud.store import JobLost, Store, StoreError, migrations
+
+from tests.fleet.pgkit import pg_server  # noqa: F401  (the session's PostgreSQL server)
 
 
-def test_migrations_are_recorded_and_reapplying_is_a_no_op(tmp_path):
-    s = Store(tmp_path / "h.db")
-    applied = [m.name for m in migrations.applied(s.db)]
-    assert applied == ["m001_initial", "m002_jobs", "m003_recommendation_seq",
-                       "m004_recommendation_design", "m005_epoch_refusals"]
+@pytest.fixture(params=["sqlite", "postgresql"])
+def where(request, tmp_path):
+    """Where a fresh history lives: the SQLite file, or a new database on the test server."""
+    if request.param == "sqlite":
+        return str(tmp_path / "h.db")
+    return request.getfixturevalue("pg_server").create_db()
+
+
+def test_migrations_are_recorded_and_reapplying_is_a_no_op(where):
+    s = Store(where)
+    applied = s.migrations_applied()
+    assert applied == (["pg001_initial"] if s.backend == "postgresql" else
+                       ["m001_initial", "m002_jobs", "m003_recommendation_seq",
+                        "m004_recommendation_design", "m005_epoch_refusals", "m006_job_claims"])
+    epoch = s.epoch()
     s.close()
-    s2 = Store(tmp_path / "h.db")
-    assert [m.name for m in migrations.applied(s2.db)] == applied
+    s2 = Store(where)
+    assert s2.migrations_applied() == applied and s2.epoch() == epoch
     assert s2.integrity_ok()
+    s2.close()
 
 
 def test_an_old_history_moves_the_design_out_of_the_wire_payload(tmp_path):
@@ -45,8 +60,8 @@ def test_an_old_history_moves_the_design_out_of_the_wire_payload(tmp_path):
     s.close()
 
 
-def test_capture_ingest_is_idempotent(tmp_path):
-    s = Store(tmp_path / "h.db")
+def test_capture_ingest_is_idempotent(where):
+    s = Store(where)
     args = dict(capture_id="c1", machine_id="m1", axis="X", loops=["velocity"], sha256="ab",
                 path="/x", nbytes=10, aborted=False, meta={"k": 1})
     assert s.add_capture(**args) is True
@@ -54,8 +69,8 @@ def test_capture_ingest_is_idempotent(tmp_path):
     assert len(s.captures("m1")) == 1 and s.captures("m1")[0]["meta"] == {"k": 1}
 
 
-def test_change_updates_recommendation_status_atomically(tmp_path):
-    s = Store(tmp_path / "h.db")
+def test_change_updates_recommendation_status_atomically(where):
+    s = Store(where)
     s.add_recommendation("r1", "m1", 12.0, {"axes": []})
     assert s.add_change({"change_id": "ch1", "machine_id": "m1", "axis": "X", "rec_id": "r1",
                          "action": "applied", "before": {"kpp": 1}, "after": {"kpp": 2},
@@ -156,10 +171,10 @@ def _report(change_id, action, reason, at):
             "action": action, "before": None, "after": None, "reason": reason, "at": at}
 
 
-def test_history_has_one_event_per_capture_whatever_the_agent_reported(tmp_path):
+def test_history_has_one_event_per_capture_whatever_the_agent_reported(where):
     """The agent's audit report of a capture ("<id> <loops>[: why]") is folded into the stored
     capture; before the file arrives it stands for it, marked not received."""
-    s = Store(tmp_path / "h.db")
+    s = Store(where)
     s.add_capture("m1-X-1", "m1", "X", ["velocity", "position"], "ab", "c/1.mcap", 10, False, {})
     s.add_capture("m1-X-2", "m1", "X", ["position"], "cd", "c/2.mcap", 10, True,
                   {"reason": "following error 5.1 mm > 5 mm"})
@@ -177,3 +192,144 @@ def test_history_has_one_event_per_capture_whatever_the_agent_reported(tmp_path)
     s.add_capture("m1-X-3", "m1", "X", ["velocity"], "ef", "c/3.mcap", 10, False, {})
     assert [e["detail"]["received"] for e in s.history("m1") if e["id"] == "m1-X-3"] == [True]
     s.close()
+
+
+def test_machines_keep_first_seen_name_and_info_unless_given(where):
+    s = Store(where)
+    s.seen("m1", name="Mill 1", info={"gains": {"X": 1}})
+    first = s.machines()[0]
+    time.sleep(0.01)
+    s.seen("m1", alive=False)
+    m = s.machines()[0]
+    assert (m["name"], m["info"], m["alive"], m["first_seen"]) == ("Mill 1", {"gains": {"X": 1}}, 0,
+                                                                   first["first_seen"])
+    assert m["last_seen"] > first["last_seen"]
+    s.add_capture("c1", "m2", "X", ["velocity"], "ab", "p", 1, False, {})
+    assert s.machine_ids() == ["m1", "m2"]
+    s.close()
+
+
+def test_models_refusals_monitoring_and_epoch(where):
+    s = Store(where)
+    a = s.add_model("m1", "X", ["c1", "c2"], {"k": 1}, {"flag": False})
+    assert s.add_model("m1", "X", ["c1", "c2"], {"k": 2}) == a     # the same inputs: one model
+    b = s.add_model("m1", "X", ["c3"], {"k": 3})
+    assert b > a and s.latest_models("m1")["X"]["model"] == {"k": 3}
+    assert s.add_refusal("m1", "X", "c9", "unsigned", "no signature", "machdr/m1/X/capture/c9") >= 1
+    assert s.refusals("m1")[0]["reason"] == "unsigned"
+    s.add_monitoring_many([("m1", "X", 1.0, 2.0, 100, 1e-6, 2e-6, 0.5)])
+    s.add_monitoring("m1", "X", 1.0, 2.5, 150, 1e-6, 3e-6, 0.5)      # the same block: replaced
+    assert [(r["t1"], r["n"]) for r in s.monitoring("m1")] == [(2.5, 150)]
+    old = s.epoch()
+    assert s.new_epoch() > old and s.epoch() > old
+    s.close()
+
+
+def test_seq_is_allocated_in_the_database_per_machine(where):
+    s = Store(where)
+    assert [s.add_recommendation(f"r{i}", "m1", 8.0, {"axes": []}) for i in range(3)] == [1, 2, 3]
+    assert s.add_recommendation("q1", "m2", 8.0, {"axes": []}) == 1
+    assert s.add_recommendation("r1", "m1", 8.0, {"axes": []}) is None
+    assert [r["payload"]["seq"] for r in s.recommendations("m1")] == [1, 2, 3]
+    s.close()
+
+
+def _recommend(where, tag, n):
+    s = Store(where)
+    for i in range(n):
+        s.add_recommendation(f"{tag}-{i}", "m1", 8.0, {"axes": []})
+    s.close()
+
+
+@pytest.mark.slow
+def test_two_processes_allocate_every_seq_once(where):
+    """Two processes storing recommendations of one machine at once: seqs 1..2n, none twice."""
+    Store(where).close()
+    ctx = mp.get_context("spawn")
+    procs = [ctx.Process(target=_recommend, args=(where, t, 60)) for t in ("a", "b")]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(60)
+        assert p.exitcode == 0
+    s = Store(where)
+    assert sorted(r["seq"] for r in s.recommendations("m1")) == list(range(1, 121))
+    s.close()
+
+
+def test_a_job_is_claimed_once_and_reclaimed_after_its_lease(where):
+    s = Store(where, lease_s=0.3)
+    assert s.add_job("j1", "identify+tune", "m1", {"axis": "X"})
+    assert not s.add_job("j1", "identify+tune", "m1", {"axis": "X"})   # queued once
+    got = s.claim_job("h:1:worker")
+    assert (got["job_id"], got["claimed_by"], got["attempts"], got["detail"]) == \
+        ("j1", "h:1:worker", 1, {"axis": "X"})
+    assert got["lease_until"] > time.time()
+    assert s.claim_job("h:2:worker") is None             # held
+    assert s.renew_jobs("h:1:worker") == 1
+    time.sleep(0.4)                                      # its worker stopped renewing: lease over
+    again = s.claim_job("h:2:worker")
+    assert (again["job_id"], again["attempts"]) == ("j1", 2)
+    # the first worker comes back: its result is refused, nothing written
+    with pytest.raises(JobLost):
+        s.add_model("m1", "X", ["c1"], {"k": 1}, job=("j1", "h:1:worker"))
+    assert s.models("m1") == []
+    assert not s.finish_job("j1", "h:1:worker")
+    # the holder's effect and its done mark commit together
+    seq = s.add_recommendation("r1", "m1", 8.0, {"axes": []}, job=("j1", "h:2:worker"))
+    assert seq == 1 and [j["state"] for j in s.jobs()] == ["done"]
+    assert s.claim_job("h:3:worker") is None
+    s.close()
+
+
+def test_a_job_queued_held_and_the_jobs_of_dead_processes(where):
+    s = Store(where)
+    assert s.add_job("j1", "identify+tune", "m1", {"axis": "X"}, claim="h:1:all")
+    assert s.claim_job("h:2:worker") is None
+    assert s.claim_job("h:2:worker", job_id="nope") is None
+    import os
+    import socket
+    host = socket.gethostname()
+    s.add_job("j2", "identify+tune", "m1", {"axis": "Y"}, claim=f"{host}:{os.getpid()}:all")
+    s.add_job("j3", "identify+tune", "m1", {"axis": "Z"}, claim=f"{host}:{2 ** 22 + 7}:all")
+    assert sorted(s.release_dead()) == ["j2", "j3"]    # this pid is a previous incarnation's
+    assert {s.claim_job("me")["job_id"], s.claim_job("me")["job_id"]} == {"j2", "j3"}
+    assert s.finish_job("j2", "me", "failed", {"axis": "Y", "error": "x"})
+    assert {j["job_id"]: j["state"] for j in s.jobs()} == {"j1": "running", "j2": "failed",
+                                                            "j3": "running"}
+    assert [j["job_id"] for j in s.open_jobs()] == ["j1", "j3"]
+    s.close()
+
+
+def _claim_all(where, who, out):
+    s = Store(where)
+    got = []
+    while (j := s.claim_job(who)) is not None:
+        got.append(j["job_id"])
+        s.finish_job(j["job_id"], who)
+    s.close()
+    out.put(got)
+
+
+@pytest.mark.slow
+def test_concurrent_workers_take_every_job_exactly_once(where):
+    s = Store(where)
+    for i in range(80):
+        s.add_job(f"j{i:03d}", "identify+tune", "m1", {"axis": "X"})
+    s.close()
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    procs = [ctx.Process(target=_claim_all, args=(where, f"h:{i}:worker", q)) for i in range(3)]
+    for p in procs:
+        p.start()
+    got = [q.get(timeout=60) for _ in procs]
+    for p in procs:
+        p.join(30)
+    flat = sorted(j for g in got for j in g)
+    assert flat == [f"j{i:03d}" for i in range(80)]
+
+
+def test_an_unreachable_database_is_a_store_error_without_the_password():
+    with pytest.raises(StoreError, match="cannot open history database") as e:
+        Store("postgresql://machdr:secret@127.0.0.1:9/none")
+    assert "secret" not in str(e.value)
