@@ -5,6 +5,7 @@ from __future__ import annotations
 import datetime as dt
 import sys
 import time
+from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -19,6 +20,14 @@ JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON document."
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 
 
+class Role(str, Enum):
+    all = "all"
+    ingest = "ingest"
+    monitor = "monitor"
+    worker = "worker"
+    router = "router"
+
+
 def _cfg(path: Path | None):
     from . import config
     return config.load(path) if path else config.default()
@@ -30,23 +39,34 @@ def run(config_: ConfigOpt = None,
         connect: Annotated[Optional[list[str]],
                            typer.Option("--connect", help="Join an existing router instead.")] = None,
         data_dir: Annotated[Optional[Path], typer.Option("--data-dir", help="Overrides [cloud] data_dir.")] = None,
-        log_level: Annotated[Optional[str], typer.Option("--log-level")] = None) -> None:
+        log_level: Annotated[Optional[str], typer.Option("--log-level")] = None,
+        role: Annotated[Optional[Role], typer.Option(
+            "--role", case_sensitive=False, help="Overrides [cloud] role: all (every part, the default), "
+            "or one part of a fleet: ingest, monitor, worker, router (docs/deploy.md).")] = None,
+        store_url: Annotated[Optional[str], typer.Option(
+            "--store-url", help="Overrides [store] url: postgresql://user@host:port/db.")] = None) -> None:
     """Run the cloud daemon until SIGTERM: ingest, identify, tune, recommend, keep history."""
     from machdr.shared.daemon import setup_logging
     from . import service
     cfg = _cfg(config_)
+    if store_url is not None:
+        from . import config
+        cfg = cfg.model_copy(update={"store": config.StoreSection(**{**cfg.store.model_dump(),
+                                                                     "url": store_url})})
     z = {}
     if listen is not None or connect is not None:
         z = {"listen": list(listen or []), "connect": list(connect or [])}
     c = {"data_dir": str(data_dir.resolve())} if data_dir else {}
     if log_level:
         c["log_level"] = log_level.upper()
+    if role is not None:
+        c["role"] = role.value
     cfg = cfg.model_copy(update={"zenoh": cfg.zenoh.model_copy(update=z) if z else cfg.zenoh,
                                  "cloud": cfg.cloud.model_copy(update=c) if c else cfg.cloud})
     if not cfg.zenoh.listen and not cfg.zenoh.connect and not cfg.zenoh.role_file:
         raise ConfigError("no Zenoh endpoint", hint="give --listen, --connect or [zenoh] role_file")
     setup_logging(cfg.cloud.log_level)
-    d, _ = service.build(cfg)
+    d, _ = service.build(cfg, cfg.cloud.role)
     raise SystemExit(d.run())
 
 

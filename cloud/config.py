@@ -6,24 +6,47 @@ router on tcp/127.0.0.1:7447, keeps its data under ./machdr-data and knows the b
 
 from __future__ import annotations
 
+import re
+import zlib
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from machdr.shared import tomlconfig, zconf
 from machdr.shared.tomlconfig import Strict
 from machdr.shared.machine import BUILTIN
 
 Pos = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+Role = Literal["all", "ingest", "monitor", "worker", "router"]
 
 
 class CloudSection(Strict):
     """[cloud]"""
 
-    data_dir: str = "machdr-data"
+    data_dir: str = Field("machdr-data", description="history (SQLite) and capture files; every "
+                          "process of a fleet shares the capture files here (one shared folder)")
     workers: Annotated[int, Field(ge=1, le=64)] = 2
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+    role: Role = Field("all", description="all: every part in this process (one machine); ingest, "
+                       "monitor, worker, router: one part of a fleet (docs/deploy.md)")
+
+
+class StoreSection(Strict):
+    """[store]: the history database and the job queue's lease."""
+
+    url: str | None = Field(None, description="postgresql://user@host:port/db (the fleet's shared "
+                            "history); none: the SQLite file <data_dir>/history.db")
+    lease_s: Pos = Field(30.0, description="a claimed job not renewed for this long is taken by "
+                         "another worker (its worker died or hangs)")
+    poll_s: Pos = Field(0.5, description="how often an idle worker looks for a job")
+
+    @field_validator("url")
+    @classmethod
+    def _pg(cls, v: str | None) -> str | None:
+        if v is not None and not v.startswith(("postgresql://", "postgres://")):
+            raise ValueError("must start with postgresql:// (or leave it out for the SQLite file)")
+        return v
 
 
 class CloudZenoh(zconf.ZenohSection):
@@ -76,6 +99,32 @@ class MonitorSection(Strict):
     """[monitor]: how monitoring streams are summarised into the history."""
 
     summary_s: Pos = 10.0
+    machines: list[str] = Field([], description="this monitor process's shard: these machine ids")
+    shard: str | None = Field(None, description="this process's shard as \"i/n\": the machines whose "
+                              "crc32(id) mod n is i; neither this nor machines: every machine")
+
+    @model_validator(mode="after")
+    def _one_shard(self) -> "MonitorSection":
+        if self.machines and self.shard:
+            raise ValueError("give machines or shard, not both")
+        if self.shard is not None:
+            m = re.fullmatch(r"(\d+)/(\d+)", self.shard)
+            if not m or not 0 <= int(m[1]) < int(m[2]):
+                raise ValueError(f"shard {self.shard!r} must be \"i/n\" with 0 <= i < n, e.g. \"0/2\"")
+        return self
+
+    def owns(self, machine_id: str) -> bool:
+        """Whether this monitor process takes ``machine_id``."""
+        if self.machines:
+            return machine_id in self.machines
+        if self.shard:
+            i, n = (int(x) for x in self.shard.split("/"))
+            return zlib.crc32(machine_id.encode()) % n == i
+        return True
+
+    def described(self) -> str:
+        return (f"machines {', '.join(self.machines)}" if self.machines else
+                f"shard {self.shard} (crc32(id) mod n)" if self.shard else "every machine")
 
 
 class HttpSection(Strict):
@@ -106,6 +155,7 @@ class SigningSection(Strict):
 
 class CloudConfig(Strict):
     cloud: CloudSection = CloudSection()
+    store: StoreSection = StoreSection()
     signing: SigningSection = SigningSection()
     ingest: IngestSection = IngestSection()
     http: HttpSection = HttpSection()

@@ -69,11 +69,13 @@ class Pipeline:
         return chosen
 
     def identify(self, machine_id: str, axis: str,
-                 decoded: Mapping[str, capturefile.Capture] | None = None) -> dict | None:
+                 decoded: Mapping[str, capturefile.Capture] | None = None,
+                 job: tuple[str, str] | None = None, done: bool = False) -> dict | None:
         """Identify ``axis`` from its freshest captures and store the model; None if nothing new.
 
         ``decoded``: captures at hand by id (as ingest decoded them); the other inputs are read
-        from their files, each once.
+        from their files, each once. ``job`` (job id, claimer): the model is stored only while
+        that claim holds, with ``done`` together with the job's done mark.
         """
         m = self.machine(machine_id)
         inputs = self.fresh_inputs(machine_id, axis) if m else None
@@ -92,7 +94,8 @@ class Pipeline:
         doc = models[0].as_dict()
         prev = self.store.latest_models(machine_id).get(axis)
         drift = self.drift(prev["model"] if prev else None, doc)
-        mid = self.store.add_model(machine_id, axis, [c["capture_id"] for c in inputs], doc, drift)
+        mid = self.store.add_model(machine_id, axis, [c["capture_id"] for c in inputs], doc, drift,
+                                   job=job, done=done)
         if drift.get("flag"):
             log.warning("%s/%s: drift: %s", machine_id, axis, drift["message"])
         return {"model_id": mid, "model": doc, "drift": drift}
@@ -131,7 +134,8 @@ class Pipeline:
         return next(g for g in machine.groups() if axis in g)
 
     def tune(self, machine_id: str, axis: str,
-             publish: Callable[[Recommendation], None] | None = None) -> Recommendation | None:
+             publish: Callable[[Recommendation], None] | None = None,
+             job: tuple[str, str] | None = None) -> Recommendation | None:
         """Tune the sync group of ``axis`` if every member has a model newer than the last
         recommendation; store and return the recommendation (None if nothing to do).
 
@@ -139,7 +143,10 @@ class Pipeline:
         built with that seq, so what is published is what is stored); ``publish`` is then
         called with it, in seq order, unless every gain moves by less than ``[tuning]
         min_change``: such a near no-op is stored with status ``no_change`` and not published
-        (the agent would apply, verify and audit a change of nothing).
+        (the agent would apply, verify and audit a change of nothing). ``job`` (job id,
+        claimer): the recommendation and the job's done mark commit in one transaction, only
+        while that claim holds; the store-then-publish order holds across processes too
+        (``Store.publish_lock``).
         """
         m = self.machine(machine_id)
         if m is None:
@@ -164,10 +171,11 @@ class Pipeline:
         rec = self.recommendation(found, reason)
         moved = largest_change(rec)
         status = "published" if moved >= self.cfg.tuning.min_change else "no_change"
-        with self._publish_order:
+        with self._publish_order, self.store.publish_lock(machine_id):
             seq = self.store.add_recommendation(rec.rec_id, machine_id, found.bw_hz(),
                                                 rec.model_dump(mode="json"), status, group=group,
-                                                model_ids=ids, design=found.model_dump(mode="json"))
+                                                model_ids=ids, design=found.model_dump(mode="json"),
+                                                job=job)
             if seq is None:   # a concurrent tune of this group from the same models stored first
                 return None
             rec = rec.model_copy(update={"seq": seq})

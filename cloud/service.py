@@ -1,18 +1,23 @@
-"""`machdr-cloud run`: the cloud daemon's components on one event loop.
+"""`machdr-cloud run`: the cloud daemon's components on one event loop, all or one role of them.
 
-zenoh (in-process router or a client of a router mesh) → ingest (verify, store, ack) → pipeline
-(identify, tune; worker pool) → recommendations published back; agents watched (liveliness,
-status, audit reports, monitoring summaries); queryables answer remote clients.
+zenoh (in-process router or a client of a router mesh) → ingest (verify, store, ack) → jobs →
+pipeline (identify, tune; worker pool) → recommendations published back; agents watched
+(liveliness, status, audit reports, monitoring summaries); queryables answer remote clients.
+``--role all`` runs every part in one process (the default); ``ingest``, ``monitor``, ``worker``
+and ``router`` run one part each, any number of them, sharing the history ([store] url) and the
+capture files (data_dir); ``router`` is only a Zenoh router (docs/deploy.md, fleet).
 """
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
 import json
 import logging
 import re
 import threading
 import time
+from collections import defaultdict
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -33,7 +38,7 @@ from .config import CloudConfig
 from .dashboard.component import DashboardComponent
 from .ingest import Ingest, StoredCapture
 from .pipeline import Pipeline
-from .store import Store, StoreError
+from .store import JobLost, Store, StoreError, claimer
 
 log = logging.getLogger("machdr.cloud")
 MACHINE_ID = re.compile(r"^[a-z0-9_-]{1,64}$")   # as [machine] id in a machine file
@@ -111,20 +116,35 @@ class IngestComponent:
 
 
 class Work:
-    """Schedules identification and tuning in the worker pool; publishes recommendations."""
+    """Jobs in the history, run in the worker pool; publishes recommendations.
+
+    A new capture becomes a queued ``identify+tune`` job. A process that runs jobs (role all or
+    worker) claims it with a lease (renewed while it runs), identifies, tunes, and commits the
+    recommendation together with the job's done mark; another such process takes a job whose
+    lease ran out. Role all claims the job of a capture it just stored at once (with the capture
+    ingest decoded); role ingest only queues it.
+    """
 
     name = "pipeline"
+    KIND = "identify+tune"
 
-    def __init__(self, z: ZenohComponent, store: Store, pipeline: Pipeline, cfg: CloudConfig):
+    def __init__(self, z: ZenohComponent, store: Store, pipeline: Pipeline, cfg: CloudConfig,
+                 role: str = "all"):
         self.z, self.store, self.pipeline, self.cfg = z, store, pipeline, cfg
+        self.role, self.runs_jobs = role, role in ("all", "worker")
+        self.me = claimer(role)
         self.daemon: Daemon | None = None
         self._key = None
         self._pubs: dict[str, object] = {}
         self._pub_lock = threading.Lock()
+        self._running: set[str] = set()
+        self._poll_failed = False
         self.published: list[str] = []
 
     async def start(self, daemon: Daemon) -> None:
         self.daemon = daemon
+        if not self.runs_jobs:
+            return
         if self.cfg.signing.private_key:
             from machdr.shared import signing
             key = signing.load_private_key(self.cfg.path(self.cfg.signing.private_key))
@@ -134,20 +154,20 @@ class Work:
         else:
             log.warning("no [signing] private_key: recommendations are sent unsigned; agents "
                         "that require signatures will refuse them")
-        resumed = set()
-        for job in self.store.open_jobs():   # interrupted by a crash: run again
-            log.info("resuming %s job %s", job["kind"], job["job_id"])
-            resumed.add((job["machine_id"], job["detail"]["axis"]))
-            daemon.spawn(self._run(job["machine_id"], job["detail"]["axis"], job["job_id"]), job["job_id"])
+        for jid in self.store.release_dead():   # this host's processes killed while holding them
+            log.info("job %s was held by a process that is gone: queued again", jid)
         # A crash between a capture's row and its job's row leaves a full capture that no job
         # names: any axis with captures newer than its model is identified again at start.
-        for mid, axis in self._unmodelled() - resumed:
-            jid = f"axis:{mid}:{axis}:start-{int(time.time())}"
-            log.info("%s/%s: captures without a model; identifying", mid, axis)
-            self.store.job(jid, "identify+tune", mid, "queued", {"axis": axis})
-            daemon.spawn(self._run(mid, axis, jid), jid)
+        busy = {(j["machine_id"], j["detail"].get("axis")) for j in self.store.open_jobs()}
+        for mid, axis, cid in self._unmodelled():
+            if (mid, axis) not in busy and self.store.add_job(f"axis:{mid}:{axis}:start-{cid}",
+                                                              self.KIND, mid, {"axis": axis}):
+                log.info("%s/%s: captures without a model; identifying", mid, axis)
+        daemon.spawn(self._poll(), "jobs")
+        daemon.every(self.cfg.store.lease_s / 3, self._renew, "job-leases")
 
-    def _unmodelled(self) -> set[tuple[str, str]]:
+    def _unmodelled(self) -> set[tuple[str, str, str]]:
+        """(machine, axis, newest full capture) of every axis with captures newer than its model."""
         out = set()
         for mid in self.store.machine_ids():
             try:
@@ -162,7 +182,7 @@ class Work:
                         if not c["aborted"] and {"velocity", "position"} <= set(c["loops"])]
                 model = models.get(axis)
                 if full and (model is None or full[-1]["received_at"] > model["created_at"]):
-                    out.add((mid, axis))
+                    out.add((mid, axis, full[-1]["capture_id"]))
         return out
 
     def capture_stored(self, row: StoredCapture, capture: capturefile.Capture | None = None) -> None:
@@ -174,25 +194,68 @@ class Work:
         if row is None or row.aborted or not {"velocity", "position"} <= set(row.loops):
             return
         jid = f"axis:{row.machine_id}:{row.axis}:{row.capture_id}"
-        self.store.job(jid, "identify+tune", row.machine_id, "queued", {"axis": row.axis})
-        decoded = {row.capture_id: capture} if capture is not None else None
-        self.daemon.spawn(self._run(row.machine_id, row.axis, jid, decoded), jid)
+        detail = {"axis": row.axis}
+        if not self.runs_jobs:   # a worker process claims it
+            self.store.add_job(jid, self.KIND, row.machine_id, detail)
+            return
+        if self.store.add_job(jid, self.KIND, row.machine_id, detail, claim=self.me):
+            decoded = {row.capture_id: capture} if capture is not None else None
+            self._start({"job_id": jid, "machine_id": row.machine_id, "detail": detail,
+                         "kind": self.KIND, "attempts": 1}, decoded)
+
+    async def _poll(self) -> None:
+        """Claim open jobs while a worker thread is free (queued, or past their lease)."""
+        while True:
+            job = None
+            if len(self._running) < self.cfg.cloud.workers:
+                try:
+                    job = await self.daemon.offload(self.store.claim_job, self.me)
+                    if self._poll_failed:
+                        log.warning("the job queue answers again")
+                        self._poll_failed = False
+                except Exception as exc:
+                    if not self._poll_failed:
+                        log.error("cannot claim jobs: %s (retrying)", describe(exc))
+                        self._poll_failed = True
+            if job is not None:
+                self._start(job)
+                continue
+            await asyncio.sleep(self.cfg.store.poll_s)
+
+    def _renew(self) -> None:
+        if self._running:
+            self.store.renew_jobs(self.me)
+
+    def _start(self, job: dict, decoded: dict | None = None) -> None:
+        if job.get("attempts", 1) > 1:
+            log.info("resuming %s job %s", job["kind"], job["job_id"])
+        self._running.add(job["job_id"])
+        self.daemon.spawn(self._run(job["machine_id"], job["detail"]["axis"], job["job_id"], decoded),
+                          job["job_id"])
 
     async def _run(self, machine_id: str, axis: str, jid: str,
                    decoded: dict[str, capturefile.Capture] | None = None) -> None:
-        self.store.job(jid, "identify+tune", machine_id, "running", {"axis": axis})
+        """Identify and tune; the recommendation and the job's done mark commit together, and
+        nothing is written once another process holds the job (its lease ran out)."""
+        held = (jid, self.me)
+        auto = self.cfg.tuning.auto_tune
         try:
-            res = await self.daemon.offload(self.pipeline.identify, machine_id, axis, decoded)
+            res = await self.daemon.offload(self.pipeline.identify, machine_id, axis, decoded, held,
+                                            not auto)
             if res and "model_id" in res:
                 log.info("%s/%s: model %s stored", machine_id, axis, res["model_id"])
-            if self.cfg.tuning.auto_tune:
+            if auto:
                 # published from the worker, as soon as stored: in seq order (Pipeline.tune)
-                await self.daemon.offload(self.pipeline.tune, machine_id, axis, self.publish)
-            self.store.job(jid, "identify+tune", machine_id, "done", {"axis": axis})
+                await self.daemon.offload(self.pipeline.tune, machine_id, axis, self.publish, held)
+            self.store.finish_job(jid, self.me)   # no-op if the commit above marked it done
+        except JobLost as exc:
+            log.warning("%s/%s: %s", machine_id, axis, exc)
         except Exception as exc:
             msg = describe(exc)
             log.error("%s/%s: %s", machine_id, axis, msg)
-            self.store.job(jid, "identify+tune", machine_id, "failed", {"axis": axis, "error": msg})
+            self.store.finish_job(jid, self.me, "failed", {"axis": axis, "error": msg})
+        finally:
+            self._running.discard(jid)
 
     def publish(self, rec: Recommendation) -> None:
         """Publish with a cache, so an agent that was offline gets the latest on reconnect.
@@ -231,8 +294,18 @@ class AgentWatch:
 
     name = "agents"
 
-    def __init__(self, z: ZenohComponent, store: Store, cfg: CloudConfig):
+    def __init__(self, z: ZenohComponent, store: Store, cfg: CloudConfig, *, audits: bool = True,
+                 agents: bool = True, recover: bool = False):
+        """``audits``: take the audit reports (role all, ingest); ``agents``: liveliness, status
+        and monitoring of the machines ``[monitor]`` assigns to this process (role all,
+        monitor); ``recover``: monitoring through an advanced subscriber that recovers lost
+        blocks from the agents' caches and counts, per machine, the gaps it could not."""
         self.z, self.store, self.cfg = z, store, cfg
+        self.audits, self.agents, self.recover = audits, agents, recover
+        self.owns = cfg.monitor.owns
+        self.gaps: dict[str, int] = defaultdict(int)   # blocks lost for good, per machine
+        self.blocks = 0                                 # monitoring blocks taken
+        self._gaps_told = 0
         self.status: dict[str, dict] = {}
         self.alive: dict[str, bool] = {}
         self._subs: list = []
@@ -256,17 +329,47 @@ class AgentWatch:
     async def start(self, daemon: Daemon) -> None:
         def declare() -> None:
             s = self.z.session
-            self._subs = [
-                s.liveliness().declare_subscriber(topics.alive("*"), self._on_alive, history=True),
-                s.declare_subscriber(topics.status("*"), self._on_status),
-                s.declare_subscriber(topics.audits("*"), self._on_audit),
-                s.declare_subscriber(topics.monitor("*", "*"), self._on_monitor),
-            ]
+            subs = []
+            if self.audits:
+                subs.append(s.declare_subscriber(topics.audits("*"), self._on_audit))
+            if self.agents:
+                # an explicit machine list subscribes to those machines only; a hash shard
+                # takes every key and drops the others' samples before parsing them
+                ms = self.cfg.monitor.machines or ["*"]
+                for m in ms:
+                    subs += [s.liveliness().declare_subscriber(topics.alive(m), self._on_alive, history=True),
+                             s.declare_subscriber(topics.status(m), self._on_status)]
+                    subs += self._monitor_subs(s, m)
+            self._subs = subs
         self.z.on_ready(declare)
-        daemon.every(self.cfg.monitor.summary_s, self._summarise, "monitor-summary")
+        if self.agents:
+            log.info("monitoring %s", self.cfg.monitor.described())
+            daemon.every(self.cfg.monitor.summary_s, self._summarise, "monitor-summary")
+
+    def _monitor_subs(self, s, machine: str) -> list:
+        if not self.recover:
+            return [s.declare_subscriber(topics.monitor(machine, "*"), self._on_monitor)]
+        sub = zx.declare_advanced_subscriber(
+            s, topics.monitor(machine, "*"), self._on_monitor,
+            history=zx.HistoryConfig(detect_late_publishers=True, max_samples=1),
+            recovery=zx.RecoveryConfig(heartbeat=True, periodic_queries=None),
+            subscriber_detection=False)
+        return [sub, sub.sample_miss_listener(lambda miss: self._on_miss(miss, machine))]
+
+    def _on_miss(self, miss, machine: str) -> None:
+        # a miss names its publisher (an entity id), not its key: counted under the machine
+        # subscribed to (an explicit shard list), or under that publisher for "*"
+        with self._mon_lock:
+            self.gaps[machine if machine != "*" else f"publisher {miss.source}"] += int(miss.nb)
+
+    def _mine(self, key) -> bool:
+        parts = str(key).split("/")
+        return len(parts) > 1 and self.owns(parts[1])
 
     def _on_alive(self, smp: zenoh.Sample) -> None:
         mid = str(smp.key_expr).rsplit("/", 1)[-1]
+        if not self.owns(mid):
+            return
         if not MACHINE_ID.match(mid):
             log.warning("liveliness token %s: not a machine id; ignored", smp.key_expr)
             return
@@ -298,6 +401,8 @@ class AgentWatch:
         return msg
 
     def _on_status(self, smp: zenoh.Sample) -> None:
+        if not self._mine(smp.key_expr):
+            return
         st = self._accept(AgentStatus, smp)
         if st is None:
             return
@@ -314,9 +419,12 @@ class AgentWatch:
                     then=lambda: self.z.session.put(ack, b"ok"))   # acked once stored
 
     def _on_monitor(self, smp: zenoh.Sample) -> None:
+        if not self._mine(smp.key_expr):
+            return
         blk = self._accept(MonitorBlock, smp, "axis")
         if blk is None:
             return
+        self.blocks += 1
         fe, cur = np.asarray(blk.following_error, float), np.asarray(blk.current_a, float)
         if not fe.size:
             return
@@ -331,9 +439,16 @@ class AgentWatch:
             acc["cur2"] += float(np.sum(cur**2)) if cur.size == fe.size else 0.0
 
     def _summarise(self) -> None:
-        """Store one summary row per (machine, axis), all in one transaction, off the loop."""
+        """Store one summary row per (machine, axis), all in one transaction, off the loop; say
+        so when blocks were lost for good (this process falls behind: add a monitor process)."""
         with self._mon_lock:
             batch, self._mon = self._mon, {}
+            lost = sum(self.gaps.values())
+        if lost > self._gaps_told:
+            log.warning("monitoring: %d blocks lost for good so far (%d since the last summary) "
+                        "of %s: this monitor process falls behind; add one and split the shard "
+                        "([monitor] shard)", lost, lost - self._gaps_told, self.cfg.monitor.described())
+            self._gaps_told = lost
         rows = [(mid, axis, a["t0"], a["t1"], a["n"], (a["fe2"] / a["n"]) ** 0.5, a["fe_max"],
                  (a["cur2"] / a["n"]) ** 0.5) for (mid, axis), a in batch.items() if a["n"]]
         if rows:
@@ -378,15 +493,27 @@ class Queries:
             self.z.session.declare_queryable(topics.service("*", w), self._on_query)
             for w in self.WHAT]))
 
+    def _live(self, machine_id: str) -> bool:
+        """Whether this process watches the machine (role all, or its monitor shard)."""
+        return self.watch.agents and self.watch.owns(machine_id)
+
+    def _status(self, machine_id: str) -> dict | None:
+        """The latest status: this process's if it watches the machine, else the shared
+        history's (another monitor process stored it)."""
+        if self._live(machine_id):
+            return self.watch.status.get(machine_id)
+        return next((m["info"] or None for m in self.store.machines() if m["machine_id"] == machine_id), None)
+
     def answer(self, machine_id: str, what: str):
         s = self.store
         if what == "machines":
-            return [dict(m, alive=self.watch.alive.get(m["machine_id"], False)) for m in s.machines()]
+            return [dict(m, alive=self.watch.alive.get(m["machine_id"], False) if self._live(m["machine_id"])
+                         else bool(m["alive"])) for m in s.machines()]
         if what == "status":
-            return self.watch.status.get(machine_id)
+            return self._status(machine_id)
         if what == "gains":
-            st = self.watch.status.get(machine_id)
-            return st["gains"] if st else None
+            st = self._status(machine_id)
+            return st.get("gains") if st else None
         if what == "models":
             return {a: m for a, m in s.latest_models(machine_id).items()}
         if what == "recommendation":
@@ -418,28 +545,56 @@ class Queries:
         self._qs = []
 
 
-def build(cfg: CloudConfig) -> tuple[Daemon, dict]:
-    """The daemon and its components (returned for tests and the CLI)."""
-    keys = CaptureKeys.from_config(cfg)   # a bad key file: refused before anything opens
+ROLES = ("all", "ingest", "monitor", "worker", "router")
+
+
+def open_store(cfg: CloudConfig) -> Store:
+    """The history the config names: [store] url (PostgreSQL), else <data_dir>/history.db."""
+    return Store(cfg.store.url or cfg.path(cfg.cloud.data_dir) / "history.db", lease_s=cfg.store.lease_s)
+
+
+class StoreComponent:
+    name = "history"
+
+    def __init__(self, store: Store, role: str):
+        self.store, self.role = store, role
+
+    async def start(self, daemon):
+        log.info("role %s; history at %s (%s)", self.role, self.store.where(), self.store.backend)
+
+    async def close(self):
+        self.store.close()
+
+
+def build(cfg: CloudConfig, role: str | None = None) -> tuple[Daemon, dict]:
+    """The daemon and its components for ``role`` (default [cloud] role; returned for tests
+    and the CLI). all: every part; ingest: captures and audits in; monitor: liveliness, status
+    and monitoring of its shard, the queryables and the dashboard; worker: the jobs; router:
+    only the Zenoh router."""
+    role = role or cfg.cloud.role
+    if role not in ROLES:
+        raise ValueError(f"role {role!r} is not one of {', '.join(ROLES)}")
+    if role == "router":
+        z = ZenohComponent.of(cfg.zenoh, cfg.path, "machdr-cloud router", may_listen=True)
+        if not z.hosts_router:
+            from machdr.shared.errors import ConfigError
+            raise ConfigError("--role router needs a router to host: [zenoh] listen or a router role file",
+                              hint="give --listen tcp/127.0.0.1:7447 (and --connect to the mesh's other routers)")
+        return Daemon("machdr-cloud", [z], workers=1), {"zenoh": z}
+    keys = CaptureKeys.from_config(cfg) if role in ("all", "ingest") else None  # refused first
     z = ZenohComponent.of(cfg.zenoh, cfg.path, "machdr-cloud", may_listen=True)  # refused first
     data = cfg.path(cfg.cloud.data_dir)
-    store = Store(data / "history.db")
+    store = open_store(cfg)
     pipeline = Pipeline(cfg, store, data)
-    work = Work(z, store, pipeline, cfg)
-    watch = AgentWatch(z, store, cfg)
+    work = Work(z, store, pipeline, cfg, role)
+    watch = AgentWatch(z, store, cfg, audits=role in ("all", "ingest"), agents=role in ("all", "monitor"),
+                       recover=role == "monitor")
     ingest = IngestComponent(z, store, data, work, keys)
-    parts = {"zenoh": z, "ingest": ingest, "pipeline": work,
-             "agents": watch, "queries": Queries(z, store, watch), "store": store}
-
-    class StoreComponent:
-        name = "history"
-
-        async def start(self, daemon):
-            log.info("history at %s", store.path)
-
-        async def close(self):
-            store.close()
-
-    parts["dashboard"] = DashboardComponent(cfg, store, z)   # idle unless [http] enabled
-    comps = [StoreComponent(), z, work, watch, parts["queries"], parts["ingest"], parts["dashboard"]]
+    queries = Queries(z, store, watch)
+    dashboard = DashboardComponent(cfg, store, z)   # idle unless [http] enabled
+    parts = {"zenoh": z, "ingest": ingest, "pipeline": work, "agents": watch, "queries": queries,
+             "store": store, "dashboard": dashboard}
+    wanted = {"all": (work, watch, queries, ingest, dashboard), "ingest": (work, watch, ingest),
+              "monitor": (watch, queries, dashboard), "worker": (work,)}[role]
+    comps = [StoreComponent(store, role), z, *wanted]
     return Daemon("machdr-cloud", comps, workers=cfg.cloud.workers), parts
