@@ -138,6 +138,7 @@ class Work:
         self._pubs: dict[str, object] = {}
         self._pub_lock = threading.Lock()
         self._running: set[str] = set()
+        self._wake: asyncio.Event | None = None   # set when a job ends: claim the next at once
         self._poll_failed = False
         self.published: list[str] = []
 
@@ -205,6 +206,7 @@ class Work:
 
     async def _poll(self) -> None:
         """Claim open jobs while a worker thread is free (queued, or past their lease)."""
+        self._wake = asyncio.Event()
         while True:
             job = None
             if len(self._running) < self.cfg.cloud.workers:
@@ -220,7 +222,11 @@ class Work:
             if job is not None:
                 self._start(job)
                 continue
-            await asyncio.sleep(self.cfg.store.poll_s)
+            self._wake.clear()
+            try:
+                await asyncio.wait_for(self._wake.wait(), self.cfg.store.poll_s)
+            except asyncio.TimeoutError:
+                pass
 
     def _renew(self) -> None:
         if self._running:
@@ -256,6 +262,8 @@ class Work:
             self.store.finish_job(jid, self.me, "failed", {"axis": axis, "error": msg})
         finally:
             self._running.discard(jid)
+            if self._wake is not None:
+                self._wake.set()
 
     def publish(self, rec: Recommendation) -> None:
         """Publish with a cache, so an agent that was offline gets the latest on reconnect.
