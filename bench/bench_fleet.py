@@ -185,14 +185,19 @@ def part_workers(d: Path, server, endpoint: str) -> bool:
     res = {}
     for label, layout in layouts:
         r = res[label] = workers_run(d, server, endpoint, caps, warm, layout)
+        r["per_cpu_s"] = r["per_s"] / (r["cpu_pct"] / 100)
         print(f"   {label}: {r['jobs']} jobs in {r['s']:.1f} s = {r['per_s']:.2f} captures/s "
-              f"({1 / r['per_s']:.2f} s each); CPU {r['cpu_pct']:.0f} %; {r['recs']} recommendations, "
+              f"({1 / r['per_s']:.2f} s each); CPU {r['cpu_pct']:.0f} % of a core = "
+              f"{r['per_cpu_s']:.2f} captures per CPU-second; {r['recs']} recommendations, "
               f"{r['failed']} failed, {r['dup_seq']} duplicate seqs")
     today, one, two = (res[label]["per_s"] for label, _ in layouts)
     ratio = two / one
     ok = ratio >= 1.7 and all(r["recs"] == N_JOBS and r["dup_seq"] == 0 for r in res.values())
     print(f"   two worker processes / one: {ratio:.2f}x (target >= 1.7x: {'met' if ratio >= 1.7 else 'MISSED'});"
           f" two worker processes / one process with 2 threads (today): {two / today:.2f}x")
+    eff = res[layouts[2][0]]["per_cpu_s"] / res[layouts[1][0]]["per_cpu_s"]
+    print(f"   per CPU-second, two worker processes / one: {eff:.2f}x (below 1: they share something; "
+          f"near 1: the ratio above is the CPU the machine gave them)")
     return ok
 
 
@@ -235,7 +240,8 @@ def monitoring_run(d: Path, label: str, server, fleet: bool) -> dict:
             for k in kids:
                 k.expect("ready", 180)
             time.sleep(1.0)
-            pids = {"monitor" if fleet else "cloud": cloud.pid, **{n: p.pid for n, p in procs.items()}}
+            pids = {"monitor" if fleet else "cloud": cloud.pid, **{n: p.pid for n, p in procs.items()},
+                    "router+bench": "self", **{f"machines{j}": k.pid for j, k in enumerate(kids)}}
             c0 = {n: cpu_s(p) for n, p in pids.items()}
             t0 = time.time() + 0.5
             for k in kids:
