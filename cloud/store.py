@@ -234,6 +234,8 @@ class Store:
         advisory locks where a read decides a write)."""
         with self._lock:
             try:
+                if self.url:
+                    self.db.ensure()
                 self.db.execute("BEGIN" if self.url else "BEGIN IMMEDIATE")
             except sqlite3.Error as exc:
                 raise StoreError(f"history database busy or read-only: {exc}") from None
@@ -247,13 +249,25 @@ class Store:
             else:
                 self.db.execute("COMMIT")
 
+    def _read(self, sql: str, args):
+        try:
+            if self.url:
+                self.db.ensure()
+            return self.db.execute(sql, list(args))
+        except (sqlite3.Error, StoreError):
+            raise
+        except Exception as exc:   # psycopg's errors: the server is down or unreachable
+            if self.url is None:
+                raise
+            raise StoreError(f"history database {self.where()} unavailable: {exc}") from None
+
     def _rows(self, sql: str, args=()) -> list[dict]:
         with self._lock:
-            return _dicts(self.db.execute(sql, list(args)))
+            return _dicts(self._read(sql, args))
 
     def _one(self, sql: str, args=()):
         with self._lock:
-            return self.db.execute(sql, list(args)).fetchone()
+            return self._read(sql, args).fetchone()
 
     def _lock_machine(self, db, machine_id: str) -> None:
         """Serialise writers of one machine where a read decides the write (seq allocation):

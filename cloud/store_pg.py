@@ -76,8 +76,15 @@ class PgDb:
     """What the store calls ``db`` on PostgreSQL: ``execute(sql, args)`` with ``?`` placeholders
     (translated to psycopg's ``%s``) on one autocommit connection; transactions are explicit."""
 
-    def __init__(self, conn):
-        self.conn = conn
+    def __init__(self, conn, url: str):
+        self.conn, self.url = conn, url
+
+    def ensure(self) -> None:
+        """Reconnect if the server closed the connection (a restart, a failover): called only
+        between transactions, never inside one (its statements would then autocommit)."""
+        if self.conn.broken or self.conn.closed:
+            import psycopg
+            self.conn = psycopg.connect(self.url, autocommit=True, connect_timeout=10)
 
     def execute(self, sql: str, args=()) -> PgCursor:
         cur = self.conn.cursor()
@@ -97,7 +104,7 @@ def connect(url: str, error: type[MachdrError]) -> PgDb:
     except psycopg.Error as exc:
         conn.close()
         raise error(f"cannot migrate history database {redact(url)}: {exc}") from None
-    return PgDb(conn)
+    return PgDb(conn, url)
 
 
 def migrate(conn) -> list[str]:

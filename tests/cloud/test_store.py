@@ -333,3 +333,17 @@ def test_an_unreachable_database_is_a_store_error_without_the_password():
     with pytest.raises(StoreError, match="cannot open history database") as e:
         Store("postgresql://machdr:secret@127.0.0.1:9/none")
     assert "secret" not in str(e.value)
+
+
+def test_a_postgresql_store_reconnects_after_the_server_dropped_it(pg_server):
+    import psycopg
+    s = Store(pg_server.create_db())
+    s.seen("m1")
+    pid = s.db.conn.info.backend_pid
+    with psycopg.connect(pg_server.url(), autocommit=True) as admin:
+        admin.execute("SELECT pg_terminate_backend(%s)", [pid])
+    with pytest.raises(StoreError):   # the statement the drop interrupted fails, in one line
+        s.seen("m2")
+    s.seen("m3")                      # the next transaction opens a new connection
+    assert s.machine_ids() == ["m1", "m3"]
+    s.close()
