@@ -217,7 +217,7 @@ def monitoring_run(d: Path, label: str, server, fleet: bool) -> dict:
                "rate_hz": RATE_HZ, "block_n": BLOCK_N, "mode": "template", "grace_s": 1.0}]
     spec_caps = {"axis": {m: AXES[i % 5] for i, m in enumerate(ids)},
                  "at_s": {m: [1.0 + SPREAD_S * i / N_MACHINES] for i, m in enumerate(ids)},
-                 "duration_s": 1.0, "plot_rate_hz": 0.0, "resend_s": 5.0, "deadline_s": PHASE_S}
+                 "duration_s": 1.0, "plot_rate_hz": 0.0, "resend_s": 5.0, "deadline_s": PHASE_S + DRAIN_S}
     offsets = {m: i / N_MACHINES for i, m in enumerate(ids)}
     recs: list[tuple[str, float]] = []
     procs: dict = {}
@@ -246,7 +246,7 @@ def monitoring_run(d: Path, label: str, server, fleet: bool) -> dict:
             t0 = time.time() + 0.5
             for k in kids:
                 k.send(f"go {t0!r}")
-            results = [k.expect("result", PHASE_S + 90) for k in kids]
+            results = [k.expect("result", PHASE_S + DRAIN_S + 90) for k in kids]
             t_end = time.time()
             c1 = {n: cpu_s(p) for n, p in pids.items()}
             end = time.time() + DRAIN_S
