@@ -52,8 +52,8 @@ class SqlCaptureStore:
     decoded (its path the stored file), so that identification need not read it again.
     """
 
-    def __init__(self, store: Store, data_dir: Path, on_new):
-        self.store, self.data_dir, self.on_new = store, Path(data_dir), on_new
+    def __init__(self, store: Store, data_dir: Path, on_new, job_for=None):
+        self.store, self.data_dir, self.on_new, self.job_for = store, Path(data_dir), on_new, job_for
 
     @staticmethod
     def _row(c: dict) -> StoredCapture:
@@ -81,12 +81,15 @@ class SqlCaptureStore:
             # space): say so in one line; ingest does not ack, so the agent re-sends.
             raise StoreError(f"cannot store capture {manifest.capture_id} under {self.data_dir}: "
                              f"{exc.strerror or exc}") from None
-        self.store.seen(manifest.machine_id, alive=True)
-        self.store.add_capture(manifest.capture_id, manifest.machine_id, manifest.axis,
-                               list(manifest.loops), manifest.sha256, str(rel), len(data),
-                               manifest.aborted, manifest.meta.model_dump(mode="json"))
+        # the row, the machine seen and the capture's job: one transaction, one commit
+        job = self.job_for(manifest) if self.job_for is not None else None
+        fresh = self.store.add_capture(manifest.capture_id, manifest.machine_id, manifest.axis,
+                                       list(manifest.loops), manifest.sha256, str(rel), len(data),
+                                       manifest.aborted, manifest.meta.model_dump(mode="json"),
+                                       seen=True, job=job)
         row = self.lookup(manifest.capture_id)
-        self.on_new(row, None if capture is None else dataclasses.replace(capture, path=dst))
+        if fresh:
+            self.on_new(row, None if capture is None else dataclasses.replace(capture, path=dst))
         return row
 
     def refused(self, r: Refusal) -> None:
@@ -105,7 +108,8 @@ class IngestComponent:
 
     async def start(self, daemon: Daemon) -> None:
         cs = SqlCaptureStore(self.store, self.data_dir,
-                             lambda row, cap: daemon.post(self.work.capture_stored, row, cap))
+                             lambda row, cap: daemon.post(self.work.capture_stored, row, cap),
+                             self.work.job_for)
         log.info("%s", self.keys.summary())
         self.z.on_ready(lambda: setattr(self, "ingest", Ingest(self.z.session, cs, caps=self.z.caps,
                                                                keys=self.keys).start()))
@@ -186,23 +190,30 @@ class Work:
                     out.add((mid, axis, full[-1]["capture_id"]))
         return out
 
-    def capture_stored(self, row: StoredCapture, capture: capturefile.Capture | None = None) -> None:
-        """A new capture in the history; ``capture``: as ingest decoded it (handed to the
-        identification, which then does not read the file again)."""
+    @staticmethod
+    def _full(aborted: bool, loops) -> bool:
         # Only a full capture (both loops) starts identification and tuning: a position-only
         # capture (e.g. the agent's after-apply verification) is history, not a new model,
         # which would otherwise retune after every verification.
-        if row is None or row.aborted or not {"velocity", "position"} <= set(row.loops):
-            return
+        return not aborted and {"velocity", "position"} <= set(loops)
+
+    def job_for(self, man: CaptureManifest) -> dict | None:
+        """The job a new capture queues, stored with its row (None: it starts none); held by
+        this process at once if it runs jobs (role all), else queued for a worker."""
+        if not self._full(man.aborted, man.loops):
+            return None
+        return {"job_id": f"axis:{man.machine_id}:{man.axis}:{man.capture_id}", "kind": self.KIND,
+                "detail": {"axis": man.axis}, "claim": self.me if self.runs_jobs else None}
+
+    def capture_stored(self, row: StoredCapture, capture: capturefile.Capture | None = None) -> None:
+        """A new capture in the history, its job stored with it; ``capture``: as ingest decoded
+        it (handed to the identification, which then does not read the file again)."""
+        if row is None or not self._full(row.aborted, row.loops) or not self.runs_jobs:
+            return   # nothing to identify, or a worker process claims the job
         jid = f"axis:{row.machine_id}:{row.axis}:{row.capture_id}"
-        detail = {"axis": row.axis}
-        if not self.runs_jobs:   # a worker process claims it
-            self.store.add_job(jid, self.KIND, row.machine_id, detail)
-            return
-        if self.store.add_job(jid, self.KIND, row.machine_id, detail, claim=self.me):
-            decoded = {row.capture_id: capture} if capture is not None else None
-            self._start({"job_id": jid, "machine_id": row.machine_id, "detail": detail,
-                         "kind": self.KIND, "attempts": 1}, decoded)
+        decoded = {row.capture_id: capture} if capture is not None else None
+        self._start({"job_id": jid, "machine_id": row.machine_id, "detail": {"axis": row.axis},
+                     "kind": self.KIND, "attempts": 1}, decoded)
 
     async def _poll(self) -> None:
         """Claim open jobs while a worker thread is free (queued, or past their lease)."""

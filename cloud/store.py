@@ -314,16 +314,19 @@ class Store:
 
     # --- machines ---------------------------------------------------------------------------
     def seen(self, machine_id: str, *, alive: bool = True, name: str = "", info: dict | None = None) -> None:
-        now = time.time()
-        # one statement: first_seen kept, name and info kept unless given
         with self.tx() as db:
-            db.execute("INSERT INTO machines (machine_id, name, first_seen, last_seen, alive, info) "
-                       "VALUES (?, ?, ?, ?, ?, ?) ON CONFLICT (machine_id) DO UPDATE SET "
-                       "last_seen = excluded.last_seen, alive = excluded.alive, "
-                       "name = CASE WHEN excluded.name <> '' THEN excluded.name ELSE machines.name END, "
-                       "info = CASE WHEN ? THEN excluded.info ELSE machines.info END",
-                       [machine_id, name, now, now, int(alive), _j(info) if info is not None else "{}",
-                        info is not None])
+            self._seen(db, machine_id, alive, name, info, time.time())
+
+    @staticmethod
+    def _seen(db, machine_id: str, alive: bool, name: str, info: dict | None, now: float) -> None:
+        # one statement: first_seen kept, name and info kept unless given
+        db.execute("INSERT INTO machines (machine_id, name, first_seen, last_seen, alive, info) "
+                   "VALUES (?, ?, ?, ?, ?, ?) ON CONFLICT (machine_id) DO UPDATE SET "
+                   "last_seen = excluded.last_seen, alive = excluded.alive, "
+                   "name = CASE WHEN excluded.name <> '' THEN excluded.name ELSE machines.name END, "
+                   "info = CASE WHEN ? THEN excluded.info ELSE machines.info END",
+                   [machine_id, name, now, now, int(alive), _j(info) if info is not None else "{}",
+                    info is not None])
 
     def machine_ids(self) -> list[str]:
         """Every machine the history knows of: seen, or with captures."""
@@ -336,16 +339,29 @@ class Store:
 
     # --- captures ---------------------------------------------------------------------------
     def add_capture(self, capture_id: str, machine_id: str, axis: str, loops: list[str], sha256: str,
-                    path: str, nbytes: int, aborted: bool, meta: dict) -> bool:
-        """Record a stored capture; False (and nothing written) if it is already there."""
+                    path: str, nbytes: int, aborted: bool, meta: dict, *, seen: bool = False,
+                    job: dict | None = None) -> bool:
+        """Record a stored capture; False (and nothing written) if it is already there.
+
+        In the same transaction (one commit per capture, and no capture without its job after a
+        crash): with ``seen`` the machine is marked seen and alive; ``job`` (job_id, kind,
+        detail, claim: as :meth:`add_job`) queues the job that identifies it.
+        """
+        now = time.time()
         row = {"capture_id": capture_id, "machine_id": machine_id, "axis": axis,
                "loops": _j(loops), "sha256": sha256, "path": path, "bytes": nbytes,
-               "aborted": int(aborted), "received_at": time.time(), "meta": _j(meta)}
+               "aborted": int(aborted), "received_at": now, "meta": _j(meta)}
         cols, marks = _cols(row)
         with self.tx() as db:
-            return db.execute(f"INSERT INTO captures ({cols}) VALUES ({marks}) ON CONFLICT "
-                              "(capture_id) DO NOTHING RETURNING capture_id",
-                              list(row.values())).fetchone() is not None
+            if db.execute(f"INSERT INTO captures ({cols}) VALUES ({marks}) ON CONFLICT "
+                          "(capture_id) DO NOTHING RETURNING capture_id",
+                          list(row.values())).fetchone() is None:
+                return False
+            if seen:
+                self._seen(db, machine_id, True, "", None, now)
+            if job is not None:
+                self._add_job(db, machine_id=machine_id, now=now, **job)
+            return True
 
     def has_capture(self, capture_id: str) -> dict | None:
         rows = self._rows("SELECT * FROM captures WHERE capture_id = ?", [capture_id])
@@ -520,15 +536,18 @@ class Store:
                 claim: str | None = None) -> bool:
         """Queue a job (False, nothing written, if that id exists); with ``claim`` (a
         :func:`claimer`) it is queued already held by that process (which runs it next)."""
-        now = time.time()
+        with self.tx() as db:
+            return self._add_job(db, job_id, kind, machine_id, detail, claim, time.time())
+
+    def _add_job(self, db, job_id: str, kind: str, machine_id: str, detail: dict | None,
+                 claim: str | None, now: float) -> bool:
         row = {"job_id": job_id, "kind": kind, "machine_id": machine_id,
                "state": "running" if claim else "queued", "created_at": now, "updated_at": now,
                "detail": _j(detail or {}), "claimed_by": claim,
                "lease_until": now + self.lease_s if claim else None, "attempts": 1 if claim else 0}
         cols, marks = _cols(row)
-        with self.tx() as db:
-            return db.execute(f"INSERT INTO jobs ({cols}) VALUES ({marks}) ON CONFLICT (job_id) "
-                              "DO NOTHING RETURNING job_id", list(row.values())).fetchone() is not None
+        return db.execute(f"INSERT INTO jobs ({cols}) VALUES ({marks}) ON CONFLICT (job_id) "
+                          "DO NOTHING RETURNING job_id", list(row.values())).fetchone() is not None
 
     def claim_job(self, who: str, job_id: str | None = None) -> dict | None:
         """Take the oldest open job (or ``job_id``): queued, or running past its lease (its
