@@ -10,7 +10,7 @@ import pytest
 
 from machdr.cloud.store import JobLost, Store, StoreError, migrations
 
-from tests.fleet.pgkit import pg_server  # noqa: F401  (the session's PostgreSQL server)
+from tests.cloud.fleet.pgkit import pg_server  # noqa: F401  (the session's PostgreSQL server)
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])
@@ -335,12 +335,13 @@ def test_an_unreachable_database_is_a_store_error_without_the_password():
     assert "secret" not in str(e.value)
 
 
-def test_a_postgresql_store_reconnects_after_the_server_dropped_it(pg_server):
+def test_a_postgresql_store_reconnects_after_the_server_dropped_it(request):
     import psycopg
-    s = Store(pg_server.create_db())
+    server = request.getfixturevalue("pg_server")
+    s = Store(server.create_db())
     s.seen("m1")
     pid = s.db.conn.info.backend_pid
-    with psycopg.connect(pg_server.url(), autocommit=True) as admin:
+    with psycopg.connect(server.url(), autocommit=True) as admin:
         admin.execute("SELECT pg_terminate_backend(%s)", [pid])
     with pytest.raises(StoreError):   # the statement the drop interrupted fails, in one line
         s.seen("m2")

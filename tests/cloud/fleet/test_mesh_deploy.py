@@ -22,7 +22,7 @@ from machdr.shared.zconf import opened
 from tests.pki import make_fleet, needs_openssl
 from tests.testkit import free_port, wait_for
 
-DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
+DEPLOY = Path(__file__).resolve().parents[3] / "deploy"
 
 
 def _copy(tmp: Path, ports: dict[str, int]) -> dict[str, Path]:

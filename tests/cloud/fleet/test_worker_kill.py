@@ -20,7 +20,7 @@ from machdr.cloud.store import Store
 from machdr.shared import machine as machines, zconf
 
 from tests.cloud import tunekit
-from tests.fleet.fleetkit import Fleet
+from tests.cloud.fleet.fleetkit import Fleet
 from tests.testkit import free_port, wait_for
 
 pytestmark = pytest.mark.slow

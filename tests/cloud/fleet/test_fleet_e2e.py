@@ -18,7 +18,7 @@ import pytest
 from machdr.agent import control
 from machdr.cloud.store import Store
 
-from tests.fleet.fleetkit import Fleet
+from tests.cloud.fleet.fleetkit import Fleet
 from tests.testkit import agent_doc, audit_entries, cli, free_port, spawn, toml_text, wait_for
 
 pytestmark = pytest.mark.slow
