@@ -100,7 +100,8 @@ const Tuning = {
   // the confirmation: what approving would change, the predictions against their limits, checks
   review(r) {
     const box = this.confirmBox;
-    const pct = (c) => c.change_pct === null ? (c.before === c.after ? "0 %" : "new") : (c.change_pct >= 0 ? "+" : "") + fixed(c.change_pct, 1) + " %";
+    const pct = (c) => c.setting === "filters" ? (c.large ? "changed" : "same")
+      : c.change_pct === null ? (c.before === c.after ? "0 %" : "new") : (c.change_pct >= 0 ? "+" : "") + fixed(c.change_pct, 1) + " %";
     const axes = r.axes.map((a) => el("div", { class: "confirm-axis", "data-axis": a.axis },
       el("h4", {}, "Axis " + a.axis + (a.stale ? " — STALE" : "")),
       el("div", { class: "scroll" }, el("table", { class: "changes" }, el("thead", {}, el("tr", {},

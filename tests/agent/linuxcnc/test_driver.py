@@ -3,6 +3,8 @@ through halcmd, apply and rollback, an excitation, and the abort of a following-
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -39,6 +41,15 @@ def x(driver):
     yield driver
     halcmd("setp", "gate-x.ferror", "0.005")
     driver.write_gains("X", MCU.axes["X"].gains)
+    _at_rest(driver)
+
+
+def _at_rest(driver, timeout_s: float = 3.0) -> None:
+    """Wait until axis X is still, so that no test starts on the last one's motion."""
+    deadline = time.monotonic() + timeout_s
+    while abs(driver.read_state("X").speed_rad_s) > 0.05:
+        assert time.monotonic() < deadline, f"axis X still moving: {driver.read_state('X')}"
+        time.sleep(0.05)
 
 
 def test_settings_read_from_hal_are_the_machine_files(x):
@@ -61,7 +72,9 @@ def test_a_notch_is_a_biquad_whose_design_reads_back(x):
     assert getp("bq-x-0.enable") == 1.0 and getp("bq-x-1.enable") == 0.0
     assert getp("gate-x.filter-freq-0") == 152.0
     assert x.read_gains("X").filters == (notch,)
-    halcmd("setp", "bq-x-0.n1", "-1.5")              # changed by hand: not the recorded design
+    # changed by hand, slightly (a large change of n1 moves the filter's DC gain and shakes the
+    # axis): no longer the recorded design
+    halcmd("setp", "bq-x-0.n1", repr(getp("bq-x-0.n1") * (1 + 1e-4)))
     with pytest.raises(DriverError, match="not the design"):
         x.read_gains("X")
 

@@ -7,6 +7,7 @@ import hashlib
 
 import pytest
 
+from machdr.shared.gains import Gains
 from tests.cloud.dashboard.dashsys import MAX_BODY, TOKEN
 
 pytestmark = pytest.mark.slow
@@ -68,12 +69,12 @@ def test_tuning_has_every_axis_with_model_gains_and_figures(dash, pending):
         assert any(p["stderr"] is not None for p in a["model"]["params"])
         rec = a["recommended"]
         assert rec["rec_id"] == pending and pending in t["pending"] and rec["status"] == "pending"
-        assert set(rec["after"]) == {"kpp", "kvp", "kvi"}
+        assert set(rec["after"]) >= {"kpp", "kvp", "kvi", "vel_ff"}
         assert rec["predicted"]["position"]["bw_hz"] > 0
         assert rec["predicted_before"]["velocity"]["pm_deg"] is not None
         assert isinstance(rec["binding"], list) and isinstance(rec["infeasible"], list)
         assert a["current_source"] == "agent"
-        assert a["current"] == pytest.approx(current[a["axis"]])
+        assert Gains.model_validate(a["current"]).same(Gains.model_validate(current[a["axis"]]))
         assert [f["name"] for f in a["figures"]] == [f"bode_{a['axis']}.png",
                                                      f"position_loop_{a['axis']}.png"]
     assert {c["plane"] for c in t["circle"]} == {"XY", "XZ", "YZ"}
@@ -236,6 +237,9 @@ def test_a_superseded_recommendation_is_refused_409_not_forwarded_and_recorded(d
     for a in recs[new]["axes"]:
         assert {c["setting"] for c in a["changes"]} >= {"kpp", "kvp", "kvi"}
         for c in a["changes"]:
+            if c["setting"] == "filters" or not c["before"]:    # a count, or a setting switched on
+                assert c["change_pct"] is None and c["large"] == (c["before"] != c["after"]), c
+                continue
             assert c["change_pct"] == pytest.approx(100 * (c["after"] - c["before"]) / abs(c["before"]))
         assert {m["constraint"] for m in a["margins"]} >= {"vel_gm_db", "pos_pm_deg"}
     assert {v["axis"] for v in t["verdicts"]} == set(AXES)

@@ -13,6 +13,7 @@ import time
 
 import pytest
 
+from machdr.shared.gains import Gains
 from tests.cloud.dashboard.dashcdp import CHROMIUM, Browser
 from tests.cloud.dashboard.dashsys import TOKEN, wait_for
 
@@ -196,7 +197,10 @@ def test_approve_needs_review_and_confirmation_refuses_superseded_then_applies(d
     assert [a["axis"] for a in review["axes"]] == AXES and review["confirm"] and review["checks"] >= 4
     for a in review["axes"]:
         assert {k for k, _ in a["changes"]} >= {"kpp", "kvp", "kvi"} and a["margins"] >= 6
-        assert all(p.endswith("%") for _, p in a["changes"]), a
+        # a change in %, a setting switched on ("new"), the filters "changed" or "same"
+        assert all(p.endswith("%") or p in ("new", "⚠ new", "changed", "⚠ changed", "same")
+                   for _, p in a["changes"]), a
+        assert any(p.endswith("%") for _, p in a["changes"]), a
     # nothing was sent by opening the review
     assert len(dash.api("/api/machines/mcu5x/requests")) == requests and rec_id in dash.pending()
     no_overflow(page)
@@ -246,7 +250,7 @@ def test_approve_needs_review_and_confirmation_refuses_superseded_then_applies(d
     tuned = {a["axis"]: a["recommended"]["after"] for a in dash.api("/api/machines/mcu5x/tuning")["axes"]}
     after = dash.gains()
     for a in AXES:
-        assert after[a] == pytest.approx(tuned[a]), a
+        assert Gains.model_validate(after[a]).same(Gains.model_validate(tuned[a])), a
     applied = [e for e in dash.audit() if e.action == "applied" and e.rec_id == rec_id]
     assert {e.axis for e in applied} == set(AXES)
     assert all("dashboard:alice" in e.reason for e in applied)

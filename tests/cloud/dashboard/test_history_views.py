@@ -25,11 +25,12 @@ VERIFIED = "measured matches prediction: X: max 0.42 dB; Y: max 1.10 dB; Z: max 
 
 
 def _newer(store, rec: dict, k: float) -> str:
-    """A newer recommendation for the same group, computed from the applied gains (× k)."""
+    """A newer recommendation for the same group, computed from the applied gains (× k; the
+    filters kept as they are)."""
     d = copy.deepcopy(rec["design"])
     for a in d["axes"]:
         a["before"] = dict(a["after"])
-        a["after"] = {g: v * k for g, v in a["before"].items()}
+        a["after"] = {g: v * k if isinstance(v, float) else v for g, v in a["before"].items()}
     rid = uuid.uuid4().hex
     store.add_recommendation(rid, "mcu5x", rec["bw_hz"], {**rec["payload"], "rec_id": rid}, "pending",
                              group=rec["group"], model_ids=[rid], design=d)
@@ -86,7 +87,8 @@ def test_trends_are_the_history_per_axis(hist):
         for p, r in zip(recs, st.recommendations("mcu5x"), strict=True):
             a = next(x for x in r["design"]["axes"] if x["axis"] == axis)
             for k, v in a["after"].items():
-                assert p["values"][k] == pytest.approx(v)
+                if k != "filters":              # the trends carry the numbers, not the filters
+                    assert p["values"][k] == pytest.approx(v)
             assert p["values"]["vel_gm_db"] == pytest.approx(a["predicted"]["velocity"]["gm_db"])
             assert p["values"]["pos_bw_hz"] == pytest.approx(a["predicted"]["position"]["bw_hz"])
         applied = [p for p in pts if p["kind"] == "applied"]
@@ -110,10 +112,13 @@ def test_places_of_recommendations_and_a_superseded_one_refused_before_forwardin
     # history only: nothing is pending on a live agent, so nothing is approvable
     assert not any(r["approvable"] for r in recs) and not t["live"]
     for a in recs[0]["axes"]:
-        assert {c["setting"]: round(c["change_pct"], 6) for c in a["changes"]} == \
-            {"kpp": 10.0, "kvp": 10.0, "kvi": 10.0}
+        pct = {c["setting"]: round(c["change_pct"], 6) for c in a["changes"] if c["change_pct"] is not None}
+        assert pct.keys() >= {"kpp", "kvp", "kvi"} and set(pct.values()) == {10.0}, pct
+        # settings off before and after, and the same filters: no % and nothing large
+        assert all(c["before"] == 0 or c["setting"] == "filters" for c in a["changes"] if c["change_pct"] is None)
         assert not any(c["large"] for c in a["changes"])
-    assert all(c["large"] and round(c["change_pct"]) == 60 for a in recs[1]["axes"] for c in a["changes"])
+    assert all(c["large"] and round(c["change_pct"]) == 60 for a in recs[1]["axes"] for c in a["changes"]
+               if c["change_pct"] is not None)
     # the API refuses the superseded and the applied one itself (409, recorded, not forwarded:
     # without Zenoh a forwarded request would be a 503)
     for rid, why in ((second, "superseded by seq 3"), (first, "applied already")):

@@ -165,13 +165,15 @@ def test_circle_errors_drawn_are_the_recommendation_s(tuned):
 
 def test_circle_on_the_simulator_agrees_with_the_model(tuned):
     """The time-domain circle on the simulated TNC640 (true plant, friction, quantisation)
-    lands within 15 % of the identified model's steady-state prediction."""
+    lands within 15 % of the identified model's steady-state prediction, or within 2 µm where the
+    feedforward leaves only a few µm: there the friction reversals and the encoder's quantisation,
+    which the linear model leaves out, are the floor (docs/simulator.md)."""
     rec = tuned["store"].recommendations("mcu5x")[-1]
     figs, rows = circle_figures(tuned["machine"], rec, "simulator")
     assert len(figs) == 3 and "simulated TNC640" in figs[0].caption
     for r in rows:
         for w in ("before", "after"):
-            assert r["max_um"][w] == pytest.approx(r["doc"][w]["radial_error_um_max_abs"], rel=0.15)
+            assert r["max_um"][w] == pytest.approx(r["doc"][w]["radial_error_um_max_abs"], rel=0.15, abs=2.0)
 
 
 @pytest.mark.parametrize("radius_m, err_m, expected", [
