@@ -257,7 +257,8 @@ def _slice(rec: Recording, a: int, b: int) -> Recording:
 
 
 def run(driver: Driver, plan: Plan, out_dir: str | Path, *, capture_id: str | None = None,
-        progress: Progress | None = None, driver_name: str | None = None) -> CaptureResult:
+        progress: Progress | None = None, driver_name: str | None = None,
+        payload_kg: float | None = None) -> CaptureResult:
     """Excite each planned loop and record it; the file is written whatever happens.
 
     Crossing the envelope, a driver error or Ctrl-C ends the capture marked aborted (Ctrl-C sets
@@ -278,7 +279,8 @@ def run(driver: Driver, plan: Plan, out_dir: str | Path, *, capture_id: str | No
         sample_rate_hz=plan.sample_rate_hz, block_size=plan.block,
         excitation={lp.loop: lp.excitation for lp in plan.loops},
         predicted={lp.loop: lp.prediction for lp in plan.loops},
-        start_position=plan.start_position, units=units(ax), software_version=_software_version(),
+        start_position=plan.start_position, payload_kg=payload_kg, units=units(ax),
+        software_version=_software_version(),
         created_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), host=socket.gethostname())
     # the with closes the file on every path: a finish that fails (disk full, read-only) leaves
     # the .part closed, so it holds no space once the caller removes it
@@ -426,6 +428,32 @@ def move_axis(driver: Driver, machine: Machine, cfg: AgentConfig, axis: str, tar
     return reached
 
 
+PLAN_INSET = 0.05   # of the usable travel: how far inside it a plan's ends lie (at least)
+
+
+def plan_positions(job: "AxisCapture", start: "Start") -> list[float]:
+    """The default capture plan (``capture --plan``): the ends of the usable travel (the travel
+    less ``[limits] travel_margin``), each inset by :data:`PLAN_INSET` of it or by twice the
+    chirps' predicted excursion towards that end, whichever is more, and its middle; m or rad.
+    ConfigError if the axis has no travel (or one too short for a plan)."""
+    ax = job.machine.axis(job.axis)
+    env = Envelope.of(job.axis, ax, job.cfg.limits, start.position)
+    scale, unit = (1e3, "mm") if ax.kind == "linear" else (180 / math.pi, "deg")
+    if not (math.isfinite(env.travel_lo) and math.isfinite(env.travel_hi)):
+        raise ConfigError(f"axis {job.axis} has no travel in the machine file, so a plan has no ends",
+                          hint=f"give the positions: --position-{unit} P (repeatable)")
+    loops = replace(job, position=None).plan(start, check=False).loops   # excursions: any start
+    below = -min(lp.prediction.excursion_min for lp in loops)
+    above = max(lp.prediction.excursion_max for lp in loops)
+    inset = PLAN_INSET * (env.travel_hi - env.travel_lo)
+    lo, hi = env.travel_lo + max(inset, 2 * below), env.travel_hi - max(inset, 2 * above)
+    if not lo < hi:
+        raise ConfigError(f"axis {job.axis}: the usable travel [{env.travel_lo * scale:.3f}, "
+                          f"{env.travel_hi * scale:.3f}] {unit} is too short for the chirps' "
+                          "excursion at both ends", hint="lower the amplitude or give the positions")
+    return [lo, 0.5 * (env.travel_lo + env.travel_hi), hi]
+
+
 def _rest(driver: Driver, axis: str) -> None:
     try:
         driver.stop(axis)
@@ -482,6 +510,8 @@ class AxisCapture:
     driver_name: str | None = None
     spool: Spool | None = None
     position: float | None = None      # m or rad: move there first, capture, move back
+    return_after: bool = True          # with ``position``: move back where the axis was
+    payload_kg: float | None = None    # the load on the table, recorded in the file
 
     def start(self, driver: Driver) -> Start:
         """The axis's gains and position now (on the driver's thread)."""
@@ -506,14 +536,15 @@ class AxisCapture:
         """Excite and record (:func:`run`), on the driver's thread; with ``position`` the axis
         is moved there first (the plan re-anchored where it arrived) and back afterwards, unless
         the capture was aborted (then it rests where it stopped, as after any abort)."""
+        kw = dict(progress=progress, driver_name=self.driver_name, payload_kg=self.payload_kg)
         if self.position is None:
-            return run(driver, plan, out_dir, progress=progress, driver_name=self.driver_name)
+            return run(driver, plan, out_dir, **kw)
         origin = driver.read_state(self.axis).position
         at = move_axis(driver, self.machine, self.cfg, self.axis, self.position)
         env = Envelope.of(self.axis, self.machine.axis(self.axis), self.cfg.limits, at)
         plan = replace(plan, start_position=at, envelope=env)
-        result = run(driver, plan, out_dir, progress=progress, driver_name=self.driver_name)
-        if not result.aborted:
+        result = run(driver, plan, out_dir, **kw)
+        if not result.aborted and self.return_after:
             move_axis(driver, self.machine, self.cfg, self.axis, origin)
         return result
 

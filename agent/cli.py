@@ -103,13 +103,24 @@ def capture(
     replay: Annotated[Optional[Path], typer.Option("--replay",
                       help="Capture file for the replay driver.")] = None,
     seed: Annotated[Optional[int], typer.Option("--seed", help="Simulator noise seed.")] = None,
-    position_mm: Annotated[Optional[float], number_option(
+    position_mm: Annotated[Optional[list[float]], number_option(
         "--position-mm", min=-1e5, max=1e5,
-        help="Capture a linear axis here: moved there first (inside the envelope), back after.")] = None,
-    position_deg: Annotated[Optional[float], number_option(
+        help="Capture a linear axis here: moved there first (inside the envelope), back after. "
+             "Repeatable: one capture per position, in the order given.")] = None,
+    position_deg: Annotated[Optional[list[float]], number_option(
         "--position-deg", min=-1e5, max=1e5, help="The same for a rotary axis.")] = None,
+    plan: Annotated[bool, typer.Option(
+        "--plan", help="Capture at the travel's ends (inset inside the envelope) and its middle.")] = False,
+    repeat: Annotated[int, typer.Option(
+        "--repeat", min=1, max=50, help="Capture N times at each position (the run-to-run spread).")] = 1,
+    payload_kg: Annotated[Optional[float], number_option(
+        "--payload-kg", min=0.0, max=1e5,
+        help="Load on the table (kg), recorded in the file for the identification.")] = None,
 ) -> None:
-    """Excite one axis with a safe chirp, record it to MCAP and publish it to the cloud."""
+    """Excite one axis with a safe chirp, record it to MCAP and publish it to the cloud.
+
+    With `--plan`, several `--position-mm`/`--position-deg` or `--repeat N`: a capture plan,
+    one capture file per position and repeat (docs/capture.md, "Capture plan")."""
     from machdr.shared import machine as machines
     from . import capture as cap
     from .drivers import open_driver
@@ -121,8 +132,16 @@ def capture(
     m.axis(name)
     machine_id = cfg.agent.machine_id or m.id
     loops = cap.loop_names(loop.value)
-    position = _position(m.axis(name), name, position_mm, position_deg)
-    if not dry_run and _via_daemon(cfg, name, loop.value, duration_s, no_publish, json_, position):
+    positions = _positions(m.axis(name), name, position_mm, position_deg, plan)
+    several = plan or len(positions) > 1 or repeat > 1
+    if several and dry_run:
+        raise UsageError("--dry-run plans one capture", hint="dry-run each --position-mm on its own")
+    if payload_kg is not None and m.axis(name).kind != "linear":
+        raise UsageError(f"axis {name} is rotary: it has no table mass", hint="drop --payload-kg")
+    job = cap.AxisCapture(m, name, loops, cfg, machine_id=machine_id, duration_s=duration_s,
+                          driver_name=None, position=positions[0] if positions else None,
+                          payload_kg=payload_kg)
+    if not dry_run and cap_daemon(cfg, job, positions, plan, repeat, no_publish, json_, several):
         return
     drv_name = (driver.value if driver else cfg.agent.driver)
     if replay and drv_name != "replay":
@@ -131,85 +150,151 @@ def capture(
     if drv_name == "replay":
         fixed = excitation_of(replay or cfg.path(cfg.replay.file)) if (replay or cfg.replay.file) else None
     zsec = _zenoh(cfg, connect)
-    job = cap.AxisCapture(m, name, loops, cfg, machine_id=machine_id, duration_s=duration_s,
-                          fixed=fixed, driver_name=drv_name, position=position)
+    job = replace(job, fixed=fixed, driver_name=drv_name)
     drv = open_driver(drv_name, m, cfg, file=replay, seed=seed)
+    out_dir = out or cfg.path(cfg.agent.out_dir)
     try:
         start = job.start(drv)
         if dry_run:
             return _dry_run(job.plan(start, check=False), json_)
-        plan = job.plan(start)
         if not no_publish and zsec is not None:   # spooled as soon as written, then uploaded below
             job = replace(job, spool=_spool(cfg, spool))
-        result = _run_with_progress(job, drv, plan, out or cfg.path(cfg.agent.out_dir),
-                                    show=not json_)
+        if several:
+            results = _run_plan(job, drv, start, positions or cap.plan_positions(job, start),
+                                repeat, out_dir, show=not json_)
+        else:
+            results = [_run_with_progress(job, drv, job.plan(start), out_dir, show=not json_)]
     finally:
         drv.close()
+    _report(cfg, job, zsec, results, no_publish, machine_id, json_, several)
+
+
+def _report(cfg, job, zsec, results: list, no_publish: bool, machine_id: str, json_: bool,
+            several: bool) -> None:
+    """Upload what was spooled and say what happened to each capture; exit 1 if one aborted."""
     sp = job.spool
-    published, upload = False, "not published (--no-publish)" if no_publish else ""
+    ids = [r.capture_id for r in results]
+    published, upload = {i: False for i in ids}, "not published (--no-publish)" if no_publish else ""
     if not no_publish and zsec is None:
         upload = "not published (no Zenoh endpoint: give --connect, [zenoh] connect or role_file)"
     elif sp is not None:
-        results = _upload(cfg, zsec, sp, machine_id)
-        mine = results.get(result.capture_id)
-        published = bool(mine and mine.delivered)
+        sent = _upload(cfg, zsec, sp, machine_id)
+        mine = [sent.get(i) for i in ids]
+        published = {i: bool(x and x.delivered) for i, x in zip(ids, mine)}
         left = len(sp.pending())
-        if published:
-            upload = f"published and acknowledged ({mine.ack.status})"
-        elif mine and mine.ack is not None:
-            upload = f"{mine.ack.status} by the cloud: {mine.ack.reason}"
+        last = mine[-1]
+        if all(published.values()):
+            upload = f"published and acknowledged ({last.ack.status})"
+        elif last and last.ack is not None and not last.delivered:
+            upload = f"{last.ack.status} by the cloud: {last.ack.reason}"
         else:
-            upload = f"upload pending: {mine.note if mine else 'not sent'}"
+            bad = next((x for x in mine if not (x and x.delivered)), None)
+            upload = f"upload pending: {bad.note if bad else 'not sent'}"
         if left:
             upload += f"; {left} capture(s) pending in {sp.pending_dir}"
+    ax = job.machine.axis(job.axis)
+    scale, unit = (1e3, "mm") if ax.kind == "linear" else (180 / math.pi, "deg")
     if json_:
-        emit_json({"capture_id": result.capture_id, "files": [str(result.path.resolve())],
-                   "published": published, "aborted": result.aborted, "reason": result.reason,
-                   "upload": upload})
+        one = results[-1]
+        doc = {"capture_id": one.capture_id, "files": [str(r.path.resolve()) for r in results],
+               "published": all(published.values()), "aborted": any(r.aborted for r in results),
+               "reason": next((r.reason for r in results if r.aborted), one.reason), "upload": upload}
+        if several:
+            doc["captures"] = [{"capture_id": r.capture_id, "file": str(r.path.resolve()),
+                                f"position_{unit}": r.meta.start_position * scale,
+                                "payload_kg": r.meta.payload_kg, "aborted": r.aborted,
+                                "reason": r.reason, "published": published[r.capture_id]}
+                               for r in results]
+        emit_json(doc)
     else:
-        typer.echo(f"capture {result.capture_id}: {result.path}")
-        typer.echo(f"  {', '.join(f'{k} {v} samples' for k, v in result.samples.items())}"
-                   + (", gains restored" if result.gains_restored else ""))
+        for r in results:
+            where = f" at {r.meta.start_position * scale:.3f} {unit}" if several else ""
+            typer.echo(f"capture {r.capture_id}{where}: {r.path}")
+            typer.echo(f"  {', '.join(f'{k} {v} samples' for k, v in r.samples.items())}"
+                       + (", gains restored" if r.gains_restored else ""))
         typer.echo(f"  {upload}")
-    if result.aborted:
-        typer.echo(f"machdr-agent: capture aborted: {result.reason} (hint: the file is written and "
+    bad = next((r for r in results if r.aborted), None)
+    if bad is not None:
+        typer.echo(f"machdr-agent: capture aborted: {bad.reason} (hint: the file is written and "
                    "marked aborted; check the axis, then lower the amplitude or fix the cause)",
                    err=True)
         # SystemExit, not typer.Exit: main_of runs click with standalone_mode=False, which turns
         # typer.Exit into a return value that the entry point drops
-        raise SystemExit(130 if result.interrupted else 1)
+        raise SystemExit(130 if bad.interrupted else 1)
 
 
-def _position(ax, name: str, position_mm, position_deg) -> float | None:
-    """The capture position in SI from --position-mm (linear) or --position-deg (rotary)."""
-    if position_mm is not None and position_deg is not None:
-        raise UsageError("give --position-mm or --position-deg, not both", hint="one per axis kind")
-    if position_mm is not None and ax.kind != "linear":
-        raise UsageError(f"axis {name} is rotary", hint=f"use --position-deg for {name}")
-    if position_deg is not None and ax.kind != "rotary":
-        raise UsageError(f"axis {name} is linear", hint=f"use --position-mm for {name}")
-    return (position_mm * 1e-3 if position_mm is not None
-            else math.radians(position_deg) if position_deg is not None else None)
+def _run_plan(job, drv, start, positions: list[float], repeat: int, out_dir: Path,
+              show: bool) -> list:
+    """A capture plan: every position checked against the envelope before anything moves, then
+    ``repeat`` captures at each, in order; the axis goes back where it was at the end (not
+    after an aborted capture: it rests where it stopped). Stops at the first abort."""
+    from . import capture as cap
+    jobs = [replace(job, position=p, return_after=False) for p in positions]
+    plans = [j.plan(start) for j in jobs]          # SafetyAbort here: nothing has moved
+    results = []
+    for j, p in zip(jobs, plans):
+        for _ in range(repeat):
+            r = _run_with_progress(j, drv, p, out_dir, show)
+            results.append(r)
+            if r.aborted:
+                return results
+    cap.move_axis(drv, job.machine, job.cfg, job.axis, start.position)
+    return results
 
 
-def _via_daemon(cfg, axis: str, loop: str, duration_s, no_publish: bool, json_: bool,
-                position: float | None = None) -> bool:
-    """If an agent daemon owns the driver, ask it to capture; False when there is none."""
+def cap_daemon(cfg, job, positions: list[float], plan: bool, repeat: int, no_publish: bool,
+               json_: bool, several: bool) -> bool:
+    """A running agent daemon captures (each position and repeat a request of its own; with
+    --plan the positions are computed from the machine file's gains); False when none runs."""
+    from . import capture as cap
     from . import control
     state = cfg.path(cfg.daemon.state_dir)
     if not control.daemon_running(state):
         return False
-    out = control.request(state, "capture", axis=axis, loop=loop, duration_s=duration_s,
-                          publish=not no_publish, position=position)
+    if plan and not positions:
+        ax = job.machine.axis(job.axis)
+        positions = cap.plan_positions(job, cap.Start(ax.gains, 0.0))
+    wheres = [p for p in (positions or [None]) for _ in range(repeat)]
+    outs = []
+    for p in wheres:
+        out = control.request(state, "capture", axis=job.axis, loop=_loop_of(job.loops),
+                              duration_s=job.duration_s, publish=not no_publish, position=p,
+                              payload_kg=job.payload_kg)
+        outs.append(out)
+        if not json_:
+            typer.echo(f"capture {out['capture_id']} (by the running agent): {out['files'][0]}")
+            typer.echo(f"  {out['upload']}")
+        if out["aborted"]:
+            break
     if json_:
-        emit_json({k: out[k] for k in ("capture_id", "files", "published", "aborted", "reason", "upload")})
-    else:
-        typer.echo(f"capture {out['capture_id']} (by the running agent): {out['files'][0]}")
-        typer.echo(f"  {out['upload']}")
-    if out["aborted"]:
-        typer.echo(f"machdr-agent: capture aborted: {out['reason']}", err=True)
+        doc = {k: outs[-1][k] for k in ("capture_id", "files", "published", "aborted", "reason", "upload")}
+        if several:
+            doc["files"] = [f for o in outs for f in o["files"]]
+            doc["captures"] = [{k: o[k] for k in ("capture_id", "files", "aborted", "reason")} for o in outs]
+        emit_json(doc)
+    if outs[-1]["aborted"]:
+        typer.echo(f"machdr-agent: capture aborted: {outs[-1]['reason']}", err=True)
         raise SystemExit(1)
     return True
+
+
+def _loop_of(loops) -> str:
+    return "both" if len(loops) > 1 else loops[0]
+
+
+def _positions(ax, name: str, position_mm, position_deg, plan: bool) -> list[float]:
+    """The capture positions in SI from --position-mm (linear) or --position-deg (rotary)."""
+    if position_mm and position_deg:
+        raise UsageError("give --position-mm or --position-deg, not both", hint="one per axis kind")
+    if position_mm and ax.kind != "linear":
+        raise UsageError(f"axis {name} is rotary", hint=f"use --position-deg for {name}")
+    if position_deg and ax.kind != "rotary":
+        raise UsageError(f"axis {name} is linear", hint=f"use --position-mm for {name}")
+    if plan and (position_mm or position_deg):
+        raise UsageError("--plan chooses the positions itself",
+                         hint="give --plan or the positions, not both")
+    return ([x * 1e-3 for x in position_mm] if position_mm
+            else [math.radians(x) for x in position_deg] if position_deg else [])
 
 
 def _run_with_progress(job, drv, plan, out_dir: Path, show: bool):

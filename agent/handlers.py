@@ -50,7 +50,8 @@ class Control:
         job = cap.AxisCapture(a.machine, axis, cap.loop_names(req.get("loop", "both")), a.cfg,
                               machine_id=a.machine_id, duration_s=req.get("duration_s"),
                               driver_name=a.drv_name, spool=a.spool if publish else None,
-                              position=_position(req))
+                              position=_position(req),
+                              payload_kg=_position(req, "payload_kg"))
         parts = set(a.out_dir.glob("*.part"))
         start = await a.drv.call(job.start, a.drv.driver)
         plan = await asyncio.to_thread(job.plan, start)
@@ -200,13 +201,17 @@ class RemoteRequests:
         undeclare(*self._qs)
 
 
-def _position(req: dict) -> float | None:
-    """A request's capture position (m or rad), checked: a finite number or absent."""
+def _position(req: dict, key: str = "position") -> float | None:
+    """A request's capture position (m or rad), or ``key``'s number (payload_kg, >= 0),
+    checked: a finite number or absent."""
     import math
-    v = req.get("position")
+    v = req.get(key)
     if v is None:
         return None
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise ConfigError(f"capture position must be a finite number (m or rad), got {v!r}",
-                          hint="e.g. {\"position\": 0.1}")
+    if (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
+            or (key == "payload_kg" and v < 0)):
+        what = "capture position" if key == "position" else key
+        raise ConfigError(f"{what} must be a finite number{' >= 0' if key != 'position' else ''}"
+                          f"{' (m or rad)' if key == 'position' else ''}, got {v!r}",
+                          hint=f"e.g. {{\"{key}\": 0.1}}")
     return float(v)

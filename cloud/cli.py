@@ -166,7 +166,10 @@ def _load_models(path: Path) -> list:
 
 
 @app.command()
-def tune(machine: MachineOpt = "mcu5x",
+def tune(files: Annotated[Optional[list[Path]], typer.Argument(
+             help="Capture files, identified here; an axis captured more than once at one "
+                  "position gets the run-to-run spread (instead of --models).")] = None,
+         machine: MachineOpt = "mcu5x",
          models: Annotated[Optional[Path], typer.Option(
              "--models", help="Identified models (identify --json); default: the machine file's plant.")] = None,
          method: Annotated[Method, typer.Option(help="auto (better of both), two-step or joint.")] = Method.auto,
@@ -197,9 +200,16 @@ def tune(machine: MachineOpt = "mcu5x",
     from . import engine
     m = machines.load(machine)
     test = circle.CircleTest(circle_radius_mm * 1e-3, circle_feed_mm_min / 6e4)
-    doc = engine.tune_machine(m, _load_models(models) if models else None, method.value,
-                              verify=verify, circle_test=test,
-                              structure=structure.value).model_dump(mode="json")
+    if files and models:
+        raise UsageError("give capture files or --models, not both", hint="one source of models")
+    caps = _captures(files) if files else []
+    idents = engine.identify_captures(m, caps) if caps else _load_models(models) if models else None
+    kw = dict(method=method.value, circle_test=test, structure=structure.value)
+    found = engine.tune_machine(m, idents, verify=verify, **kw)
+    if caps:
+        from . import spread
+        found = spread.with_spread(found, spread.repeat_spreads(m, caps, idents, **kw))
+    doc = found.model_dump(mode="json")
     if simulate:
         for c in doc["circle"]:
             c["simulated"] = simulated_circle(m, c["plane"], doc["axes"], test)
@@ -234,6 +244,8 @@ def tune(machine: MachineOpt = "mcu5x",
         if a.get("verified") and not a["verified"].get("agree", True):
             typer.echo("     ! python-control disagrees with the engine's metrics: "
                        + json.dumps(a["verified"]["diff"]))
+        for line in _spread_lines(a.get("spread")):
+            typer.echo("     " + line)
     for c in doc["circle"]:
         sim = c.get("simulated")
         if sim:
@@ -242,6 +254,26 @@ def tune(machine: MachineOpt = "mcu5x",
                        f"{a['roundness_um']:.1f} um, largest quadrant glitch {b['glitch_max_um']:.2f} "
                        f"-> {a['glitch_max_um']:.2f} um")
     typer.echo("nothing was written to the machine; apply with the agent after review")
+
+
+def _captures(files: list[Path]) -> list:
+    from machdr.shared import capturefile
+    return [capturefile.read(p) for p in files]
+
+
+def _spread_lines(sp: dict | None) -> list[str]:
+    """The run-to-run spread of one axis as text (tune's output)."""
+    if not sp:
+        return []
+    pct = lambda q: "–" if q.get("rel_std") is None else f"{100 * q['rel_std']:.2g} %"  # noqa: E731
+    rng = lambda q: "–" if q.get("rel_range") is None else f"{100 * q['rel_range']:.2g} %"  # noqa: E731
+    from .spread import WORDS
+    parts = [f"{WORDS.get(k, k)} ±{pct(q)} (range {rng(q)})"
+             for k, q in list(sp["params"].items()) + list(sp["gains"].items())]
+    coh = ("" if sp.get("coherence_min") is None
+           else f"; coherence γ² min {sp['coherence_min']:.2f}, mean {sp['coherence_mean']:.3f}")
+    return ([f"spread over {sp['sets']} capture sets (1σ relative): " + ", ".join(parts) + coh]
+            + [f"! {w}" for w in sp.get("warnings") or []])
 
 
 SIMULATED_KEYS = ("max_radial_um", "min_radial_um", "roundness_um", "mean_radial_um",

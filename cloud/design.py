@@ -11,12 +11,12 @@ from __future__ import annotations
 import datetime as dt
 import uuid
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, model_serializer
 
 from machdr.shared.axismodel import AxisModel
 from machdr.shared.gains import Gains
 from machdr.shared.recommendation import (AxisRecommendation, GroupBandwidth, Infeasible, Predicted,
-                                          Recommendation)
+                                          Recommendation, Spread)
 
 
 class _Result(BaseModel):
@@ -51,6 +51,15 @@ class AxisDesign(_Result):
     methods: dict[str, MethodSummary] = {}
     verified: dict | None = None          # python-control's cross-check of the design
     cases: list[dict] = []                # the plants the design holds on besides the nominal
+    spread: Spread | None = None          # run-to-run spread over repeated capture sets
+
+    @model_serializer(mode="wrap")
+    def _without_spread(self, handler):
+        """Without ``spread`` when there is none: a design from one capture set is unchanged."""
+        out = handler(self)
+        if isinstance(out, dict) and self.spread is None:
+            out.pop("spread", None)
+        return out
 
 
 class GroupDesign(_Result):
@@ -78,7 +87,8 @@ class MachineDesign(_Result):
 def recommendation(design: MachineDesign, *, seq: int, reason: str) -> Recommendation:
     """The wire message for ``design`` (every axis it designed, with the model it used)."""
     axes = [AxisRecommendation(axis=a.axis, before=a.before, after=a.after, model=a.model,
-                               predicted=a.predicted, binding=a.binding, infeasible=a.infeasible)
+                               predicted=a.predicted, binding=a.binding, infeasible=a.infeasible,
+                               spread=a.spread)
             for a in design.axes]
     return Recommendation(rec_id=uuid.uuid4().hex, machine_id=design.machine, seq=seq,
                           created_utc=dt.datetime.now(dt.timezone.utc).isoformat(),

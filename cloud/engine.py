@@ -117,13 +117,21 @@ def identify_captures(machine: Machine, captures: Iterable[capturefile.Capture],
     order = [a for a in machine.axes if a in by_axis]
     def one(a):
         try:
-            return identify_loops(machine, a, by_axis[a], (known_mt or {}).get(a), solver)
+            return identify_loops(machine, a, by_axis[a], _with_payload(caps, a, known_mt), solver)
         except idf.IdentificationRefused as exc:
             if refused is None:
                 raise
             refused.append((a, exc))
             return None
     return [x for x in _map(one, order) if x is not None]
+
+
+def _with_payload(caps: list, axis: str, known_mt: dict[str, float] | None) -> float | None:
+    """The known table mass of ``axis`` plus the payload its newest capture states
+    (``capture --payload-kg``); None where no mass is known (then Mt is not fixed)."""
+    mt = (known_mt or {}).get(axis)
+    pay = next((c.meta.payload_kg for c in reversed(caps) if c.meta.axis.upper() == axis), None)
+    return mt + pay if mt is not None and pay else mt
 
 
 WORKERS = 2   # axes are independent; numpy releases the GIL in the larger array operations

@@ -51,6 +51,7 @@ class Identification(BaseModel):
     stderr: dict[str, float | None]
     fit_error: float
     coherence_mean: float
+    coherence_min: float | None = None          # the lowest γ² over the fitted band
     resonance_hz: float | None = None           # the locked-rotor table mode √(K/Mt)/2π
     damping_ratio: float | None = None
     resonance_hz_stderr: float | None = None    # their 1-σ errors (what a notch is made robust to)

@@ -409,6 +409,7 @@ def identify_axis(axis: str, known: Known, gains: Gains, frfs: dict[str, FRF],
     n = r.size // 2
     fit_error = float(math.sqrt(np.sum(r[:n] ** 2 + r[n:] ** 2) / np.sum(wts ** 2)))
     coh_mean = float(np.mean(np.concatenate([dd.coherence for dd in data])))
+    coh_min = float(np.min(np.concatenate([dd.coherence for dd in data])))
     warnings: list[str] = []
     dtau = _delay_mismatch_s(space, gains, data, x)
     if fit_error > REFUSE_FIT_ERROR:
@@ -501,7 +502,7 @@ def identify_axis(axis: str, known: Known, gains: Gains, frfs: dict[str, FRF],
                    "jm_stderr": err["je"], "bm_stderr": err["be"]},
         groups=groups, mt_source=(("given" if mt_given else "fitted" if mt_fitted else "unknown")
                                   if linear else None),
-        fit_error=fit_error, coherence_mean=coh_mean,
+        fit_error=fit_error, coherence_mean=coh_mean, coherence_min=coh_min,
         resonance_hz=der["wn"] / (2 * math.pi) if table else None,
         damping_ratio=der["zeta"] if table else None,
         resonance_hz_stderr=err["wn"] / (2 * math.pi) if table else None,

@@ -122,12 +122,24 @@ class CaptureMeta(Message):
     excitation: dict[str, Excitation]
     predicted: dict[str, Prediction] = {}
     start_position: float = Field(0.0, description="axis position when the capture began, m/rad")
+    payload_kg: float | None = Field(None, ge=0, allow_inf_nan=False,
+                                     description="load on the table the user stated (capture "
+                                     "--payload-kg), added to its mass by the identification")
     units: dict[str, str] = {}
     software_version: str
     created_utc: str
     host: str = ""
     aborted: bool = False
     reason: str = ""
+
+    @model_serializer(mode="wrap")
+    def _without_none(self, handler):
+        """Serialised without ``payload_kg`` when none was stated: files of a capture without
+        one keep their old shape and bytes."""
+        out = handler(self)
+        if isinstance(out, dict) and self.payload_kg is None:
+            out.pop("payload_kg", None)
+        return out
 
 
 class SeriesBlock(Message):

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import ClassVar, Literal
 
-from pydantic import Field
+from pydantic import Field, model_serializer
 
 from .gains import Gains
 from .messages import Ident, Message
@@ -61,6 +61,42 @@ Predicted = dict[Literal["velocity", "position", "tracking", "worst"],
                  LoopPrediction | TrackingPrediction | WorstPrediction]
 
 
+# The issue's repeatability targets (issue 18): five repeated capture sets give recommended gains
+# within 1 % and a table mode within 0.5 % (relative spread, see Spread)
+SPREAD_TARGETS = {"gains": 0.01, "mode_hz": 0.005}
+
+
+class QuantitySpread(Message):
+    """One quantity over ``n`` repeated capture sets: mean, sample std (ddof 1), std/|mean| and
+    (max − min)/|mean| (what the issue's targets are stated in)."""
+
+    NAME: ClassVar[str] = "machdr.QuantitySpread"
+    n: int = Field(ge=2)
+    mean: float
+    std: float = Field(ge=0)
+    rel_std: float | None = Field(None, description="std / |mean| (null where the mean is 0)")
+    rel_range: float | None = Field(None, description="(max − min) / |mean|")
+    target: float | None = Field(None, description="the largest rel_range the issue allows")
+    exceeded: bool = False
+
+
+class Spread(Message):
+    """The run-to-run spread of one axis over repeated capture sets at one position: every
+    identified parameter, the recommended settings, and the coherence of the sets' FRFs
+    (docs/identification.md, "Run-to-run spread")."""
+
+    NAME: ClassVar[str] = "machdr.Spread"
+    sets: int = Field(ge=2, description="how many capture sets (each identified alone)")
+    position: float | None = Field(None, description="where they were captured, m or rad")
+    capture_ids: list[str] = []
+    params: dict[str, QuantitySpread] = Field({}, description="je, be, mt, ct, k, mode_hz, damping")
+    gains: dict[str, QuantitySpread] = Field({}, description="kpp, kvp, kvi (and feedforward), "
+                                             "each set designed as the recommendation was")
+    coherence_min: float | None = Field(None, description="lowest γ² over the fitted band of any set")
+    coherence_mean: float | None = Field(None, description="mean over the sets of their band means")
+    warnings: list[str] = []
+
+
 class Infeasible(Message):
     """A constraint the design could not meet: its limit, what the design needs, and why."""
 
@@ -86,6 +122,17 @@ class AxisRecommendation(Message):
     predicted: Predicted
     binding: list[str] = []
     infeasible: list[Infeasible] = []
+    spread: Spread | None = Field(None, description="run-to-run spread, where the axis was "
+                                  "captured more than once at one position")
+
+    @model_serializer(mode="wrap")
+    def _without_spread(self, handler):
+        """Serialised without ``spread`` when there is none: a recommendation from one capture
+        set keeps its shape and bytes (and its signature)."""
+        out = handler(self)
+        if isinstance(out, dict) and self.spread is None:
+            out.pop("spread", None)
+        return out
 
 
 class GroupBandwidth(Message):
