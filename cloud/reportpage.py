@@ -68,7 +68,7 @@ h3{margin:18px 0 6px;font-size:1.02em}
 table{border-collapse:collapse;margin:6px 0 12px;font-size:13px}
 th,td{border:1px solid #c9c9c9;padding:3px 7px;text-align:right;vertical-align:top}
 th{background:#eef2f9}td:first-child{white-space:nowrap}td.l,th.l{text-align:left}
-tr.after td{background:#f1f8f1}
+tr.after td{background:#f1f8f1}tr.fails td{background:#fdecea}
 figure{margin:10px 0 18px}figure img{max-width:100%;height:auto;border:1px solid #ddd}
 figcaption{font-size:13px;color:#444}
 .warn{background:#fff4e0;border-left:4px solid #e69500;padding:4px 10px;margin:4px 0;
@@ -175,6 +175,58 @@ def _tuning_table(t: dict) -> str:
     return _table(head, rows, ["", "after"]) + _tracking_table(t)
 
 
+WORST_COLS = (("velocity", "gm_db", "GM vel [dB]", ".2f"), ("velocity", "pm_deg", "PM vel [°]", ".1f"),
+              ("velocity", "peak_db", "peak vel [dB]", ".3f"), ("position", "gm_db", "GM pos [dB]", ".2f"),
+              ("position", "pm_deg", "PM pos [°]", ".1f"), ("position", "peak_db", "peak pos [dB]", ".3f"))
+
+
+def _worst_table(t: dict) -> str:
+    """The nominal metrics beside their worst over the cases the design was made to hold on,
+    which case gave each, and the cases (nothing where the design has no worst case)."""
+    pr = t.get("predicted") or {}
+    w = pr.get("worst")
+    if not w:
+        return ""
+    case = w.get("case") or {}
+    rows = [["nominal"] + [_n((pr.get(lp) or {}).get(k), f) for lp, k, _, f in WORST_COLS],
+            [f"worst of {esc(w.get('cases'))} cases"]
+            + [_n((w.get(lp) or {}).get(k), f) for lp, k, _, f in WORST_COLS],
+            ["which case"] + [esc(case.get(f"{lp}.{k}", "–")) for lp, k, _, _ in WORST_COLS]]
+    labels = [c.get("label", "") for c in t.get("cases") or []]
+    unstable = [lp for lp in ("velocity", "position") if not (w.get(lp) or {}).get("stable", True)]
+    return ('<h3>Worst case</h3><p class="meta">the design holds on '
+            f'{esc(w.get("cases"))} plants: ' + esc(", ".join(labels) or "–") + "</p>"
+            + _table(["metrics"] + [h for _, _, h, _ in WORST_COLS], rows, ["", "after", ""])
+            + "".join(f'<div class="warn">⚠ the {lp} loop is unstable in one of the cases</div>'
+                      for lp in unstable))
+
+
+def _spread_table(t: dict) -> str:
+    """The run-to-run spread over repeated capture sets, with the issue's targets (nothing
+    where the axis was captured once)."""
+    sp = t.get("spread")
+    if not sp:
+        return ""
+    from .spread import WORDS
+    rows, cls = [], []
+    for k, q in list((sp.get("params") or {}).items()) + list((sp.get("gains") or {}).items()):
+        rel = q.get("rel_std")
+        tgt = q.get("target")
+        rows.append([esc(WORDS.get(k, k)), esc(q.get("n")), _n(q.get("mean"), ".6g"), _n(q.get("std"), ".3g"),
+                     "–" if rel is None else f"{100 * rel:.3g} %",
+                     "–" if q.get("rel_range") is None else f"{100 * q['rel_range']:.3g} %",
+                     "–" if tgt is None else f"≤ {100 * tgt:g} %",
+                     "⚠ exceeded" if q.get("exceeded") else ("✔" if tgt is not None else "")])
+        cls.append("fails" if q.get("exceeded") else "")
+    coh = ("" if sp.get("coherence_min") is None else
+           f"; coherence γ² over the fitted band: min {_n(sp['coherence_min'], '.3f')}, "
+           f"mean {_n(sp.get('coherence_mean'), '.3f')}")
+    warns = "".join(f'<div class="warn spread">⚠ {esc(x)}</div>' for x in sp.get("warnings") or [])
+    return (f'<h3>Run-to-run spread</h3><p class="meta">{esc(sp.get("sets"))} capture sets at one '
+            f"position, each identified and designed alone{coh}.</p>" + warns
+            + _table(["quantity", "n", "mean", "std", "std rel.", "range rel.", "target", ""], rows, cls))
+
+
 def _tracking_table(t: dict) -> str:
     """Tracking x/x_ref before and after, and the circle test it was predicted for."""
     tr = [((t.get(k) or {}).get("tracking") or {}) for k in ("predicted_before", "predicted")]
@@ -218,6 +270,8 @@ def _axis_html(part: AxisPart) -> str:
                    f"<b>{esc(r['status'])}</b>, method {esc(t.get('method'))}; limited by: "
                    f"{esc(words or 'no constraint binds')}.</p>")
         out.append(_tuning_table(t))
+        out.append(_worst_table(t))
+        out.append(_spread_table(t))
         for x in t.get("infeasible") or []:
             x = x if isinstance(x, dict) else {"reason": str(x)}
             what = constraint_words(x.get("constraint", ""), x.get("limit"))

@@ -85,6 +85,42 @@ def margins_vs_limits(axis_doc: dict) -> list[dict]:
     return out
 
 
+def worst_case(axis_doc: dict) -> dict | None:
+    """The design's worst case beside its nominal prediction, per limited loop metric: the
+    limit, nominal, worst, which case gave it and whether the worst holds the limit; the
+    cases' labels. None where the design holds on the nominal plant only."""
+    pred = axis_doc.get("predicted") or {}
+    w = pred.get("worst")
+    if not w:
+        return None
+    limits, case, rows = axis_doc.get("limits") or {}, w.get("case") or {}, []
+    for name, (_, loop, metric, sense, unit) in CONSTRAINTS.items():
+        if loop not in ("velocity", "position"):
+            continue
+        v, lim = (w.get(loop) or {}).get(metric), limits.get(name)
+        ok = None if v is None or lim is None else (v >= lim - TOL[unit] if sense == ">=" else v <= lim + TOL[unit])
+        rows.append({"constraint": name, "words": CONSTRAINTS[name][0], "unit": unit, "sense": sense,
+                     "limit": lim, "nominal": (pred.get(loop) or {}).get(metric), "worst": v,
+                     "case": case.get(f"{loop}.{metric}"), "ok": ok})
+    return {"cases": w.get("cases"), "labels": [c.get("label") for c in axis_doc.get("cases") or []],
+            "rows": rows, "unstable": [lp for lp in ("velocity", "position")
+                                       if not (w.get(lp) or {}).get("stable", True)]}
+
+
+def spread(axis_doc: dict) -> dict | None:
+    """The run-to-run spread of the design (as stored), its quantities as rows with their words;
+    None where the axis was captured once."""
+    sp = axis_doc.get("spread")
+    if not sp:
+        return None
+    from ..spread import WORDS
+    rows = [{"quantity": k, "words": WORDS.get(k, SETTING_WORDS.get(k, k)), "kind": kind, **q}
+            for kind in ("params", "gains") for k, q in (sp.get(kind) or {}).items()]
+    return {"sets": sp.get("sets"), "position": sp.get("position"), "capture_ids": sp.get("capture_ids") or [],
+            "coherence_min": sp.get("coherence_min"), "coherence_mean": sp.get("coherence_mean"),
+            "warnings": sp.get("warnings") or [], "rows": rows}
+
+
 def changes(before: dict, after: dict) -> list[dict]:
     """Every setting of the axis, before → after, the change in % and whether it is large."""
     out = []
@@ -179,6 +215,7 @@ def _one(r: dict, newer: dict | None, log: list[dict], pending: list[str],
                      "infeasible": [{**x, "words": constraint_words(x.get("constraint", ""),
                                                                     x.get("limit"))}
                                     for x in a.get("infeasible") or []],
+                     "worst": worst_case(a), "spread": spread(a),
                      "stale": is_stale, "applied_at": applied and applied["at"],
                      "verification": ver.get(a["axis"])})
     state = ("superseded" if newer is not None else "newest")

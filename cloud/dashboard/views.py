@@ -237,6 +237,7 @@ def tuning(store, machine, mid: str, status: dict | None, live: bool = False) ->
                 "binding_words": [approval.constraint_words(b, (t.get("limits") or {}).get(b))
                                   for b in t.get("binding") or []],
                 "infeasible": t.get("infeasible") or [], "limits": t.get("limits") or {},
+                "worst": approval.worst_case(t), "spread": approval.spread(t),
                 "verified": (t.get("verified") or {}).get("agree")},
             "figures": figs,
             "notes": ([] if m else ["not identified yet: no model in the history"])

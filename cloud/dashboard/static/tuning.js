@@ -24,6 +24,38 @@ function shortConstraint(c) {
   return m[c] || (b ? { kpp: "Kpp", kvp: "Kvp", kvi: "Kvi" }[b[1]] + " at " + (b[2] === "min" ? "lower" : "upper") + " bound" : c);
 }
 
+// the design's worst case over the plants it was made to hold on, beside the nominal prediction
+function worstTable(w) {
+  if (!w) return null;
+  const val = (r, v) => r.constraint.endsWith("peak_db") && v !== null && v !== undefined && v < 0.005 ? "none" : fixed(v, 2);
+  return el("div", { class: "worst" },
+    el("div", { class: "muted" }, "worst case over " + w.cases + " cases: " + (w.labels.join(", ") || "–")),
+    w.unstable.map((lp) => el("div", { class: "bad", role: "alert" }, "✖ the " + lp + " loop is unstable in one of the cases")),
+    el("div", { class: "scroll" }, el("table", { class: "worst" }, el("thead", {}, el("tr", {},
+      ...["metric", "limit", "nominal", "worst", "case", ""].map((h, i) => el("th", { class: i && i < 4 ? "" : "l" }, h)))),
+      el("tbody", {}, w.rows.map((r) => el("tr", { class: r.ok === false ? "fails" : "", "data-constraint": r.constraint },
+        el("td", { class: "l" }, r.words), el("td", {}, r.limit === null || r.limit === undefined ? "–" : (r.sense === ">=" ? "≥ " : "≤ ") + num(r.limit, 3) + " " + r.unit),
+        el("td", {}, val(r, r.nominal)), el("td", { class: "worst-value" }, val(r, r.worst)),
+        el("td", { class: "l case" }, r.case || "–"),
+        el("td", { class: "l" }, r.ok === false ? "✖ broken in a case" : r.ok ? "✔ holds" : "")))))));
+}
+
+// the run-to-run spread over repeated capture sets, flagged where the targets are missed
+function spreadTable(sp) {
+  if (!sp) return null;
+  const pct = (v) => v === null || v === undefined ? "–" : fixed(100 * v, 3) + " %";
+  return el("div", { class: "spread" },
+    el("div", { class: "muted" }, "run-to-run spread over " + sp.sets + " capture sets at one position" +
+      (sp.coherence_min === null || sp.coherence_min === undefined ? "" : "; coherence γ² min " + fixed(sp.coherence_min, 3) + ", mean " + fixed(sp.coherence_mean, 3))),
+    sp.warnings.map((w) => el("div", { class: "warn spread-warning", role: "alert" }, "⚠ " + w)),
+    el("div", { class: "scroll" }, el("table", { class: "spread" }, el("thead", {}, el("tr", {},
+      ...["quantity", "n", "mean", "std", "std rel.", "range rel.", "target"].map((h, i) => el("th", { class: i ? "" : "l" }, h)))),
+      el("tbody", {}, sp.rows.map((q) => el("tr", { class: q.exceeded ? "fails" : "", "data-quantity": q.quantity },
+        el("td", { class: "l" }, q.words), el("td", {}, String(q.n)), el("td", {}, num(q.mean, 6)), el("td", {}, num(q.std, 3)),
+        el("td", {}, pct(q.rel_std)), el("td", {}, pct(q.rel_range)),
+        el("td", {}, q.target === null || q.target === undefined ? "" : (q.exceeded ? "⚠ > " : "✔ ≤ ") + fixed(100 * q.target, 1) + " %")))))));
+}
+
 function statusIcon(s) {
   return { applied: "✔", pending: "…", refused: "✖", rolled_back: "↩", published: "•", no_change: "=" }[s] || "•";
 }
@@ -114,6 +146,7 @@ const Tuning = {
           el("td", { class: "l" }, m.words), el("td", {}, (m.sense === ">=" ? "≥ " : "≤ ") + num(m.limit, 3) + " " + m.unit),
           el("td", {}, fixed(m.before, 2)), el("td", {}, fixed(m.after, 2)),
           el("td", { class: "l" }, m.ok === false ? "✖ violated" : m.infeasible ? "⚠ relaxed" : "✔ holds")))))),
+      worstTable(a.worst), spreadTable(a.spread),
       a.binding.length ? el("div", {}, "binding: " + a.binding.map((b) => b.words).join("; ")) : null,
       a.infeasible.map((x) => el("div", { class: "bad infeasible", role: "alert" }, "✖ infeasible: " + x.words +
         (x.needed !== null && x.needed !== undefined ? " — the design needs " + num(x.needed, 3) : "") + (x.reason ? "; " + x.reason : "")))));
@@ -250,6 +283,8 @@ const Tuning = {
       cols.append(left);
     }
     const right = el("div", {}, this.gains(a), this.tracking(a));
+    if (t && t.worst) right.append(worstTable(t.worst));
+    if (t && t.spread) right.append(spreadTable(t.spread));
     if (t) {
       right.append(el("div", {}, "limited by: ", el("b", { class: "binding", title: (t.binding || []).join(", ") },
         (t.binding_words || []).join("; ") || "no constraint binds"),
