@@ -85,20 +85,34 @@ def margins_vs_limits(axis_doc: dict) -> list[dict]:
     return out
 
 
-def worst_case(axis_doc: dict) -> dict | None:
+def machine_limits(machine, axis: str) -> dict | None:
+    """The limits an axis's design must hold on every case: its machine file's [tuning] (a
+    robust design's own ``limits`` are those it tightened to meet them)."""
+    if machine is None or axis not in machine.axes:
+        return None
+    t = machine.tuning_for(axis)
+    return {c: getattr(t, c) for c in CONSTRAINTS if isinstance(getattr(t, c, None), (int, float))}
+
+
+def worst_case(axis_doc: dict, limits: dict | None = None) -> dict | None:
     """The design's worst case beside its nominal prediction, per limited loop metric: the
-    limit, nominal, worst, which case gave it and whether the worst holds the limit; the
-    cases' labels. None where the design holds on the nominal plant only."""
+    limit (``limits``: the machine file's, see :func:`machine_limits`), nominal, worst, which
+    case gave it and whether the worst holds the limit (without ``limits``: broken where the
+    cloud reported it infeasible on a case); the cases' labels. None where the design holds on
+    the nominal plant only."""
     pred = axis_doc.get("predicted") or {}
     w = pred.get("worst")
     if not w:
         return None
-    limits, case, rows = axis_doc.get("limits") or {}, w.get("case") or {}, []
+    case, rows = w.get("case") or {}, []
+    missed = {i.get("constraint") for i in axis_doc.get("infeasible") or []
+              if str(i.get("reason", "")).startswith("robust")}
     for name, (_, loop, metric, sense, unit) in CONSTRAINTS.items():
         if loop not in ("velocity", "position"):
             continue
-        v, lim = (w.get(loop) or {}).get(metric), limits.get(name)
-        ok = None if v is None or lim is None else (v >= lim - TOL[unit] if sense == ">=" else v <= lim + TOL[unit])
+        v, lim = (w.get(loop) or {}).get(metric), (limits or {}).get(name)
+        ok = (False if name in missed else None) if v is None or lim is None else (
+            v >= lim - TOL[unit] if sense == ">=" else v <= lim + TOL[unit])
         rows.append({"constraint": name, "words": CONSTRAINTS[name][0], "unit": unit, "sense": sense,
                      "limit": lim, "nominal": (pred.get(loop) or {}).get(metric), "worst": v,
                      "case": case.get(f"{loop}.{metric}"), "ok": ok})
@@ -174,11 +188,13 @@ def _axes(r: dict) -> list[str]:
 
 
 def recommendations(recs: list[dict], changes_all: list[dict], pending: list[str],
-                    current: dict[str, dict], live: bool) -> list[dict]:
+                    current: dict[str, dict], live: bool,
+                    limits: dict[str, dict] | None = None) -> list[dict]:
     """Every sent recommendation, newest first, with its place and what approving would do.
 
     ``pending`` and ``current`` are what the agent reports (live status, else its last status in
-    the history); ``live`` says whether they are live.
+    the history); ``live`` says whether they are live; ``limits``: per axis the machine file's
+    (for the worst case, see :func:`worst_case`).
     """
     sent = sorted((r for r in recs if r["status"] != "no_change"),
                   key=lambda r: (r.get("seq") or 0, r["created_at"]))
@@ -190,14 +206,14 @@ def recommendations(recs: list[dict], changes_all: list[dict], pending: list[str
     for i, r in enumerate(sent):
         axes = set(_axes(r))
         newer = next((n for n in sent[i + 1:] if axes & set(_axes(n))), None)
-        out.append(_one(r, newer, by_rec.get(r["rec_id"], []), pending, current, live))
+        out.append(_one(r, newer, by_rec.get(r["rec_id"], []), pending, current, live, limits or {}))
     if out:
         out[-1]["newest"] = True
     return list(reversed(out))
 
 
 def _one(r: dict, newer: dict | None, log: list[dict], pending: list[str],
-         current: dict[str, dict], live: bool) -> dict:
+         current: dict[str, dict], live: bool, limits: dict[str, dict]) -> dict:
     doc = r.get("design") or {}
     status = r["status"]
     ver = verification(log)
@@ -215,7 +231,7 @@ def _one(r: dict, newer: dict | None, log: list[dict], pending: list[str],
                      "infeasible": [{**x, "words": constraint_words(x.get("constraint", ""),
                                                                     x.get("limit"))}
                                     for x in a.get("infeasible") or []],
-                     "worst": worst_case(a), "spread": spread(a),
+                     "worst": worst_case(a, limits.get(a["axis"])), "spread": spread(a),
                      "stale": is_stale, "applied_at": applied and applied["at"],
                      "verification": ver.get(a["axis"])})
     state = ("superseded" if newer is not None else "newest")

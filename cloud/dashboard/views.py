@@ -192,7 +192,8 @@ def tuning(store, machine, mid: str, status: dict | None, live: bool = False) ->
     models = store.latest_models(mid)
     current = (status or {}).get("gains") or {}
     pending = (status or {}).get("pending") or []
-    listed = approval.recommendations(recs, store.changes(mid), pending, current, live)
+    lims = {a: approval.machine_limits(machine, a) for a in (machine.axes if machine is not None else ())}
+    listed = approval.recommendations(recs, store.changes(mid), pending, current, live, lims)
     caps = _last_capture_of(store, mid)
     names = list(machine.axes) if machine is not None else sorted(set(models) | set(current))
     axes = []
@@ -237,7 +238,7 @@ def tuning(store, machine, mid: str, status: dict | None, live: bool = False) ->
                 "binding_words": [approval.constraint_words(b, (t.get("limits") or {}).get(b))
                                   for b in t.get("binding") or []],
                 "infeasible": t.get("infeasible") or [], "limits": t.get("limits") or {},
-                "worst": approval.worst_case(t), "spread": approval.spread(t),
+                "worst": approval.worst_case(t, lims.get(a)), "spread": approval.spread(t),
                 "verified": (t.get("verified") or {}).get("agree")},
             "figures": figs,
             "notes": ([] if m else ["not identified yet: no model in the history"])

@@ -65,4 +65,5 @@ def test_a_capture_without_payload_keeps_its_metadata_shape(tmp_path):
     with SimulatedTNC640(M) as sim:
         meta = capturefile.read(AxisCapture(M, "X", ["position"], CFG, duration_s=0.3).run(sim, tmp_path).path).meta
     assert "payload_kg" not in meta.model_dump(mode="json") and meta.payload_kg is None
-    assert CaptureMeta.model_validate_json(meta.model_copy(update={"payload_kg": 12.5}).model_dump_json()).payload_kg == 12.5
+    loaded = meta.model_copy(update={"payload_kg": 12.5}).model_dump_json()
+    assert CaptureMeta.model_validate_json(loaded).payload_kg == 12.5

@@ -1,0 +1,61 @@
+"""The worst case of a robust design (issue 18) in the report's HTML and in the dashboard's JSON
+(the review before approval and the axis page): beside the nominal metrics, which case gave
+each worst, how many cases; nothing where the design has no worst case."""
+
+from __future__ import annotations
+
+import pytest
+
+from machdr.cloud import engine
+from machdr.cloud.dashboard import approval
+from machdr.cloud.reportpage import AxisPart, _axis_html
+
+from tests.cloud.test_robust import VARIED
+
+REC = {"seq": 1, "rec_id": "r0", "created_at": 0.0, "status": "pending"}
+
+
+@pytest.fixture(scope="module")
+def robust():
+    """The p-pi design of a machine whose Y screw is ±30 % stiff across travel with a 0-250 kg
+    payload (6 cases), as the history stores it."""
+    return {a["axis"]: a for a in engine.tune_machine(VARIED, verify=False, circle=False,
+                                                      structure="p-pi").model_dump(mode="json")["axes"]}
+
+
+def test_the_report_shows_the_worst_case_beside_the_nominal(robust):
+    y = robust["Y"]
+    w = y["predicted"]["worst"]
+    html = _axis_html(AxisPart(axis="Y", kind="linear", tuned=y, rec=REC))
+    assert "<h3>Worst case</h3>" in html and f"worst of {w['cases']} cases" in html
+    assert f"{w['position']['gm_db']:.2f}" in html and f"{y['predicted']['position']['gm_db']:.2f}" in html
+    assert w["case"]["position.gm_db"] in html and "x -300 mm, payload 250 kg" in html
+    for c in y["cases"]:
+        assert c["label"] in html
+    # an axis without k_at or payload: no worst case, the page as before
+    x = robust["X"]
+    assert "worst" not in x["predicted"] and "Worst case" not in _axis_html(
+        AxisPart(axis="X", kind="linear", tuned=x, rec=REC))
+
+
+def test_the_dashboard_gives_the_worst_case_per_limit_with_its_case(robust):
+    y = robust["Y"]
+    lim = approval.machine_limits(VARIED, "Y")
+    wc = approval.worst_case(y, lim)
+    assert wc["cases"] == y["predicted"]["worst"]["cases"] == 6 and len(wc["labels"]) == 6
+    rows = {r["constraint"]: r for r in wc["rows"]}
+    assert set(rows) == {"vel_gm_db", "vel_pm_deg", "vel_peak_db", "pos_gm_db", "pos_pm_deg", "pos_peak_db"}
+    gm = rows["pos_gm_db"]
+    assert gm["nominal"] == pytest.approx(y["predicted"]["position"]["gm_db"])
+    assert gm["worst"] == pytest.approx(y["predicted"]["worst"]["position"]["gm_db"]) and gm["worst"] <= gm["nominal"]
+    # against the machine file's 15 dB (the design's own limits are those it tightened to)
+    assert gm["case"] == "x -300 mm, payload 250 kg" and gm["limit"] == 15.0 < y["limits"]["pos_gm_db"]
+    assert all(r["ok"] for r in wc["rows"])                   # the robust design holds on every case
+    assert all(r["ok"] is None for r in approval.worst_case(y)["rows"])   # no limits, no miss reported
+    assert approval.worst_case(robust["X"]) is None and approval.spread(robust["Y"]) is None
+    # the review before approval carries it
+    rows_ = [{"rec_id": "r0", "seq": 1, "created_at": 0.0, "status": "pending", "bw_hz": None,
+              "design": {"axes": list(robust.values())}, "payload": {"axes": []}}]
+    (r,) = approval.recommendations(rows_, [], ["r0"], {}, live=True, limits={"Y": lim})
+    by = {a["axis"]: a for a in r["axes"]}
+    assert by["Y"]["worst"] == wc and by["X"]["worst"] is None and by["Y"]["spread"] is None
