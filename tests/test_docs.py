@@ -78,7 +78,8 @@ def test_command_line_parses(doc, line):
 
 
 RUNNABLE = [ln for _, ln in LINES if ln.startswith(("machdr-sim margins", "machdr-sim frf",
-                                                     "machdr-sim circle", "machdr-cloud tune"))]
+                                                     "machdr-sim circle", "machdr-cloud tune"))
+            and ".mcap" not in ln]   # capture files are the user's (parsed above, not run)
 
 
 @pytest.mark.slow
