@@ -184,6 +184,10 @@ def tune(machine: MachineOpt = "mcu5x",
          simulate: Annotated[bool, typer.Option(
              help="Run every plane's circle test on the simulated machine too, before and after "
                   "(the machine file's plant with its friction).")] = True,
+         schedule: Annotated[Optional[bool], typer.Option(
+             "--schedule/--no-schedule",
+             help="Also schedule each linear axis's settings along its travel (axes with "
+                  "plant.k_at); default: the machine file's [tuning] schedule.")] = None,
          json_: JsonOpt = False) -> None:
     """Recommend synchronised gains for every axis (nothing is written to the machine).
 
@@ -199,7 +203,7 @@ def tune(machine: MachineOpt = "mcu5x",
     test = circle.CircleTest(circle_radius_mm * 1e-3, circle_feed_mm_min / 6e4)
     doc = engine.tune_machine(m, _load_models(models) if models else None, method.value,
                               verify=verify, circle_test=test,
-                              structure=structure.value).model_dump(mode="json")
+                              structure=structure.value, schedule=schedule).model_dump(mode="json")
     if simulate:
         for c in doc["circle"]:
             c["simulated"] = simulated_circle(m, c["plane"], doc["axes"], test)
@@ -228,6 +232,11 @@ def tune(machine: MachineOpt = "mcu5x",
                    f"{t0['circle_radial_um']:.1f} -> {t1['circle_radial_um']:.1f} um, following "
                    f"{t0['following_um']:.0f} -> {t1['following_um']:.0f} um, peak "
                    f"{t1['peak_db']:+.2f} dB")
+        for pt in a.get("schedule_points", []):
+            g = next(x["gains"] for x in a["schedule"]["points"] if x["position_mm"] == pt["position_mm"])
+            typer.echo(f"     scheduled at {pt['position_mm']:g} mm: Kpp {g['kpp']:.3f} Kvp "
+                       f"{g['kvp']:.3f} Kvi {g['kvi']:.2f}, BWpos {pt['bw_hz']:.2f} Hz (this point "
+                       f"alone {pt['best_bw_hz']:.2f} Hz, {pt['cases']} cases)")
         for i in a["infeasible"]:
             need = "" if i.get("needed") is None else f": needs {i['constraint']} = {i['needed']}"
             typer.echo(f"     ! infeasible {i['constraint']} (limit {i['limit']}){need} — {i['reason']}")

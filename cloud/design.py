@@ -11,10 +11,11 @@ from __future__ import annotations
 import datetime as dt
 import uuid
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, model_serializer
 
 from machdr.shared.axismodel import AxisModel
 from machdr.shared.gains import Gains
+from machdr.shared.schedule import GainSchedule
 from machdr.shared.recommendation import (AxisRecommendation, GroupBandwidth, Infeasible, Predicted,
                                           Recommendation)
 
@@ -51,6 +52,17 @@ class AxisDesign(_Result):
     methods: dict[str, MethodSummary] = {}
     verified: dict | None = None          # python-control's cross-check of the design
     cases: list[dict] = []                # the plants the design holds on besides the nominal
+    schedule: GainSchedule | None = None  # settings along the travel ([tuning] schedule)
+    schedule_points: list[dict] = []      # per point: best_bw_hz, bw_hz, worst, missed, cases
+
+    @model_serializer(mode="wrap")
+    def _without_schedule(self, handler):
+        """Unscheduled: the design keeps exactly its old shape (``tune --json``, the history)."""
+        out = handler(self)
+        if isinstance(out, dict) and self.schedule is None:
+            out.pop("schedule", None)
+            out.pop("schedule_points", None)
+        return out
 
 
 class GroupDesign(_Result):
@@ -78,7 +90,8 @@ class MachineDesign(_Result):
 def recommendation(design: MachineDesign, *, seq: int, reason: str) -> Recommendation:
     """The wire message for ``design`` (every axis it designed, with the model it used)."""
     axes = [AxisRecommendation(axis=a.axis, before=a.before, after=a.after, model=a.model,
-                               predicted=a.predicted, binding=a.binding, infeasible=a.infeasible)
+                               predicted=a.predicted, binding=a.binding, infeasible=a.infeasible,
+                               schedule=a.schedule)
             for a in design.axes]
     return Recommendation(rec_id=uuid.uuid4().hex, machine_id=design.machine, seq=seq,
                           created_utc=dt.datetime.now(dt.timezone.utc).isoformat(),

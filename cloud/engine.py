@@ -34,6 +34,7 @@ from . import identify as idf
 from .identification import Identification, Known
 from . import feedforward as ff
 from . import robust
+from . import scheduled
 from . import sweeps
 from . import tune
 from .design import AxisDesign, GroupDesign, MachineDesign, MethodSummary
@@ -180,7 +181,7 @@ def tune_machine(machine: Machine, models: "list[Identification] | None" = None,
                  method: str = "auto", verify: bool = True, circle: bool = True,
                  max_step_ratio: float | None = None,
                  circle_test: circ.CircleTest = circ.DEFAULT_TEST,
-                 structure: str = "held") -> MachineDesign:
+                 structure: str = "held", schedule: bool | None = None) -> MachineDesign:
     """The machine's design (``machdr-cloud tune --json``; docs/tuning.md). Each axis's tracking
     and, with ``circle``, every plane of two linear axes are predicted for ``circle_test``.
 
@@ -234,10 +235,31 @@ def tune_machine(machine: Machine, models: "list[Identification] | None" = None,
         jobs = [(a, plant[a], members[a], design, verify, circle_test, after[a], cases[a],
                  tune.Constraints.from_tuning(machine.tuning_for(a))) for a, design in designs.items()]
         axes.update(zip(sync.designs, _map(lambda x: _axis_design(*x), jobs)))
+        for a in sync.designs:
+            on = machine.tuning_for(a).schedule if schedule is None else schedule
+            if on and scheduled.schedulable(machine.axes[a]):
+                axes[a] = _with_schedule(machine, a, plant[a][0], members[a], axes[a], sync.bw_hz)
         groups.append(GroupDesign(axes=list(members), bw_hz=sync.bw_hz, limited_by=sync.limited_by))
     out = [axes[a] for a in machine.axes if a in axes]
     return MachineDesign(machine=machine.id, method=method, groups=groups, axes=out,
                          circle=circle_prediction(machine, out, circle_test) if circle else [])
+
+
+def _with_schedule(machine: Machine, name: str, am: AxisModel, cand: "tune.Candidate",
+                   design: AxisDesign, bw_hz: float) -> AxisDesign:
+    """``design`` with the axis's settings scheduled along its travel at the group's bandwidth;
+    a point that misses a limit on its worst case is reported infeasible (schedule)."""
+    t = machine.tuning_for(name)
+    sched, pts = scheduled.design(machine.axes[name], cand.drive, cand.box,
+                                  tune.Constraints.from_tuning(t), design.after, bw_hz,
+                                  am.stderr if t.robust_sigma else None,
+                                  t.robust_sigma or robust.SIGMA, run=_map)
+    miss = [Infeasible(constraint=n, limit=getattr(tune.Constraints.from_tuning(t), n),
+                       relaxed_by=round(v, 4), reason=f"schedule: the point at {p.position_mm:g} mm "
+                       f"misses it on the worst of its {p.cases} cases by {v:.3g}")
+            for p in pts for n, v in p.missed.items()]
+    return design.model_copy(update={"schedule": sched, "schedule_points": [p.as_dict() for p in pts],
+                                     "infeasible": design.infeasible + miss})
 
 
 def _metrics(d: Drive, g: Gains) -> dict:

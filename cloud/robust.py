@@ -13,6 +13,7 @@ from machdr.shared import margins
 from machdr.shared.gains import Gains
 from machdr.shared.machine import Axis
 from machdr.shared.model import Drive
+from machdr.shared.schedule import drive_at
 
 SIGMA = 2.0              # the identified parameters' box: ±2σ
 PERTURBED = ("jm", "bm", "mt", "ct", "k")
@@ -49,14 +50,35 @@ def cases(axis: Axis, nominal: Drive, stderr: dict | None = None, sigma: float =
         if p.k_at and axis.travel_mm:
             lo, hi = axis.travel_mm
             xs = [lo, 0.5 * (lo + hi), hi]
-        loads = [0.0] if not p.mt_payload_kg else sorted(set(p.mt_payload_kg))
         for x in xs:
-            for m in loads:
+            for m in _payloads(axis):
                 if x in (None, 0.5 * sum(axis.travel_mm or (0, 0))) and m == 0.0:
                     continue                                         # that is the nominal
-                k = float(nominal.k) * (p.k_at_m(x * 1e-3) / p.k if x is not None else 1.0)
-                out.append(Case(_label(x, m), nominal.replace(k=k, mt=float(nominal.mt) + m),
+                out.append(Case(_label(x, m), drive_at(nominal, axis, None if x is None else x * 1e-3, m),
                                 position_mm=x, payload_kg=m))
+    return out + perturbed(nominal, stderr, sigma)
+
+
+def cases_at(axis: Axis, nominal: Drive, position_mm: float, stderr: dict | None = None,
+             sigma: float = SIGMA) -> list[Case]:
+    """The cases of one support point of a schedule: the plant at ``position_mm`` (the nominal
+    model carried there, :func:`machdr.shared.schedule.drive_at`), each end of the payload
+    range there, and each identified parameter at ±σ about it."""
+    d = drive_at(nominal, axis, position_mm * 1e-3)
+    out = [Case(_label(position_mm, 0.0), d, position_mm=position_mm)]
+    out += [Case(_label(position_mm, m), drive_at(d, axis, None, m), position_mm=position_mm,
+                 payload_kg=m) for m in _payloads(axis) if m]
+    return out + perturbed(d, stderr, sigma, f"x {position_mm:g} mm, ")
+
+
+def _payloads(axis: Axis) -> list[float]:
+    p = axis.plant
+    return [0.0] if not p.mt_payload_kg else sorted(set(p.mt_payload_kg))
+
+
+def perturbed(nominal: Drive, stderr: dict | None, sigma: float, prefix: str = "") -> list[Case]:
+    """Each identified parameter at ±σ·its standard error, one at a time about ``nominal``."""
+    out = []
     for name in PERTURBED:
         s = (stderr or {}).get(name)
         v = getattr(nominal, name, None)
@@ -65,7 +87,7 @@ def cases(axis: Axis, nominal: Drive, stderr: dict | None = None, sigma: float =
         for sign in (1, -1):
             val = float(v) + sign * sigma * float(s)
             if val > 0 or (name in ("bm", "ct") and val >= 0):
-                out.append(Case(f"{name}{'+' if sign > 0 else '-'}{sigma:g}σ",
+                out.append(Case(f"{prefix}{name}{'+' if sign > 0 else '-'}{sigma:g}σ",
                                 nominal.replace(**{name: val}), perturbed=f"{name}{sign * sigma:+g}σ"))
     return out
 

@@ -15,6 +15,7 @@ from pydantic import Field, model_validator
 
 from .errors import ConfigError
 from .gains import MAX_FILTERS, Gains
+from .schedule import GainSchedule
 from .tomlconfig import Strict, loads, read_text, validate
 
 AXIS_NAMES = ("X", "Y", "Z", "U", "V", "W", "A", "B", "C")
@@ -108,6 +109,8 @@ class Tuning(Strict):
     gain_range: tuple[Pos, Pos] = Field((0.2, 5.0), description="default bounds, x current gain")
     robust_sigma: float = Field(0.0, ge=0, le=5, description="also hold every limit with each "
                                 "identified parameter at +-this many standard errors (0: off)")
+    schedule: bool = Field(False, description="also design settings scheduled along the travel "
+                           "of each linear axis with plant.k_at (docs/tuning.md)")
 
 
 class Realism(Strict):
@@ -139,6 +142,9 @@ class Axis(Strict):
     max_following_error_deg: Pos | None = None
     plant: Plant
     gains: Gains
+    schedule: GainSchedule | None = Field(
+        None, description="settings at support points along the travel ([[axes.X.schedule]]: "
+        "position_mm and gains), linear between them; the control runs them instead of gains")
     bounds: GainBounds = GainBounds()
     tuning: Tuning | None = None
     realism: Realism = Realism()
@@ -167,6 +173,10 @@ class Axis(Strict):
             if abs(mid - self.plant.k) > 1e-3 * self.plant.k:
                 raise ValueError(f"plant.k ({self.plant.k:.6g} N/m) must be k_at at mid-travel "
                                  f"({mid:.6g} N/m): k stays the mid-travel value")
+        if self.schedule is not None:
+            why = self.schedule.travel_reasons(self)
+            if why:
+                raise ValueError(why[0])
         return self
 
     def at(self, position_m: float | None = None, payload_kg: float = 0.0) -> "Axis":

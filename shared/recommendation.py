@@ -8,9 +8,10 @@ from __future__ import annotations
 
 from typing import ClassVar, Literal
 
-from pydantic import Field
+from pydantic import Field, model_serializer
 
 from .gains import Gains
+from .schedule import GainSchedule
 from .messages import Ident, Message
 from .axismodel import AxisModel
 
@@ -86,6 +87,17 @@ class AxisRecommendation(Message):
     predicted: Predicted
     binding: list[str] = []
     infeasible: list[Infeasible] = []
+    schedule: GainSchedule | None = Field(
+        None, description="settings at support points along the travel, run instead of after "
+        "where the control supports it (docs/tuning.md, Scheduled settings); absent: after alone")
+
+    @model_serializer(mode="wrap")
+    def _without_schedule(self, handler):
+        """No schedule: the message keeps exactly its old shape and bytes."""
+        out = handler(self)
+        if isinstance(out, dict) and self.schedule is None:
+            out.pop("schedule", None)
+        return out
 
 
 class GroupBandwidth(Message):

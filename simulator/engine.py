@@ -18,6 +18,7 @@ from numba import njit
 
 from machdr.shared.gains import MAX_FILTERS, Gains
 from machdr.shared.machine import Axis
+from machdr.shared.schedule import GainSchedule   # _loop reads its table() in INTERPOLATED's order
 
 VELOCITY, POSITION = 0, 1          # modes: speed command (position loop open) / position reference
 MODES = {"velocity": VELOCITY, "position": POSITION}
@@ -290,7 +291,7 @@ def feedforward(gains: Gains, ts_s: float) -> np.ndarray:
 
 def run(plant: DiscretePlant, s: Sensors, gains: Gains, lim: DriveLimits, state: State, mode: str,
         command: np.ndarray, rng: np.random.Generator | None = None,
-        lookahead: float | None = None) -> Block:
+        lookahead: float | None = None, schedule: GainSchedule | None = None) -> Block:
     """Run ``command`` sample by sample from ``state`` (updated in place).
 
     Parameters
@@ -301,6 +302,9 @@ def run(plant: DiscretePlant, s: Sensors, gains: Gains, lim: DriveLimits, state:
     rng : noise source; None gives noise-free measurements.
     lookahead : the position reference of the sample after this block (the feedforward's
         central differences need it; None: the reference stops at the block's last value).
+    schedule : settings along the travel: every sample the gains and feedforward gains are
+        interpolated at the measured position (the filters and ff_time_s are ``gains``', which
+        must be the schedule's common ones); None: ``gains`` everywhere.
 
     Returns
     -------
@@ -312,7 +316,8 @@ def run(plant: DiscretePlant, s: Sensors, gains: Gains, lim: DriveLimits, state:
     out = np.zeros((4, n))
     nz = noise(rng, s, n)
     grid, phis, gas, gbs, gfs = stacked(plant)
-    n_done, status = _loop(grid, phis, gas, gbs, gfs,
+    sx, stab = schedule.table() if schedule is not None else (np.zeros(0), np.zeros((0, 7)))
+    n_done, status = _loop(grid, phis, gas, gbs, gfs, sx, stab,
                            state.z, state.ubuf, state.ctrl, state.filt, state.ff,
                            biquads(gains, plant.ts_s), feedforward(gains, plant.ts_s),
                            MODES[mode], cmd, float(cmd[-1] if lookahead is None or n == 0
@@ -345,7 +350,7 @@ def _pi(e, integ, kvp, kvi, ts, i_lim, i_ff):
 
 
 @njit(cache=True)
-def _loop(grid, phis, gas, gbs, gfs, z, ubuf, ctrl, filt, ffs, bq, ffp, mode, cmd, look, nz, out, ts, r, ipos,
+def _loop(grid, phis, gas, gbs, gfs, sx, stab, z, ubuf, ctrl, filt, ffs, bq, ffp, mode, cmd, look, nz, out, ts, r, ipos,
           ifric, kpp, kvp, kvi, q_pos, q_speed, fc, v_eps, i_lim, fe_lim, lo, hi):  # pragma: no cover
     nstate = z.size
     nbuf = ubuf.size
@@ -354,7 +359,16 @@ def _loop(grid, phis, gas, gbs, gfs, z, ubuf, ctrl, filt, ffs, bq, ffp, mode, cm
     phi, ga, gb, gf = phis[0].copy(), gas[0].copy(), gbs[0].copy(), gfs[0].copy()
     dx = (grid[npts - 1] - grid[0]) / (npts - 1) if npts > 1 else 1.0
     nfilt = bq.shape[0]
+    nsch = sx.size
+    if nsch > 0:      # scheduled: the gains and feedforward gains are looked up every sample
+        ffp = ffp.copy()
+        for j in range(4):
+            ffp[j] = stab[0, 3 + j]
     has_ff = ffp[0] != 0.0 or ffp[1] != 0.0 or ffp[2] != 0.0 or ffp[3] != 0.0
+    for j in range(nsch):
+        for c in range(3, 7):
+            if stab[j, c] != 0.0:
+                has_ff = True
     if mode != 1:
         ffs[0] = 0.0      # the feedforward starts afresh at the next position-mode run
     for k in range(cmd.size):
@@ -362,6 +376,19 @@ def _loop(grid, phis, gas, gbs, gfs, z, ubuf, ctrl, filt, ffs, bq, ffp, mode, cm
         pos_m = _quant(z[ipos] + nz[0, k], q_pos)
         speed_m = _quant(z[1] + nz[1, k], q_speed)
         cur_m = z[nstate - 1] + nz[2, k]
+        if nsch > 0:   # linear between the support points around the measured position
+            j0, wt = 0, 0.0
+            if pos_m >= sx[nsch - 1]:
+                j0, wt = nsch - 2, 1.0
+            elif pos_m > sx[0]:
+                while pos_m >= sx[j0 + 1]:
+                    j0 += 1
+                wt = (pos_m - sx[j0]) / (sx[j0 + 1] - sx[j0])
+            kpp = (1.0 - wt) * stab[j0, 0] + wt * stab[j0 + 1, 0]
+            kvp = (1.0 - wt) * stab[j0, 1] + wt * stab[j0 + 1, 1]
+            kvi = (1.0 - wt) * stab[j0, 2] + wt * stab[j0 + 1, 2]
+            for c in range(4):
+                ffp[c] = (1.0 - wt) * stab[j0, 3 + c] + wt * stab[j0 + 1, 3 + c]
         i_ff = 0.0
         if mode == 1:
             ref = cmd[k]

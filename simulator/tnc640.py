@@ -12,11 +12,12 @@ from pathlib import Path
 import numpy as np
 
 from machdr.shared.driver import AxisState, BlockCheck, Loop, Recording
-from machdr.shared.errors import ConfigError, DriverError, SafetyAbort
+from machdr.shared.errors import ConfigError, DriverError, GainError, SafetyAbort
 from machdr.shared.files import write_atomic
 from machdr.shared import gains as gainset
 from machdr.shared.gains import Gains
 from machdr.shared.machine import Axis, Machine
+from machdr.shared.schedule import GainSchedule
 
 from . import engine
 
@@ -40,6 +41,7 @@ class _AxisSim:
     hold: float                         # position the axis holds when idle, m or rad
     last: dict = field(default_factory=dict)
     status: str = "idle"
+    schedule: GainSchedule | None = None   # run instead of gains: looked up every control step
     stop_requested: bool = False
 
 
@@ -104,8 +106,12 @@ class SimulatedTNC640:
         self._closed = False
         self._axes = {n: self._make_axis(i, n, a.at(payload_kg=loads.get(n, 0.0)), realism, seed)
                       for i, (n, a) in enumerate(machine.axes.items())}
-        for name, g in self._load_memory().items():
+        gains, schedules = self._load_memory()
+        for name, g in gains.items():
             self._axes[name].gains = check_gains(self._axes[name].axis, g, self.sample_rate_hz)
+            self._axes[name].schedule = None
+        for name, sc in schedules.items():
+            self._axes[name].schedule = self._checked_schedule(self._axes[name], sc)
         self._warm()
 
     def _warm(self) -> None:
@@ -114,27 +120,34 @@ class SimulatedTNC640:
         ax = next(iter(self._axes.values()))
         scratch = copy.deepcopy(ax.state)   # the axis's own state and noise stream stay untouched
         engine.run(ax.plant, ax.sensors, ax.gains, ax.limits, scratch, "position",
-                   np.full(2, ax.hold), None)
+                   np.full(2, ax.hold), None, schedule=ax.schedule)
 
-    def _load_memory(self) -> dict[str, Gains]:
+    def _load_memory(self) -> tuple[dict[str, Gains], dict[str, GainSchedule]]:
         if not self.memory_file or not self.memory_file.exists():
-            return {}
+            return {}, {}
         try:
             doc = json.loads(self.memory_file.read_text())
-            return {a: Gains(**g) for a, g in doc["gains"].items() if a in self._axes}
+            return ({a: Gains(**g) for a, g in doc["gains"].items() if a in self._axes},
+                    {a: GainSchedule(**s) for a, s in doc.get("schedules", {}).items()
+                     if a in self._axes})
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise DriverError(f"parameter memory {self.memory_file} is unreadable: {exc}",
                               hint="restore it from a backup or delete it to use the machine "
                               "file's gains") from None
 
-    def _save_memory(self, override: dict[str, Gains]) -> None:
+    def _save_memory(self, override: dict[str, Gains], schedules: dict | None = None) -> None:
+        """The parameters after a write: ``override`` gains (schedule off) or ``schedules``."""
         if not self.memory_file:
             return
         gains = {n: a.gains.model_dump() for n, a in self._axes.items()}
         gains.update({n: g.model_dump() for n, g in override.items()})
+        sched = {n: a.schedule for n, a in self._axes.items() if a.schedule is not None}
+        sched = {n: s for n, s in {**sched, **(schedules or {})}.items() if n not in override}
+        doc = {"machine": self.machine.id, "gains": gains}
+        if sched:   # without one the memory keeps its old shape
+            doc["schedules"] = {n: s.model_dump() for n, s in sched.items()}
         self.memory_file.parent.mkdir(parents=True, exist_ok=True)
-        write_atomic(self.memory_file,
-                     json.dumps({"machine": self.machine.id, "gains": gains}).encode())
+        write_atomic(self.memory_file, json.dumps(doc).encode())
 
     def _make_axis(self, index: int, name: str, axis: Axis, realism: bool,
                    seed: int | None) -> _AxisSim:
@@ -143,7 +156,7 @@ class SimulatedTNC640:
         rng = np.random.default_rng([axis.realism.seed if seed is None else seed, index])
         start = _start_position(axis)
         return _AxisSim(name=name, axis=axis, plant=plant, sensors=sens,
-                        limits=engine.limits(axis), gains=axis.gains,
+                        limits=engine.limits(axis), gains=axis.gains, schedule=axis.schedule,
                         state=engine.initial_state(plant, start), rng=rng if sens.noisy else None,
                         hold=start, last=dict(position=start, following_error=0.0,
                                               speed_rad_s=0.0, current_a=0.0))
@@ -160,27 +173,64 @@ class SimulatedTNC640:
         return self._axes[key]
 
     def read_gains(self, axis: str) -> Gains:
-        """The settings (gains, feedforward, filters) the axis runs with now."""
-        return self._ax(axis).gains
+        """The settings (gains, feedforward, filters) the axis runs with now: with a schedule,
+        those at the position it holds."""
+        return self._running(self._ax(axis))
+
+    @staticmethod
+    def _running(ax: _AxisSim) -> Gains:
+        return ax.gains if ax.schedule is None else ax.schedule.at(ax.hold)
+
+    def read_schedule(self, axis: str) -> GainSchedule | None:
+        """The settings scheduled along the travel, None where the axis runs one set."""
+        return self._ax(axis).schedule
 
     def write_gains(self, axis: str, gains: Gains) -> None:
-        """Validate (see :func:`check_gains`) and write; on GainError nothing is changed."""
-        ax = self._ax(axis)
-        if ax.status == "exciting":
-            raise DriverError(f"axis {ax.name} is exciting; gains cannot change now",
-                              hint="wait for the excitation to end or stop the axis")
+        """Validate (see :func:`check_gains`) and write; on GainError nothing is changed. One
+        set of settings: a schedule the axis ran is switched off."""
+        ax = self._idle(axis)
         checked = check_gains(ax.axis, gains, self.sample_rate_hz)
         if self.write_delay_s:
             time.sleep(self.write_delay_s)
         self._save_memory({ax.name: checked})
-        if checked.filters != ax.gains.filters:
+        if checked.filters != self._running(ax).filters:
             ax.state.filt[:] = 0.0      # new filters start from rest
-        ax.gains = checked
+        ax.gains, ax.schedule = checked, None
+
+    def write_schedule(self, axis: str, schedule: GainSchedule) -> None:
+        """Validate every point like one set of gains (:func:`check_gains`) and the points
+        against the travel, then run ``schedule``: each control step the settings at the
+        measured position. On GainError nothing is changed."""
+        ax = self._idle(axis)
+        checked = self._checked_schedule(ax, schedule)
+        if self.write_delay_s:
+            time.sleep(self.write_delay_s * len(checked.points))
+        self._save_memory({}, {ax.name: checked})
+        if checked.points[0].gains.filters != self._running(ax).filters:
+            ax.state.filt[:] = 0.0
+        ax.schedule = checked
+
+    def _checked_schedule(self, ax: _AxisSim, schedule) -> GainSchedule:
+        if not isinstance(schedule, GainSchedule):
+            raise GainError(f"axis {ax.name}: a schedule must be a GainSchedule")
+        why = schedule.travel_reasons(ax.axis, ax.name)
+        if why:
+            raise GainError(why[0], hint="schedule points lie inside the machine file's travel_mm")
+        pts = [p.model_copy(update={"gains": check_gains(ax.axis, p.gains, self.sample_rate_hz)})
+               for p in schedule.points]
+        return GainSchedule(points=pts)
+
+    def _idle(self, axis: str) -> _AxisSim:
+        ax = self._ax(axis)
+        if ax.status == "exciting":
+            raise DriverError(f"axis {ax.name} is exciting; gains cannot change now",
+                              hint="wait for the excitation to end or stop the axis")
+        return ax
 
     def read_state(self, axis: str) -> AxisState:
         """Last measured position, following error, speed and current of the axis."""
         ax = self._ax(axis)
-        return AxisState(axis=ax.name, gains=ax.gains, state=ax.status,
+        return AxisState(axis=ax.name, gains=self._running(ax), state=ax.status,
                          **{k: float(v) for k, v in ax.last.items()})
 
     # --- motion ------------------------------------------------------------------------------
@@ -257,8 +307,9 @@ class SimulatedTNC640:
         try:
             while done < series.size and not reason:
                 nxt = float(series[done + block]) if done + block < series.size else None
-                b = engine.run(ax.plant, ax.sensors, ax.gains, ax.limits, ax.state, loop,
-                               series[done:done + block], ax.rng, lookahead=nxt)
+                b = engine.run(ax.plant, ax.sensors, self._running(ax), ax.limits, ax.state, loop,
+                               series[done:done + block], ax.rng, lookahead=nxt,
+                               schedule=ax.schedule)
                 parts.append(b)
                 self._remember(ax, b)
                 tripped = b.status != engine.OK
@@ -294,12 +345,12 @@ class SimulatedTNC640:
         lim = engine.DriveLimits(current_a=ax.limits.current_a)
         if ramp_from:
             ramp = ramp_from * np.linspace(1.0, 0.0, int(REST_RAMP_S * self.sample_rate_hz) + 1)
-            self._remember(ax, engine.run(ax.plant, ax.sensors, ax.gains, lim, ax.state,
-                                          "velocity", ramp, ax.rng))
+            self._remember(ax, engine.run(ax.plant, ax.sensors, self._running(ax), lim, ax.state,
+                                          "velocity", ramp, ax.rng, schedule=ax.schedule))
         ax.hold = float(ax.last["position"]) if hold is None else hold
         steady = np.full(int(REST_HOLD_S * self.sample_rate_hz), ax.hold)
-        self._remember(ax, engine.run(ax.plant, ax.sensors, ax.gains, lim, ax.state,
-                                      "position", steady, ax.rng))
+        self._remember(ax, engine.run(ax.plant, ax.sensors, self._running(ax), lim, ax.state,
+                                      "position", steady, ax.rng, schedule=ax.schedule))
 
     @staticmethod
     def _remember(ax: _AxisSim, b: engine.Block) -> None:

@@ -1,0 +1,139 @@
+"""Settings scheduled along a linear axis's travel: support points (position, settings), linear
+in between (docs/tuning.md, "Scheduled settings"; docs/model.md).
+
+    GainSchedule(points=[SchedulePoint(position_mm=-300, gains=Gains(...)), ...])
+    schedule.at(position_m)            # the settings the control runs with the table there
+
+Between two points every scalar setting (Kpp, Kvp, Kvi and the feedforward gains) is
+interpolated linearly in the table position, constant beyond the end points; the filters and the
+feedforward's smoothing time are one set for all points (a validation error otherwise). So the
+settings are a continuous function of a continuous position, and the controller output has no
+step when the table crosses a point (the PI integrator holds integrated current, kept as it is).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from .gains import SAME_REL, Gains, text
+
+MAX_POINTS = 16
+# interpolated per point; ff_time_s and the filters are common to every point
+INTERPOLATED = ("kpp", "kvp", "kvi", "vel_ff", "acc_ff", "vis_ff", "coulomb_ff")
+_FROZEN = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class SchedulePoint(BaseModel):
+    """One support point: the settings the axis runs with its table at ``position_mm``."""
+
+    model_config = _FROZEN
+    position_mm: float = Field(allow_inf_nan=False, description="table position, mm")
+    gains: Gains
+
+
+class GainSchedule(BaseModel):
+    """Settings at support points along the travel (sorted, at least two, one filter set)."""
+
+    model_config = _FROZEN
+    points: tuple[SchedulePoint, ...] = Field(min_length=2, max_length=MAX_POINTS)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _from_list(cls, data):
+        """``[[axes.X.schedule]]`` in a machine file is a list of points."""
+        return {"points": data} if isinstance(data, (list, tuple)) else data
+
+    @model_validator(mode="after")
+    def _ordered(self) -> "GainSchedule":
+        xs = [p.position_mm for p in self.points]
+        if any(b <= a for a, b in zip(xs, xs[1:])):
+            raise ValueError(f"schedule positions must increase: got {xs} mm (sort the points)")
+        first = self.points[0].gains
+        for p in self.points[1:]:
+            if tuple(p.gains.filters) != tuple(first.filters):
+                raise ValueError(f"schedule point at {p.position_mm:g} mm has other filters than "
+                                 "the first: one filter set serves every point")
+            if p.gains.ff_time_s != first.ff_time_s:
+                raise ValueError(f"schedule point at {p.position_mm:g} mm has another ff_time_s: "
+                                 "one smoothing time serves every point")
+        return self
+
+    @property
+    def positions_mm(self) -> list[float]:
+        return [p.position_mm for p in self.points]
+
+    def table(self) -> tuple[np.ndarray, np.ndarray]:
+        """(positions m (n,), settings (n, len(INTERPOLATED))) for a control's lookup."""
+        x = np.array([p.position_mm * 1e-3 for p in self.points])
+        return x, np.array([[float(getattr(p.gains, n)) for n in INTERPOLATED] for p in self.points])
+
+    def at(self, position_m: float) -> Gains:
+        """The settings with the table at ``position_m``: linear between the two points around
+        it, the end point's beyond the ends."""
+        x, tab = self.table()
+        vals = {n: float(np.interp(position_m, x, tab[:, i])) for i, n in enumerate(INTERPOLATED)}
+        first = self.points[0].gains
+        return Gains(**vals, ff_time_s=first.ff_time_s, filters=first.filters)
+
+    def travel_reasons(self, axis, name: str = "") -> list[str]:
+        """Why this schedule may not run on ``axis`` (a machine-file Axis): only a linear axis
+        with a travel, every point inside it."""
+        tag = f"{name}: " if name else ""
+        if axis.kind != "linear" or not axis.travel_mm:
+            return [f"{tag}a schedule needs a linear axis with travel_mm"]
+        lo, hi = axis.travel_mm
+        return [f"{tag}schedule point {x:g} mm is outside the travel [{lo:g}, {hi:g}] mm"
+                for x in self.positions_mm if not lo - 1e-9 <= x <= hi + 1e-9]
+
+    def same(self, other: "GainSchedule | None", rel: float = SAME_REL) -> bool:
+        """Same positions and, point by point, the same settings (see :data:`SAME_REL`)."""
+        if other is None or len(other.points) != len(self.points):
+            return False
+        return all(math.isclose(a.position_mm, b.position_mm, rel_tol=rel, abs_tol=1e-9)
+                   and a.gains.same(b.gains, rel) for a, b in zip(self.points, other.points))
+
+    def as_dict(self) -> dict:
+        """{"schedule": [{"position_mm", settings...}, ...]}: the audit log's form."""
+        return {"schedule": [{"position_mm": p.position_mm, **p.gains.as_dict()} for p in self.points]}
+
+    def text(self) -> str:
+        return "; ".join(f"{p.position_mm:g} mm {text(p.gains)}" for p in self.points)
+
+
+def settings_of(d: dict) -> "Gains | GainSchedule":
+    """An audit entry's settings dict back as what was written: a schedule or one set."""
+    if "schedule" in d:
+        return GainSchedule(points=[SchedulePoint(position_mm=p["position_mm"],
+                                                  gains=Gains(**{k: v for k, v in p.items()
+                                                                 if k != "position_mm"}))
+                                    for p in d["schedule"]])
+    return Gains(**d)
+
+
+def k_scale(axis, position_m: float | None) -> float:
+    """K at ``position_m`` over the model's K (1 without ``plant.k_at``): the rule by which a
+    model identified at mid-travel is carried to another table position (docs/model.md)."""
+    p = axis.plant
+    if position_m is None or axis.kind != "linear" or not p.k_at:
+        return 1.0
+    return p.k_at_m(position_m) / p.k
+
+
+def drive_at(d, axis, position_m: float | None, payload_kg: float = 0.0):
+    """The model ``d`` (a mid-travel Drive) with the table at ``position_m`` carrying
+    ``payload_kg``: K scaled by :func:`k_scale`, the payload added to Mt."""
+    if not d.linear or (k_scale(axis, position_m) == 1.0 and not payload_kg):
+        return d
+    return d.replace(k=float(d.k) * k_scale(axis, position_m), mt=float(d.mt) + payload_kg)
+
+
+def support_points_mm(axis) -> list[float]:
+    """Where a schedule for ``axis`` puts its points: the travel's ends and middle, and every
+    ``plant.k_at`` point inside the travel."""
+    lo, hi = axis.travel_mm
+    xs = {lo, 0.5 * (lo + hi), hi} | {float(x) for x, _ in (axis.plant.k_at or []) if lo < x < hi}
+    return sorted(xs)
+
