@@ -12,12 +12,22 @@ from dataclasses import dataclass, field
 from machdr.shared.driver import Driver
 from machdr.shared.errors import DriverError
 from machdr.shared.gains import Gains
+from machdr.shared.schedule import GainSchedule
 
 from .audit import AuditLog
 
+Settings = Gains | GainSchedule    # what one axis runs: one set, or settings along its travel
 
-def as_dict(g: Gains | None) -> dict | None:
+
+def as_dict(g: Settings | None) -> dict | None:
     return None if g is None else g.as_dict()
+
+
+def read_settings(driver: Driver, axis: str) -> Settings:
+    """The axis's schedule where it runs one (a control with ``read_schedule``), else its gains."""
+    fn = getattr(driver, "read_schedule", None)
+    sched = fn(axis) if fn is not None else None
+    return sched if sched is not None else driver.read_gains(axis)
 
 
 @dataclass
@@ -26,22 +36,27 @@ class ApplyResult:
 
     applied: bool
     reason: str = ""
-    before: dict[str, Gains] = field(default_factory=dict)
-    after: dict[str, Gains] = field(default_factory=dict)
+    before: dict[str, Settings] = field(default_factory=dict)
+    after: dict[str, Settings] = field(default_factory=dict)
     change_ids: list[str] = field(default_factory=list)
 
 
-def _write_checked(driver: Driver, axis: str, gains: Gains) -> None:
-    driver.write_gains(axis, gains)
-    back = driver.read_gains(axis)
-    if not back.same(gains):
+def _write_checked(driver: Driver, axis: str, gains: Settings) -> None:
+    """Write one set or a schedule (every point), and read it back."""
+    if isinstance(gains, GainSchedule):
+        driver.write_schedule(axis, gains)
+    else:
+        driver.write_gains(axis, gains)
+    back = read_settings(driver, axis)
+    if type(back) is not type(gains) or not back.same(gains):
         raise DriverError(f"{axis}: read back {as_dict(back)} after writing {as_dict(gains)}")
 
 
-def apply(driver: Driver, audit: AuditLog, targets: dict[str, Gains], *, rec_id: str | None,
+def apply(driver: Driver, audit: AuditLog, targets: dict[str, Settings], *, rec_id: str | None,
           reason: str, action: str = "applied") -> ApplyResult:
-    """Write ``targets`` (axis → gains) as one unit; restore everything on any failure."""
-    before = {a: driver.read_gains(a) for a in targets}
+    """Write ``targets`` (axis → gains or schedule) as one unit; restore everything (a schedule
+    the axis ran included) on any failure."""
+    before = {a: read_settings(driver, a) for a in targets}
     ids = [audit.append("applying", axis=a, rec_id=rec_id, before=as_dict(before[a]),
                         after=as_dict(g), reason=reason).change_id for a, g in targets.items()]
     touched: list[str] = []
@@ -60,13 +75,13 @@ def apply(driver: Driver, audit: AuditLog, targets: dict[str, Gains], *, rec_id:
     return ApplyResult(True, reason, before, dict(targets), ids)
 
 
-def restore(driver: Driver, audit: AuditLog, gains: dict[str, Gains], *, rec_id: str | None,
+def restore(driver: Driver, audit: AuditLog, gains: dict[str, Settings], *, rec_id: str | None,
             reason: str) -> list[str]:
-    """Write back saved gains axis by axis (best effort on every axis), logging each outcome."""
+    """Write back saved settings axis by axis (best effort on every axis), logging each outcome."""
     ids = []
     for a, g in gains.items():
         try:
-            now = driver.read_gains(a)
+            now = read_settings(driver, a)
             _write_checked(driver, a, g)
             ids.append(audit.append("rolled_back", axis=a, rec_id=rec_id, before=as_dict(now),
                                     after=as_dict(g), reason=reason).change_id)

@@ -12,7 +12,7 @@ import zenoh
 from machdr.shared import topics
 from machdr.shared.daemon import Daemon, undeclare
 from machdr.shared.errors import ConfigError, MachdrError, describe
-from machdr.shared.gains import Gains
+from machdr.shared.schedule import settings_of
 from machdr.shared.zconf import PayloadTooLarge, payload_bytes
 
 from . import apply as ap
@@ -117,13 +117,13 @@ class Control:
             if e is None or e.before is None:
                 raise ConfigError(f"change {to!r} is not a gain change in the audit log",
                                   hint="`machdr-agent log` lists change ids")
-            targets = {e.axis: Gains(**e.before)}
+            targets = {e.axis: settings_of(e.before)}
         else:   # undo the last recommendation applied: every axis it changed
             last = [e for e in applied if e.action == "applied"]
             if not last:
                 raise ConfigError("nothing to roll back: no applied recommendation")
             rid = last[-1].rec_id
-            targets = {e.axis: Gains(**e.before) for e in last if e.rec_id == rid}
+            targets = {e.axis: settings_of(e.before) for e in last if e.rec_id == rid}
         res = await a.drv.exclusive("rollback", list(targets), ap.apply, a.drv.driver, a.audit,
                                     targets, rec_id=None, action="rolled_back",
                                     reason=f"rollback requested by {req.get('who') or 'operator'}")

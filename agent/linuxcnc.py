@@ -411,11 +411,15 @@ class LinuxCNCDriver:
         return (c.drive_kvp if c.drive_kvp is not None else float(axis.gains.kvp),
                 c.drive_kvi if c.drive_kvi is not None else float(axis.gains.kvi))
 
-    def setting_reasons(self, axis: str, gains: Gains) -> list[str]:
+    def setting_reasons(self, axis: str, gains: Gains, schedule=None) -> list[str]:
         """Why this control cannot run ``gains`` on ``axis`` (empty: it can), without touching
         HAL: what the agent checks before it applies a recommendation. The machine file's
-        bounds should exclude these, so that the cloud never designs them (docs/linuxcnc.md)."""
+        bounds should exclude these, so that the cloud never designs them (docs/linuxcnc.md).
+        A ``schedule`` (settings along the travel) is refused: this driver writes one set."""
         key, ax, names = self._ax(axis)
+        if schedule is not None:
+            return [f"axis {key}: the LinuxCNC driver does not support position-scheduled settings "
+                    "(one set of pid/biquad parameters per axis); tune without --schedule"]
         out = []
         off = [n for n in FF_NAMES if n != "vel_ff" and getattr(gains, n) != 0]
         if off:

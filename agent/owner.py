@@ -19,6 +19,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Callable
 
+from machdr.shared.errors import DriverError
 from machdr.shared.driver import AxisState, Driver
 from machdr.shared.gains import Gains
 
@@ -69,11 +70,34 @@ class OwnedDriver:
         self._guard()
         return self._raw.read_gains(axis)
 
-    def setting_reasons(self, axis: str, gains: Gains) -> list[str]:
+    def setting_reasons(self, axis: str, gains: Gains, schedule=None) -> list[str]:
         """What the control cannot run (a driver's own rule, without touching the control:
-        any thread); none where the driver has no such rule."""
+        any thread); none where the driver has no such rule. A ``schedule`` (settings along the
+        travel) needs a driver with ``write_schedule``."""
         fn = getattr(self._raw, "setting_reasons", None)
-        return list(fn(axis, gains)) if fn is not None else []
+        out = [] if fn is None else list(fn(axis, gains) if schedule is None
+                                         else fn(axis, gains, schedule=schedule))
+        if schedule is not None and not out and not hasattr(self._raw, "write_schedule"):
+            out.append(f"axis {axis}: the {getattr(self._raw, 'name', 'driver')} driver does not "
+                       "support position-scheduled settings; tune without --schedule")
+        return out
+
+    def read_schedule(self, axis: str):
+        """The settings scheduled along the travel (None: one set, or no schedules here)."""
+        self._guard()
+        fn = getattr(self._raw, "read_schedule", None)
+        return fn(axis) if fn is not None else None
+
+    def write_schedule(self, axis: str, schedule) -> None:
+        self._guard()
+        fn = getattr(self._raw, "write_schedule", None)
+        if fn is None:
+            raise DriverError(f"axis {axis}: this control does not support position-scheduled settings",
+                              hint="tune without --schedule")
+        try:
+            fn(axis, schedule)
+        finally:
+            self._owner.tick(force=True)
 
     def read_state(self, axis: str) -> AxisState:
         self._guard()

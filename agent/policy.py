@@ -18,6 +18,7 @@ from machdr.shared.gains import SETTING_NAMES as SETTINGS
 from machdr.shared.gains import Gains
 from machdr.shared.machine import Machine
 from machdr.shared.recommendation import AxisRecommendation, Recommendation
+from machdr.shared.schedule import k_scale
 
 @dataclass(frozen=True)
 class Policy:
@@ -45,7 +46,27 @@ def check_axis(machine: Machine, rec: AxisRecommendation, current: Gains,
     reasons = _stale(rec, current) + _bounds(machine, rec) + _steps(machine, rec, current, policy)
     if rec.model.kind != machine.axes[rec.axis].kind:
         reasons.append(f"{rec.axis}: model kind {rec.model.kind} does not match the machine")
-    return reasons or _margins(machine, rec, policy)
+    reasons = reasons or _margins(machine, rec, policy)
+    return reasons or (_schedule(machine, rec, current, policy) if rec.schedule is not None else [])
+
+
+def _schedule(machine: Machine, rec: AxisRecommendation, current: Gains,
+              policy: Policy) -> list[str]:
+    """Each support point checked like one design: inside the travel, bounds, the step from the
+    settings the axis runs now, and its margins on the recommendation's model carried to the
+    point (K scaled by the machine file's k_at, as the cloud's design did)."""
+    ax = machine.axis(rec.axis)
+    out = rec.schedule.travel_reasons(ax, rec.axis)
+    if out:
+        return out
+    for p in rec.schedule.points:
+        model = rec.model
+        if model.kind == "linear":
+            model = model.model_copy(update={"k": float(model.k) * k_scale(ax, p.position_mm * 1e-3)})
+        at = rec.model_copy(update={"after": p.gains, "model": model, "schedule": None})
+        why = _bounds(machine, at) + _steps(machine, at, current, policy) or _margins(machine, at, policy)
+        out += [f"{w} (schedule point {p.position_mm:g} mm)" for w in why]
+    return out
 
 
 def _stale(rec: AxisRecommendation, current: Gains) -> list[str]:
@@ -120,7 +141,8 @@ def check(machine: Machine, rec: Recommendation, current: dict[str, Gains],
           policy: Policy, control=None) -> dict[str, list[str]]:
     """Refusal reasons per axis (only axes with reasons); empty dict: the whole set passes.
     ``control``: the driver, whose ``setting_reasons(axis, gains)`` (where it has one) says
-    what the control itself cannot run, so such a set is refused before anything is written."""
+    what the control itself cannot run, so such a set is refused before anything is written; a
+    schedule needs a control with ``write_schedule`` (``setting_reasons(..., schedule=)``)."""
     if rec.machine_id != machine.id:
         return {"*": [f"recommendation is for machine {rec.machine_id!r}, this is {machine.id!r}"]}
     out = {}
@@ -131,7 +153,12 @@ def check(machine: Machine, rec: Recommendation, current: dict[str, Gains],
         reasons = check_axis(machine, ax, current[ax.axis], policy)
         can = getattr(control, "setting_reasons", None)
         if not reasons and can is not None:
-            reasons = can(ax.axis, ax.after)
+            reasons = (can(ax.axis, ax.after) if ax.schedule is None
+                       else can(ax.axis, ax.after, schedule=ax.schedule))
+        if not reasons and ax.schedule is not None and control is not None \
+                and not hasattr(control, "write_schedule"):
+            reasons = [f"axis {ax.axis}: this control does not support position-scheduled settings; "
+                       "tune without --schedule"]
         if reasons:
             out[ax.axis] = reasons
     return out

@@ -172,7 +172,7 @@ class Recommendations:
 
     async def apply(self, rec: Recommendation, reason: str) -> dict:
         a = self.a
-        targets = {x.axis: x.after for x in rec.axes}
+        targets = {x.axis: x.schedule or x.after for x in rec.axes}
         res = await a.drv.exclusive("apply", list(targets), ap.apply, a.drv.driver, a.audit,
                                     targets, rec_id=rec.rec_id, reason=reason)
         a.announce(res.change_ids)

@@ -111,24 +111,30 @@ class Envelope:
 
 
 class GainGuard:
-    """Snapshot an axis's gains on entry; on exit make sure the control runs them again.
+    """Snapshot an axis's settings on entry; on exit make sure the control runs them again.
 
-    If the gains differ on exit (the capture, a driver or anything else changed them) the snapshot
+    If they differ on exit (the capture, a driver or anything else changed them) the snapshot
     is written back and read back; a failed restore raises DriverError (never silent). ``restored``
-    says whether a write was needed.
+    says whether a write was needed. An axis running a schedule (settings along its travel) gets
+    its schedule back: a capture writes one set for its position loop.
     """
 
     def __init__(self, driver: Driver, axis: str):
         self.driver, self.axis = driver, axis
         self.before: Gains | None = None
+        self.schedule = None
         self.after: Gains | None = None
         self.restored = False
 
     def __enter__(self) -> "GainGuard":
+        read = getattr(self.driver, "read_schedule", None)
+        self.schedule = read(self.axis) if read is not None else None
         self.before = self.driver.read_gains(self.axis)
         return self
 
     def restore(self) -> Gains:
+        if self.schedule is not None:
+            return self._restore_schedule()
         now = self.driver.read_gains(self.axis)
         if not now.same(self.before):
             log.warning("axis %s gains changed during the capture (%s); restoring %s",
@@ -141,6 +147,17 @@ class GainGuard:
             self.restored = True
         self.after = now
         return now
+
+    def _restore_schedule(self) -> Gains:
+        if not self.schedule.same(self.driver.read_schedule(self.axis)):
+            log.info("axis %s: its schedule back after the capture", self.axis)
+            self.driver.write_schedule(self.axis, self.schedule)
+            if not self.schedule.same(self.driver.read_schedule(self.axis)):
+                raise DriverError(f"axis {self.axis}: the schedule read back differs after "
+                                  "restoring it", hint="check the control's parameters by hand")
+            self.restored = True
+        self.after = self.driver.read_gains(self.axis)
+        return self.after
 
     def __exit__(self, *exc) -> None:
         self.restore()

@@ -18,6 +18,7 @@ from machdr.shared import circle as circ
 from machdr.shared import frf, model
 from machdr.shared.gains import Gains
 from machdr.shared.recommendation import Recommendation
+from machdr.shared.schedule import drive_at
 
 from .safety import Envelope
 
@@ -26,14 +27,15 @@ from .spool import Spool
 
 
 def compare(rec_axis, recording, start: float, tol_db: float, min_coherence: float = 0.9,
-            f0_hz: float = 1.0, f1_hz: float | None = None, gains: Gains | None = None) -> dict:
+            f0_hz: float = 1.0, f1_hz: float | None = None, gains: Gains | None = None,
+            drive=None) -> dict:
     """Max |measured − predicted| (dB) of x/x_ref over the trusted band of one axis.
 
     The band: the identification's fit band of the sweep (:func:`machdr.shared.frf.fit_band_hz`),
     up to 10× the predicted bandwidth — below it the closed loop is ~1 whatever the plant, above
     it the velocity loop and the table mode show, which is where a wrong model differs. The FRF is
     the unwindowed sweep estimate, as there. ``gains``: what the loop ran with (default the
-    recommended settings).
+    recommended settings); ``drive``: the plant it ran on (default the recommendation's model).
     """
     fs = recording.sample_rate_hz
     lo, top = frf.fit_band_hz(f0_hz, f1_hz, fs)
@@ -45,11 +47,19 @@ def compare(rec_axis, recording, start: float, tol_db: float, min_coherence: flo
         return {"axis": rec_axis.axis, "ok": False, "max_error_db": None,
                 "reason": f"only {int(ok.sum())} points with coherence >= {min_coherence}"}
     g = rec_axis.after if gains is None else gains
-    h = model.tracking(rec_axis.model.drive(), g, 2 * math.pi * est.freq_hz[ok])
+    h = model.tracking(rec_axis.model.drive() if drive is None else drive, g,
+                       2 * math.pi * est.freq_hz[ok])
     err = np.abs(20 * np.log10(np.abs(est.h[ok]) / np.abs(h)))
     worst = float(np.max(err))
     return {"axis": rec_axis.axis, "ok": worst <= tol_db, "max_error_db": worst,
             "points": int(ok.sum()), "band_hz": [float(est.freq_hz[ok][0]), float(est.freq_hz[ok][-1])]}
+
+
+def plant_at(machine, rec_axis, position: float):
+    """The recommendation's model with the table at ``position`` (m) where it carries a schedule
+    (K from the machine file's k_at, as the design), else the model as it is."""
+    d = rec_axis.model.drive()
+    return drive_at(d, machine.axis(rec_axis.axis), position) if rec_axis.schedule else d
 
 
 def model_bw(rec_axis) -> float:
@@ -78,7 +88,8 @@ def verify_applied(driver, machine, cfg, rec: Recommendation, out_dir, machine_i
         c = res.written.capture
         ex = c.meta.excitation["position"]
         r = compare(ra, c.recordings["position"], c.meta.start_position, d.verify_tolerance_db,
-                    f0_hz=ex.f0_hz, f1_hz=ex.f1_hz, gains=ex.gains or c.meta.gains)
+                    f0_hz=ex.f0_hz, f1_hz=ex.f1_hz, gains=ex.gains or c.meta.gains,
+                    drive=plant_at(machine, ra, c.meta.start_position))
         if d.verify_tracking:
             r["tracking"] = tracking_run(driver, machine, cfg, ra)
             r["ok"] = r["ok"] and r["tracking"]["ok"]
@@ -164,7 +175,7 @@ def tracking_run(driver, machine, cfg, rec_axis) -> dict:
     i0 = int(round(SETTLE_PERIODS * 2 * math.pi / w * fs))
     pos = np.asarray(rec.position, float)[i0:n] - start
     t_meas = frf.sine_ratio(cmd[i0:n], pos, w, fs)
-    t_pred = complex(model.tracking(rec_axis.model.drive(), gains, np.array([w]))[0])
+    t_pred = complex(model.tracking(plant_at(machine, rec_axis, start), gains, np.array([w]))[0])
     return {**base, **tracking_verdict(t_meas, t_pred, amp, d.verify_tracking_tolerance,
                                        d.verify_tracking_floor_um * 1e-6, scale)}
 

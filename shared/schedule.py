@@ -38,7 +38,7 @@ class GainSchedule(BaseModel):
     """Settings at support points along the travel (sorted, at least two, one filter set)."""
 
     model_config = _FROZEN
-    points: tuple[SchedulePoint, ...] = Field(min_length=2, max_length=MAX_POINTS)
+    points: list[SchedulePoint] = Field(min_length=2, max_length=MAX_POINTS)
 
     @model_validator(mode="before")
     @classmethod

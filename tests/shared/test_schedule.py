@@ -1,0 +1,61 @@
+"""The schedule of settings along the travel (shared/schedule.py): validation, interpolation, the
+machine file's [[axes.X.schedule]]."""
+
+from __future__ import annotations
+
+import pytest
+from pydantic import ValidationError
+
+from machdr.shared import machine
+from machdr.shared.errors import ConfigError
+from machdr.shared.gains import Gains, Notch
+from machdr.shared.schedule import GainSchedule, settings_of
+
+from tests.simulator.simhelp import MCU5X, with_axis
+
+G1, G2 = Gains(kpp=30.0, kvp=8.0, kvi=600.0), Gains(kpp=40.0, kvp=12.0, kvi=900.0, vel_ff=0.5)
+
+
+def sched(*pts):
+    return GainSchedule(points=[{"position_mm": x, "gains": g} for x, g in pts])
+
+
+def test_linear_between_points_constant_beyond():
+    s = sched((-100.0, G1), (100.0, G2))
+    mid = s.at(0.0)
+    assert (mid.kpp, mid.kvp, mid.kvi, mid.vel_ff) == pytest.approx((35.0, 10.0, 750.0, 0.25))
+    assert s.at(-0.5).same(G1) and s.at(0.5).same(G2) and s.at(0.1).same(G2)
+    assert settings_of(s.as_dict()).same(s) and settings_of(G1.as_dict()).same(G1)
+
+
+@pytest.mark.parametrize("pts,needle", [
+    (((100.0, G1), (-100.0, G2)), "positions must increase"),
+    (((0.0, G1),), "at least 2"),
+    (((0.0, G1), (0.0, G2)), "positions must increase"),
+    (((0.0, G1), (10.0, G2.update(filters=(Notch(freq_hz=60, bandwidth_hz=20, depth_db=-10),)))),
+     "one filter set"),
+])
+def test_invalid_schedules_are_refused(pts, needle):
+    with pytest.raises(ValidationError, match=needle):
+        sched(*pts)
+
+
+def test_machine_file_schedule_inside_the_travel_of_a_linear_axis():
+    lo, hi = MCU5X.axes["Y"].travel_mm
+    pts = [{"position_mm": lo, "gains": G1.as_dict()}, {"position_mm": hi, "gains": G2.as_dict()}]
+    m = with_axis(MCU5X, "Y", schedule=pts)
+    assert m.axes["Y"].schedule.at(0.0).kpp == pytest.approx(35.0)
+    with pytest.raises(ConfigError, match="outside the travel"):
+        with_axis(MCU5X, "Y", schedule=[pts[0], {**pts[1], "position_mm": hi + 1}])
+    with pytest.raises(ConfigError, match="needs a linear axis"):
+        with_axis(MCU5X, "A", schedule=[{"position_mm": 0, "gains": G1.as_dict()},
+                                        {"position_mm": 1, "gains": G1.as_dict()}])
+
+
+def test_toml_form():
+    text = machine._read("mcu5x")[0] + (
+        '\n[[axes.Y.schedule]]\nposition_mm = -300.0\ngains = { kpp = 30.0, kvp = 8.0, kvi = 600.0 }\n'
+        '\n[[axes.Y.schedule]]\nposition_mm = 300.0\ngains = { kpp = 40.0, kvp = 12.0, kvi = 900.0 }\n')
+    from machdr.shared.tomlconfig import loads
+    m = machine.parse(loads(text, "<t>"), "<t>")
+    assert m.axes["Y"].schedule.positions_mm == [-300.0, 300.0]
