@@ -4,7 +4,11 @@ axis is captured at mid-travel on the simulator and identified; the nominal desi
 machine without k_at and payload) and the robust one (with them, and robust_sigma = 2) are
 evaluated on the true plant at the travel's ends and middle, empty and loaded. Printed: the
 largest limit violation of each design (target robust <= 0.01 dB / 0.1 deg) and the price of
-robustness in group bandwidth (target >= 90 % of the nominal)."""
+robustness in group bandwidth (target >= 90 % of the nominal). Then the scheduled design (settings
+at the travel's ends and middle, each robust over the payload range there, at the group's common
+bandwidth): its largest miss on the true plant at the points and halfway between, its common
+bandwidth against the target "recovers at least half of the difference", and why: each point's
+best bandwidth alone, and the bound, the limiting axis designed on its worst plant alone."""
 
 from __future__ import annotations
 
@@ -96,6 +100,64 @@ def main() -> bool:
     share = rob.groups[0].bw_hz / nom.groups[0].bw_hz
     ok &= share >= BW_SHARE
     print(f"price of robustness: {100 * share:.1f} % of the nominal bandwidth (target >= "
-          f"{100 * BW_SHARE:g} %: {'met' if share >= BW_SHARE else 'MISSED'}); scheduled settings "
-          "along the travel, which would win part of it back, are not built")
+          f"{100 * BW_SHARE:g} %: {'met' if share >= BW_SHARE else 'MISSED'})")
+    sch = engine.tune_machine(truth, models, verify=False, circle=False, structure="full", schedule=True)
+    db = scheduled_violation(truth, sch)
+    met = db <= MAX_DB
+    ok &= met
+    print(f"scheduled: largest miss on the true plant (points, halfway between, payload ends and "
+          f"middle) {db:.3f} dB  target <= {MAX_DB} dB: {'met' if met else 'MISSED'}")
+    bn, br = nom.groups[0].bw_hz, rob.groups[0].bw_hz
+    common = min(min(p["best_bw_hz"] for p in a.schedule_points) if a.schedule else
+                 a.predicted["position"].bw_hz for a in sch.axes if a.axis in sch.groups[0].axes)
+    common = max(common, br)          # the unscheduled settings hold at every point at br
+    rec = (common - br) / (bn - br)
+    ok &= rec >= 0.5
+    print(f"scheduled common bandwidth {common:.3f} Hz: recovers {100 * rec:.0f} % of the "
+          f"{bn - br:.3f} Hz difference (target >= 50 %: {'met' if rec >= 0.5 else 'MISSED'})")
+    lim_ax = rob.groups[0].limited_by
+    a = next(x for x in sch.axes if x.axis == lim_ax)
+    for p in a.schedule_points:
+        print(f"  {lim_ax} point {p['position_mm']:+g} mm: best alone {p['best_bw_hz']:.3f} Hz "
+              f"({100 * (p['best_bw_hz'] - br) / (bn - br):+.0f} % of the difference), runs "
+              f"{p['bw_hz']:.3f} Hz")
+    worst_plant = worst_alone(truth, models, lim_ax)
+    print(f"  bound: {lim_ax} designed on its worst plant alone (soft end, full payload, no "
+          f"robustness) reaches {worst_plant:.3f} Hz = {100 * worst_plant / bn:.1f} % of the nominal; "
+          "a common bandwidth cannot exceed it, scheduled or not")
     return ok
+
+
+def scheduled_violation(true_m, design) -> float:
+    """The largest limit miss (dB or deg, whichever is larger in its unit's target ratio) of the
+    scheduled settings on the true plant at each point, halfway between, empty/half/full."""
+    worst = 0.0
+    for a in design.axes:
+        if a.schedule is None:
+            continue
+        ax = true_m.axes[a.axis]
+        lim = tune.Constraints.from_tuning(true_m.tuning_for(a.axis))
+        known = {i.constraint for i in a.infeasible}
+        xs = a.schedule.positions_mm
+        lo, hi = ax.plant.mt_payload_kg or (0.0, 0.0)
+        for x in xs + [0.5 * (u + v) for u, v in zip(xs, xs[1:])]:
+            cs = [robust.Case("t", Drive.from_axis(ax.at(x * 1e-3, m))) for m in (lo, 0.5 * (lo + hi), hi)]
+            miss = robust.deficits(robust.worst(cs, a.schedule.at(x * 1e-3)), lim)
+            for n, v in miss.items():
+                if n not in known:
+                    worst = max(worst, v if not n.endswith("pm_deg") else v * MAX_DB / MAX_DEG)
+    return worst
+
+
+def worst_alone(true_m, models, name: str) -> float:
+    """The axis's best bandwidth designed on its identified model carried to the soft end with
+    the full payload (one plant: no robustness asked)."""
+    from machdr.shared.schedule import drive_at
+    ax = true_m.axes[name]
+    am = next(m for m in models if m.axis == name)
+    from machdr.cloud.identification import Known
+    d = am.axis_model(Known.from_axis(ax)).drive()
+    soft = min(ax.travel_mm, key=lambda x: ax.plant.k_at_m(x * 1e-3))
+    dw = drive_at(d, ax, soft * 1e-3, max(ax.plant.mt_payload_kg or (0.0, 0.0)))
+    t = true_m.tuning_for(name)
+    return tune.tune_axis(dw, tune.Box.of(ax, t), tune.Constraints.from_tuning(t)).best().bw_hz

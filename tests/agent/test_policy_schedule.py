@@ -1,0 +1,73 @@
+"""A scheduled recommendation on the agent: each point checked like one design, written, read back,
+logged and rolled back as a whole through the driver's owner (as the daemon runs it); refused by
+a control without schedules (LinuxCNC)."""
+
+from __future__ import annotations
+
+import asyncio
+import datetime as dt
+
+from machdr.agent import apply as ap
+from machdr.agent.audit import AuditLog
+from machdr.agent.linuxcnc import LinuxCNCDriver
+from machdr.agent.owner import DriverOwner
+from machdr.agent.policy import Policy, check
+from machdr.cloud import design as cd
+from machdr.cloud import engine
+from machdr.shared.schedule import settings_of
+from machdr.simulator.tnc640 import SimulatedTNC640
+
+from tests.simulator.simhelp import MCU5X, with_axis
+
+Y = MCU5X.axes["Y"]
+LO, HI = Y.travel_mm
+VARIED = with_axis(MCU5X, "Y", plant={**Y.plant.model_dump(), "mt_payload_kg": (0.0, 250.0),
+                                       "k_at": [[LO, 0.7 * Y.plant.k], [0.0, Y.plant.k], [HI, 1.3 * Y.plant.k]]})
+ONLY_Y = VARIED.model_copy(update={"axes": {"Y": VARIED.axes["Y"]},
+                                   "machine": VARIED.machine.model_copy(update={"sync_groups": []})})
+
+
+def scheduled_rec():
+    d = engine.tune_machine(ONLY_Y, verify=False, circle=False, structure="p-pi", schedule=True)
+    rec = cd.recommendation(d, seq=1, reason="test")
+    return rec.model_copy(update={"machine_id": "mcu5x"})
+
+
+def test_check_apply_and_roll_back_a_schedule(tmp_path):
+    rec = scheduled_rec()
+    sched = rec.axes[0].schedule
+    assert sched is not None and sched.positions_mm == [LO, 0.0, HI]
+    owner = DriverOwner(VARIED.axes, lambda: SimulatedTNC640(VARIED, realism=False))
+    audit = AuditLog(tmp_path / "audit.jsonl", "mcu5x")
+
+    async def go():
+        await owner.start()
+        drv = owner.driver
+        current = await owner.call(owner.gains)
+        assert check(VARIED, rec, current, Policy(max_step_ratio=5.0), drv) == {}
+        # a point with too big a step is refused, and says which point
+        bad = sched.model_copy(update={"points": [sched.points[0], sched.points[1],
+                                                  sched.points[2].model_copy(update={"gains": sched.points[2].gains.update(kpp=9 * Y.gains.kpp)})]})
+        ax = rec.axes[0].model_copy(update={"schedule": bad})
+        out = check(VARIED, rec.model_copy(update={"axes": [ax]}), current, Policy(max_step_ratio=5.0), drv)
+        assert any(f"schedule point {HI:g} mm" in r for r in out["Y"]), out
+        res = await owner.call(ap.apply, drv, audit, {"Y": sched}, rec_id=rec.rec_id, reason="t")
+        assert res.applied and (await owner.call(drv.read_schedule, "Y")).same(sched)
+        entry = [e for e in audit.entries() if e.action == "applied"][-1]
+        assert settings_of(entry.after).same(sched) and settings_of(entry.before).same(Y.gains)
+        back = await owner.call(ap.apply, drv, audit, {"Y": settings_of(entry.before)}, rec_id=None,
+                                reason="rollback", action="rolled_back")
+        assert back.applied and await owner.call(drv.read_schedule, "Y") is None
+        assert (await owner.call(drv.read_gains, "Y")).same(Y.gains)
+        await owner.close() if hasattr(owner, "close") else None
+    asyncio.run(go())
+
+
+def test_linuxcnc_refuses_a_schedule_in_one_line():
+    drv = LinuxCNCDriver.__new__(LinuxCNCDriver)      # its rule needs no HAL session
+    drv._closed, drv.machine = False, VARIED
+    drv._names = {"Y": None}
+    rec = scheduled_rec()
+    why = LinuxCNCDriver.setting_reasons(drv, "Y", rec.axes[0].after, schedule=rec.axes[0].schedule)
+    assert why == ["axis Y: the LinuxCNC driver does not support position-scheduled settings (one "
+                   "set of pid/biquad parameters per axis); tune without --schedule"]
