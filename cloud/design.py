@@ -59,9 +59,11 @@ class AxisDesign(_Result):
     def _without_schedule(self, handler):
         """Unscheduled: the design keeps exactly its old shape (``tune --json``, the history)."""
         out = handler(self)
-        if isinstance(out, dict) and self.schedule is None:
-            out.pop("schedule", None)
-            out.pop("schedule_points", None)
+        if isinstance(out, dict):
+            if self.schedule is None:
+                out.pop("schedule", None)
+            if not self.schedule_points:
+                out.pop("schedule_points", None)
         return out
 
 

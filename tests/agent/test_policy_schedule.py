@@ -5,7 +5,6 @@ a control without schedules (LinuxCNC)."""
 from __future__ import annotations
 
 import asyncio
-import datetime as dt
 
 from machdr.agent import apply as ap
 from machdr.agent.audit import AuditLog
@@ -46,8 +45,8 @@ def test_check_apply_and_roll_back_a_schedule(tmp_path):
         current = await owner.call(owner.gains)
         assert check(VARIED, rec, current, Policy(max_step_ratio=5.0), drv) == {}
         # a point with too big a step is refused, and says which point
-        bad = sched.model_copy(update={"points": [sched.points[0], sched.points[1],
-                                                  sched.points[2].model_copy(update={"gains": sched.points[2].gains.update(kpp=9 * Y.gains.kpp)})]})
+        far = sched.points[2].model_copy(update={"gains": sched.points[2].gains.update(kpp=9 * Y.gains.kpp)})
+        bad = sched.model_copy(update={"points": [*sched.points[:2], far]})
         ax = rec.axes[0].model_copy(update={"schedule": bad})
         out = check(VARIED, rec.model_copy(update={"axes": [ax]}), current, Policy(max_step_ratio=5.0), drv)
         assert any(f"schedule point {HI:g} mm" in r for r in out["Y"]), out

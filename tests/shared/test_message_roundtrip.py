@@ -168,12 +168,24 @@ def _field_metadata(items) -> list:
 @cache
 def instances(model: type[BaseModel]) -> st.SearchStrategy[BaseModel]:
     """Valid instances of ``model``: required fields always, the others sometimes (default)."""
+    if model.__name__ == "GainSchedule":   # cross-field rules: sorted points, one filter set
+        return st.lists(instances(model.model_fields["points"].annotation.__args__[0]), min_size=2,
+                        max_size=4).map(lambda pts: _schedule(model, pts))
     finite_only = model.model_config.get("allow_inf_nan") is False
     required, optional = {}, {}
     for name, f in model.model_fields.items():
         s = strategy(f.annotation, f.metadata, finite_only)
         (required if f.is_required() else optional)[name] = s
     return st.fixed_dictionaries(required, optional=optional).map(model.model_validate)
+
+
+def _schedule(model, pts):
+    """Points at increasing positions sharing the first point's filters and smoothing time."""
+    g0 = pts[0].gains
+    xs = sorted({p.position_mm for p in pts})
+    xs += [xs[-1] + 1.0 + i for i in range(len(pts) - len(xs))]
+    return model(points=[p.model_copy(update={"position_mm": x, "gains": p.gains.model_copy(
+        update={"filters": g0.filters, "ff_time_s": g0.ff_time_s})}) for x, p in zip(xs, pts)])
 
 
 # --- the tests ------------------------------------------------------------------------------------
