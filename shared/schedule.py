@@ -30,7 +30,7 @@ class SchedulePoint(BaseModel):
     """One support point: the settings the axis runs with its table at ``position_mm``."""
 
     model_config = _FROZEN
-    position_mm: float = Field(allow_inf_nan=False, description="table position, mm")
+    position_mm: float = Field(ge=-1e6, le=1e6, allow_inf_nan=False, description="table position, mm")
     gains: Gains
 
 

@@ -183,7 +183,8 @@ def _schedule(model, pts):
     """Points at increasing positions sharing the first point's filters and smoothing time."""
     g0 = pts[0].gains
     xs = sorted({p.position_mm for p in pts})
-    xs += [xs[-1] + 1.0 + i for i in range(len(pts) - len(xs))]
+    if len(xs) < len(pts):
+        xs = [float(i) for i in range(len(pts))]
     return model(points=[p.model_copy(update={"position_mm": x, "gains": p.gains.model_copy(
         update={"filters": g0.filters, "ff_time_s": g0.ff_time_s})}) for x, p in zip(xs, pts)])
 
