@@ -187,6 +187,10 @@ def tune(files: Annotated[Optional[list[Path]], typer.Argument(
          simulate: Annotated[bool, typer.Option(
              help="Run every plane's circle test on the simulated machine too, before and after "
                   "(the machine file's plant with its friction).")] = True,
+         schedule: Annotated[Optional[bool], typer.Option(
+             "--schedule/--no-schedule",
+             help="Also schedule each linear axis's settings along its travel (axes with "
+                  "plant.k_at); default: the machine file's [tuning] schedule.")] = None,
          json_: JsonOpt = False) -> None:
     """Recommend synchronised gains for every axis (nothing is written to the machine).
 
@@ -205,7 +209,7 @@ def tune(files: Annotated[Optional[list[Path]], typer.Argument(
     caps = _captures(files) if files else []
     idents = engine.identify_captures(m, caps) if caps else _load_models(models) if models else None
     kw = dict(method=method.value, circle_test=test, structure=structure.value)
-    found = engine.tune_machine(m, idents, verify=verify, **kw)
+    found = engine.tune_machine(m, idents, verify=verify, schedule=schedule, **kw)
     if caps:
         from . import spread
         found = spread.with_spread(found, spread.repeat_spreads(m, caps, idents, **kw))
@@ -238,6 +242,11 @@ def tune(files: Annotated[Optional[list[Path]], typer.Argument(
                    f"{t0['circle_radial_um']:.1f} -> {t1['circle_radial_um']:.1f} um, following "
                    f"{t0['following_um']:.0f} -> {t1['following_um']:.0f} um, peak "
                    f"{t1['peak_db']:+.2f} dB")
+        for pt in a.get("schedule_points", []):
+            g = next(x["gains"] for x in a["schedule"]["points"] if x["position_mm"] == pt["position_mm"])
+            typer.echo(f"     scheduled at {pt['position_mm']:g} mm: Kpp {g['kpp']:.3f} Kvp "
+                       f"{g['kvp']:.3f} Kvi {g['kvi']:.2f}, BWpos {pt['bw_hz']:.2f} Hz (this point "
+                       f"alone {pt['best_bw_hz']:.2f} Hz, {pt['cases']} cases)")
         for i in a["infeasible"]:
             need = "" if i.get("needed") is None else f": needs {i['constraint']} = {i['needed']}"
             typer.echo(f"     ! infeasible {i['constraint']} (limit {i['limit']}){need} — {i['reason']}")

@@ -15,6 +15,7 @@ from pydantic import BaseModel, ConfigDict, model_serializer
 
 from machdr.shared.axismodel import AxisModel
 from machdr.shared.gains import Gains
+from machdr.shared.schedule import GainSchedule
 from machdr.shared.recommendation import (AxisRecommendation, GroupBandwidth, Infeasible, Predicted,
                                           Recommendation, Spread)
 
@@ -52,13 +53,18 @@ class AxisDesign(_Result):
     verified: dict | None = None          # python-control's cross-check of the design
     cases: list[dict] = []                # the plants the design holds on besides the nominal
     spread: Spread | None = None          # run-to-run spread over repeated capture sets
+    schedule: GainSchedule | None = None  # settings along the travel ([tuning] schedule)
+    schedule_points: list[dict] = []      # per point: best_bw_hz, bw_hz, worst, missed, cases
 
     @model_serializer(mode="wrap")
-    def _without_spread(self, handler):
-        """Without ``spread`` when there is none: a design from one capture set is unchanged."""
+    def _without_empty(self, handler):
+        """Without spread or schedule where there is none: a design from one capture set, not
+        scheduled, keeps exactly its old shape (``tune --json``, the history)."""
         out = handler(self)
-        if isinstance(out, dict) and self.spread is None:
-            out.pop("spread", None)
+        if isinstance(out, dict):
+            for k in ("spread", "schedule", "schedule_points"):
+                if not getattr(self, k):
+                    out.pop(k, None)
         return out
 
 
@@ -88,7 +94,7 @@ def recommendation(design: MachineDesign, *, seq: int, reason: str) -> Recommend
     """The wire message for ``design`` (every axis it designed, with the model it used)."""
     axes = [AxisRecommendation(axis=a.axis, before=a.before, after=a.after, model=a.model,
                                predicted=a.predicted, binding=a.binding, infeasible=a.infeasible,
-                               spread=a.spread)
+                               spread=a.spread, schedule=a.schedule)
             for a in design.axes]
     return Recommendation(rec_id=uuid.uuid4().hex, machine_id=design.machine, seq=seq,
                           created_utc=dt.datetime.now(dt.timezone.utc).isoformat(),

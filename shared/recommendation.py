@@ -11,6 +11,7 @@ from typing import ClassVar, Literal
 from pydantic import Field, model_serializer
 
 from .gains import Gains
+from .schedule import GainSchedule
 from .messages import Ident, Message
 from .axismodel import AxisModel
 
@@ -124,14 +125,19 @@ class AxisRecommendation(Message):
     infeasible: list[Infeasible] = []
     spread: Spread | None = Field(None, description="run-to-run spread, where the axis was "
                                   "captured more than once at one position")
+    schedule: GainSchedule | None = Field(
+        None, description="settings at support points along the travel, run instead of after "
+        "where the control supports it (docs/tuning.md, Scheduled settings); absent: after alone")
 
     @model_serializer(mode="wrap")
-    def _without_spread(self, handler):
-        """Serialised without ``spread`` when there is none: a recommendation from one capture
-        set keeps its shape and bytes (and its signature)."""
+    def _without_empty(self, handler):
+        """Serialised without ``spread`` or ``schedule`` when there is none: a recommendation
+        from one capture set, not scheduled, keeps its shape and bytes (and its signature)."""
         out = handler(self)
-        if isinstance(out, dict) and self.spread is None:
-            out.pop("spread", None)
+        if isinstance(out, dict):
+            for k in ("spread", "schedule"):
+                if getattr(self, k) is None:
+                    out.pop(k, None)
         return out
 
 
