@@ -48,7 +48,9 @@ class AxisDesign(_Result):
     predicted_before: Predicted
     binding: list[str] = []
     infeasible: list[Infeasible] = []
-    limits: dict[str, float] = {}
+    limits: dict[str, float] = {}        # what the design holds on every case (the machine file's, or relaxed)
+    tightened_limits: dict[str, float] = {}   # robust: what the nominal plant was designed to
+    robustness: dict = {}                 # robust: nominal_bw_hz, robust_bw_hz, group_bw_hz, price_pct
     methods: dict[str, MethodSummary] = {}
     verified: dict | None = None          # python-control's cross-check of the design
     cases: list[dict] = []                # the plants the design holds on besides the nominal
@@ -62,7 +64,7 @@ class AxisDesign(_Result):
         scheduled, keeps exactly its old shape (``tune --json``, the history)."""
         out = handler(self)
         if isinstance(out, dict):
-            for k in ("spread", "schedule", "schedule_points"):
+            for k in ("spread", "schedule", "schedule_points", "tightened_limits", "robustness"):
                 if not getattr(self, k):
                     out.pop(k, None)
         return out

@@ -438,6 +438,17 @@ def _worst(cs: list, after: Gains, lim) -> tuple[dict, list[Infeasible]]:
     return {"worst": worst}, miss
 
 
+def _robustness(cand: "tune.Candidate", design: "tune.Design") -> dict:
+    """The price of a robust design in bandwidth: the axis alone designed on its nominal plant
+    against designed for every case, and the bandwidth it runs at in its group."""
+    t = cand.tuning
+    if t.nominal_bw_hz is None:
+        return {}
+    alone = t.best().bw_hz
+    return {"nominal_bw_hz": t.nominal_bw_hz, "robust_bw_hz": alone, "group_bw_hz": design.bw_hz,
+            "price_pct": round(100.0 * (1.0 - alone / t.nominal_bw_hz), 3) if t.nominal_bw_hz else None}
+
+
 def _axis_design(name: str, plant, cand: "tune.Candidate", design: "tune.Design",
                  verify: bool, test: circ.CircleTest, after: Gains, cs: list | None = None,
                  lim=None) -> AxisDesign:
@@ -453,7 +464,10 @@ def _axis_design(name: str, plant, cand: "tune.Candidate", design: "tune.Design"
         predicted_before={**{lp: _prediction(m) for lp, m in _metrics(d, cand.before).items()},
                           "tracking": _tracking(d, cand.before, test)},
         binding=design.binding, infeasible=[Infeasible(**i) for i in design.infeasible] + missed,
-        limits=design.limits,
+        limits=dataclasses.asdict(cand.tuning.target) if cand.tuning.target else design.limits,
+        tightened_limits=design.limits if cand.tuning.target and dataclasses.asdict(cand.tuning.target) != design.limits
+        else {},
+        robustness=_robustness(cand, design),
         methods={m: _summary(x) for m, x in cand.tuning.designs.items()},
         verified=plain(check_with_control(d, after, design)) if verify else None)
 

@@ -180,6 +180,15 @@ WORST_COLS = (("velocity", "gm_db", "GM vel [dB]", ".2f"), ("velocity", "pm_deg"
               ("position", "pm_deg", "PM pos [°]", ".1f"), ("position", "peak_db", "peak pos [dB]", ".3f"))
 
 
+def _price(r: dict) -> str:
+    """The price of robustness in bandwidth, in one line (nothing without a robust design)."""
+    if not r.get("nominal_bw_hz"):
+        return ""
+    return (f'<p class="meta">price of robustness: the axis alone reaches {r["nominal_bw_hz"]:.3f} Hz '
+            f'on its nominal plant, {r["robust_bw_hz"]:.3f} Hz on every case '
+            f'({-(r.get("price_pct") or 0.0):+.1f} %); its group runs at {r["group_bw_hz"]:.3f} Hz</p>')
+
+
 def _worst_table(t: dict) -> str:
     """The nominal metrics beside their worst over the cases the design was made to hold on,
     which case gave each, and the cases (nothing where the design has no worst case)."""
@@ -196,6 +205,7 @@ def _worst_table(t: dict) -> str:
     unstable = [lp for lp in ("velocity", "position") if not (w.get(lp) or {}).get("stable", True)]
     return ('<h3>Worst case</h3><p class="meta">the design holds on '
             f'{esc(w.get("cases"))} plants: ' + esc(", ".join(labels) or "–") + "</p>"
+            + _price(t.get("robustness") or {})
             + _table(["metrics"] + [h for _, _, h, _ in WORST_COLS], rows, ["", "after", ""])
             + "".join(f'<div class="warn">⚠ the {lp} loop is unstable in one of the cases</div>'
                       for lp in unstable))

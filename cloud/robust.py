@@ -149,6 +149,7 @@ def robust_tuning(d: Drive, box, lim, cs: list[Case]):
     if len(cs) <= 1:
         return tuning, 0, None
     target = tuning.limits           # the limits as given, or as the tuner had to relax them
+    nominal_bw = tuning.best().bw_hz
     for r in range(ROUNDS + 1):
         best = tuning.best()
         if not best.gains:
@@ -156,7 +157,7 @@ def robust_tuning(d: Drive, box, lim, cs: list[Case]):
         w = worst(cs, Gains(**best.gains, filters=box.filters))
         miss = deficits(w, target)
         if not miss or r == ROUNDS:
-            return tuning, r, w
+            return replace(tuning, target=target, nominal_bw_hz=nominal_bw), r, w
         run = tightened(run if r else target, miss)
         tuning = tune.tune_axis(d, box, run)
-    return tuning, ROUNDS, w
+    return replace(tuning, target=target, nominal_bw_hz=nominal_bw), ROUNDS, w

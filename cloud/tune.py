@@ -469,6 +469,8 @@ class AxisTuning:
     limits: Constraints
     relaxed: list
     evaluations: int
+    target: Constraints | None = None      # robust: the limits every case meets (limits: tightened)
+    nominal_bw_hz: float | None = None     # robust: the axis's bandwidth designed on the nominal alone
 
     def best(self, method: str = "auto") -> Design:
         if method != "auto":

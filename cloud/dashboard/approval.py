@@ -117,6 +117,7 @@ def worst_case(axis_doc: dict, limits: dict | None = None) -> dict | None:
                      "limit": lim, "nominal": (pred.get(loop) or {}).get(metric), "worst": v,
                      "case": case.get(f"{loop}.{metric}"), "ok": ok})
     return {"cases": w.get("cases"), "labels": [c.get("label") for c in axis_doc.get("cases") or []],
+            "price": axis_doc.get("robustness") or None,
             "rows": rows, "unstable": [lp for lp in ("velocity", "position")
                                        if not (w.get(lp) or {}).get("stable", True)]}
 

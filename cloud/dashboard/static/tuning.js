@@ -30,6 +30,9 @@ function worstTable(w) {
   const val = (r, v) => r.constraint.endsWith("peak_db") && v !== null && v !== undefined && v < 0.005 ? "none" : fixed(v, 2);
   return el("div", { class: "worst" },
     el("div", { class: "muted" }, "worst case over " + w.cases + " cases: " + (w.labels.join(", ") || "–")),
+    w.price && w.price.nominal_bw_hz ? el("div", { class: "muted price" }, "price of robustness: " +
+      fixed(w.price.nominal_bw_hz, 3) + " Hz alone on the nominal plant → " + fixed(w.price.robust_bw_hz, 3) +
+      " Hz on every case (−" + fixed(w.price.price_pct, 1) + " %); the group runs at " + fixed(w.price.group_bw_hz, 3) + " Hz") : null,
     w.unstable.map((lp) => el("div", { class: "bad", role: "alert" }, "✖ the " + lp + " loop is unstable in one of the cases")),
     el("div", { class: "scroll" }, el("table", { class: "worst" }, el("thead", {}, el("tr", {},
       ...["metric", "limit", "nominal", "worst", "case", ""].map((h, i) => el("th", { class: i && i < 4 ? "" : "l" }, h)))),

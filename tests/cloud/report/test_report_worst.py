@@ -32,6 +32,7 @@ def test_the_report_shows_the_worst_case_beside_the_nominal(robust):
     assert w["case"]["position.gm_db"] in html and "x -300 mm, payload 250 kg" in html
     for c in y["cases"]:
         assert c["label"] in html
+    assert f"price of robustness: the axis alone reaches {y['robustness']['nominal_bw_hz']:.3f} Hz" in html
     # an axis without k_at or payload: no worst case, the page as before
     x = robust["X"]
     assert "worst" not in x["predicted"] and "Worst case" not in _axis_html(
@@ -48,8 +49,15 @@ def test_the_dashboard_gives_the_worst_case_per_limit_with_its_case(robust):
     gm = rows["pos_gm_db"]
     assert gm["nominal"] == pytest.approx(y["predicted"]["position"]["gm_db"])
     assert gm["worst"] == pytest.approx(y["predicted"]["worst"]["position"]["gm_db"]) and gm["worst"] <= gm["nominal"]
-    # against the machine file's 15 dB (the design's own limits are those it tightened to)
-    assert gm["case"] == "x -300 mm, payload 250 kg" and gm["limit"] == 15.0 < y["limits"]["pos_gm_db"]
+    # against the machine file's 15 dB, which is also the design's limit; the nominal plant was
+    # designed to the tightened one
+    assert gm["case"] == "x -300 mm, payload 250 kg" and gm["limit"] == 15.0 == y["limits"]["pos_gm_db"]
+    assert y["tightened_limits"]["pos_gm_db"] > 15.0 and "tightened_limits" not in robust["X"]
+    # the price of robustness: the axis alone, nominal against every case
+    price = wc["price"]
+    assert price == y["robustness"] and 0 < price["robust_bw_hz"] < price["nominal_bw_hz"]
+    assert price["price_pct"] == pytest.approx(100 * (1 - price["robust_bw_hz"] / price["nominal_bw_hz"]), abs=1e-3)
+    assert "robustness" not in robust["X"]
     assert all(r["ok"] for r in wc["rows"])                   # the robust design holds on every case
     assert all(r["ok"] is None for r in approval.worst_case(y)["rows"])   # no limits, no miss reported
     assert approval.worst_case(robust["X"]) is None and approval.spread(robust["Y"]) is None
