@@ -99,7 +99,8 @@ class Control:
                               hint="`machdr-agent pending` lists them")
         rec = recs[rid]
         current = await self.a.drv.call(self.a.drv.gains)
-        problems = check(self.a.machine, rec, current, self.a.policy, self.a.drv.driver)
+        running = await self.a.drv.call(self.a.drv.schedules) if any(x.schedule for x in rec.axes) else None
+        problems = check(self.a.machine, rec, current, self.a.policy, self.a.drv.driver, running)
         if problems:   # the machine may have changed since it was received
             why = "; ".join(r for rs in problems.values() for r in rs)
             self.a.record("refused", rec_id=rid, reason=f"at apply time: {why}")

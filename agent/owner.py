@@ -187,6 +187,10 @@ class DriverOwner:
         """Every axis's gains read from the control (on the driver thread only)."""
         return {a: self.driver.read_gains(a) for a in self.axes}
 
+    def schedules(self) -> dict:
+        """Every axis's running schedule, None where it runs one set (driver thread only)."""
+        return {a: self.driver.read_schedule(a) for a in self.axes}
+
     # --- the snapshot -------------------------------------------------------------------------
     def tick(self, force: bool = False) -> None:
         """Read every axis's state into the snapshot if the last read is ``refresh_s`` old

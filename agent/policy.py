@@ -18,7 +18,7 @@ from machdr.shared.gains import SETTING_NAMES as SETTINGS
 from machdr.shared.gains import Gains
 from machdr.shared.machine import Machine
 from machdr.shared.recommendation import AxisRecommendation, Recommendation
-from machdr.shared.schedule import k_scale
+from machdr.shared.schedule import GainSchedule, k_scale
 
 @dataclass(frozen=True)
 class Policy:
@@ -39,22 +39,24 @@ def bounds(machine: Machine, axis: str) -> dict[str, tuple[float, float]]:
 
 
 def check_axis(machine: Machine, rec: AxisRecommendation, current: Gains,
-               policy: Policy) -> list[str]:
-    """Reasons this axis's recommendation is refused (empty: it passes)."""
+               policy: Policy, running: GainSchedule | None = None) -> list[str]:
+    """Reasons this axis's recommendation is refused (empty: it passes). ``running``: the
+    schedule the axis runs now, if any (each new point's step is taken from it at the point)."""
     if rec.axis not in machine.axes:
         return [f"axis {rec.axis} is not on machine {machine.id}"]
     reasons = _stale(rec, current) + _bounds(machine, rec) + _steps(machine, rec, current, policy)
     if rec.model.kind != machine.axes[rec.axis].kind:
         reasons.append(f"{rec.axis}: model kind {rec.model.kind} does not match the machine")
     reasons = reasons or _margins(machine, rec, policy)
-    return reasons or (_schedule(machine, rec, current, policy) if rec.schedule is not None else [])
+    return reasons or (_schedule(machine, rec, current, policy, running) if rec.schedule is not None else [])
 
 
 def _schedule(machine: Machine, rec: AxisRecommendation, current: Gains,
-              policy: Policy) -> list[str]:
+              policy: Policy, running: GainSchedule | None = None) -> list[str]:
     """Each support point checked like one design: inside the travel, bounds, the step from the
-    settings the axis runs now, and its margins on the recommendation's model carried to the
-    point (K scaled by the machine file's k_at, as the cloud's design did)."""
+    settings the axis runs now at that position (its running schedule's there, else its one
+    set), and its margins on the recommendation's model carried to the point (K scaled by the
+    machine file's k_at, as the cloud's design did)."""
     ax = machine.axis(rec.axis)
     out = rec.schedule.travel_reasons(ax, rec.axis)
     if out:
@@ -64,7 +66,8 @@ def _schedule(machine: Machine, rec: AxisRecommendation, current: Gains,
         if model.kind == "linear":
             model = model.model_copy(update={"k": float(model.k) * k_scale(ax, p.position_mm * 1e-3)})
         at = rec.model_copy(update={"after": p.gains, "model": model, "schedule": None})
-        why = _bounds(machine, at) + _steps(machine, at, current, policy) or _margins(machine, at, policy)
+        base = running.at(p.position_mm * 1e-3) if running is not None else current
+        why = _bounds(machine, at) + _steps(machine, at, base, policy) or _margins(machine, at, policy)
         out += [f"{w} (schedule point {p.position_mm:g} mm)" for w in why]
     return out
 
@@ -138,8 +141,11 @@ def _margins(machine: Machine, rec: AxisRecommendation, policy: Policy) -> list[
 
 
 def check(machine: Machine, rec: Recommendation, current: dict[str, Gains],
-          policy: Policy, control=None) -> dict[str, list[str]]:
+          policy: Policy, control=None,
+          running: dict[str, GainSchedule | None] | None = None) -> dict[str, list[str]]:
     """Refusal reasons per axis (only axes with reasons); empty dict: the whole set passes.
+    ``running``: the schedules the axes run now (read on the driver's thread, see
+    ``DriverOwner.schedules``), from which a scheduled recommendation's steps are taken.
     ``control``: the driver, whose ``setting_reasons(axis, gains)`` (where it has one) says
     what the control itself cannot run, so such a set is refused before anything is written; a
     schedule needs a control with ``write_schedule`` (``setting_reasons(..., schedule=)``)."""
@@ -150,7 +156,7 @@ def check(machine: Machine, rec: Recommendation, current: dict[str, Gains],
         if ax.axis not in current:
             out[ax.axis] = [f"axis {ax.axis} is not on machine {machine.id}"]
             continue
-        reasons = check_axis(machine, ax, current[ax.axis], policy)
+        reasons = check_axis(machine, ax, current[ax.axis], policy, (running or {}).get(ax.axis))
         can = getattr(control, "setting_reasons", None)
         if not reasons and can is not None:
             reasons = (can(ax.axis, ax.after) if ax.schedule is None

@@ -154,7 +154,8 @@ class Recommendations:
         a.last["recommendation"] = rec.rec_id
         a.record("received", rec_id=rec.rec_id, reason=f"seq {rec.seq}: {rec.reason}")
         current = await a.drv.call(a.drv.gains)
-        problems = check(a.machine, rec, current, a.policy, a.drv.driver)
+        running = await a.drv.call(a.drv.schedules) if any(x.schedule for x in rec.axes) else None
+        problems = check(a.machine, rec, current, a.policy, a.drv.driver, running)
         if problems:
             why = "; ".join(r for rs in problems.values() for r in rs)
             for ax, reasons in problems.items():

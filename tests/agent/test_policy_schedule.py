@@ -70,3 +70,23 @@ def test_linuxcnc_refuses_a_schedule_in_one_line():
     why = LinuxCNCDriver.setting_reasons(drv, "Y", rec.axes[0].after, schedule=rec.axes[0].schedule)
     assert why == ["axis Y: the LinuxCNC driver does not support position-scheduled settings (one "
                    "set of pid/biquad parameters per axis); tune without --schedule"]
+
+
+def test_each_point_s_step_is_taken_from_the_running_schedule_at_that_point():
+    """An axis that runs a schedule: a new point's step is from the running schedule's settings at
+    that point, not from the one set the axis holds where it stands."""
+    rec = scheduled_rec()
+    ax = rec.axes[0]
+    p = ax.schedule.points
+    up = lambda g, k: g.update(**{n: getattr(g, n) * k for n in ("kpp", "kvp", "kvi")})  # noqa: E731
+    new = ax.schedule.model_copy(update={"points": [p[0], p[1], p[2].model_copy(
+        update={"gains": up(p[2].gains, 1.3)})]})
+    running = ax.schedule.model_copy(update={"points": [p[0], p[1], p[2].model_copy(
+        update={"gains": up(p[2].gains, 1.3 / 1.2)})]})
+    here = p[1].gains                                  # the axis stands at mid-travel
+    ax = ax.model_copy(update={"before": here, "schedule": new})
+    rec = rec.model_copy(update={"axes": [ax]})
+    policy = Policy(max_step_ratio=1.25, margin_slack_db=100.0, check_peaks=False)
+    alone = check(VARIED, rec, {"Y": here}, policy)
+    assert alone and all(f"schedule point {HI:g} mm" in r for r in alone["Y"]), alone
+    assert check(VARIED, rec, {"Y": here}, policy, running={"Y": running}) == {}
