@@ -211,6 +211,28 @@ def _worst_table(t: dict) -> str:
                       for lp in unstable))
 
 
+def _schedule_table(t: dict) -> str:
+    """The settings at each support point of a scheduled design (nothing where there is none)."""
+    from .dashboard.approval import schedule
+    sc = schedule(t)
+    if not sc:
+        return ""
+    rows, cls = [], []
+    for p in sc["points"]:
+        pct = p["vs_after_pct"]
+        rows.append([_n(p["position_mm"], ".1f", "mm")]
+                    + [_n(p["settings"][k], ".5g") + ("" if pct[k] is None else f" ({pct[k]:+.1f} %)")
+                       for k in sc["settings"]]
+                    + [_n(p["bw_hz"], ".3f", "Hz"), _n(p["worst_pos_gm_db"], ".2f", "dB"),
+                       "✖ misses " + esc(", ".join(p["missed"])) if p["missed"] else "✔ holds"])
+        cls.append("fails" if p["missed"] else "")
+    head = ["position"] + [sc["words"][k] + (f" [{sc['units'][k]}]" if sc["units"][k] else "")
+                           for k in sc["settings"]] + ["bandwidth", "worst pos. GM", ""]
+    return ('<h3>Scheduled settings</h3><p class="meta">written at these support points along the '
+            "travel and interpolated linearly between them (the change from the one set after "
+            "tuning in brackets)</p>" + _table(head, rows, cls))
+
+
 def _spread_table(t: dict) -> str:
     """The run-to-run spread over repeated capture sets, with the issue's targets (nothing
     where the axis was captured once)."""
@@ -282,6 +304,7 @@ def _axis_html(part: AxisPart) -> str:
         out.append(_tuning_table(t))
         out.append(_worst_table(t))
         out.append(_spread_table(t))
+        out.append(_schedule_table(t))
         for x in t.get("infeasible") or []:
             x = x if isinstance(x, dict) else {"reason": str(x)}
             what = constraint_words(x.get("constraint", ""), x.get("limit"))

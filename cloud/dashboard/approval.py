@@ -136,6 +136,34 @@ def spread(axis_doc: dict) -> dict | None:
             "warnings": sp.get("warnings") or [], "rows": rows}
 
 
+SCHEDULED = ("kpp", "kvp", "kvi", "vel_ff", "acc_ff", "vis_ff", "coulomb_ff")
+
+
+def schedule(axis_doc: dict) -> dict | None:
+    """The settings a scheduled design writes at each support point along the travel, each
+    setting's change from ``after`` (the one set it runs between recommendations on a control
+    without schedules) in %, and each point's bandwidth, worst position GM and what it misses;
+    None where the design is not scheduled."""
+    sch = axis_doc.get("schedule")
+    if not sch:
+        return None
+    after = axis_doc.get("after") or {}
+    info = {p.get("position_mm"): p for p in axis_doc.get("schedule_points") or []}
+    names = [k for k in SCHEDULED if any((p["gains"].get(k) or 0.0) for p in sch["points"]) or after.get(k)]
+    points = []
+    for p in sch["points"]:
+        x = info.get(p["position_mm"], {})
+        vals = {k: float(p["gains"].get(k) or 0.0) for k in names}
+        pct = {k: (100.0 * (v - float(after[k])) / abs(float(after[k])) if after.get(k) else None)
+               for k, v in vals.items()}
+        points.append({"position_mm": p["position_mm"], "settings": vals, "vs_after_pct": pct,
+                       "bw_hz": x.get("bw_hz"), "best_bw_hz": x.get("best_bw_hz"),
+                       "worst_pos_gm_db": ((x.get("worst") or {}).get("position") or {}).get("gm_db"),
+                       "missed": sorted((x.get("missed") or {}).keys())})
+    return {"settings": names, "words": {k: SETTING_WORDS[k] for k in names},
+            "units": {k: UNITS.get(k, "") for k in names}, "points": points}
+
+
 def changes(before: dict, after: dict) -> list[dict]:
     """Every setting of the axis, before → after, the change in % and whether it is large."""
     out = []
@@ -233,7 +261,7 @@ def _one(r: dict, newer: dict | None, log: list[dict], pending: list[str],
                                                                     x.get("limit"))}
                                     for x in a.get("infeasible") or []],
                      "worst": worst_case(a, limits.get(a["axis"])), "spread": spread(a),
-                     "stale": is_stale, "applied_at": applied and applied["at"],
+                     "schedule": schedule(a), "stale": is_stale, "applied_at": applied and applied["at"],
                      "verification": ver.get(a["axis"])})
     state = ("superseded" if newer is not None else "newest")
     why = _why_not(r, newer, stale, r["rec_id"] in pending, live)

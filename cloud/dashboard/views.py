@@ -239,6 +239,7 @@ def tuning(store, machine, mid: str, status: dict | None, live: bool = False) ->
                                   for b in t.get("binding") or []],
                 "infeasible": t.get("infeasible") or [], "limits": t.get("limits") or {},
                 "worst": approval.worst_case(t, lims.get(a)), "spread": approval.spread(t),
+                "schedule": approval.schedule(t),
                 "verified": (t.get("verified") or {}).get("agree")},
             "figures": figs,
             "notes": ([] if m else ["not identified yet: no model in the history"])

@@ -59,6 +59,23 @@ function spreadTable(sp) {
         el("td", {}, q.target === null || q.target === undefined ? "" : (q.exceeded ? "⚠ > " : "✔ ≤ ") + fixed(100 * q.target, 1) + " %")))))));
 }
 
+// the settings a scheduled design writes at each support point along the travel
+function scheduleTable(sc) {
+  if (!sc) return null;
+  const cell = (p, k) => num(p.settings[k], 5) + (p.vs_after_pct[k] === null || p.vs_after_pct[k] === undefined ? "" :
+    " (" + (p.vs_after_pct[k] >= 0 ? "+" : "") + fixed(p.vs_after_pct[k], 1) + " %)");
+  return el("div", { class: "schedule" },
+    el("div", { class: "muted" }, "scheduled along the travel: " + sc.points.length +
+      " support points, interpolated linearly between them (change from the one set in brackets)"),
+    el("div", { class: "scroll" }, el("table", { class: "schedule" }, el("thead", {}, el("tr", {},
+      ...["position", ...sc.settings.map((k) => sc.words[k] + (sc.units[k] ? " [" + sc.units[k] + "]" : "")),
+          "bandwidth", "worst pos. GM", ""].map((h, i) => el("th", { class: i ? "" : "l" }, h)))),
+      el("tbody", {}, sc.points.map((p) => el("tr", { class: p.missed.length ? "fails" : "", "data-position": p.position_mm },
+        el("td", { class: "l" }, fixed(p.position_mm, 1) + " mm"), ...sc.settings.map((k) => el("td", {}, cell(p, k))),
+        el("td", {}, fixed(p.bw_hz, 3) + " Hz"), el("td", {}, fixed(p.worst_pos_gm_db, 2) + " dB"),
+        el("td", { class: "l" }, p.missed.length ? "✖ misses " + p.missed.join(", ") : "✔ holds")))))));
+}
+
 function statusIcon(s) {
   return { applied: "✔", pending: "…", refused: "✖", rolled_back: "↩", published: "•", no_change: "=" }[s] || "•";
 }
@@ -150,7 +167,7 @@ const Tuning = {
           el("td", { class: "l" }, m.words), el("td", {}, (m.sense === ">=" ? "≥ " : "≤ ") + num(m.limit, 3) + " " + m.unit),
           el("td", {}, fixed(m.before, 2)), el("td", {}, fixed(m.after, 2)),
           el("td", { class: "l" }, m.ok === false ? "✖ violated" : m.infeasible ? "⚠ relaxed" : "✔ holds")))))),
-      worstTable(a.worst), spreadTable(a.spread),
+      worstTable(a.worst), spreadTable(a.spread), scheduleTable(a.schedule),
       a.binding.length ? el("div", {}, "binding: " + a.binding.map((b) => b.words).join("; ")) : null,
       a.infeasible.map((x) => el("div", { class: "bad infeasible", role: "alert" }, "✖ infeasible: " + x.words +
         (x.needed !== null && x.needed !== undefined ? " — the design needs " + num(x.needed, 3) : "") + (x.reason ? "; " + x.reason : "")))));
@@ -289,6 +306,7 @@ const Tuning = {
     const right = el("div", {}, this.gains(a), this.tracking(a));
     if (t && t.worst) right.append(worstTable(t.worst));
     if (t && t.spread) right.append(spreadTable(t.spread));
+    if (t && t.schedule) right.append(scheduleTable(t.schedule));
     if (t) {
       right.append(el("div", {}, "limited by: ", el("b", { class: "binding", title: (t.binding || []).join(", ") },
         (t.binding_words || []).join("; ") || "no constraint binds"),

@@ -67,3 +67,29 @@ def test_the_dashboard_gives_the_worst_case_per_limit_with_its_case(robust):
     (r,) = approval.recommendations(rows_, [], ["r0"], {}, live=True, limits={"Y": lim})
     by = {a["axis"]: a for a in r["axes"]}
     assert by["Y"]["worst"] == wc and by["X"]["worst"] is None and by["Y"]["spread"] is None
+
+
+def test_a_schedule_s_points_in_the_report_and_the_review():
+    """A scheduled design: the settings written at each support point, as designed, in the
+    report's table and the dashboard's review (nothing for an unscheduled axis)."""
+    from tests.agent.test_policy_schedule import ONLY_Y
+    y = engine.tune_machine(ONLY_Y, verify=False, circle=False, structure="p-pi",
+                            schedule=True).model_dump(mode="json")["axes"][0]
+    sc = approval.schedule(y)
+    pts = y["schedule"]["points"]
+    assert [p["position_mm"] for p in sc["points"]] == [p["position_mm"] for p in pts] and len(pts) >= 3
+    for p, q in zip(sc["points"], pts, strict=True):
+        for k in ("kpp", "kvp", "kvi"):
+            assert p["settings"][k] == pytest.approx(q["gains"][k])
+            assert p["vs_after_pct"][k] == pytest.approx(100 * (q["gains"][k] / y["after"][k] - 1))
+        assert p["bw_hz"] > 0 and p["worst_pos_gm_db"] >= 15.0 - 0.01 and p["missed"] == []
+    html = _axis_html(AxisPart(axis="Y", kind="linear", tuned=y, rec=REC))
+    assert "<h3>Scheduled settings</h3>" in html
+    for p in sc["points"]:
+        assert f"{p['position_mm']:.1f} mm" in html and f"{p['settings']['kpp']:.5g}" in html
+    rows_ = [{"rec_id": "r0", "seq": 1, "created_at": 0.0, "status": "pending", "bw_hz": None,
+              "design": {"axes": [y]}, "payload": {"axes": []}}]
+    (r,) = approval.recommendations(rows_, [], ["r0"], {}, live=True)
+    assert r["axes"][0]["schedule"] == sc
+    unscheduled = engine.tune_machine(ONLY_Y, verify=False, circle=False, structure="p-pi")
+    assert approval.schedule(unscheduled.model_dump(mode="json")["axes"][0]) is None
