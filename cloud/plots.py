@@ -154,32 +154,31 @@ def _magnified(xy: np.ndarray, radius_m: float, mag: float) -> np.ndarray:
 
 def circles(plane: str, radius_m: float, freq_hz: float, paths: dict[str, np.ndarray],
             errors_um: dict[str, float], mag: float, source: str) -> bytes:
-    """Fig. 13: one panel per path ("before", "after"), the radial error magnified ``mag`` ×
-    about the commanded circle (points (n, 2) in m about the circle's centre)."""
-    names = list(paths)
-    fig = Figure(figsize=(3.4 * len(names), 3.9))
+    """Fig. 13, before and after overlaid on one plot: each path's radial error magnified
+    ``mag`` × about the commanded circle (points (n, 2) in m about the circle's centre), the
+    same magnification for both so that their sizes compare."""
+    fig = Figure(figsize=(6.4, 6.0))
     ring_um = nice_down(0.3 * radius_m / mag * 1e6 / 2) if mag > 1 else None
     t = np.linspace(0, 2 * math.pi, 361)
-    for j, name in enumerate(names):
-        ax = fig.add_subplot(1, len(names), j + 1)
-        ax.plot(radius_m * 1e3 * np.cos(t), radius_m * 1e3 * np.sin(t), color="k", lw=0.8,
-                label="command")
-        if ring_um:
-            for k in (-1, 1):
-                rr = (radius_m + k * mag * ring_um * 1e-6) * 1e3
-                ax.plot(rr * np.cos(t), rr * np.sin(t), color="k", lw=0.4, ls=":")
-        p = _magnified(paths[name], radius_m, mag) * 1e3
-        ax.plot(p[:, 0], p[:, 1], color=AFTER if name == "after" else MEASURED, lw=1.2,
-                label=f"{name} tuning")
-        ax.set_aspect("equal")
-        ax.set_title(f"{plane} {name}: max |radial error| {errors_um[name]:.2f} µm", fontsize=9)
-        ax.set_xlabel(f"{plane[0]} [mm]")
-        ax.set_ylabel(f"{plane[1]} [mm]")
-        ax.grid(True, lw=0.3, alpha=0.5)
-        ax.tick_params(labelsize=8)
-        ax.legend(fontsize=7, loc="center")
+    ax = fig.add_subplot(1, 1, 1)
+    ax.plot(radius_m * 1e3 * np.cos(t), radius_m * 1e3 * np.sin(t), color="k", lw=0.8, label="command")
+    if ring_um:
+        for k in (-1, 1):
+            rr = (radius_m + k * mag * ring_um * 1e-6) * 1e3
+            ax.plot(rr * np.cos(t), rr * np.sin(t), color="k", lw=0.4, ls=":")
+    for name, path in paths.items():
+        p = _magnified(path, radius_m, mag) * 1e3
+        ax.plot(p[:, 0], p[:, 1], color=AFTER if name == "after" else MEASURED,
+                lw=1.4 if name == "after" else 1.0, ls="-" if name == "after" else "--",
+                label=f"{name} tuning: max |radial error| {errors_um[name]:.2f} µm")
+    ax.set_aspect("equal")
+    ax.set_xlabel(f"{plane[0]} [mm]")
+    ax.set_ylabel(f"{plane[1]} [mm]")
+    ax.grid(True, lw=0.3, alpha=0.5)
+    ax.tick_params(labelsize=8)
+    ax.legend(fontsize=7, loc="center")
     ring = f"; dotted rings at ±{ring_um:g} µm" if ring_um else ""
-    fig.suptitle(f"circle R = {radius_m * 1e3:g} mm at {freq_hz:g} Hz ({source}); radial error "
-                 f"magnified ×{mag:g}{ring}", fontsize=9)
-    fig.subplots_adjust(left=0.1, right=0.97, top=0.84, bottom=0.13, wspace=0.35)
+    ax.set_title(f"{plane}: circle R = {radius_m * 1e3:g} mm at {freq_hz:g} Hz ({source})\nradial error "
+                 f"magnified ×{mag:g}{ring}", fontsize=8)
+    fig.subplots_adjust(left=0.14, right=0.97, top=0.88, bottom=0.11)
     return png(fig)
