@@ -34,7 +34,7 @@ from machdr.shared.driver import Driver, Recording
 from machdr.shared.errors import ConfigError, DriverError, MachdrError, SafetyAbort, describe
 from machdr.shared.gains import Gains
 from machdr.shared.machine import Axis, Machine
-from machdr.shared.messages import SIGNALS, CaptureMeta, Excitation, Prediction
+from machdr.shared.messages import SIGNALS, CaptureMeta, CapturePlan, Excitation, Prediction
 
 from .config import AgentConfig, SafetyLimits, LoopExcitation
 from .safety import Envelope, GainGuard
@@ -251,6 +251,19 @@ def new_capture_id(machine_id: str, axis: str) -> str:
     return f"{machine_id}-{axis}-{stamp}-{secrets.token_hex(3)}"
 
 
+def new_plan_id(machine_id: str, axis: str) -> str:
+    """A capture plan's id, common to its captures (CapturePlan.plan_id)."""
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    return f"{machine_id}-{axis}-plan-{stamp}-{secrets.token_hex(3)}"
+
+
+def plan_slots(plan_id: str, positions: int, repeats: int) -> list[CapturePlan]:
+    """Every capture's place in a plan of ``positions`` x ``repeats``, in the order taken: each
+    position ``repeats`` times, then the next."""
+    return [CapturePlan(plan_id=plan_id, position_index=i, positions=positions, repeat=r,
+                        repeats=repeats) for i in range(positions) for r in range(repeats)]
+
+
 def _slice(rec: Recording, a: int, b: int) -> Recording:
     return Recording(axis=rec.axis, loop=rec.loop, sample_rate_hz=rec.sample_rate_hz,
                      **{s: np.asarray(getattr(rec, s))[a:b] for s in SIGNALS})
@@ -258,7 +271,7 @@ def _slice(rec: Recording, a: int, b: int) -> Recording:
 
 def run(driver: Driver, plan: Plan, out_dir: str | Path, *, capture_id: str | None = None,
         progress: Progress | None = None, driver_name: str | None = None,
-        payload_kg: float | None = None) -> CaptureResult:
+        payload_kg: float | None = None, capture_plan: CapturePlan | None = None) -> CaptureResult:
     """Excite each planned loop and record it; the file is written whatever happens.
 
     Crossing the envelope, a driver error or Ctrl-C ends the capture marked aborted (Ctrl-C sets
@@ -279,7 +292,8 @@ def run(driver: Driver, plan: Plan, out_dir: str | Path, *, capture_id: str | No
         sample_rate_hz=plan.sample_rate_hz, block_size=plan.block,
         excitation={lp.loop: lp.excitation for lp in plan.loops},
         predicted={lp.loop: lp.prediction for lp in plan.loops},
-        start_position=plan.start_position, payload_kg=payload_kg, units=units(ax),
+        start_position=plan.start_position, payload_kg=payload_kg, capture_plan=capture_plan,
+        units=units(ax),
         software_version=_software_version(),
         created_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), host=socket.gethostname())
     # the with closes the file on every path: a finish that fails (disk full, read-only) leaves
@@ -512,6 +526,7 @@ class AxisCapture:
     position: float | None = None      # m or rad: move there first, capture, move back
     return_after: bool = True          # with ``position``: move back where the axis was
     payload_kg: float | None = None    # the load on the table, recorded in the file
+    capture_plan: CapturePlan | None = None   # its place in a capture plan, recorded in the file
 
     def start(self, driver: Driver) -> Start:
         """The axis's gains and position now (on the driver's thread)."""
@@ -536,7 +551,8 @@ class AxisCapture:
         """Excite and record (:func:`run`), on the driver's thread; with ``position`` the axis
         is moved there first (the plan re-anchored where it arrived) and back afterwards, unless
         the capture was aborted (then it rests where it stopped, as after any abort)."""
-        kw = dict(progress=progress, driver_name=self.driver_name, payload_kg=self.payload_kg)
+        kw = dict(progress=progress, driver_name=self.driver_name, payload_kg=self.payload_kg,
+                  capture_plan=self.capture_plan)
         if self.position is None:
             return run(driver, plan, out_dir, **kw)
         origin = driver.read_state(self.axis).position

@@ -160,8 +160,10 @@ def capture(
         if not no_publish and zsec is not None:   # spooled as soon as written, then uploaded below
             job = replace(job, spool=_spool(cfg, spool))
         if several:
-            results = _run_plan(job, drv, start, positions or cap.plan_positions(job, start),
-                                repeat, out_dir, show=not json_)
+            # --repeat N alone: N captures where the axis stands, each moved back there first
+            # (a chirp leaves the axis a little off its start: on the simulated X 1.4 mm)
+            where = positions or (cap.plan_positions(job, start) if plan else [start.position])
+            results = _run_plan(job, drv, start, where, repeat, out_dir, show=not json_)
         else:
             results = [_run_with_progress(job, drv, job.plan(start), out_dir, show=not json_)]
     finally:
@@ -226,15 +228,18 @@ def _report(cfg, job, zsec, results: list, no_publish: bool, machine_id: str, js
 def _run_plan(job, drv, start, positions: list[float], repeat: int, out_dir: Path,
               show: bool) -> list:
     """A capture plan: every position checked against the envelope before anything moves, then
-    ``repeat`` captures at each, in order; the axis goes back where it was at the end (not
-    after an aborted capture: it rests where it stopped). Stops at the first abort."""
+    ``repeat`` captures at each, in order, each recording its place in the plan (one plan id);
+    the axis goes back where it was at the end (not after an aborted capture: it rests where it
+    stopped). Stops at the first abort."""
     from . import capture as cap
     jobs = [replace(job, position=p, return_after=False) for p in positions]
     plans = [j.plan(start) for j in jobs]          # SafetyAbort here: nothing has moved
+    slots = iter(cap.plan_slots(cap.new_plan_id(job.machine_id or job.machine.id, job.axis),
+                                len(positions), repeat))
     results = []
     for j, p in zip(jobs, plans):
         for _ in range(repeat):
-            r = _run_with_progress(j, drv, p, out_dir, show)
+            r = _run_with_progress(replace(j, capture_plan=next(slots)), drv, p, out_dir, show)
             results.append(r)
             if r.aborted:
                 return results
@@ -244,8 +249,9 @@ def _run_plan(job, drv, start, positions: list[float], repeat: int, out_dir: Pat
 
 def cap_daemon(cfg, job, positions: list[float], plan: bool, repeat: int, no_publish: bool,
                json_: bool, several: bool) -> bool:
-    """A running agent daemon captures (each position and repeat a request of its own; with
-    --plan the positions are computed from the machine file's gains); False when none runs."""
+    """A running agent daemon captures (each position and repeat a request of its own, naming
+    its place in the plan; with --plan the positions are computed from the machine file's
+    gains); False when none runs."""
     from . import capture as cap
     from . import control
     state = cfg.path(cfg.daemon.state_dir)
@@ -255,11 +261,16 @@ def cap_daemon(cfg, job, positions: list[float], plan: bool, repeat: int, no_pub
         ax = job.machine.axis(job.axis)
         positions = cap.plan_positions(job, cap.Start(ax.gains, 0.0))
     wheres = [p for p in (positions or [None]) for _ in range(repeat)]
+    slots = (cap.plan_slots(cap.new_plan_id(job.machine_id or job.machine.id, job.axis),
+                            len(positions or [None]), repeat) if several else [None] * len(wheres))
     outs = []
-    for p in wheres:
+    for i, (p, slot) in enumerate(zip(wheres, slots)):
+        if p is None and i:   # --repeat N alone: every repeat where the first one began
+            p = outs[0]["start_position"]
         out = control.request(state, "capture", axis=job.axis, loop=_loop_of(job.loops),
                               duration_s=job.duration_s, publish=not no_publish, position=p,
-                              payload_kg=job.payload_kg)
+                              payload_kg=job.payload_kg,
+                              capture_plan=slot.model_dump(mode="json") if slot else None)
         outs.append(out)
         if not json_:
             typer.echo(f"capture {out['capture_id']} (by the running agent): {out['files'][0]}")

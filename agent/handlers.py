@@ -9,9 +9,12 @@ from typing import TYPE_CHECKING
 
 import zenoh
 
+from pydantic import ValidationError
+
 from machdr.shared import topics
 from machdr.shared.daemon import Daemon, undeclare
 from machdr.shared.errors import ConfigError, MachdrError, describe
+from machdr.shared.messages import CapturePlan
 from machdr.shared.schedule import settings_of
 from machdr.shared.zconf import PayloadTooLarge, payload_bytes
 
@@ -51,7 +54,8 @@ class Control:
                               machine_id=a.machine_id, duration_s=req.get("duration_s"),
                               driver_name=a.drv_name, spool=a.spool if publish else None,
                               position=_position(req),
-                              payload_kg=_position(req, "payload_kg"))
+                              payload_kg=_position(req, "payload_kg"),
+                              capture_plan=_capture_plan(req))
         parts = set(a.out_dir.glob("*.part"))
         start = await a.drv.call(job.start, a.drv.driver)
         plan = await asyncio.to_thread(job.plan, start)
@@ -69,6 +73,7 @@ class Control:
             res = await self.uploads.flush()
             published = any(r.capture_id == result.capture_id and r.delivered for r in res)
         return {"capture_id": result.capture_id, "files": [str(result.path.resolve())],
+                "start_position": result.meta.start_position,
                 "published": published, "aborted": result.aborted, "reason": result.reason,
                 "upload": "published and acknowledged" if published else "upload pending (spooled)"}
 
@@ -215,3 +220,18 @@ def _position(req: dict, key: str = "position") -> float | None:
                           f"{' (m or rad)' if key == 'position' else ''}, got {v!r}",
                           hint=f"e.g. {{\"{key}\": 0.1}}")
     return float(v)
+
+
+def _capture_plan(req: dict) -> CapturePlan | None:
+    """A request's place in a capture plan (``capture_plan``: CapturePlan's fields), checked."""
+    v = req.get("capture_plan")
+    if v is None:
+        return None
+    try:
+        return CapturePlan.model_validate(v)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        where = ".".join(str(p) for p in err["loc"]) or "(top level)"
+        raise ConfigError(f"capture_plan: {where}: {err['msg']}",
+                          hint='e.g. {"plan_id": "p1", "position_index": 0, "positions": 1, '
+                               '"repeat": 0, "repeats": 3}') from None

@@ -19,9 +19,10 @@ from machdr.shared import machine as machines
 from machdr.shared.errors import MachdrError
 from machdr.shared.gains import Gains
 from machdr.shared.machine import Machine
+from machdr.shared.messages import CapturePlan
 from machdr.shared.recommendation import Recommendation
 
-from . import design, engine
+from . import design, engine, spread
 from .config import CloudConfig
 from .identification import Identification
 from .store import Store
@@ -135,9 +136,14 @@ class Pipeline:
 
     def tune(self, machine_id: str, axis: str,
              publish: Callable[[Recommendation], None] | None = None,
-             job: tuple[str, str] | None = None) -> Recommendation | None:
+             job: tuple[str, str] | None = None,
+             decoded: Mapping[str, capturefile.Capture] | None = None) -> Recommendation | None:
         """Tune the sync group of ``axis`` if every member has a model newer than the last
         recommendation; store and return the recommendation (None if nothing to do).
+
+        A member modelled from a capture of a capture plan that is not the plan's last waits
+        for it (None); then every axis whose plan repeated its newest capture carries the
+        run-to-run spread of those repeats (:meth:`spreads`). ``decoded``: captures at hand.
 
         The recommendation's seq is allocated by the store as it is written (the message is
         built with that seq, so what is published is what is stored); ``publish`` is then
@@ -158,14 +164,23 @@ class Pipeline:
         ids = sorted(latest[a]["model_id"] for a in group)
         if self.store.tuned_from(machine_id, group) == ids:
             return None   # nothing new since the last recommendation of this group
+        newest = {a: self._newest_full(latest[a]) for a in group}
+        open_plans = [f"{a}: plan {p.plan_id} at {p.position_index + 1}/{p.positions}, repeat "
+                      f"{p.repeat + 1}/{p.repeats}" for a in group
+                      if (p := _plan_of(newest[a])) is not None and not _last_slot(p)]
+        if open_plans:   # tuned once the plan's last capture is in (docs/daemons.md)
+            log.info("%s: waiting for the capture plan's last capture (%s)", machine_id,
+                     "; ".join(open_plans))
+            return None
         sub = _subset(m, group)
         changes = self.store.changes(machine_id)
         models = [self._model_now(latest[a]["model"], [c for c in changes if c["axis"] == a])
                   for a in group]
-        found = engine.tune_machine(sub, models=models, method=self.cfg.tuning.method,
-                                    verify=True, circle=True,
-                                    max_step_ratio=self.cfg.tuning.max_step_ratio,
-                                    structure=self.cfg.tuning.structure)
+        kw = dict(method=self.cfg.tuning.method, max_step_ratio=self.cfg.tuning.max_step_ratio,
+                  structure=self.cfg.tuning.structure)
+        found = engine.tune_machine(sub, models=models, verify=True, circle=True, **kw)
+        found = spread.with_spread(found, self.spreads(machine_id, sub, newest, models, decoded,
+                                                       **kw))
         reason = "; ".join(f"{a}: {latest[a]['drift']['message']}" for a in group
                            if latest[a]["drift"].get("flag")) or "new identification"
         rec = self.recommendation(found, reason)
@@ -186,6 +201,45 @@ class Pipeline:
             elif publish is not None:
                 publish(rec)
         return rec
+
+    # --- run-to-run spread over a capture plan's repeats -------------------------------------
+    def _newest_full(self, model_row: dict) -> dict | None:
+        """The newest capture of both loops a model was identified from (its stored row)."""
+        rows = [self.store.has_capture(cid) for cid in model_row["capture_ids"]]
+        full = [r for r in rows if r and not r["aborted"]
+                and {"velocity", "position"} <= set(r["loops"])]
+        return max(full, key=lambda r: r["received_at"]) if full else None
+
+    def repeats(self, machine_id: str, newest: dict | None) -> list[dict]:
+        """The stored captures of ``newest``'s capture plan and axis (complete, received no
+        later than it), oldest first, ``newest`` last; [] outside a plan. Which of them repeat
+        it (the same loops, position and payload) is :func:`spread.repeat_sets`' rule."""
+        if _plan_of(newest) is None:
+            return []
+        rows = [r for r in self.store.captures(machine_id, newest["axis"], plan_id=newest["plan_id"])
+                if not r["aborted"] and r["capture_id"] != newest["capture_id"]
+                and r["received_at"] <= newest["received_at"]]
+        return rows + [newest]
+
+    def spreads(self, machine_id: str, sub: Machine, newest: Mapping[str, dict | None],
+                models: list[Identification],
+                decoded: Mapping[str, capturefile.Capture] | None = None, **tune_kw) -> dict:
+        """{axis: Spread} of each axis of ``sub`` whose newest capture a capture plan repeated
+        at its position: each repeat identified and designed as the recommendation was
+        (:func:`spread.repeat_spreads`, the CLI's rule); {} where none did. A repeat the
+        identification refuses leaves the recommendation without a spread (logged)."""
+        rows = [r for a in sub.axes for r in self.repeats(machine_id, newest.get(a))]
+        if len(rows) < 2:
+            return {}
+        decoded = decoded or {}
+        caps = [decoded.get(r["capture_id"]) or capturefile.read(self.data_dir / r["path"])
+                for r in rows]
+        masses = self.cfg.machines[machine_id].mass_kg if machine_id in self.cfg.machines else {}
+        try:
+            return spread.repeat_spreads(sub, caps, models, known_mt=masses, **tune_kw)
+        except MachdrError as exc:
+            log.warning("%s: no run-to-run spread: %s", machine_id, exc)
+            return {}
 
     def recommendation(self, found: design.MachineDesign, reason: str) -> Recommendation:
         """The wire message of a design; its seq is 0 until the store allocates it."""
@@ -224,6 +278,17 @@ def current_gains(captured: dict | None, changes: list[dict]) -> dict | None:
             now = {k: (float(a[k]) if k != "filters" else a[k]) for k in (*gainset.SETTING_NAMES,
                    "filters") if k in a}
     return now
+
+
+def _plan_of(row: dict | None) -> CapturePlan | None:
+    """A stored capture's place in its capture plan (None: a single capture)."""
+    doc = (row or {}).get("meta", {}).get("capture_plan") if row else None
+    return CapturePlan.model_validate(doc) if doc else None
+
+
+def _last_slot(p: CapturePlan) -> bool:
+    """The plan's last capture: its last position's last repeat."""
+    return p.position_index == p.positions - 1 and p.repeat == p.repeats - 1
 
 
 def _subset(m: Machine, axes: list[str]) -> Machine:

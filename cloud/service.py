@@ -263,7 +263,8 @@ class Work:
                 log.info("%s/%s: model %s stored", machine_id, axis, res["model_id"])
             if auto:
                 # published from the worker, as soon as stored: in seq order (Pipeline.tune)
-                await self.daemon.offload(self.pipeline.tune, machine_id, axis, self.publish, held)
+                await self.daemon.offload(self.pipeline.tune, machine_id, axis, self.publish, held,
+                                          decoded)
             self.store.finish_job(jid, self.me)   # no-op if the commit above marked it done
         except JobLost as exc:
             log.warning("%s/%s: %s", machine_id, axis, exc)

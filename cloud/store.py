@@ -135,6 +135,21 @@ def m006_job_claims(db: Database) -> None:
     db.execute("CREATE INDEX jobs_open ON jobs (state, created_at)")
 
 
+@migrations()
+def m007_capture_plan(db: Database) -> None:
+    # The capture plan a capture belongs to (CaptureMeta.capture_plan.plan_id, absent for a
+    # single capture) gets a column of its own, so the captures of one plan are one indexed
+    # query: the repeats whose run-to-run spread a recommendation carries (docs/daemons.md).
+    db.execute("ALTER TABLE captures ADD COLUMN plan_id TEXT")
+    db.execute("UPDATE captures SET plan_id = json_extract(meta, '$.capture_plan.plan_id')")
+    db.execute("CREATE INDEX captures_plan ON captures (machine_id, axis, plan_id)")
+
+
+def plan_id_of(meta: dict) -> str | None:
+    """The capture plan a capture's metadata names (None: a single capture)."""
+    return (meta.get("capture_plan") or {}).get("plan_id")
+
+
 def _recommendation(r: dict) -> dict:
     """A recommendations row with its JSON columns parsed (``group`` for ``group_axes``)."""
     load = lambda v: json.loads(v) if v is not None else None  # noqa: E731
@@ -350,7 +365,8 @@ class Store:
         now = time.time()
         row = {"capture_id": capture_id, "machine_id": machine_id, "axis": axis,
                "loops": _j(loops), "sha256": sha256, "path": path, "bytes": nbytes,
-               "aborted": int(aborted), "received_at": now, "meta": _j(meta)}
+               "aborted": int(aborted), "received_at": now, "meta": _j(meta),
+               "plan_id": plan_id_of(meta)}
         cols, marks = _cols(row)
         with self.tx() as db:
             if db.execute(f"INSERT INTO captures ({cols}) VALUES ({marks}) ON CONFLICT "
@@ -367,10 +383,15 @@ class Store:
         rows = self._rows("SELECT * FROM captures WHERE capture_id = ?", [capture_id])
         return self._capture(rows[0]) if rows else None
 
-    def captures(self, machine_id: str, axis: str | None = None) -> list[dict]:
+    def captures(self, machine_id: str, axis: str | None = None, *,
+                 plan_id: str | None = None) -> list[dict]:
+        """The stored captures of a machine (of ``axis``; of the capture plan ``plan_id``),
+        oldest first."""
         where, args = "machine_id = ?", [machine_id]
         if axis:
             where, args = where + " and axis = ?", args + [axis]
+        if plan_id:
+            where, args = where + " and plan_id = ?", args + [plan_id]
         return [self._capture(r) for r in
                 self._rows(f"SELECT * FROM captures WHERE {where} ORDER BY received_at", args)]
 

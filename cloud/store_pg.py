@@ -52,7 +52,14 @@ def _pg001_initial(cur) -> None:
     cur.execute("INSERT INTO meta (key, value) VALUES ('epoch', %s)", [str(time.time_ns() // 1000)])
 
 
-MIGRATIONS = [("pg001_initial", _pg001_initial)]
+def _pg002_capture_plan(cur) -> None:
+    # as SQLite's m007_capture_plan: the capture plan a capture belongs to, indexed
+    cur.execute("ALTER TABLE captures ADD COLUMN plan_id TEXT")
+    cur.execute("UPDATE captures SET plan_id = (meta::json -> 'capture_plan') ->> 'plan_id'")
+    cur.execute("CREATE INDEX captures_plan ON captures (machine_id, axis, plan_id)")
+
+
+MIGRATIONS = [("pg001_initial", _pg001_initial), ("pg002_capture_plan", _pg002_capture_plan)]
 
 
 class PgCursor:

@@ -105,6 +105,20 @@ class Prediction(Message):
     duration_s: float
 
 
+class CapturePlan(Message):
+    """Where one capture sits in a capture plan (``machdr-agent capture --plan``, several
+    positions or ``--repeat N``): the plan's id, common to all its captures, and this capture's
+    position and repeat. The cloud takes the captures of one plan, axis, position and payload
+    as repeats of one another (docs/capture.md, "Capture plan")."""
+
+    NAME: ClassVar[str] = "machdr.CapturePlan"
+    plan_id: Ident
+    position_index: int = Field(ge=0, description="this capture's position in the plan, from 0")
+    positions: int = Field(ge=1, description="how many positions the plan has")
+    repeat: int = Field(ge=0, description="this capture's repeat at its position, from 0")
+    repeats: int = Field(ge=1, description="how many captures the plan takes at each position")
+
+
 class CaptureMeta(Message):
     """Everything known about a capture when it starts (plus its final abort state on read)."""
 
@@ -125,6 +139,8 @@ class CaptureMeta(Message):
     payload_kg: float | None = Field(None, ge=0, allow_inf_nan=False,
                                      description="load on the table the user stated (capture "
                                      "--payload-kg), added to its mass by the identification")
+    capture_plan: CapturePlan | None = Field(None, description="the capture plan this capture "
+                                             "belongs to; absent for a single capture")
     units: dict[str, str] = {}
     software_version: str
     created_utc: str
@@ -134,11 +150,13 @@ class CaptureMeta(Message):
 
     @model_serializer(mode="wrap")
     def _without_none(self, handler):
-        """Serialised without ``payload_kg`` when none was stated: files of a capture without
-        one keep their old shape and bytes."""
+        """Serialised without ``payload_kg`` when none was stated and without ``capture_plan``
+        outside a plan: files of a single capture keep their old shape and bytes."""
         out = handler(self)
-        if isinstance(out, dict) and self.payload_kg is None:
-            out.pop("payload_kg", None)
+        if isinstance(out, dict):
+            for k in ("payload_kg", "capture_plan"):
+                if getattr(self, k) is None:
+                    out.pop(k, None)
         return out
 
 
@@ -243,5 +261,5 @@ class CaptureAck(Message):
         return self.status in ("stored", "duplicate")
 
 
-ALL = (Excitation, Prediction, CaptureMeta, SeriesBlock, PlotSample, LoopEnd, CaptureEnd,
+ALL = (Excitation, Prediction, CapturePlan, CaptureMeta, SeriesBlock, PlotSample, LoopEnd, CaptureEnd,
        CaptureManifest, CaptureChunk, CaptureAck)

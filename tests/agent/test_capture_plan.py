@@ -45,6 +45,20 @@ def test_plan_with_repeats_captures_at_the_ends_and_middle_with_positions_in_the
     assert [c["position_mm"] for c in doc["captures"]] == pytest.approx([m.start_position * 1e3 for m in metas])
     assert all(m.payload_kg == 40.0 and m.axis == "Y" and not m.aborted for m in metas)
     assert len({m.capture_id for m in metas}) == 6
+    # one plan id; each capture's place in the plan (the cloud's rule for repeats)
+    assert len({m.capture_plan.plan_id for m in metas}) == 1
+    assert [(m.capture_plan.position_index, m.capture_plan.repeat) for m in metas] == \
+        [(0, 0), (0, 1), (1, 0), (1, 1), (2, 0), (2, 1)]
+    assert all((m.capture_plan.positions, m.capture_plan.repeats) == (3, 2) for m in metas)
+
+
+def test_repeat_alone_captures_where_the_axis_stands(tmp_path):
+    r = cli("machdr-agent", "capture", "--axis", "X", "--loop", "position", "--repeat", "2",
+            "--duration-s", "0.3", "--out", str(tmp_path), "--no-publish", "--json")
+    metas = [capturefile.read(f).meta for f in json.loads(r.stdout)["files"]]
+    assert [m.start_position for m in metas] == pytest.approx([0.0, 0.0], abs=1e-6)
+    assert [(p.position_index, p.positions, p.repeat, p.repeats) for p in
+            (m.capture_plan for m in metas)] == [(0, 1, 0, 2), (0, 1, 1, 2)]
 
 
 def test_positions_outside_the_envelope_are_refused_in_one_line_before_anything_moves(tmp_path):
@@ -65,5 +79,6 @@ def test_a_capture_without_payload_keeps_its_metadata_shape(tmp_path):
     with SimulatedTNC640(M) as sim:
         meta = capturefile.read(AxisCapture(M, "X", ["position"], CFG, duration_s=0.3).run(sim, tmp_path).path).meta
     assert "payload_kg" not in meta.model_dump(mode="json") and meta.payload_kg is None
+    assert "capture_plan" not in meta.model_dump(mode="json") and meta.capture_plan is None
     loaded = meta.model_copy(update={"payload_kg": 12.5}).model_dump_json()
     assert CaptureMeta.model_validate_json(loaded).payload_kg == 12.5

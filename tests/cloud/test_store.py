@@ -24,15 +24,52 @@ def where(request, tmp_path):
 def test_migrations_are_recorded_and_reapplying_is_a_no_op(where):
     s = Store(where)
     applied = s.migrations_applied()
-    assert applied == (["pg001_initial"] if s.backend == "postgresql" else
+    assert applied == (["pg001_initial", "pg002_capture_plan"] if s.backend == "postgresql" else
                        ["m001_initial", "m002_jobs", "m003_recommendation_seq",
-                        "m004_recommendation_design", "m005_epoch_refusals", "m006_job_claims"])
+                        "m004_recommendation_design", "m005_epoch_refusals", "m006_job_claims",
+                        "m007_capture_plan"])
     epoch = s.epoch()
     s.close()
     s2 = Store(where)
     assert s2.migrations_applied() == applied and s2.epoch() == epoch
     assert s2.integrity_ok()
     s2.close()
+
+
+def _plan_meta(plan_id: str | None) -> dict:
+    return {"axis": "Y"} if plan_id is None else {
+        "axis": "Y", "capture_plan": {"schema_version": 1, "plan_id": plan_id, "position_index": 0,
+                                      "positions": 1, "repeat": 0, "repeats": 3}}
+
+
+def test_the_captures_of_one_plan_are_one_query(where):
+    s = Store(where)
+    for cid, axis, plan in (("c1", "Y", "p1"), ("c2", "Y", None), ("c3", "Y", "p1"),
+                            ("c4", "X", "p1"), ("c5", "Y", "p2")):
+        assert s.add_capture(cid, "m1", axis, ["velocity", "position"], "0" * 64, f"{cid}.mcap",
+                             10, False, _plan_meta(plan))
+    assert [c["capture_id"] for c in s.captures("m1", "Y", plan_id="p1")] == ["c1", "c3"]
+    assert [c["capture_id"] for c in s.captures("m1", plan_id="p1")] == ["c1", "c3", "c4"]
+    assert [c["capture_id"] for c in s.captures("m1", "Y")] == ["c1", "c2", "c3", "c5"]
+    assert s.has_capture("c2")["plan_id"] is None and s.has_capture("c5")["plan_id"] == "p2"
+    s.close()
+
+
+def test_an_old_history_finds_the_plan_in_the_stored_metadata(tmp_path):
+    """m007: a capture stored before the plan_id column has its plan read from its metadata."""
+    from sqlite_utils import Database
+    path = tmp_path / "h.db"
+    db = Database(sqlite3.connect(str(path), isolation_level=None))
+    migrations.apply(db, stop_before="m007_capture_plan")
+    for cid, plan in (("c1", "p1"), ("c2", None)):
+        db.execute("INSERT INTO captures (capture_id, machine_id, axis, loops, sha256, path, bytes, "
+                   "aborted, received_at, meta) VALUES (?, 'm1', 'Y', '[]', '', '', 0, 0, 1.0, ?)",
+                   [cid, json.dumps(_plan_meta(plan))])
+    db.conn.close()
+    s = Store(path)
+    assert [c["capture_id"] for c in s.captures("m1", "Y", plan_id="p1")] == ["c1"]
+    assert s.has_capture("c2")["plan_id"] is None
+    s.close()
 
 
 def test_an_old_history_moves_the_design_out_of_the_wire_payload(tmp_path):
