@@ -1,6 +1,6 @@
 """The service's recommendation carries the run-to-run spread of a capture plan's repeats
-(docs/daemons.md, "Repeats and the run-to-run spread"): the cloud's Pipeline on a real SQLite
-history, with captures stored as ingest stores them; through real Zenoh in
+(docs/daemons.md, "Repeats and the run-to-run spread"): the cloud's Pipeline on a real history
+(SQLite and PostgreSQL), with captures stored as ingest stores them; through real Zenoh in
 tests/cloud/test_service_spread_zenoh.py.
 
 Three captures of X (mcu5x with every axis its own sync group) at one position in one plan:
@@ -26,6 +26,7 @@ from machdr.shared import capturefile
 from machdr.shared import machine as machines
 
 from tests.cloud import tunekit
+from tests.cloud.fleet.pgkit import pg_server  # noqa: F401  (the session's PostgreSQL server)
 
 def _capture(m, out: Path, seed: int, slot=None):
     from machdr.agent.capture import plan_capture, run
@@ -59,18 +60,27 @@ def captures(tmp_path_factory):
     return root, planned, single
 
 
-def _pipe(root: Path, tmp: Path) -> tuple[Pipeline, Store, Path]:
+def _pipe(root: Path, tmp: Path, where: str | None = None) -> tuple[Pipeline, Store, Path]:
+    """The cloud's pipeline over a fresh history (``where``: a PostgreSQL URL; default the
+    SQLite file in the data dir) and the data dir its capture files live in."""
     data = tmp / "data"
     data.mkdir()
     shutil.copyfile(root / "mcu5x-ungrouped.toml", data / "mcu5x-ungrouped.toml")
-    store = Store(data / "history.db")
+    store = Store(where or data / "history.db")
     return Pipeline(tunekit.cfg(data), store, data), store, data
 
 
-def test_the_plans_last_repeat_is_tuned_with_the_spread_of_all_three(captures, tmp_path):
+@pytest.fixture(params=["sqlite", "postgresql"])
+def where(request):
+    """The history's backend: SQLite (None: the file in the data dir) or a PostgreSQL database
+    on the test server (a worker's view of a fleet's history)."""
+    return None if request.param == "sqlite" else request.getfixturevalue("pg_server").create_db()
+
+
+def test_the_plans_last_repeat_is_tuned_with_the_spread_of_all_three(captures, tmp_path, where):
     root, planned, _ = captures
     assert all(r.meta.capture_plan.plan_id == planned[0].meta.capture_plan.plan_id for r in planned)
-    pipe, store, data = _pipe(root, tmp_path)
+    pipe, store, data = _pipe(root, tmp_path, where)
     recs = []
     for res in planned:
         store_capture(store, data, res)
@@ -98,6 +108,12 @@ def test_the_plans_last_repeat_is_tuned_with_the_spread_of_all_three(captures, t
     for k, q in cli.params.items():
         assert sp.params[k].mean == pytest.approx(q.mean, rel=1e-9), k
     assert sp.coherence_min == pytest.approx(cli.coherence_min)
+    # the report of the history shows it
+    from machdr.cloud.report import axis_part
+    from machdr.cloud.reportpage import _axis_html
+    html = _axis_html(axis_part(store, data, m, "X"))
+    assert "Run-to-run spread" in html and "3 capture sets at one position" in html
+    store.close()
 
 
 def test_a_single_capture_gives_a_recommendation_without_spread(captures, tmp_path):
@@ -111,3 +127,27 @@ def test_a_single_capture_gives_a_recommendation_without_spread(captures, tmp_pa
     assert rec is not None and rec.axes[0].spread is None
     assert "spread" not in json.loads(rec.to_bytes())["axes"][0]
     assert store.captures("mcu5x", "X")[0]["plan_id"] is None
+
+
+def test_a_plan_of_two_positions_is_designed_at_its_last_with_that_positions_spread(captures, tmp_path):
+    from machdr.agent.capture import AxisCapture
+    from machdr.agent.config import AgentConfig
+    from machdr.simulator.tnc640 import SimulatedTNC640
+    root, _, _ = captures
+    pipe, store, data = _pipe(root, tmp_path)
+    m = pipe.machine("mcu5x")
+    slots = plan_slots(new_plan_id("mcu5x", "X"), 2, 2)
+    recs, taken = [], []
+    for seed, (slot, where_m) in enumerate(zip(slots, (-0.05, -0.05, 0.05, 0.05)), start=11):
+        with SimulatedTNC640(m, realism=True, seed=seed) as sim:
+            res = AxisCapture(m, "X", ["velocity", "position"], AgentConfig(), duration_s=1.0,
+                              position=where_m, capture_plan=slot).run(sim, tmp_path / "caps")
+        taken.append(res)
+        store_capture(store, data, res)
+        assert "model_id" in pipe.identify("mcu5x", "X")
+        recs.append(pipe.tune("mcu5x", "X"))
+    assert recs[:3] == [None] * 3 and recs[3] is not None      # one recommendation per plan
+    sp = recs[3].axes[0].spread
+    assert sp.sets == 2 and sp.capture_ids == [r.capture_id for r in taken[2:]]
+    assert sp.position == pytest.approx(0.05, abs=1e-5)        # the newest capture's position
+    store.close()
