@@ -2,7 +2,8 @@
 its own noise seed, each identified and tuned (structure full) as the cloud does. Printed: the
 spread of every identified parameter and of every recommended setting over the five, against the
 issue's targets (the gains Kpp, Kvp, Kvi <= 1 %, table mode <= 0.5 %; the feedforward's spread is
-reported: it follows the friction and damping estimates, the least repeatable of the parameters).
+reported: it follows the friction and damping estimates, the least repeatable of the parameters;
+the smoothing ff_time_s as its range in µs, since it is often about 0).
 Spread = (max - min) / mean; 1-sigma relative beside it."""
 
 from __future__ import annotations
@@ -67,7 +68,8 @@ def main() -> bool:
             ok &= tgt is None or sp <= tgt
             print(f"{a:4} {label:12} {100 * sp:9.3f} {100 * sd:9.3f}  "
                   + (f"<= {100 * tgt:g} % {'met' if sp <= tgt else 'MISSED'}" if tgt else ""))
-        for label, names, target in (("gains", GAIN_NAMES, GAINS_SPREAD), ("feedforward", FF_NAMES, None)):
+        ff_gains = tuple(n for n in FF_NAMES if n != "ff_time_s")
+        for label, names, target in (("gains", GAIN_NAMES, GAINS_SPREAD), ("feedforward", ff_gains, None)):
             worst = (0.0, "-")
             for n in names:
                 vals = [float(getattr(x[a], n)) for x in designs]
@@ -78,4 +80,7 @@ def main() -> bool:
             print(f"{a:4} {label:12} {100 * worst[0]:9.3f} {'':>9}  "
                   + (f"<= {100 * target:g} % {'met' if met else 'MISSED'} " if target else "(reported) ")
                   + f"(largest: {worst[1]})")
+        # the smoothing is often ~0 s: its spread relative to its mean says nothing, in µs it does
+        tau = [1e6 * float(x[a].ff_time_s) for x in designs]
+        print(f"{a:4} {'ff_time_s':12} {'':>9} {'':>9}  {min(tau):.1f} .. {max(tau):.1f} µs (reported)")
     return ok

@@ -145,6 +145,22 @@ def _search(p: _Problem, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(xs), np.concatenate(js)
 
 
+TIE_REL, TIE_UM = 0.01, 0.25   # candidates this close to the best objective count as equally good
+
+
+def _pick(x: np.ndarray, j: np.ndarray) -> int:
+    """The best candidate, ties (within :data:`TIE_REL` of the best objective or :data:`TIE_UM`
+    µm, below what a circle test resolves) broken towards the least smoothing, then the least
+    viscous and acceleration feedforward. The objective is flat at the µm level across very
+    different settings; without this, repeated captures flip between basins 0.2 µm apart and the
+    recommended feedforward between values 100 % apart (issue 18, repeatability)."""
+    best = float(np.min(j))
+    if not np.isfinite(best):
+        return int(np.argmin(j))
+    near = np.flatnonzero(j <= best + max(TIE_REL * best, TIE_UM))
+    return int(near[np.lexsort((x[near, 1], x[near, 2], x[near, 3]))[0]])
+
+
 PEAK_SLACK_DB = 0.005     # what the parabolic refinement may underestimate a golden-section one by
 SEARCH_MARGIN_DB = 0.02   # the grid's peak may sit just below the refined one
 SEARCH_PER_DECADE = 30    # peak grid of the search; the design's peak is then refined exactly
@@ -192,7 +208,7 @@ def _design(d: Drive, g: Gains, test: circ.CircleTest, peak_db: float,
         prob = _Problem(t0[:-1], k[:, :-1], 1j * w, complex(t0[-1]), k[:, -1], 1j * wt, R, complex(target),
                         10 ** ((peak_db - margin_db) / 20))
         x, j = _search(prob, hi)
-        i = int(np.argmin(j))
+        i = _pick(x, j)
         if not np.isfinite(j[i]):
             return None
         v, a, b, tau = (float(c) for c in x[i])
