@@ -16,14 +16,10 @@ from machdr.cloud import engine
 from machdr.shared.schedule import settings_of
 from machdr.simulator.tnc640 import SimulatedTNC640
 
-from tests.simulator.simhelp import MCU5X, with_axis
+from tests.cloud.test_scheduled import HI, LO, ONLY_Y, VARIED
+from tests.simulator.simhelp import MCU5X
 
 Y = MCU5X.axes["Y"]
-LO, HI = Y.travel_mm
-VARIED = with_axis(MCU5X, "Y", plant={**Y.plant.model_dump(), "mt_payload_kg": (0.0, 250.0),
-                                       "k_at": [[LO, 0.7 * Y.plant.k], [0.0, Y.plant.k], [HI, 1.3 * Y.plant.k]]})
-ONLY_Y = VARIED.model_copy(update={"axes": {"Y": VARIED.axes["Y"]},
-                                   "machine": VARIED.machine.model_copy(update={"sync_groups": []})})
 
 
 def scheduled_rec():

@@ -49,6 +49,17 @@ def capture(m, axis: str, out: Path, gains=None, seed: int = 7, duration_s: floa
         return run(sim, plan, out)
 
 
+def store_capture(store: Store, data: Path, res, axis: str) -> None:
+    """A capture's file copied under ``data``/captures and its row stored, as ingest does."""
+    rel = Path("captures") / "mcu5x" / axis / res.path.name
+    (data / rel).parent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(res.path, data / rel)
+    blob = (data / rel).read_bytes()
+    store.add_capture(res.capture_id, "mcu5x", axis, ["velocity", "position"],
+                      hashlib.sha256(blob).hexdigest(), str(rel), len(blob), False,
+                      res.meta.model_dump(mode="json"))
+
+
 def build(root: Path, axes=("X", "Z"), duration_s: float = 2.5) -> Path:
     """``root``/data with the machine file, the captures and one model per axis; returns it."""
     from machdr.agent.capture import plan_capture, run
@@ -65,13 +76,7 @@ def build(root: Path, axes=("X", "Z"), duration_s: float = 2.5) -> Path:
                                 sim.read_state(axis).position, duration_s=duration_s)
             plan.check()
             res = run(sim, plan, root / "caps")
-            rel = Path("captures") / "mcu5x" / axis / res.path.name
-            (data / rel).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(res.path, data / rel)
-            blob = (data / rel).read_bytes()
-            store.add_capture(res.capture_id, "mcu5x", axis, ["velocity", "position"],
-                              hashlib.sha256(blob).hexdigest(), str(rel), len(blob), False,
-                              res.meta.model_dump(mode="json"))
+            store_capture(store, data, res, axis)
             assert "model_id" in pipe.identify("mcu5x", axis)
     store.close()
     return data

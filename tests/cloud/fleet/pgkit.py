@@ -18,16 +18,8 @@ from pathlib import Path
 
 import pytest
 
+from bench._pg import _pg_bin
 from tests.testkit import free_port
-
-
-def _pg_bin() -> Path:
-    """The newest installed server's bin folder (Debian puts each major version in its own)."""
-    if os.environ.get("MACHDR_PG_BIN"):
-        return Path(os.environ["MACHDR_PG_BIN"])
-    versions = [p for p in Path("/usr/lib/postgresql").glob("*/bin") if p.parent.name.isdigit()]
-    return max(versions, key=lambda p: int(p.parent.name), default=Path("/usr/lib/postgresql/15/bin"))
-
 
 PG_BIN = _pg_bin()
 INSTALL = "apt-get install -y postgresql"

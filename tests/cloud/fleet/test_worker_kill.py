@@ -8,8 +8,6 @@ history has exactly one model and one recommendation per axis, with seqs 1 and 2
 
 from __future__ import annotations
 
-import hashlib
-import shutil
 import signal
 import time
 from pathlib import Path
@@ -36,13 +34,7 @@ def captures(tmp_path_factory):
 
 def _queue(store: Store, data: Path, res, axis: str) -> str:
     """The capture stored and its job queued, as `--role ingest` does."""
-    rel = Path("captures") / "mcu5x" / axis / res.path.name
-    (data / rel).parent.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(res.path, data / rel)
-    blob = (data / rel).read_bytes()
-    store.add_capture(res.capture_id, "mcu5x", axis, ["velocity", "position"],
-                      hashlib.sha256(blob).hexdigest(), str(rel), len(blob), False,
-                      res.meta.model_dump(mode="json"))
+    tunekit.store_capture(store, data, res, axis)
     jid = f"axis:mcu5x:{axis}:{res.capture_id}"
     assert store.add_job(jid, "identify+tune", "mcu5x", {"axis": axis})
     return jid
