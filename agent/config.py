@@ -118,6 +118,9 @@ class LinuxcncAxis(Strict):
     drive_kvp: Pos | None = None
     drive_kvi: Annotated[float, Field(ge=0, allow_inf_nan=False)] | None = None
     gate: str | None = Field(None, description="machdr_gate component, default gate-<a>")
+    sched: str | None = Field(None, description="machdr_sched component between the position "
+                              "feedback and the pid gains, default sched-<a>; absent from HAL: "
+                              "one set of gains, schedules refused")
     biquads: list[str] | None = Field(None, description="current-setpoint biquad components in "
                                       "series, default bq-<a>-0 .. bq-<a>-3 (hal velocity loop)")
     streamer: Annotated[int, Field(ge=0, le=31)] | None = Field(

@@ -13,6 +13,9 @@ Per axis (``<a>`` lower case; names configurable in ``[linuxcnc.axes.<A>]``)::
 
     pid-<a>-pos.Pgain = Kpp/R,  pid-<a>-pos.FF1 = vel_ff/R     (R = lead/2π; 1 on rotary axes)
     pid-<a>-vel.Pgain = Kvp,    pid-<a>-vel.Igain = Kvi
+
+or, where HAL has the ``machdr_sched`` component ``sched-<a>`` wired to those pins, its one set
+(``sched-<a>.set-*``) or a schedule of them along the travel (agent/halschedule.py).
 """
 
 from __future__ import annotations
@@ -36,7 +39,9 @@ from machdr.shared.driver import AxisState, BlockCheck, Loop, Recording
 from machdr.shared.errors import DriverError, GainError
 from machdr.shared.gains import FF_NAMES, Gains, Lowpass, Notch
 from machdr.shared.machine import Axis, Machine
+from machdr.shared.schedule import GainSchedule
 
+from . import halschedule as hs
 from .config import LinuxcncAxis, LinuxcncSection
 
 log = logging.getLogger("machdr.agent.linuxcnc")
@@ -234,6 +239,7 @@ class AxisNames:
     pos_pid: str
     vel_pid: str | None           # None: the velocity loop is the drive's
     gate: str
+    sched: str                    # machdr_sched, where HAL has it (scheduled settings)
     biquads: tuple[str, ...]
     streamer: int
     sampler: int
@@ -250,7 +256,7 @@ class AxisNames:
             raise DriverError(f"axis {axis}: {len(bq)} biquads, at most {MAX_BIQUADS}")
         return cls(axis=axis, pos_pid=c.pos_pid or f"pid-{a}-pos",
                    vel_pid=(c.vel_pid or f"pid-{a}-vel") if hal_vel else None,
-                   gate=c.gate or f"gate-{a}", biquads=bq,
+                   gate=c.gate or f"gate-{a}", sched=c.sched or f"sched-{a}", biquads=bq,
                    streamer=place if c.streamer is None else c.streamer,
                    sampler=place if c.sampler is None else c.sampler)
 
@@ -382,7 +388,9 @@ class LinuxCNCDriver:
         self._stop = {a: threading.Event() for a in machine.axes}
         self._cache: tuple[float, dict[str, float]] = (-math.inf, {})
         self._closed = False
+        self._sched: dict[str, str | None] = {a: None for a in machine.axes}
         self._check_session()
+        self._sched = self._find_schedulers()
 
     def _check_session(self) -> None:
         """The session runs, and every configured component is there in the expected version."""
@@ -394,6 +402,37 @@ class LinuxCNCDriver:
             if int(build) != GATE_BUILD:
                 raise DriverError(f"{n} = {int(build)}, this driver needs machdr_gate build {GATE_BUILD}",
                                   hint="install the matching component: halcompile --install machdr_gate.comp")
+
+    def _find_schedulers(self) -> dict[str, str | None]:
+        """Per axis, the machdr_sched component that drives its pid gains, or None where HAL has
+        none (or one that drives none of them): one halcmd call."""
+        lines = self.hal.cmd([f"show pin {n.sched}." for n in self._names.values()]
+                             + [f"show pin {pin}" for n in self._names.values()
+                                for _, pin in hs.wired_pins(n.sched, n.pos_pid, n.vel_pid)])
+        links = hs.wiring(lines)
+        out: dict[str, str | None] = {}
+        for a, n in self._names.items():
+            present = any(k.startswith(f"{n.sched}.") for k in links)
+            wired = present and hs.check_wiring(a, n.sched, links,
+                                                hs.wired_pins(n.sched, n.pos_pid, n.vel_pid))
+            out[a] = n.sched if wired else None
+        builds = self.hal.get([f"{s}.build" for s in out.values() if s]) if any(out.values()) else {}
+        for name, build in builds.items():
+            if int(build) != hs.SCHED_BUILD:
+                raise DriverError(f"{name} = {int(build)}, this driver needs machdr_sched build "
+                                  f"{hs.SCHED_BUILD}",
+                                  hint="install the matching component: halcompile --install machdr_sched.comp")
+        return out
+
+    def _take(self, sched: str) -> None:
+        """Wait until the component has taken what was staged (its load cleared): the servo
+        thread ran a period after the write, so the pids run it."""
+        deadline = time.monotonic() + self.section.timeout_s
+        while self.hal.get([f"{sched}.load"])[f"{sched}.load"]:
+            if time.monotonic() > deadline:
+                raise DriverError(f"{sched} did not take the settings in {self.section.timeout_s:g} s",
+                                  hint="is the servo thread running? (halcmd show thread)")
+            time.sleep(0.005)
 
     # --- settings ---------------------------------------------------------------------------------
 
@@ -415,11 +454,22 @@ class LinuxCNCDriver:
         """Why this control cannot run ``gains`` on ``axis`` (empty: it can), without touching
         HAL: what the agent checks before it applies a recommendation. The machine file's
         bounds should exclude these, so that the cloud never designs them (docs/linuxcnc.md).
-        A ``schedule`` (settings along the travel) is refused: this driver writes one set."""
+        A ``schedule`` (settings along the travel) needs the axis's machdr_sched component wired
+        (found when the driver opened), and each of its points is checked as one set."""
         key, ax, names = self._ax(axis)
-        if schedule is not None:
-            return [f"axis {key}: the LinuxCNC driver does not support position-scheduled settings "
-                    "(one set of pid/biquad parameters per axis); tune without --schedule"]
+        if schedule is None:
+            return self._set_reasons(key, ax, names, gains)
+        if self._sched.get(key) is None:
+            return [f"axis {key}: no machdr_sched component drives its pid gains in this HAL "
+                    f"(LinuxCNC's pids run one set); wire {names.sched} as in docs/linuxcnc.md "
+                    "(Scheduled settings), or tune without --schedule"]
+        out = self._set_reasons(key, ax, names, gains)
+        for p in schedule.points:
+            out += [f"{w} (schedule point {p.position_mm:g} mm)"
+                    for w in self._set_reasons(key, ax, names, p.gains)]
+        return out
+
+    def _set_reasons(self, key: str, ax: Axis, names: AxisNames, gains: Gains) -> list[str]:
         out = []
         off = [n for n in FF_NAMES if n != "vel_ff" and getattr(gains, n) != 0]
         if off:
@@ -436,24 +486,92 @@ class LinuxCNCDriver:
         return out
 
     def read_gains(self, axis: str) -> Gains:
-        """The settings HAL runs now (halcmd getp, 7 significant digits)."""
+        """The settings HAL runs now (halcmd getp of the pids' pins, 7 significant digits): with
+        a schedule, those at the position the axis is at."""
         key, ax, names = self._ax(axis)
         return settings_of(names, ax, self.hal.get(read_names(names)), self._ts_s,
                            self._drive_gains(key, ax))
 
     def write_gains(self, axis: str, gains: Gains) -> None:
         """Validate (bounds as the simulated control) and write with one halcmd; GainError
-        changes nothing."""
+        changes nothing. One set: a schedule the axis ran is switched off (in the same
+        period as the new set starts)."""
+        key, ax, names = self._idle(axis)
+        checked = self._checked(key, ax, names, gains)
+        self._cache = (-math.inf, {})
+        values = hal_settings(names, ax, checked, self._ts_s)
+        sched = self._sched[key]
+        if sched is None:
+            self.hal.set(values)
+            return
+        self.hal.set(hs.one_set(sched, values, names.pos_pid, names.vel_pid))
+        self._take(sched)
+
+    def read_schedule(self, axis: str) -> GainSchedule | None:
+        """The settings scheduled along the travel, None where the axis runs one set (or HAL has
+        no machdr_sched for it): the table the component took, read back at halcmd's 7 digits,
+        with the filters HAL runs."""
+        key, ax, names = self._ax(axis)
+        sched = self._sched[key]
+        if sched is None:
+            return None
+        v = self.hal.get([f"{sched}.running", f"{sched}.points", *read_names(names)])
+        if not v[f"{sched}.running"]:
+            return None
+        common = settings_of(names, ax, v, self._ts_s, self._drive_gains(key, ax))
+        count = int(v[f"{sched}.points"])
+        table = self.hal.get(hs.table_names(sched, count))
+        return hs.schedule_of(sched, table, count, ax.r_m_rad, common,
+                              None if names.vel_pid else self._drive_gains(key, ax))
+
+    def write_schedule(self, axis: str, schedule: GainSchedule) -> None:
+        """Validate every point like one set (:meth:`write_gains`) and the points against the
+        travel, then write the filters and the whole table, the enable last, in one halcmd; the
+        component takes the table in one servo period (bumpless: the gains are continuous in
+        the position, the pids' integrators untouched). Read back; GainError changes nothing."""
+        key, ax, names = self._idle(axis)
+        sched = self._sched[key]
+        if not isinstance(schedule, GainSchedule):
+            raise GainError(f"axis {key}: a schedule must be a GainSchedule")
+        if sched is None:
+            raise GainError(self.setting_reasons(key, schedule.points[0].gains, schedule=schedule)[0],
+                            hint="docs/linuxcnc.md, Scheduled settings")
+        why = schedule.travel_reasons(ax, key)
+        if why:
+            raise GainError(why[0], hint="schedule points lie inside the machine file's travel_mm")
+        pts = []
+        for p in schedule.points:
+            try:
+                pts.append(p.model_copy(update={"gains": self._checked(key, ax, names, p.gains)}))
+            except GainError as exc:
+                raise GainError(f"{exc} (schedule point {p.position_mm:g} mm)", hint=exc.hint) from None
+        checked = GainSchedule(points=pts)
+        gain_pins = {f"{pid}.{pin}" for _, loop, pin in hs.GAINS
+                     for pid in [names.pos_pid if loop == "pos" else names.vel_pid] if pid}
+        filters = {k: v for k, v in hal_settings(names, ax, pts[0].gains, self._ts_s).items()
+                   if k not in gain_pins}
+        self._cache = (-math.inf, {})
+        self.hal.set({**filters, **hs.table(sched, checked, ax.r_m_rad, names.vel_pid is not None)})
+        self._take(sched)
+        back = self.read_schedule(key)
+        if back is None or not back.same(checked):
+            raise DriverError(f"axis {key}: {sched} runs {back.text() if back else 'no schedule'} "
+                              f"after writing {checked.text()}",
+                              hint=f"check {sched}'s table (halcmd show param {sched})")
+
+    def _idle(self, axis: str) -> tuple[str, Axis, AxisNames]:
         key, ax, names = self._ax(axis)
         if self._status[key] == "exciting":
             raise DriverError(f"axis {key} is exciting; gains cannot change now",
                               hint="wait for the excitation to end or stop the axis")
+        return key, ax, names
+
+    def _checked(self, key: str, ax: Axis, names: AxisNames, gains: Gains) -> Gains:
         checked = gainset.check(ax, gains, DEFAULT_RANGE, self.sample_rate_hz)
-        why = self.setting_reasons(key, checked)
+        why = self._set_reasons(key, ax, names, checked)
         if why:
             raise GainError(why[0], hint=BOUNDS_HINT)
-        self._cache = (-math.inf, {})
-        self.hal.set(hal_settings(names, ax, checked, self._ts_s))
+        return checked
 
     def read_state(self, axis: str) -> AxisState:
         """Position, following error, motor speed and current from the signals the sampler

@@ -5,6 +5,9 @@ Per axis, in one servo thread at the machine's ``sample_rate_hz`` (docs/linuxcnc
     streamer.N → gate-<a> → pid-<a>-pos → mux-<a>-vel → pid-<a>-vel → bq-<a>-0..3
                → sampler.N (scaled) → plant-<a> (machdr_plant, last)
 
+and on linear axes ``sched-<a>`` (machdr_sched, first) between the position feedback and the pids'
+gain pins, so that the driver can run scheduled settings.
+
 LinuxCNC's own ``pid``, ``mux2``, ``biquad``, ``scale``, ``streamer`` and ``sampler`` components;
 the plant is one component compiled with ``halcompile``, integrating the continuous model of
 docs/model.md exactly (zero-order hold) in ``substeps`` (≥ 5) steps per servo period. It runs
@@ -35,6 +38,7 @@ import scipy.linalg
 
 from machdr.agent.linuxcnc import (GATE_BUILD, GATE_COMP, INSTALL_HINT, SAMPLE_CFG, SAMPLE_SCALE,
                                    STREAM_CFG, AxisNames, Hal, hal_settings)
+from machdr.agent import halschedule
 from machdr.agent.config import LinuxcncAxis, LinuxcncSection
 from machdr.shared.errors import ConfigError, DriverError
 from machdr.shared.machine import Axis, Machine
@@ -237,6 +241,7 @@ def hal_text(machine: Machine, substeps: int = MIN_SUBSTEPS, realism: bool = Tru
         raise ConfigError(f"sample_rate_hz {fs:g} is not a whole number of ns per period",
                           hint="use a rate such as 10000, 8000, 4000 or 1000 Hz")
     names = {a: AxisNames.of(machine, a, section) for a in machine.axes}
+    linear = [a for a, ax in machine.axes.items() if ax.kind == "linear"]
     depth = int(2 * fs)    # 2 s of samples in each FIFO
     pids = [p for n in names.values() for p in (n.pos_pid, n.vel_pid) if p]
     bqs = [b for n in names.values() for b in n.biquads]
@@ -248,6 +253,7 @@ def hal_text(machine: Machine, substeps: int = MIN_SUBSTEPS, realism: bool = Tru
            f"loadrt threads name1=servo-thread period1={period_ns} fp1=1",
            f"loadrt machdr_plant names={','.join(f'plant-{a}' for a in lower)}",
            f"loadrt machdr_gate names={','.join(n.gate for n in names.values())}",
+           *([f"loadrt machdr_sched names={','.join(names[a].sched for a in linear)}"] if linear else []),
            f"loadrt pid names={','.join(pids)}",
            f"loadrt mux2 names={','.join(f'mux-{a}-vel' for a in lower)}",
            f"loadrt scale names={','.join(scales)}",
@@ -266,7 +272,8 @@ def hal_text(machine: Machine, substeps: int = MIN_SUBSTEPS, realism: bool = Tru
 def _axis_hal(axis: Axis, a: str, n: AxisNames, fs: float, substeps: int, realism: bool) -> list[str]:
     st, sm, g, p = f"streamer.{n.streamer}", f"sampler.{n.sampler}", n.gate, f"plant-{a}"
     thread = "servo-thread"
-    funcs = [st, g, f"{n.pos_pid}.do-pid-calcs", f"mux-{a}-vel"]
+    sched = n.sched if axis.kind == "linear" else None
+    funcs = [st, *([sched] if sched else []), g, f"{n.pos_pid}.do-pid-calcs", f"mux-{a}-vel"]
     if n.vel_pid:
         funcs += [f"{n.vel_pid}.do-pid-calcs", *n.biquads]
     funcs += [f"{a}-rec-{k}" for k in range(1, len(SAMPLE_SCALE))] + [sm, p]
@@ -278,7 +285,8 @@ def _axis_hal(axis: Axis, a: str, n: AxisNames, fs: float, substeps: int, realis
             f"net {a}-stream-rec {st}.pin.3 {g}.stream-rec",
             f"net {a}-stream-index {st}.pin.4 {g}.stream-index",
             f"net {a}-pos-cmd {g}.pos-cmd {n.pos_pid}.command {a}-rec-1.in",
-            f"net {a}-pos-fb {p}.position {n.pos_pid}.feedback {g}.feedback {a}-rec-2.in",
+            f"net {a}-pos-fb {p}.position {n.pos_pid}.feedback {g}.feedback {a}-rec-2.in"
+            + (f" {sched}.feedback" if sched else ""),
             f"net {a}-speed-from-pos {n.pos_pid}.output mux-{a}-vel.in0",
             f"net {a}-speed-inj {g}.speed-inj mux-{a}-vel.in1",
             f"net {a}-loop-open {g}.open mux-{a}-vel.sel",
@@ -312,7 +320,15 @@ def _axis_hal(axis: Axis, a: str, n: AxisNames, fs: float, substeps: int, realis
         out += [f"setp {n.vel_pid}.enable 1", f"setp {n.vel_pid}.error-previous-target 0"]
         if axis.current_limit_a:
             out.append(f"setp {n.vel_pid}.maxoutput {float(axis.current_limit_a)!r}")
-    for k, v in hal_settings(n, axis, axis.gains, 1.0 / fs).items():
+    if sched:      # the pids' gains come from the scheduler: its one set, a schedule when written
+        for out_pin, loop, pin in halschedule.GAINS:
+            pid = n.pos_pid if loop == "pos" else n.vel_pid
+            if pid:
+                out.append(f"net {a}-{out_pin} {sched}.{out_pin} {pid}.{pin}")
+    settings = hal_settings(n, axis, axis.gains, 1.0 / fs)
+    if sched:
+        settings = halschedule.one_set(sched, settings, n.pos_pid, n.vel_pid)
+    for k, v in settings.items():
         out.append(f"setp {k} {v!r}" if isinstance(v, float) else f"setp {k} {v}")
     return out
 
@@ -335,13 +351,14 @@ def section_of(machine: Machine, velocity_drives: list[str] | tuple[str, ...] = 
 
 def write(machine: Machine, out_dir: str | Path, substeps: int = MIN_SUBSTEPS,
           realism: bool = True, velocity_drives: tuple[str, ...] = ()) -> RigFiles:
-    """Write rig.hal and the two component sources into ``out_dir``."""
+    """Write rig.hal and the three component sources into ``out_dir``."""
     d = Path(out_dir)
     d.mkdir(parents=True, exist_ok=True)
     hal = d / "rig.hal"
     hal.write_text(hal_text(machine, substeps, realism, section_of(machine, velocity_drives)))
     comps = []
-    for name, text in (("machdr_plant", PLANT_COMP), ("machdr_gate", GATE_COMP)):
+    for name, text in (("machdr_plant", PLANT_COMP), ("machdr_gate", GATE_COMP),
+                       ("machdr_sched", halschedule.SCHED_COMP)):
         path = d / f"{name}.comp"
         path.write_text(text)
         comps.append(path)
@@ -446,6 +463,7 @@ def _wait_running(machine: Machine, hal: Hal, proc: subprocess.Popen, d: Path) -
     """Until every plant has run (the thread is started) and the components are this version."""
     first = f"plant-{next(iter(machine.axes)).lower()}"
     gate = f"gate-{first[6:]}"
+    sched = [f"sched-{a.lower()}.build" for a, ax in machine.axes.items() if ax.kind == "linear"][:1]
     deadline = time.monotonic() + START_TIMEOUT_S
     while time.monotonic() < deadline:
         if proc.poll() is not None:
@@ -453,14 +471,15 @@ def _wait_running(machine: Machine, hal: Hal, proc: subprocess.Popen, d: Path) -
                               + " ".join((d / "halrun.log").read_text(errors="replace").split())[-400:],
                               hint=f"see {d / 'halrun.log'}")
         try:
-            v = hal.get([f"{first}.periods", f"{first}.build", f"{gate}.build"])
+            v = hal.get([f"{first}.periods", f"{first}.build", f"{gate}.build", *sched])
         except DriverError:
             time.sleep(0.2)
             continue
-        if v[f"{first}.build"] != PLANT_BUILD or v[f"{gate}.build"] != GATE_BUILD:
-            raise DriverError("the installed machdr_plant/machdr_gate are another version",
+        if v[f"{first}.build"] != PLANT_BUILD or v[f"{gate}.build"] != GATE_BUILD or \
+                any(v[s] != halschedule.SCHED_BUILD for s in sched):
+            raise DriverError("the installed machdr_plant/machdr_gate/machdr_sched are another version",
                               hint=f"reinstall: sudo halcompile --install {d}/machdr_plant.comp "
-                              f"{d}/machdr_gate.comp")
+                              f"{d}/machdr_gate.comp {d}/machdr_sched.comp")
         if v[f"{first}.periods"] > 0:
             return
         time.sleep(0.1)

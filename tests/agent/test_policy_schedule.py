@@ -1,6 +1,6 @@
 """A scheduled recommendation on the agent: each point checked like one design, written, read back,
 logged and rolled back as a whole through the driver's owner (as the daemon runs it); refused by
-a control without schedules (LinuxCNC)."""
+LinuxCNC where its HAL has no machdr_sched for the axis."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ import asyncio
 
 from machdr.agent import apply as ap
 from machdr.agent.audit import AuditLog
-from machdr.agent.linuxcnc import LinuxCNCDriver
+from machdr.agent.config import LinuxcncSection
+from machdr.agent.linuxcnc import AxisNames, LinuxCNCDriver
 from machdr.agent.owner import DriverOwner
 from machdr.agent.policy import Policy, check
 from machdr.cloud import design as cd
@@ -62,14 +63,18 @@ def test_check_apply_and_roll_back_a_schedule(tmp_path):
     asyncio.run(go())
 
 
-def test_linuxcnc_refuses_a_schedule_in_one_line():
-    drv = LinuxCNCDriver.__new__(LinuxCNCDriver)      # its rule needs no HAL session
+def test_linuxcnc_without_its_scheduler_refuses_a_schedule_in_one_line():
+    """A HAL without machdr_sched wired for the axis (found when the driver opened; the rule
+    itself needs no HAL session); tests/agent/linuxcnc/test_driver.py runs one with it."""
+    drv = LinuxCNCDriver.__new__(LinuxCNCDriver)
     drv._closed, drv.machine = False, VARIED
-    drv._names = {"Y": None}
+    drv._names = {"Y": AxisNames.of(VARIED, "Y", LinuxcncSection())}
+    drv._sched = {"Y": None}
     rec = scheduled_rec()
     why = LinuxCNCDriver.setting_reasons(drv, "Y", rec.axes[0].after, schedule=rec.axes[0].schedule)
-    assert why == ["axis Y: the LinuxCNC driver does not support position-scheduled settings (one "
-                   "set of pid/biquad parameters per axis); tune without --schedule"]
+    assert why == ["axis Y: no machdr_sched component drives its pid gains in this HAL (LinuxCNC's "
+                   "pids run one set); wire sched-y as in docs/linuxcnc.md (Scheduled settings), "
+                   "or tune without --schedule"]
 
 
 def test_each_point_s_step_is_taken_from_the_running_schedule_at_that_point():

@@ -23,10 +23,12 @@ def test_hal_file_has_the_cascade_of_every_axis_at_the_servo_rate():
         for name in (f"pid-{a}-pos", f"pid-{a}-vel", f"gate-{a}", f"plant-{a}", f"bq-{a}-3"):
             assert name in text
     r = MCU.axes["X"].r_m_rad
-    assert f"setp pid-x-pos.Pgain {48.0 / r!r}" in text
-    assert "setp pid-x-vel.Pgain 10.0" in text and "setp pid-x-vel.Igain 1000.0" in text
+    assert f"setp sched-x.set-pos-pgain {48.0 / r!r}" in text          # the one set, through
+    assert "setp sched-x.set-vel-pgain 10.0" in text and "setp sched-x.set-vel-igain 1000.0" in text
+    assert "net x-pos-pgain sched-x.pos-pgain pid-x-pos.Pgain" in text and "sched-a" not in text
     order = [ln.split()[1] for ln in text.splitlines() if ln.startswith("addf") and "-x" in ln]
-    assert order.index("pid-x-pos.do-pid-calcs") < order.index("pid-x-vel.do-pid-calcs") < order.index("plant-x")
+    at = [order.index(f) for f in ("sched-x", "pid-x-pos.do-pid-calcs", "pid-x-vel.do-pid-calcs", "plant-x")]
+    assert at == sorted(at)
 
 
 @pytest.mark.parametrize("name", ["X", "A"])
