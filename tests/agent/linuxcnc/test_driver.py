@@ -1,8 +1,10 @@
 """The LinuxCNC driver on a real halrun session of the mcu5x rig: settings in HAL with read-back
-through halcmd, apply and rollback, an excitation, and the abort of a following-error trip."""
+through halcmd, apply and rollback, an excitation, the abort of a following-error trip, and
+settings scheduled along the travel through machdr_sched."""
 
 from __future__ import annotations
 
+import asyncio
 import time
 
 import numpy as np
@@ -16,6 +18,7 @@ from machdr.agent.drivers import open_driver
 from machdr.shared import machine
 from machdr.shared.errors import DriverError, GainError
 from machdr.shared.gains import Notch
+from machdr.shared.schedule import GainSchedule, SchedulePoint
 
 from .rigkit import getp, halcmd, needs_linuxcnc, rig
 
@@ -201,3 +204,142 @@ def test_a_notch_in_hal_filters_as_the_simulated_controls(x):
     assert rms(with_notch.current_a) < 0.05 * rms(plain.current_a)
     assert rms(rec.current_a) == pytest.approx(rms(with_notch.current_a), rel=0.05)
     assert rms(rec.current_a - with_notch.current_a) < 0.01 * rms(plain.current_a)
+
+
+# --- scheduled settings (machdr_sched, docs/linuxcnc.md "Scheduled settings") ------------------
+
+def _schedule(vel_ff: float = 0.0) -> GainSchedule:
+    g = MCU.axes["X"].gains
+    return GainSchedule(points=[
+        SchedulePoint(position_mm=-300.0, gains=g.update(kpp=40.0, kvp=9.0, kvi=900.0)),
+        SchedulePoint(position_mm=0.0, gains=g.update(kpp=48.0, kvp=10.0, kvi=1000.0)),
+        SchedulePoint(position_mm=300.0, gains=g.update(kpp=56.0, kvp=11.5, kvi=1150.0, vel_ff=vel_ff))])
+
+
+def _move(drv, to_m: float, duration_s: float = 1.5) -> None:
+    """A smooth (cosine) move of X to ``to_m`` through the position loop; the axis holds there."""
+    here = drv.read_state("X").position
+    s = 0.5 - 0.5 * np.cos(np.pi * np.arange(int(duration_s * 1e4)) / (duration_s * 1e4 - 1))
+    rec = drv.excite("X", "position", (to_m - here) * s)
+    assert not rec.aborted, rec.reason
+    _at_rest(drv)
+
+
+def test_a_schedule_reads_back_and_write_gains_switches_it_off(x):
+    sched = _schedule(vel_ff=0.5)
+    x.write_schedule("X", sched)
+    assert x.read_schedule("X").same(sched) and getp("sched-x.running") == 1.0
+    assert x.read_schedule("Y") is None and x.read_schedule("A") is None   # one set; rotary: none
+    x.write_gains("X", MCU.axes["X"].gains)
+    assert x.read_schedule("X") is None and getp("sched-x.running") == 0.0
+    assert x.read_gains("X").same(MCU.axes["X"].gains) and getp("pid-x-vel.Pgain") == 10.0
+    with pytest.raises(GainError, match="schedule point 300 mm"):     # each point checked
+        x.write_schedule("X", _schedule().model_copy(update={"points": [
+            *_schedule().points[:2], SchedulePoint(position_mm=300.0, gains=MCU.axes["X"].gains.update(
+                acc_ff=1e-4))]}))
+    assert x.read_schedule("X") is None
+
+
+def test_the_pid_gains_are_the_schedule_at_the_feedback_position(x):
+    """At two held positions (and at the one the axis came back to) the pids' gain pins are the
+    schedule's linear interpolation at the measured position, to halcmd's 7 digits."""
+    sched = _schedule()
+    x.write_schedule("X", sched)
+    start = x.read_state("X").position
+    kpp = {}
+    try:
+        for to in (0.1, -0.05, start):
+            _move(x, to)
+            v = x.hal.get(["pid-x-pos.feedback", "pid-x-pos.Pgain", "pid-x-pos.FF1", "pid-x-vel.Pgain",
+                           "pid-x-vel.Igain"])
+            at = sched.at(v["pid-x-pos.feedback"])
+            assert abs(v["pid-x-pos.feedback"] - to) < 1e-4
+            assert v["pid-x-pos.Pgain"] == pytest.approx(at.kpp / R, rel=1e-6)
+            assert v["pid-x-vel.Pgain"] == pytest.approx(at.kvp, rel=1e-6)
+            assert v["pid-x-vel.Igain"] == pytest.approx(at.kvi, rel=1e-6)
+            assert v["pid-x-pos.FF1"] == 0.0
+            assert x.read_gains("X").same(at, rel=2e-6)
+            kpp[to] = x.read_gains("X").kpp
+        assert kpp[0.1] == pytest.approx(48.0 + 8.0 / 3, rel=1e-3)      # not the one set's 48
+        assert kpp[-0.05] == pytest.approx(48.0 - 8.0 / 6, rel=1e-3)
+    finally:
+        x.write_gains("X", MCU.axes["X"].gains)
+
+
+def test_a_scheduled_recommendation_is_checked_applied_and_rolled_back_through_the_owner(x, tmp_path):
+    """As the daemon runs it (tests/agent/test_policy_schedule.py on the simulated control): the
+    agent's checks per point, apply (HAL read back), the audit entry, rollback to the one set."""
+    from machdr.agent.linuxcnc import LinuxCNCDriver
+    from machdr.agent.owner import DriverOwner
+    from machdr.agent.policy import Policy, check
+    from machdr.cloud import design as cd
+    from machdr.cloud import engine
+    from machdr.shared.schedule import settings_of
+    from tests.simulator.simhelp import with_axis
+    ax = MCU.axes["X"]
+    lo, hi = ax.travel_mm
+    varied = with_axis(MCU, "X", plant={**ax.plant.model_dump(), "k_at": [[lo, 0.7 * ax.plant.k],
+                                                                          [0.0, ax.plant.k], [hi, 1.3 * ax.plant.k]]})
+    only_x = varied.model_copy(update={"axes": {"X": varied.axes["X"]},
+                                       "machine": varied.machine.model_copy(update={"sync_groups": []})})
+    d = engine.tune_machine(only_x, verify=False, circle=False, structure="p-pi", schedule=True)
+    rec = cd.recommendation(d, seq=1, reason="test")
+    sched = rec.axes[0].schedule
+    assert sched is not None and sched.positions_mm == [lo, 0.0, hi]
+    owner = DriverOwner(varied.axes, lambda: LinuxCNCDriver(varied))
+    audit = AuditLog(tmp_path / "audit.db", "mcu5x")
+
+    async def go():
+        await owner.start()
+        drv = owner.driver
+        current = await owner.call(owner.gains)
+        assert check(varied, rec, current, Policy(max_step_ratio=5.0), drv) == {}
+        res = await owner.call(applying.apply, drv, audit, {"X": sched}, rec_id=rec.rec_id, reason="t")
+        assert res.applied, res.reason
+        assert (await owner.call(drv.read_schedule, "X")).same(sched) and getp("sched-x.running") == 1.0
+        entry = [e for e in audit.entries() if e.action == "applied"][-1]
+        assert settings_of(entry.after).same(sched) and settings_of(entry.before).same(ax.gains)
+        back = await owner.call(applying.apply, drv, audit, {"X": settings_of(entry.before)}, rec_id=None,
+                                reason="rollback", action="rolled_back")
+        assert back.applied and await owner.call(drv.read_schedule, "X") is None
+        assert (await owner.call(drv.read_gains, "X")).same(ax.gains)
+        await owner.close()
+    try:
+        asyncio.run(go())
+    finally:
+        audit.close()
+    assert getp("sched-x.running") == 0.0 and getp("pid-x-vel.Pgain") == 10.0
+
+
+def test_a_hal_without_the_scheduler_wired_refuses_schedules(x):
+    """Y's pid gains unlinked from sched-y (a HAL without the component, as a machine's may be):
+    a half wiring is an error at open; unwired, Y runs one set written to its pids and refuses a
+    schedule with the fix; X (wired) still takes one."""
+    from machdr.agent.linuxcnc import LinuxCNCDriver
+    pins = ["pid-y-pos.Pgain", "pid-y-pos.FF1", "pid-y-vel.Pgain", "pid-y-vel.Igain"]
+    sigs = ["y-pos-pgain", "y-pos-ff1", "y-vel-pgain", "y-vel-igain"]
+    try:
+        halcmd("unlinkp", pins[0])
+        with pytest.raises(DriverError, match="sched-y drives some pid gains but not pid-y-pos.Pgain"):
+            LinuxCNCDriver(MCU)
+        for p in pins[1:]:
+            halcmd("unlinkp", p)
+        drv = LinuxCNCDriver(MCU)
+        g = MCU.axes["Y"].gains
+        sched = GainSchedule(points=[SchedulePoint(position_mm=-300.0, gains=g),
+                                     SchedulePoint(position_mm=300.0, gains=g.update(kpp=36.0))])
+        why = drv.setting_reasons("Y", g, schedule=sched)
+        assert why == ["axis Y: no machdr_sched component drives its pid gains in this HAL (LinuxCNC's "
+                       "pids run one set); wire sched-y as in docs/linuxcnc.md (Scheduled settings), "
+                       "or tune without --schedule"]
+        with pytest.raises(GainError, match="no machdr_sched"):
+            drv.write_schedule("Y", sched)
+        drv.write_gains("Y", g.update(kpp=33.0))
+        assert getp("pid-y-pos.Pgain") == pytest.approx(33.0 / R, rel=5e-7) and drv.read_schedule("Y") is None
+        drv.write_gains("Y", g)
+        drv.close()
+        assert x.setting_reasons("X", MCU.axes["X"].gains, schedule=_schedule()) == []
+    finally:
+        for p, s in zip(pins, sigs):
+            halcmd("net", s, p)
+    assert getp("pid-y-pos.Pgain") == pytest.approx(MCU.axes["Y"].gains.kpp / R, rel=5e-7)
