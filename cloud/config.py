@@ -44,9 +44,40 @@ class StoreSection(Strict):
     @field_validator("url")
     @classmethod
     def _pg(cls, v: str | None) -> str | None:
-        if v is not None and not v.startswith(("postgresql://", "postgres://")):
+        if v is None:
+            return v
+        if not v.startswith(("postgresql://", "postgres://")):
             raise ValueError("must start with postgresql:// (or leave it out for the SQLite file)")
+        why = pg_url_problem(v)
+        if why:
+            raise ValueError(why)
         return v
+
+
+SECURE_SSLMODES = ("verify-full", "verify-ca")
+
+
+def pg_url_problem(url: str) -> str | None:
+    """Why a PostgreSQL URL is not secure as shipped, or None: a password in the URL (it belongs
+    in ~/.pgpass or PGPASSWORD, not in a config file), or a server off loopback without TLS
+    that verifies it (sslmode=verify-full or verify-ca; a Unix socket needs none)."""
+    from urllib.parse import parse_qs, urlsplit
+    parts = urlsplit(url)
+    query = {k: v[-1] for k, v in parse_qs(parts.query).items()}
+    if parts.password or query.get("password"):
+        return "no password in the URL: put it in ~/.pgpass or PGPASSWORD"
+    netloc = parts.netloc.rsplit("@", 1)[-1]
+    hosts = [h for h in (query.get("host", "").split(",") + netloc.split(",")) if h]
+    remote = []
+    for h in hosts:
+        name = h[1:h.find("]")] if h.startswith("[") else h.rsplit(":", 1)[0] if h.count(":") == 1 else h
+        if name.startswith("/") or name == "localhost" or zconf.is_loopback(f"tcp/{name}:0"):
+            continue
+        remote.append(name)
+    if remote and query.get("sslmode") not in SECURE_SSLMODES:
+        return (f"the database on {remote[0]} is off loopback: add ?sslmode=verify-full (with "
+                "sslrootcert=<CA file>) so that the history travels over TLS to a verified server")
+    return None
 
 
 class CloudZenoh(zconf.ZenohSection):
