@@ -6,6 +6,7 @@ router on tcp/127.0.0.1:7447, keeps its data under ./machdr-data and knows the b
 
 from __future__ import annotations
 
+import ipaddress
 import re
 import zlib
 from pathlib import Path
@@ -127,15 +128,62 @@ class MonitorSection(Strict):
                 f"shard {self.shard} (crc32(id) mod n)" if self.shard else "every machine")
 
 
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` is only reachable from this computer: 127.0.0.0/8, ::1 or localhost."""
+    if host.lower() in ("localhost", "localhost."):
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False   # a name (or 0.0.0.0, ::): reachable from the network
+
+
 class HttpSection(Strict):
-    """[http]: the web dashboard served by ``machdr-cloud run`` (read-only without the token)."""
+    """[http]: the web dashboard served by ``machdr-cloud run``. On loopback it is open to read
+    as shipped; any other host needs TLS (tls_cert, tls_key) and the token, and reads then need a
+    login (docs/security.md, "The dashboard's HTTP")."""
 
     enabled: bool = False
     host: str = "127.0.0.1"
     port: Annotated[int, Field(ge=1, le=65535)] = 8787
     token: str | None = Field(None, min_length=16, description="bearer token for actions that "
-                              "change a machine (approve, capture); none: actions disabled")
+                              "change a machine (approve, capture) and for the login; none: "
+                              "actions disabled")
+    tls_cert: str | None = Field(None, description="PEM certificate (chain) served over HTTPS")
+    tls_key: str | None = Field(None, description="PEM private key of tls_cert (mode 0600)")
+    login: Literal["auto"] | bool = Field("auto", description="reads need the token (bearer, or "
+                                          "the session cookie of POST /api/login); auto: when "
+                                          "host is not loopback; false is refused off loopback")
+    session_s: Pos = Field(43200.0, description="a login session ends this long after login")
     max_request_bytes: Annotated[int, Field(ge=1024, le=10 << 20)] = 65536
+
+    @model_validator(mode="after")
+    def _secure_off_loopback(self) -> "HttpSection":
+        if (self.tls_cert is None) != (self.tls_key is None):
+            raise ValueError("tls_cert and tls_key go together: set both PEM files, or neither")
+        if self.login is True and self.token is None:
+            raise ValueError("login = true needs token (the login's secret)")
+        if is_loopback(self.host):
+            return self
+        where = f"host = {self.host!r} is reachable from the network"
+        if self.tls_cert is None:
+            raise ValueError(f"{where}: set tls_cert and tls_key (HTTPS), or host = \"127.0.0.1\"")
+        if self.token is None:
+            raise ValueError(f"{where}: set token (a long random string, the login's secret), "
+                             "or host = \"127.0.0.1\"")
+        if self.login is False:
+            raise ValueError(f"{where}: login = false would open the fleet's data to it; "
+                             "remove login (auto), or host = \"127.0.0.1\"")
+        return self
+
+    @property
+    def tls(self) -> bool:
+        return self.tls_cert is not None
+
+    @property
+    def login_required(self) -> bool:
+        """Whether reads need the token or a session (login true, or auto off loopback)."""
+        return self.login is True or (self.login == "auto" and not is_loopback(self.host))
 
 
 class IngestSection(Strict):

@@ -2,14 +2,15 @@
 
     app = create_app(Context(store, data_dir, http_section, machine_of, ...))
 
-Read-only without credentials. Approving a pending recommendation and requesting a capture need
-``Authorization: Bearer <[http] token>`` and are forwarded to the machine's agent, which runs its
-own checks (see :mod:`.actions`). Every request body is limited to ``[http] max_request_bytes``
+On loopback (as shipped) read-only without credentials; with ``[http] login`` on (``true``, or
+``auto`` off loopback) every read under ``/api/`` needs the token as a bearer or the session
+cookie of ``POST /api/login`` (:mod:`.login`). Approving a pending recommendation and requesting
+a capture need ``Authorization: Bearer <[http] token>`` (or that session) and are forwarded to the
+machine's agent, which runs its own checks (see :mod:`.actions`). Every request body is limited to ``[http] max_request_bytes``
 (413 past it). The OpenAPI document is at ``/api/openapi.json`` and rendered, offline, at ``/api``.
 """
 
 
-import hmac
 import logging
 import re
 from dataclasses import dataclass, field
@@ -26,6 +27,7 @@ from . import approval, trends as trend_series, views
 from .actions import AgentUnreachable, RequestLog, ask_agent
 from .figures import Figures
 from .live import Hub
+from .login import COOKIE, Login, LoginGate, client_of, same_origin
 
 log = logging.getLogger("machdr.cloud.dashboard")
 STATIC = Path(__file__).with_name("static")
@@ -65,6 +67,10 @@ class ApproveRequest(_Body):
     rec_id: str = Field(pattern=ID, description="A pending recommendation's id.")
     who: Optional[str] = Field(None, pattern=WHO, description="Who approves (recorded as "
                                "``dashboard:<who>`` in the agent's audit log).")
+
+
+class LoginRequest(_Body):
+    token: str = Field(min_length=1, max_length=1024, description="The [http] token.")
 
 
 class CaptureRequest(_Body):
@@ -129,11 +135,16 @@ def only(*names: str):
 def create_app(ctx: Context) -> FastAPI:
     app = FastAPI(title="Machine Dr. dashboard", version="1",
                   description="Fleet, tuning, monitoring and history of the machines the cloud "
-                              "knows. Read-only without credentials; actions need "
-                              "`Authorization: Bearer <token>` ([http] token in cloud.toml).",
+                              "knows. On loopback read-only without credentials; off loopback (or "
+                              "[http] login = true) reads need the token too, as a bearer or the "
+                              "session cookie of POST /api/login; actions need "
+                              "`Authorization: Bearer <token>` ([http] token in cloud.toml) or "
+                              "that session.",
                   docs_url=None, redoc_url=None, openapi_url="/api/openapi.json")
     app.add_middleware(LimitBody, max_bytes=ctx.http.max_request_bytes)
-    app.state.ctx = ctx
+    gate = Login(ctx.http)
+    app.add_middleware(LoginGate, login=gate)
+    app.state.ctx, app.state.login = ctx, gate
     figures = Figures(ctx.store, ctx.data_dir, ctx.machine_of)
     bearer = HTTPBearer(auto_error=False, description="[http] token of cloud.toml")
 
@@ -150,16 +161,58 @@ def create_app(ctx: Context) -> FastAPI:
 
     def authorised(request: Request,
                    cred: Annotated[Optional[HTTPAuthorizationCredentials], Depends(bearer)]) -> str:
-        token = ctx.http.token
-        if token is None:
+        client = client_of(request)
+        if ctx.http.token is None:
             raise HTTPException(403, "actions are disabled: no [http] token in cloud.toml")
         if cred is None:
-            raise HTTPException(401, "this action needs Authorization: Bearer <token>",
+            if gate.session_ok(request.cookies.get(COOKIE)):   # logged in with the token
+                if not same_origin(request):
+                    raise HTTPException(403, "an action with the session cookie must come from "
+                                             "this dashboard's pages (Origin differs)")
+                return client
+            raise HTTPException(401, "this action needs Authorization: Bearer <token> (or log in)",
                                 headers={"WWW-Authenticate": "Bearer"})
-        if not hmac.compare_digest(cred.credentials.encode(), token.encode()):
-            log.warning("dashboard: wrong token from %s", request.client.host if request.client else "?")
+        if gate.blocked(client):
+            raise HTTPException(429, "too many wrong tokens: try again in a minute")
+        if not gate.token_ok(cred.credentials):
+            gate.failed(client, "action")
             raise HTTPException(403, "wrong token")
-        return request.client.host if request.client else ""
+        return client
+
+    # --- login (docs/security.md, "The dashboard's HTTP") ---------------------------------------
+    @app.post("/api/login", tags=["login"], summary="Log in with the token: sets the session cookie",
+              responses={403: {"description": "wrong token, or no [http] token"},
+                         429: {"description": "too many wrong tokens"}})
+    def login(request: Request, body: LoginRequest):
+        """Sets ``machdr_session`` (HttpOnly, SameSite=Strict, Secure over TLS), valid for
+        ``[http] session_s``; it then counts for reads and actions like the bearer token."""
+        client = client_of(request)
+        if ctx.http.token is None:
+            raise HTTPException(403, "no [http] token in cloud.toml: there is nothing to log in with")
+        wait = gate.blocked(client)
+        if wait:
+            raise HTTPException(429, f"too many wrong tokens: try again in {wait:.0f} s",
+                                headers={"Retry-After": str(int(wait) + 1)})
+        if not gate.token_ok(body.token):
+            gate.failed(client, "login")
+            raise HTTPException(403, "wrong token")
+        resp = JSONResponse({"ok": True, "session_s": ctx.http.session_s})
+        gate.cookie(resp, gate.new_session())
+        log.info("dashboard: login from %s", client)
+        return resp
+
+    @app.post("/api/logout", tags=["login"], summary="End this browser's session")
+    def logout(request: Request):
+        gate.end_session(request.cookies.get(COOKIE))
+        resp = JSONResponse({"ok": True})
+        gate.forget_cookie(resp)
+        return resp
+
+    @app.get("/api/session", tags=["login"], summary="Whether reads need a login, and whether "
+             "this browser has a session", dependencies=[only()])
+    def session(request: Request):
+        return {"login": gate.required, "session": gate.session_ok(request.cookies.get(COOKIE)),
+                "tls": bool(ctx.http.tls)}
 
     # --- pages --------------------------------------------------------------------------------
     page = lambda name: FileResponse(STATIC / name, media_type="text/html")  # noqa: E731
@@ -169,8 +222,13 @@ def create_app(ctx: Context) -> FastAPI:
         return page("index.html")
 
     @app.get("/machines/{mid}", include_in_schema=False)
-    def machine_page(mid: str):
-        if not re.match(ID, mid) or not views.known(ctx.store, ctx.snapshot(), mid):
+    def machine_page(request: Request, mid: str):
+        if not re.match(ID, mid):
+            return HTMLResponse("<!DOCTYPE html><title>unknown machine</title><p>Unknown machine. "
+                                '<a href="/">Fleet</a></p>', status_code=404)
+        if gate.required and gate.who(request) is None:
+            return page("machine.html")     # whether it exists is data: the page asks to log in
+        if not views.known(ctx.store, ctx.snapshot(), mid):
             return HTMLResponse("<!DOCTYPE html><title>unknown machine</title><p>Unknown machine. "
                                 '<a href="/">Fleet</a></p>', status_code=404)
         return page("machine.html")

@@ -35,8 +35,10 @@ def dashboard(config_: Annotated[Optional[Path], typer.Option(
     from .component import DashboardComponent
     cfg = cconf.load(config_) if config_ else cconf.default()
     http = {k: v for k, v in (("host", host), ("port", port)) if v is not None}
-    if http:
-        cfg = cfg.model_copy(update={"http": cfg.http.model_copy(update=http)})
+    if http:   # validated again: --host 0.0.0.0 needs TLS and the token as the file's host does
+        cfg = cconf.parse({**cfg.model_dump(exclude_unset=True, mode="json"),
+                           "http": {**cfg.http.model_dump(exclude_unset=True), **http}},
+                          str(config_ or "--host/--port"), cfg.base_dir)
     data = Path(data_dir) if data_dir else cfg.path(cfg.cloud.data_dir)
     db = data / "history.db"
     if not db.is_file():

@@ -14,7 +14,7 @@ import threading
 from functools import lru_cache
 from pathlib import Path
 
-from machdr.shared.errors import MachdrError
+from machdr.shared.errors import ConfigError, MachdrError
 
 log = logging.getLogger("machdr.cloud.dashboard")
 
@@ -46,7 +46,8 @@ class DashboardComponent:
 
     @property
     def url(self) -> str:
-        return f"http://{self.cfg.http.host}:{self.port}"
+        scheme = "https" if self.cfg.http.tls else "http"
+        return f"{scheme}://{self.cfg.http.host}:{self.port}"
 
     @property
     def port(self) -> int:
@@ -91,7 +92,7 @@ class DashboardComponent:
         app = create_app(self.ctx)
         config = uvicorn.Config(app, host=h.host, port=h.port, log_level="warning",
                                 access_log=False, lifespan="off", timeout_graceful_shutdown=2,
-                                limit_concurrency=200)
+                                limit_concurrency=200, **self._tls())
         self.server = uvicorn.Server(config)
         self._thread = threading.Thread(target=self._serve, name="dashboard-http", daemon=True)
         self._thread.start()
@@ -103,8 +104,29 @@ class DashboardComponent:
             self.server.should_exit = True
             why = self._error or "did not start within 10 s"
             raise DashboardError(f"cannot serve the dashboard on {h.host}:{h.port}: {why}")
-        log.info("dashboard on %s (actions %s)", self.url,
-                 "enabled" if h.token else "disabled: no [http] token")
+        log.info("dashboard on %s (actions %s; reads %s)", self.url,
+                 "enabled" if h.token else "disabled: no [http] token",
+                 "need a login" if h.login_required else "open (loopback)")
+
+    def _tls(self) -> dict:
+        """uvicorn's ssl_certfile/ssl_keyfile for [http] tls_cert/tls_key (relative to the
+        config file); a missing or unreadable file stops the start with a one-line error."""
+        h = self.cfg.http
+        if not h.tls:
+            return {}
+        import ssl
+        cert, key = self.cfg.path(h.tls_cert), self.cfg.path(h.tls_key)
+        for what, p in (("tls_cert", cert), ("tls_key", key)):
+            if not p.is_file():
+                raise ConfigError(f"[http] {what} {str(p)!r} not found",
+                                  hint="give the PEM file's path (relative to cloud.toml's folder)")
+        try:   # what uvicorn does at bind time, here to name the file in the error
+            ssl.create_default_context(ssl.Purpose.CLIENT_AUTH).load_cert_chain(cert, key)
+        except (ssl.SSLError, OSError) as exc:
+            raise ConfigError(f"[http] tls_cert {str(cert)!r} / tls_key {str(key)!r} do not load: "
+                              f"{exc.strerror or exc}",
+                              hint="give a PEM certificate and its unencrypted PEM key") from None
+        return {"ssl_certfile": str(cert), "ssl_keyfile": str(key)}
 
     def _serve(self) -> None:
         try:

@@ -49,6 +49,8 @@ async function api(path, opts) {
   let body = null;
   try { body = await r.json(); } catch (e) { body = null; }
   if (!r.ok) {
+    // a read refused for want of a login (off loopback): ask for the token once, then reload
+    if (r.status === 401 && !(opts && opts.method && opts.method !== "GET")) showLogin();
     const d = body && (body.detail !== undefined ? body.detail : body);
     const msg = typeof d === "string" ? d : JSON.stringify(d);
     const err = new Error(r.status + ": " + msg); err.status = r.status; err.body = body;
@@ -57,7 +59,56 @@ async function api(path, opts) {
   return body;
 }
 
-// The action token lives in this tab's sessionStorage only: sent as a bearer header, never a cookie.
+// The login form, shown when a read answers 401 (the dashboard is served off loopback, or with
+// [http] login = true). POST /api/login sets an HttpOnly session cookie: reads and actions then
+// work with it; the token itself is not kept by the page.
+function showLogin() {
+  if (document.getElementById("login")) return;
+  window.__machdr.login = "asked";
+  const input = el("input", { type: "password", id: "login-token", name: "token", required: true,
+                              autocomplete: "current-password", "aria-describedby": "login-why" });
+  const status = el("p", { id: "login-status", class: "err", role: "alert" });
+  const go = el("button", { type: "submit", id: "login-go" }, "Log in");
+  const form = el("form", { id: "login", class: "panel login", "aria-labelledby": "login-title",
+    onsubmit: async (e) => {
+      e.preventDefault(); status.textContent = ""; go.disabled = true;
+      try {
+        await api("/api/login", { method: "POST", headers: { "Content-Type": "application/json",
+                  "Accept": "application/json" }, body: JSON.stringify({ token: input.value.trim() }) });
+        window.__machdr.login = "done"; location.reload();
+      } catch (err) {
+        status.textContent = err.status === 403 ? "✖ wrong token" : "✖ " + err.message;
+        input.select();
+      } finally { go.disabled = false; }
+    } },
+    el("h2", { id: "login-title" }, "Log in"),
+    el("p", { id: "login-why", class: "muted" }, "This dashboard needs its token ([http] token of " +
+       "cloud.toml) to show the fleet's data."),
+    el("label", { for: "login-token" }, "Token "), input, " ", go, status);
+  const main = document.querySelector("main") || document.body;
+  main.prepend(form);
+  input.focus();
+}
+
+async function logout() {
+  try { await api("/api/logout", { method: "POST" }); } catch (e) { /* ended anyway */ }
+  location.reload();
+}
+
+// With a session, a "Log out" button in the header; the action panel says actions use it.
+document.addEventListener("DOMContentLoaded", () => {
+  api("/api/session").then((s) => {
+    window.__machdr.session = s;
+    if (!s.session) return;
+    const h = document.querySelector("header");
+    if (h) h.append(el("button", { id: "logout", class: "secondary", onclick: logout }, "Log out"));
+    const st = document.getElementById("token-state");
+    if (st && !auth.token()) st.textContent = "logged in: actions use the session";
+  }).catch(() => null);
+});
+
+// The action token lives in this tab's sessionStorage only: sent as a bearer header, never a
+// cookie (logged in, the session cookie counts for actions too).
 const auth = {
   token() { return sessionStorage.getItem("machdr.token") || ""; },
   who() { return sessionStorage.getItem("machdr.who") || ""; },

@@ -33,13 +33,13 @@ def _high(fd: int) -> int:
 
 
 class Browser:
-    def __init__(self, profile: Path, log: Path):
+    def __init__(self, profile: Path, log: Path, flags: tuple[str, ...] = ()):
         # fds for the child: it reads our commands on 3 and writes replies on 4 (set up by the
         # shell's redirections, so no preexec_fn runs in this threaded process)
         cmd_r, self._cmd_w = os.pipe()
         self._out_r, out_w = os.pipe()
         cmd_r, out_w = _high(cmd_r), _high(out_w)   # never 3 or 4 themselves
-        args = " ".join(FLAGS + [f"--user-data-dir={profile}"])
+        args = " ".join(FLAGS + list(flags) + [f"--user-data-dir={profile}"])
         sh = f"exec {CHROMIUM} {args} about:blank 3<&{cmd_r} 4>&{out_w} {cmd_r}<&- {out_w}>&-"
         self.proc = subprocess.Popen(["/bin/bash", "-c", sh], pass_fds=(cmd_r, out_w),
                                      stdout=open(log, "ab"), stderr=subprocess.STDOUT)
