@@ -51,7 +51,8 @@ function render() {
 
 async function refresh() {
   try { machines = await api("/api/machines"); render(); window.__machdr.ready = true; }
-  catch (e) { document.getElementById("summary").textContent = "cannot load: " + e.message; }
+  catch (e) { document.getElementById("summary").textContent = e.status === 401 ? "log in to see the fleet" :
+                                                                  "cannot load: " + e.message; }
 }
 
 const later = debounce(refresh, 250);
