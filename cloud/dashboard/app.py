@@ -6,8 +6,9 @@ On loopback (as shipped) read-only without credentials; with ``[http] login`` on
 ``auto`` off loopback) every read under ``/api/`` needs the token as a bearer or the session
 cookie of ``POST /api/login`` (:mod:`.login`). Approving a pending recommendation and requesting
 a capture need ``Authorization: Bearer <[http] token>`` (or that session) and are forwarded to the
-machine's agent, which runs its own checks (see :mod:`.actions`). Every request body is limited to ``[http] max_request_bytes``
-(413 past it). The OpenAPI document is at ``/api/openapi.json`` and rendered, offline, at ``/api``.
+machine's agent, which runs its own checks (see :mod:`.actions`). Every request body is limited
+to ``[http] max_request_bytes`` (413 past it). The OpenAPI document is at ``/api/openapi.json``
+and rendered, offline, at ``/api``.
 """
 
 

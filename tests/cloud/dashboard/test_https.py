@@ -13,7 +13,6 @@ import signal
 import socket
 import ssl
 import subprocess
-from pathlib import Path
 
 import pytest
 
@@ -213,7 +212,8 @@ def test_browser_shows_the_login_form_then_the_fleet(https, tmp_path, shots):
         page = b.page(390, 844)
         page.goto(f"https://127.0.0.1:{port}/")
         page.wait("!!document.getElementById('login-token')", 15, "the login form")
-        form = page.js("""(() => { const f = document.getElementById('login'), i = document.getElementById('login-token');
+        form = page.js("""(() => { const f = document.getElementById('login'),
+                                  i = document.getElementById('login-token');
             return {label: document.querySelector('label[for=login-token]').textContent,
                     named: f.getAttribute('aria-labelledby'), type: i.type,
                     fits: f.getBoundingClientRect().right <= document.documentElement.clientWidth,
