@@ -59,6 +59,19 @@ def test_off_loopback_login_is_on_and_tls_paths_are_relative_to_the_file(tmp_pat
     assert cfg.path(cfg.http.tls_cert) == tmp_path / "tls" / "dashboard.pem"
 
 
+def test_a_missing_or_broken_certificate_stops_the_start_naming_the_file(tmp_path):
+    from machdr.cloud.dashboard.component import DashboardComponent
+    cfg = cconf.parse({"http": {"enabled": True, **TLS}}, base_dir=str(tmp_path))
+    with pytest.raises(ConfigError, match="tls_cert .*dashboard.pem.* not found"):
+        DashboardComponent(cfg, None)._tls()
+    (tmp_path / "tls").mkdir()
+    for name in ("dashboard.pem", "dashboard.key"):
+        (tmp_path / "tls" / name).write_text("-----BEGIN CERTIFICATE-----\nnot one\n")
+    with pytest.raises(ConfigError, match="do not load") as exc:
+        DashboardComponent(cfg, None)._tls()
+    assert "\n" not in exc.value.oneline()
+
+
 # --- a real dashboard over HTTPS with login = true ----------------------------------------------
 
 @pytest.fixture(scope="module")
