@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import logging
 import math
 import os
 import pwd
@@ -44,6 +45,8 @@ from machdr.shared.errors import ConfigError, DriverError
 from machdr.shared.machine import Axis, Machine
 
 from . import engine
+
+log = logging.getLogger(__name__)
 
 PLANT_BUILD = 1
 MIN_SUBSTEPS = 5
@@ -498,7 +501,8 @@ def stop(out_dir: str | Path) -> bool:
     pid_file = d / "halrun.pid"
     if not pid_file.exists():
         return False
-    pid = int(json.loads(pid_file.read_text())["pid"])
+    info = json.loads(pid_file.read_text())
+    pid = int(info["pid"])
     for p in _session(pid):
         if p["cmd"][:2] == ["sleep", "infinity"]:
             with contextlib.suppress(ProcessLookupError):
@@ -507,8 +511,50 @@ def stop(out_dir: str | Path) -> bool:
         with contextlib.suppress(ProcessLookupError):
             os.killpg(pid, signal.SIGTERM)
         _gone(pid, 10.0)
+    if _end_rtapi(info.get("home")):      # and what it held: halrun -U frees HAL's shared memory
+        subprocess.run(_as(info.get("user"), Path(info["home"]), ["halrun", "-U"]), cwd=info["home"],
+                       env={**os.environ, "HOME": info["home"]}, stdout=subprocess.DEVNULL,
+                       stderr=subprocess.DEVNULL, timeout=30, check=False)
     pid_file.unlink(missing_ok=True)
     return True
+
+
+def _end_rtapi(home: str | None) -> bool:
+    """End an rtapi_app this rig left (it runs in its own session, so a halrun ended by a signal
+    leaves it, and with it "Realtime already running" for the next session): the ones whose HOME
+    is the rig's, SIGTERM then SIGKILL; True if there was one."""
+    if not home:
+        return False
+    left = [p for p in _rtapi_apps() if p[1] == home]
+    for p, _ in left:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(p, signal.SIGTERM)
+    deadline = time.monotonic() + 5.0
+    while any(Path(f"/proc/{p}").exists() for p, _ in left) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    for p, _ in left:
+        if Path(f"/proc/{p}").exists():
+            log.warning("rtapi_app %d did not end on SIGTERM: killed", p)
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(p, signal.SIGKILL)
+    return bool(left)
+
+
+def _rtapi_apps() -> list[tuple[int, str]]:
+    """(pid, HOME) of every rtapi_app running."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            if (entry / "comm").read_text().strip() != "rtapi_app":
+                continue
+            env = dict(x.split("=", 1) for x in (entry / "environ").read_bytes().decode(errors="replace")
+                       .split("\0") if "=" in x)
+            out.append((int(entry.name), env.get("HOME", "")))
+        except (OSError, ValueError):
+            continue
+    return out
 
 
 def _session(sid: int) -> list[dict]:

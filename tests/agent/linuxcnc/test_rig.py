@@ -86,6 +86,27 @@ def test_rig_starts_runs_and_stops(tmp_path):
     assert json.loads(out.stdout)["stopped"] is False     # stopped already
 
 
+@pytest.mark.slow
+@needs_linuxcnc
+def test_a_rig_whose_halrun_was_killed_leaves_no_realtime_behind(tmp_path):
+    """halrun ended by SIGKILL leaves its rtapi_app (in its own session): --stop ends it, so the
+    next session does not meet "Realtime already running"."""
+    import os
+    import signal
+    from machdr.simulator import halrig
+    r = cli("simulator", "hal-rig", "--machine", "mcu5x", "--dir", str(tmp_path / "rig"), "--start",
+            timeout=600)
+    assert r.returncode == 0, r.stderr
+    info = json.loads((tmp_path / "rig" / "halrun.pid").read_text())
+    os.killpg(info["pid"], signal.SIGKILL)
+    assert [h for _, h in halrig._rtapi_apps()] == [info["home"]]        # left behind
+    out = cli("simulator", "hal-rig", "--dir", str(tmp_path / "rig"), "--stop")
+    assert out.returncode == 0 and json.loads(out.stdout)["stopped"] is True, out.stderr
+    assert halrig._rtapi_apps() == []
+    from machdr.agent.linuxcnc import Hal
+    assert not Hal().alive()                       # HAL's shared memory freed too
+
+
 def test_hal_rig_without_start_writes_the_files(tmp_path):
     r = cli("simulator", "hal-rig", "--dir", str(tmp_path), "--machine", "mcu5x")
     assert r.returncode == 0, r.stderr
