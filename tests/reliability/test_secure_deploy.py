@@ -159,17 +159,23 @@ def test_another_machines_capture_is_not_stored(fleet, tmp_path):
         st.close()
 
 
+def _payload_refusals(fleet) -> list:
+    """The agent's refusals of a recommendation's payload (the fixture's own recommendations may
+    still be arriving when a test starts: they are not counted)."""
+    return [e for e in fleet.audit() if e.action == "refused" and "recommendation payload of" in e.reason]
+
+
 def test_oversized_payloads_are_dropped_before_parsing(fleet):
-    before, rss0 = len(fleet.audit()), fleet.rss_kb("agent")
+    before, rss0 = len(_payload_refusals(fleet)), fleet.rss_kb("agent")
     with fleet.session("cloud", "monitor") as c:   # even the cloud's identity cannot flood the agent
         for size in (50 << 20, 10 << 20):          # dropped by the router's cap, then by the agent's
             c.put(REC_KEY, b"\x00" * size, congestion_control=zenoh.CongestionControl.BLOCK)
         time.sleep(2.0)
         assert fleet.rss_kb("agent") - rss0 < 8 << 10, "the agent's memory grew"
-        assert len(fleet.audit()) == before   # dropped in the transport: nothing was read
+        assert len(_payload_refusals(fleet)) == before   # dropped in the transport: nothing was read
         c.put(REC_KEY, b"{" * (300 << 10))   # under the transport cap, over the kind's
-        wait_for(lambda: len(fleet.audit()) > before, 10, "the agent's refusal")
-    (e,) = fleet.audit()[before:]
+        wait_for(lambda: len(_payload_refusals(fleet)) > before, 10, "the agent's refusal")
+    (e,) = _payload_refusals(fleet)[before:]
     assert e.action == "refused" and "recommendation payload of 307200 bytes" in e.reason
     assert "exceeds its cap of 262144 bytes" in e.reason and fleet.pending()
 
