@@ -242,6 +242,8 @@ def tune(files: Annotated[Optional[list[Path]], typer.Argument(
                    f"{t0['circle_radial_um']:.1f} -> {t1['circle_radial_um']:.1f} um, following "
                    f"{t0['following_um']:.0f} -> {t1['following_um']:.0f} um, peak "
                    f"{t1['peak_db']:+.2f} dB")
+        for line in _worst_lines(a):
+            typer.echo("     " + line)
         for pt in a.get("schedule_points", []):
             g = next(x["gains"] for x in a["schedule"]["points"] if x["position_mm"] == pt["position_mm"])
             typer.echo(f"     scheduled at {pt['position_mm']:g} mm: Kpp {g['kpp']:.3f} Kvp "
@@ -268,6 +270,22 @@ def tune(files: Annotated[Optional[list[Path]], typer.Argument(
 def _captures(files: list[Path]) -> list:
     from machdr.shared import capturefile
     return [capturefile.read(p) for p in files]
+
+
+def _worst_lines(a: dict) -> list[str]:
+    """A robust design's worst case over its cases and its price in bandwidth, in two lines."""
+    w = a["predicted"].get("worst")
+    if not w:
+        return []
+    f = lambda v: "inf" if v is None else f"{v:.2f}"  # noqa: E731
+    v, p = w["velocity"], w["position"]
+    out = [f"worst of {w['cases']} cases: GMv {f(v['gm_db'])} PMv {f(v['pm_deg'])} GMp {f(p['gm_db'])} "
+           f"PMp {f(p['pm_deg'])} (GMp at {w['case'].get('position.gm_db', '-')})"]
+    r = a.get("robustness") or {}
+    if r.get("nominal_bw_hz"):
+        out.append(f"price of robustness: alone {r['nominal_bw_hz']:.2f} Hz on the nominal plant, "
+                   f"{r['robust_bw_hz']:.2f} Hz on every case (-{r['price_pct']:.1f} %)")
+    return out
 
 
 def _spread_lines(sp: dict | None) -> list[str]:

@@ -96,6 +96,34 @@ def test_tune_machine_plant_tables_and_methods():
     assert "common position bandwidth" in r.stdout and "infeasible vel_peak_db" in r.stdout
 
 
+def test_tune_text_shows_the_worst_case_and_the_price_of_robustness(tmp_path):
+    """Y's screw ±30 % stiff over its travel and a 0-250 kg payload: the text names the worst
+    position GM and its case, and the bandwidth the robustness cost; X (no k_at) shows neither."""
+    from pathlib import Path
+    text = (Path(__file__).resolve().parents[2] / "shared" / "machines" / "mcu5x.toml").read_text()
+    y = M.axes["Y"].plant.k
+    head, sep, tail = text.partition("[axes.Y.plant]\n")
+    text = head + sep + (f"k_at = [[-300.0, {0.7 * y!r}], [0.0, {y!r}], [300.0, {1.3 * y!r}]]\n"
+                         "mt_payload_kg = [0.0, 250.0]\n") + tail
+    assert "k_at" in text
+    (tmp_path / "varied.toml").write_text(text)
+    r = cli("tune", "--machine", str(tmp_path / "varied.toml"), "--structure", "p-pi", "--no-verify",
+            "--no-simulate", "--json")
+    assert r.returncode == 0, r.stderr
+    ys = {a["axis"]: a for a in json.loads(r.stdout)["axes"]}
+    w, price = ys["Y"]["predicted"]["worst"], ys["Y"]["robustness"]
+    r = cli("tune", "--machine", str(tmp_path / "varied.toml"), "--structure", "p-pi", "--no-verify",
+            "--no-simulate")
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    at = next(i for i, ln in enumerate(lines) if ln.startswith("Y    after"))
+    block = "\n".join(lines[at:at + 4])
+    assert f"worst of {w['cases']} cases:" in block and f"GMp {w['position']['gm_db']:.2f}" in block
+    assert f"(GMp at {w['case']['position.gm_db']})" in block
+    assert f"alone {price['nominal_bw_hz']:.2f} Hz on the nominal plant" in block
+    assert sum("price of robustness" in ln for ln in lines) == 1      # Y only
+
+
 @pytest.mark.parametrize("args,msg", [
     (["identify", "/nonexistent.mcap"], "no such capture file"),
     (["tune", "--models", "/nonexistent.json"], "not found"),
