@@ -11,11 +11,12 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import Field, model_validator
+from pydantic import Field, model_serializer, model_validator
 
 from .errors import ConfigError
 from .gains import MAX_FILTERS, Gains
 from .schedule import GainSchedule
+from .screw import Screw
 from .tomlconfig import Strict, loads, read_text, validate
 
 AXIS_NAMES = ("X", "Y", "Z", "U", "V", "W", "A", "B", "C")
@@ -33,10 +34,13 @@ class Plant(Strict):
     mt: Pos | None = Field(None, description="table mass, kg")
     ct: NonNeg | None = Field(None, description="table (guideway) damping, N·s/m")
     k: Pos | None = Field(None, description="axial stiffness of screw/nut/bearings, N/m (with "
-                          "k_at: its value at the middle of the travel)")
+                          "k_at or screw: its value at the middle of the travel)")
     k_at: list[tuple[float, Pos]] | None = Field(
         None, description="axial stiffness along the travel: support points [[pos_mm, k N/m], ...], "
         "linear between them, constant beyond the ends (docs/model.md)")
+    screw: Screw | None = Field(
+        None, description="the screw's geometry, from which the loader derives k_at (and k if "
+        "omitted); not with k_at (docs/model.md)")
     mt_payload_kg: tuple[NonNeg, NonNeg] | None = Field(
         None, description="payload range [lo, hi] kg a workpiece adds to the table mass mt")
 
@@ -44,6 +48,9 @@ class Plant(Strict):
     def _support_points(self) -> "Plant":
         if self.mt_payload_kg is not None and not self.mt_payload_kg[0] <= self.mt_payload_kg[1]:
             raise ValueError(f"mt_payload_kg must be [lo, hi] with lo <= hi, got {list(self.mt_payload_kg)}")
+        if self.screw is not None and self.k_at is not None:
+            raise ValueError("plant.k_at and plant.screw both given: give one (support points, or the "
+                             "screw's geometry from which k_at is derived)")
         pts = self.k_at
         if pts is None:
             return self
@@ -60,6 +67,15 @@ class Plant(Strict):
             return self.k
         x_mm = [p[0] for p in self.k_at]
         return float(np.interp(position_m * 1e3, x_mm, [p[1] for p in self.k_at]))
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler):
+        # with a screw, k_at is derived from it (Axis): a dump keeps the one source, so that it
+        # validates again (k_at and screw together are refused)
+        d = handler(self)
+        if self.screw is not None and isinstance(d, dict):
+            d.pop("k_at", None)
+        return d
 
 
 class GainBounds(Strict):
@@ -152,6 +168,8 @@ class Axis(Strict):
     @model_validator(mode="after")
     def _kind_fields(self) -> "Axis":
         lin = self.kind == "linear"
+        if self.plant.screw is not None:
+            self._derive_k_at()
         table = (self.plant.mt, self.plant.ct, self.plant.k)
         if lin and (self.lead_mm is None or None in table):
             raise ValueError("a linear axis needs lead_mm and plant.mt, plant.ct, plant.k")
@@ -178,6 +196,24 @@ class Axis(Strict):
             if why:
                 raise ValueError(why[0])
         return self
+
+    def _derive_k_at(self) -> None:
+        """plant.k_at (and k where omitted) from plant.screw at SUPPORT_POINTS across the travel."""
+        p, sc = self.plant, self.plant.screw
+        if self.kind != "linear":
+            raise ValueError("a rotary axis takes no plant.screw")
+        if not self.travel_mm:
+            raise ValueError("plant.screw needs travel_mm (k_at is derived across the travel)")
+        why = sc.travel_reason(self.travel_mm)
+        if why:
+            raise ValueError(why)
+        pts = sc.support_points(self.travel_mm)
+        mid = pts[len(pts) // 2][1]
+        if p.k is not None and abs(p.k - mid) > 1e-3 * mid:
+            raise ValueError(f"plant.k ({p.k:.6g} N/m) differs from plant.screw's K at mid-travel "
+                             f"({mid:.6g} N/m): omit k (it is derived) or make them agree")
+        # frozen model: the derived plant replaces the one given, once, while validating
+        object.__setattr__(self, "plant", p.model_copy(update={"k_at": pts, "k": mid}))
 
     def at(self, position_m: float | None = None, payload_kg: float = 0.0) -> "Axis":
         """This axis with the table at ``position_m`` (k from k_at) carrying ``payload_kg`` (added

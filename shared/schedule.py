@@ -132,8 +132,11 @@ def drive_at(d, axis, position_m: float | None, payload_kg: float = 0.0):
 
 def support_points_mm(axis) -> list[float]:
     """Where a schedule for ``axis`` puts its points: the travel's ends and middle, and every
-    ``plant.k_at`` point inside the travel."""
+    ``plant.k_at`` point inside the travel (with ``plant.screw``, whose k_at is a dense derived
+    grid, its quarters instead)."""
     lo, hi = axis.travel_mm
+    if axis.plant.screw is not None:
+        return [lo + f * (hi - lo) for f in (0.0, 0.25, 0.5, 0.75, 1.0)]
     xs = {lo, 0.5 * (lo + hi), hi} | {float(x) for x, _ in (axis.plant.k_at or []) if lo < x < hi}
     return sorted(xs)
 

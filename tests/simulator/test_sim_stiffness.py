@@ -92,3 +92,21 @@ def test_bad_support_points_are_refused_with_a_hint(plant, msg):
     data["axes"]["Y"]["plant"].update(plant)
     with pytest.raises(ConfigError, match=msg):
         machine.parse(data, "<test>")
+
+
+SCREW = {"diameter_mm": 34.0, "fixed": "one", "fixed_at_mm": LO - 100.0, "bearing_n_per_m": 1e9,
+         "nut_n_per_m": 1e9}        # docs/machine.md's example: K from 3.96e8 to 1.76e8 N/m
+
+
+def test_the_simulator_follows_k_from_the_screws_geometry():
+    """plant.screw instead of k_at: the derived K(x) is the one the simulator moves through."""
+    plant = {k: v for k, v in Y.plant.model_dump().items() if k != "k"}
+    ax = with_axis(MCU5X, "Y", plant={**plant, "screw": SCREW}).axes["Y"]
+    pos_m = (HI - 20.0) * 1e-3
+    assert ax.at(pos_m).plant.k == pytest.approx(ax.plant.screw.axial_n_per_m(pos_m), rel=2e-4)
+    freqs = (70.0, 95.0, 120.0)                  # around its table mode there (~87 Hz)
+    sim = [measured(ax, pos_m, f) for f in freqs]
+    for f, h, h0 in zip(freqs, sim, model_at(ax, freqs, pos_m)):
+        assert abs(abs(h / h0) - 1) < 0.01 and abs(math.degrees(np.angle(h / h0))) < 1.0, (f, h / h0)
+    # and the mid-travel model (K 36 % higher) is not it
+    assert max(abs(h / h0 - 1) for h, h0 in zip(sim, model_at(ax, freqs))) > 0.04
