@@ -24,6 +24,12 @@ function shortConstraint(c) {
   return m[c] || (b ? { kpp: "Kpp", kvp: "Kvp", kvi: "Kvi" }[b[1]] + " at " + (b[2] === "min" ? "lower" : "upper") + " bound" : c);
 }
 
+// a change in % with its sign, from the rounded number: 0.0 is "0.0" whichever side of zero it was
+function signed(v, d = 1) {
+  const t = fixed(v, d);
+  return (Number(t) > 0 ? "+" : "") + t;
+}
+
 // the design's worst case over the plants it was made to hold on, beside the nominal prediction
 function worstTable(w) {
   if (!w) return null;
@@ -63,7 +69,7 @@ function spreadTable(sp) {
 function scheduleTable(sc) {
   if (!sc) return null;
   const cell = (p, k) => num(p.settings[k], 5) + (p.vs_after_pct[k] === null || p.vs_after_pct[k] === undefined ? "" :
-    " (" + (p.vs_after_pct[k] >= 0 ? "+" : "") + fixed(p.vs_after_pct[k], 1) + " %)");
+    " (" + signed(p.vs_after_pct[k]) + " %)");
   return el("div", { class: "schedule" },
     el("div", { class: "muted" }, "scheduled along the travel: " + sc.points.length +
       " support points, interpolated linearly between them (change from the one set in brackets)"),
@@ -153,7 +159,7 @@ const Tuning = {
   review(r) {
     const box = this.confirmBox;
     const pct = (c) => c.setting === "filters" ? (c.large ? "changed" : "same")
-      : c.change_pct === null ? (c.before === c.after ? "0 %" : "new") : (c.change_pct >= 0 ? "+" : "") + fixed(c.change_pct, 1) + " %";
+      : c.change_pct === null ? (c.before === c.after ? "0 %" : "new") : signed(c.change_pct) + " %";
     const axes = r.axes.map((a) => el("div", { class: "confirm-axis", "data-axis": a.axis },
       el("h4", {}, "Axis " + a.axis + (a.stale ? " — STALE" : "")),
       el("div", { class: "scroll" }, el("table", { class: "changes" }, el("thead", {}, el("tr", {},

@@ -1,7 +1,7 @@
 """A tiny Chrome DevTools Protocol client over ``--remote-debugging-pipe`` (no websockets, no
 driver download): Debian's chromium reads commands on fd 3 and writes answers on fd 4, each a
-JSON message ended by a NUL byte. Enough to open a page, evaluate JavaScript, click and take
-screenshots.
+JSON message ended by a NUL byte. Enough to open a page, evaluate JavaScript, click, take
+screenshots and collect the page's errors (exceptions, console errors, failed loads).
 """
 
 from __future__ import annotations
@@ -100,6 +100,7 @@ class Browser:
         p = Page(self, sid, tid)
         p.send("Page.enable")
         p.send("Runtime.enable")
+        p.send("Log.enable")
         p.send("Emulation.setDeviceMetricsOverride",
                {"width": width, "height": height, "deviceScaleFactor": 1, "mobile": False})
         return p
@@ -129,6 +130,27 @@ class Page:
 
     def send(self, method: str, params: dict | None = None, timeout_s: float = 30.0) -> dict:
         return self.b.send(method, params, self.session, timeout_s)
+
+    def errors(self) -> list[str]:
+        """What went wrong in the page so far, one line each: uncaught exceptions, console.error
+        and failed assertions, and the browser's error log entries (a failed load, a CSP refusal;
+        not the 404 of /favicon.ico, which the browser asks for by itself)."""
+        out = []
+        for e in list(self.b.events):
+            if e.get("sessionId") != self.session:
+                continue
+            p = e.get("params", {})
+            if e["method"] == "Runtime.exceptionThrown":
+                d = p["exceptionDetails"]
+                out.append(f"exception at {d.get('url', '?')}:{d.get('lineNumber', 0) + 1}: "
+                           f"{(d.get('exception') or {}).get('description') or d.get('text')}")
+            elif e["method"] == "Runtime.consoleAPICalled" and p.get("type") in ("error", "assert"):
+                out.append(f"console.{p['type']}: " + " ".join(
+                    str(a.get("value", a.get("description", ""))) for a in p.get("args", [])))
+            elif e["method"] == "Log.entryAdded" and p["entry"].get("level") == "error" \
+                    and not p["entry"].get("url", "").endswith("/favicon.ico"):
+                out.append(f"log: {p['entry'].get('text')} ({p['entry'].get('url', '')})")
+        return out
 
     def size(self, width: int, height: int) -> None:
         """The viewport's size in CSS pixels (one page per test: a background page draws no frames)."""
@@ -163,7 +185,9 @@ class Page:
             if last and not isinstance(last, Exception):
                 return last
             time.sleep(every_s)
-        raise CDPError(f"timed out after {timeout_s:g} s waiting for {what} ({expr[:100]}): {last!r}")
+        errors = self.errors()   # a page error is most often why
+        raise CDPError(f"timed out after {timeout_s:g} s waiting for {what} ({expr[:100]}): {last!r}"
+                       + (f"; the page's errors: {errors}" if errors else ""))
 
     def screenshot(self, path: Path, full: bool = True) -> Path:
         params = {"format": "png"}

@@ -13,6 +13,7 @@ import json
 import signal
 import subprocess
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 from machdr.agent import control
@@ -164,6 +165,27 @@ class System:
         wait_for(lambda: sorted(self.api("/api/machines/mcu5x")["pending"]) == sorted(want), 30,
                  f"the dashboard to show {want} pending")
         return wait_for(self.approvable, 30, "an approvable recommendation on the dashboard")
+
+
+@contextmanager
+def serve_history(root: Path, data_dir: Path, token: str):
+    """`machdr-cloud dashboard` serving the history in ``data_dir`` (no Zenoh, no live agent);
+    yields a :class:`System` to ask it; SIGTERM at the end must exit it with 0."""
+    toml = root / "dash.toml"
+    port = free_port()
+    toml.write_text(f'[cloud]\ndata_dir = "{data_dir}"\n[http]\nport = {port}\ntoken = "{token}"\n')
+    log = open(root / "dash.log", "wb")
+    p = subprocess.Popen([str(BIN / "machdr-cloud"), "dashboard", "-c", str(toml)],
+                         stdout=log, stderr=subprocess.STDOUT)
+    s = System.__new__(System)
+    s.port, s.base = port, f"http://127.0.0.1:{port}"
+    try:
+        wait_for(lambda: s.get("/api/health").status == 200, 30, "the dashboard")
+        yield s
+    finally:
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(30) == 0, (root / "dash.log").read_text()[-2000:]
+        log.close()
 
 
 def bring_up(root: Path, endpoint: str) -> System:

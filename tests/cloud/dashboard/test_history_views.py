@@ -6,8 +6,6 @@ before anything is forwarded, and one verdict per axis with the agent's verifica
 from __future__ import annotations
 
 import copy
-import signal
-import subprocess
 import time
 import uuid
 from pathlib import Path
@@ -51,21 +49,10 @@ def hist(tmp_path_factory):
                    "action": "verified", "reason": VERIFIED, "at": time.time()})
     second = _newer(st, first, 1.6)
     third = _newer(st, st.recommendations("mcu5x")[-1], 1.1)
-    toml = root / "dash.toml"
-    port = dashsys.free_port()
-    toml.write_text(f'[cloud]\ndata_dir = "{h["data_dir"]}"\n[http]\nport = {port}\n'
-                    f'token = "{TOKEN}"\n')
-    log = open(root / "dash.log", "wb")
-    p = subprocess.Popen([str(dashsys.BIN / "machdr-cloud"), "dashboard", "-c", str(toml)],
-                         stdout=log, stderr=subprocess.STDOUT)
-    s = dashsys.System.__new__(dashsys.System)
-    s.port = port
     try:
-        dashsys.wait_for(lambda: s.get("/api/health").status == 200, 30, "the dashboard")
-        yield {"sys": s, "store": st, "ids": [first["rec_id"], second, third], "root": root}
+        with dashsys.serve_history(root, h["data_dir"], TOKEN) as s:
+            yield {"sys": s, "store": st, "ids": [first["rec_id"], second, third], "root": root}
     finally:
-        p.send_signal(signal.SIGTERM)
-        assert p.wait(30) == 0, (root / "dash.log").read_text()[-2000:]
         st.close()
 
 
