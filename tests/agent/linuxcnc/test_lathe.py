@@ -33,7 +33,7 @@ def lathe(tmp_path_factory):
         start = {a: drv.read_state(a).position for a in m.axes}
         files = {}
         for axis in ("X", "Z"):
-            res = AxisCapture(m, axis, ["velocity", "position"], cfg, duration_s=6.0).run(drv, root)
+            res = AxisCapture(m, axis, ["velocity", "position"], cfg, duration_s=4.0).run(drv, root)
             assert not res.aborted, res.reason
             files[axis] = str(res.path)
         yield {"machine": m, "driver": drv, "files": files, "start": start}
