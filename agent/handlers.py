@@ -11,7 +11,7 @@ import zenoh
 
 from pydantic import ValidationError
 
-from machdr.shared import topics
+from machdr.shared import tomlconfig, topics
 from machdr.shared.daemon import Daemon, undeclare
 from machdr.shared.errors import ConfigError, MachdrError, describe
 from machdr.shared.messages import CapturePlan
@@ -231,8 +231,6 @@ def _capture_plan(req: dict) -> CapturePlan | None:
     try:
         return CapturePlan.model_validate(v)
     except ValidationError as exc:
-        err = exc.errors()[0]
-        where = ".".join(str(p) for p in err["loc"]) or "(top level)"
-        raise ConfigError(f"capture_plan: {where}: {err['msg']}",
+        raise ConfigError(tomlconfig.describe_invalid(exc, "capture_plan"),
                           hint='e.g. {"plan_id": "p1", "position_index": 0, "positions": 1, '
                                '"repeat": 0, "repeats": 3}') from None

@@ -24,341 +24,32 @@ import logging
 import math
 import os
 import select
-import shutil
 import subprocess
 import threading
 import time
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Iterable, Iterator
 
 import numpy as np
 
 from machdr.shared import gains as gainset
-from machdr.shared.driver import AxisState, BlockCheck, Loop, Recording
+from machdr.shared.driver import AxisState, BlockCheck, Loop, Recording, as_command
 from machdr.shared.errors import DriverError, GainError
-from machdr.shared.gains import FF_NAMES, Gains, Lowpass, Notch
+from machdr.shared.gains import FF_NAMES, Gains
 from machdr.shared.machine import Axis, Machine
 from machdr.shared.schedule import GainSchedule
 
 from . import halschedule as hs
+from .hal import GATE_BUILD, SAMPLE_CFG, SAMPLE_FIELDS, SAMPLE_SCALE, Hal
+from .halsettings import (BOUNDS_HINT, DEFAULT_RANGE, AxisNames, hal_settings, read_names,
+                          settings_of)
 from .config import LinuxcncAxis, LinuxcncSection
 
 log = logging.getLogger("machdr.agent.linuxcnc")
 
-INSTALL_HINT = "apt-get install -y linuxcnc-uspace linuxcnc-uspace-dev"
-DEFAULT_RANGE = (0.01, 100.0)   # allowed gains x machine-file gains without [bounds] (as the sim)
-MAX_BIQUADS = 4
 STATE_CACHE_S = 0.05            # read_state of every axis shares one halcmd call this long
 TRIP = "following error limit exceeded"   # the reason of a gate trip (the simulated drive's words)
 REST_S = 0.2                    # hold after an excitation before the axis counts as at rest
 
-# streamer channel: speed rad/s, position offset m|rad, loop open, recording, sample number
-STREAM_CFG = "ffbbs"
-# sampler channel: sample number, then scaled floats (halsampler prints floats with 6 decimals,
-# so positions are sampled in nm|nrad and speeds and currents in micro-units)
-SAMPLE_CFG = "sffffff"
-SAMPLE_FIELDS = ("index", "pos_cmd", "pos_fb", "speed_fb", "speed_cmd", "current_cmd", "current")
-SAMPLE_SCALE = (1.0, 1e9, 1e9, 1e6, 1e6, 1e6, 1e6)
-
-POS_OFF = ("Igain", "Dgain", "FF0", "FF2", "bias", "deadband")   # pid terms the model has not
-VEL_OFF = ("Dgain", "FF0", "FF1", "FF2", "bias", "deadband")
-
-GATE_BUILD = 2   # machdr_gate's ``build`` parameter: the driver refuses another version
-
-GATE_COMP = r'''component machdr_gate "Machine Dr.: a streamed excitation into one axis's cascade; rest on abort";
-description """Between the streamer and an axis's pid components (Machine Dr., docs/linuxcnc.md).
-While abort is false and the axis is enabled and homed, pos-cmd = base + stream-pos and the
-streamed speed command and loop switch pass through. On abort (set by the driver, or by the gate
-itself when |pos-cmd - feedback| exceeds ferror) the position loop stays open while the injected
-speed ramps to zero over ramp-s (pos-cmd integrating it), then the position loop holds pos-cmd.
-The filter-* parameters keep the design of each current-setpoint biquad, which halcmd's 7 printed
-digits of its coefficients cannot give back.""";
-pin in float stream_speed "injected speed command, rad/s";
-pin in float stream_pos "position command offset from base, m or rad";
-pin in bit stream_open "true: position loop open (velocity-loop excitation)";
-pin in bit stream_rec "true: the sample belongs to the excitation (sampler enable)";
-pin in s32 stream_index "sample number of the excitation";
-pin in float base "position command without excitation (motion's command), m or rad";
-pin in float feedback "measured position, m or rad";
-pin in bit enabled = 1 "the axis is enabled (amplifier enable)";
-pin in bit homed = 1 "the axis is homed";
-pin io bit abort "true: rest the axis and ignore the stream (set by the gate on a trip)";
-pin out float pos_cmd "position command to the position loop, m or rad";
-pin out float speed_inj "injected speed command, rad/s";
-pin out bit open "true: the speed command is speed-inj (position loop open)";
-pin out bit rec "sampler enable";
-pin out s32 index "sample number passed to the sampler";
-pin out float ferror_now "position command minus feedback, m or rad";
-pin out bit tripped "the following error exceeded ferror (cleared when abort is released)";
-pin out bit resting "the gate is bringing the axis to rest or holding it";
-param rw float ferror = 0 "following-error trip, m or rad (0: none)";
-param rw float r = 1 "R = lead/2pi, m/rad (1 on rotary axes)";
-param rw float ramp_s = 0.05 "time over which an injected speed is ramped to zero on abort, s";
-param rw u32 filter_type_#[4] "design of biquad i: 0 none, 1 notch, 2 lowpass";
-param rw float filter_freq_#[4] "notch centre or lowpass natural frequency, Hz";
-param rw float filter_width_#[4] "notch -3 dB width (Hz) or lowpass damping";
-param rw float filter_depth_#[4] "notch depth, dB";
-param r u32 build = 2 "version of this component";
-variable double v0 = 0;
-variable int ticks = 0;
-variable int k = 0;
-variable int nramp = 0;
-function _ "pass the stream or rest the axis";
-license "GPL";
-include <rtapi_math.h>;
-;;
-FUNCTION(_) {
-    if (!(abort || !enabled || !homed)) {
-        pos_cmd = base + stream_pos;
-        speed_inj = stream_speed;
-        open = stream_open;
-        rec = stream_rec;
-        index = stream_index;
-        resting = 0;
-        tripped = 0;
-        ferror_now = pos_cmd - feedback;
-        if (ticks < 2) {          /* the feedback is valid from the second period on */
-            ticks++;
-            return;
-        }
-        if (ferror > 0.0 && fabs(ferror_now) > ferror) {
-            tripped = 1;
-            abort = 1;
-        }
-        return;
-    }
-    if (!resting) {
-        resting = 1;
-        v0 = open ? speed_inj : 0.0;
-        k = 0;
-        nramp = (int)(ramp_s / fperiod + 0.5);
-    }
-    rec = 0;
-    if (open && k < nramp) {
-        k++;
-        speed_inj = v0 * (1.0 - (double)k / nramp);
-        pos_cmd += r * speed_inj * fperiod;
-    } else {
-        open = 0;
-        speed_inj = 0.0;
-    }
-    ferror_now = pos_cmd - feedback;
-}
-'''
-
-
-# --- HAL access --------------------------------------------------------------------------------
-
-class Hal:
-    """halcmd, halstreamer and halsampler of one HAL session, as subprocesses."""
-
-    def __init__(self, bin_dir: str | Path = "/usr/bin", timeout_s: float = 10.0):
-        self.bin = Path(bin_dir)
-        self.timeout_s = timeout_s
-        if not (self.bin / "halcmd").exists():
-            raise DriverError(f"{self.bin / 'halcmd'} not found: LinuxCNC is not installed",
-                              hint=INSTALL_HINT)
-
-    def tool(self, name: str) -> str:
-        return str(self.bin / name)
-
-    def sampler(self, channel: int, count: int) -> subprocess.Popen:
-        """halsampler for ``count`` samples, its output line-buffered (stdbuf) so that the
-        samples before a trip are not left in its stdio buffer."""
-        argv = [self.tool("halsampler"), "-c", str(channel), "-n", str(count)]
-        stdbuf = shutil.which("stdbuf")
-        return subprocess.Popen(([stdbuf, "-oL"] if stdbuf else []) + argv, stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE)
-
-    def cmd(self, lines: list[str]) -> list[str]:
-        """Run halcmd commands (one process); their output lines. DriverError on any error."""
-        try:
-            p = subprocess.run([self.tool("halcmd"), "-s", "-f"], input="\n".join(lines) + "\n",
-                               capture_output=True, text=True, timeout=self.timeout_s)
-        except subprocess.TimeoutExpired:
-            raise DriverError(f"halcmd did not answer in {self.timeout_s:g} s",
-                              hint="is the HAL session running? (halrun, or LinuxCNC)") from None
-        if p.returncode != 0:
-            err = " ".join((p.stderr or p.stdout).split())[:300]
-            raise DriverError(f"halcmd failed: {err}",
-                              hint="start the HAL session (machdr-sim hal-rig --start, or LinuxCNC) "
-                              "and check the [linuxcnc] names")
-        return [ln.strip() for ln in p.stdout.splitlines() if ln.strip()]
-
-    def get(self, names: list[str]) -> dict[str, float]:
-        """Values of pins or parameters (bit TRUE/FALSE as 1.0/0.0), halcmd's 7 digits."""
-        out = self.cmd([f"getp {n}" for n in names])
-        if len(out) != len(names):
-            raise DriverError(f"halcmd returned {len(out)} values for {len(names)} names: {out[:3]}")
-        return {n: _number(v) for n, v in zip(names, out)}
-
-    def set(self, values: dict[str, float | int | bool]) -> None:
-        """Write pins (unlinked) or parameters, in order, in one halcmd process."""
-        if values:
-            self.cmd([f"setp {n} {_text(v)}" for n, v in values.items()])
-
-    def alive(self) -> bool:
-        """A session runs: a component besides halcmd itself (which, alone, makes and drops an
-        empty HAL of its own) is loaded."""
-        try:
-            lines = self.cmd(["show comp"])
-        except DriverError:
-            return False
-        return any(len(ln.split()) >= 3 and not ln.split()[2].startswith("halcmd") for ln in lines)
-
-
-BOUNDS_HINT = ("hold what LinuxCNC cannot run at zero in the machine file: [axes.<A>.bounds] "
-               "acc_ff = [0, 0], vis_ff = [0, 0], coulomb_ff = [0, 0], ff_time_s = [0, 0], "
-               "max_filters = the biquads wired (docs/linuxcnc.md)")
-
-
-def _number(v: str) -> float:
-    s = v.strip().upper()
-    if s in ("TRUE", "FALSE"):
-        return 1.0 if s == "TRUE" else 0.0
-    try:
-        return float(int(s, 16)) if s.startswith("0X") else float(s)
-    except ValueError:
-        raise DriverError(f"halcmd returned {v!r}, not a number") from None
-
-
-def _text(v) -> str:
-    if isinstance(v, bool):
-        return "1" if v else "0"
-    return repr(float(v)) if isinstance(v, float) else str(v)
-
-
-# --- names -------------------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class AxisNames:
-    """The HAL names of one axis's cascade."""
-
-    axis: str
-    pos_pid: str
-    vel_pid: str | None           # None: the velocity loop is the drive's
-    gate: str
-    sched: str                    # machdr_sched, where HAL has it (scheduled settings)
-    biquads: tuple[str, ...]
-    streamer: int
-    sampler: int
-
-    @classmethod
-    def of(cls, machine: Machine, axis: str, section: LinuxcncSection) -> "AxisNames":
-        a = axis.lower()
-        c = section.axes.get(axis) or LinuxcncAxis()
-        place = list(machine.axes).index(axis)
-        hal_vel = c.velocity_loop == "hal"
-        bq = tuple(c.biquads) if c.biquads is not None else (
-            tuple(f"bq-{a}-{i}" for i in range(MAX_BIQUADS)) if hal_vel else ())
-        if len(bq) > MAX_BIQUADS:
-            raise DriverError(f"axis {axis}: {len(bq)} biquads, at most {MAX_BIQUADS}")
-        return cls(axis=axis, pos_pid=c.pos_pid or f"pid-{a}-pos",
-                   vel_pid=(c.vel_pid or f"pid-{a}-vel") if hal_vel else None,
-                   gate=c.gate or f"gate-{a}", sched=c.sched or f"sched-{a}", biquads=bq,
-                   streamer=place if c.streamer is None else c.streamer,
-                   sampler=place if c.sampler is None else c.sampler)
-
-
-# --- settings <-> HAL ----------------------------------------------------------------------------
-
-def biquad_coefficients(f, ts_s: float) -> tuple[float, float, float, float, float]:
-    """(n0, n1, n2, d1, d2) of LinuxCNC's biquad H(z) = (n0 + n1 z⁻¹ + n2 z⁻²)/(1 + d1 z⁻¹ + d2 z⁻²)
-    for a Notch or Lowpass: Tustin's transform prewarped at the filter's frequency (as the
-    simulated control's filters, docs/linuxcnc.md)."""
-    num, den = f.sections()
-    wn = 2 * math.pi * f.freq_hz
-    k = wn / math.tan(wn * ts_s / 2)
-    t = lambda c: (c[0] + c[1] * k + c[2] * k * k, 2 * c[0] - 2 * c[2] * k * k,  # noqa: E731
-                   c[0] - c[1] * k + c[2] * k * k)
-    b, a = t(num), t(den)
-    return b[0] / a[0], b[1] / a[0], b[2] / a[0], a[1] / a[0], a[2] / a[0]
-
-
-def hal_settings(names: AxisNames, axis: Axis, gains: Gains, ts_s: float) -> dict[str, float]:
-    """The HAL values that run ``gains`` (filters disabled while their coefficients change:
-    callers write the ``.enable`` pins last)."""
-    r = axis.r_m_rad
-    out: dict[str, float] = {f"{names.pos_pid}.Pgain": gains.kpp / r,
-                             f"{names.pos_pid}.FF1": gains.vel_ff / r}
-    if names.vel_pid:
-        out[f"{names.vel_pid}.Pgain"] = gains.kvp
-        out[f"{names.vel_pid}.Igain"] = gains.kvi
-    for i, bq in enumerate(names.biquads):
-        out[f"{bq}.enable"] = 0
-        f = gains.filters[i] if i < len(gains.filters) else None
-        n = biquad_coefficients(f, ts_s) if f is not None else (1.0, 0.0, 0.0, 0.0, 0.0)
-        out.update({f"{bq}.type": 0, **{f"{bq}.{c}": v for c, v in zip(("n0", "n1", "n2", "d1", "d2"), n)}})
-        g = names.gate
-        out[f"{g}.filter-type-{i}"] = 0 if f is None else (1 if f.type == "notch" else 2)
-        out[f"{g}.filter-freq-{i}"] = f.freq_hz if f is not None else 0.0
-        out[f"{g}.filter-width-{i}"] = (f.bandwidth_hz if f.type == "notch" else f.damping) if f else 0.0
-        out[f"{g}.filter-depth-{i}"] = f.depth_db if f is not None and f.type == "notch" else 0.0
-    for i, bq in enumerate(names.biquads):
-        if i < len(gains.filters):
-            out[f"{bq}.enable"] = 1
-    return out
-
-
-def read_names(names: AxisNames) -> list[str]:
-    p = names.pos_pid
-    out = [f"{p}.Pgain", f"{p}.FF1", *(f"{p}.{x}" for x in POS_OFF), f"{p}.error-previous-target"]
-    if names.vel_pid:
-        v = names.vel_pid
-        out += [f"{v}.Pgain", f"{v}.Igain", *(f"{v}.{x}" for x in VEL_OFF),
-                f"{v}.error-previous-target"]
-    for i, bq in enumerate(names.biquads):
-        g = names.gate
-        out += [f"{bq}.enable", *(f"{bq}.{c}" for c in ("n0", "n1", "n2", "d1", "d2")),
-                *(f"{g}.filter-{p}-{i}" for p in ("type", "freq", "width", "depth"))]
-    return out
-
-
-def settings_of(names: AxisNames, axis: Axis, v: dict[str, float], ts_s: float,
-                drive: tuple[float, float] | None) -> Gains:
-    """The Gains HAL runs, from the values of :func:`read_names`; DriverError if HAL runs something
-    Machine Dr. cannot express (Igain on the position pid, a biquad unlike its recorded design)."""
-    r, p = axis.r_m_rad, names.pos_pid
-    for pid, off in ((p, POS_OFF), (names.vel_pid, VEL_OFF)):
-        if pid is None:
-            continue
-        for extra in off:
-            if v[f"{pid}.{extra}"] != 0:
-                raise DriverError(f"axis {names.axis}: {pid}.{extra} = {v[f'{pid}.{extra}']:g}; the "
-                                  "model's cascade has no such term (docs/linuxcnc.md)",
-                                  hint=f"setp {pid}.{extra} 0")
-        if v[f"{pid}.error-previous-target"]:
-            raise DriverError(f"axis {names.axis}: {pid}.error-previous-target is TRUE, which delays "
-                              "the command by one servo period against the model's cascade",
-                              hint=f"setp {pid}.error-previous-target 0")
-    kvp, kvi = (v[f"{names.vel_pid}.Pgain"], v[f"{names.vel_pid}.Igain"]) if names.vel_pid else drive
-    filters = []
-    for i, bq in enumerate(names.biquads):
-        if not v[f"{bq}.enable"]:
-            continue
-        g = names.gate
-        kind = int(v[f"{g}.filter-type-{i}"])
-        freq, width, depth = (v[f"{g}.filter-{q}-{i}"] for q in ("freq", "width", "depth"))
-        try:
-            f = (Notch(freq_hz=freq, bandwidth_hz=width, depth_db=depth) if kind == 1
-                 else Lowpass(freq_hz=freq, damping=width) if kind == 2 else None)
-        except ValueError:
-            f = None
-        want = biquad_coefficients(f, ts_s) if f is not None else None
-        have = [v[f"{bq}.{c}"] for c in ("n0", "n1", "n2", "d1", "d2")]
-        if want is None or not all(math.isclose(a, b, rel_tol=2e-6, abs_tol=2e-6) for a, b in zip(want, have)):
-            raise DriverError(f"axis {names.axis}: biquad {bq} is enabled with coefficients "
-                              f"{have} that are not the design recorded in {g}.filter-*-{i}",
-                              hint="write the filters through Machine Dr., or disable the biquad")
-        filters.append(f)
-    return Gains(kpp=_digits7(v[f"{p}.Pgain"] * r), kvp=kvp, kvi=kvi,
-                 vel_ff=min(_digits7(v[f"{p}.FF1"] * r), 1.0), filters=tuple(filters))
-
-
-def _digits7(x: float) -> float:
-    """``x`` to the 7 significant digits halcmd prints (a product with R has no more)."""
-    return float(f"{x:.7g}")
 
 
 # --- the driver --------------------------------------------------------------------------------
@@ -609,7 +300,7 @@ class LinuxCNCDriver:
             raise DriverError(f"unknown loop {loop!r}", hint="use 'velocity' or 'position'")
         if block < 1:
             raise DriverError(f"block must be >= 1 sample, got {block}")
-        cmd = _as_command(command)
+        cmd = as_command(command)
         g = names.gate
         v = self.hal.get([f"{g}.abort", f"{g}.enabled", f"{g}.homed", f"{g}.pos-cmd", f"{g}.base",
                           f"streamer.{names.streamer}.curr-depth"])
@@ -893,12 +584,3 @@ def _recording(axis: str, loop: str, fs_hz: float, data: np.ndarray, start: floa
                      speed_rad_s=col["speed_fb"], position=col["pos_fb"], current_a=col["current"],
                      following_error=fe, aborted=bool(reason), reason=reason,
                      extra={"start_position": start, "current_cmd_a": col["current_cmd"]})
-
-
-def _as_command(command) -> np.ndarray:
-    cmd = np.asarray(command, dtype=float)
-    if cmd.ndim != 1 or cmd.size == 0:
-        raise DriverError(f"a command must be a non-empty 1-D series, got shape {cmd.shape}")
-    if not np.all(np.isfinite(cmd)):
-        raise DriverError("the command contains NaN or infinite samples")
-    return cmd

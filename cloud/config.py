@@ -6,7 +6,6 @@ router on tcp/127.0.0.1:7447, keeps its data under ./machdr-data and knows the b
 
 from __future__ import annotations
 
-import ipaddress
 import re
 import zlib
 from pathlib import Path
@@ -69,12 +68,9 @@ def pg_url_problem(url: str) -> str | None:
         return "no password in the URL: put it in ~/.pgpass or PGPASSWORD"
     netloc = parts.netloc.rsplit("@", 1)[-1]
     hosts = [h for h in (query.get("host", "").split(",") + netloc.split(",")) if h]
-    remote = []
-    for h in hosts:
-        name = h[1:h.find("]")] if h.startswith("[") else h.rsplit(":", 1)[0] if h.count(":") == 1 else h
-        if name.startswith("/") or name == "localhost" or zconf.is_loopback(f"tcp/{name}:0"):
-            continue
-        remote.append(name)
+    names = (h[1:h.find("]")] if h.startswith("[") else h.rsplit(":", 1)[0] if h.count(":") == 1 else h
+             for h in hosts)                       # without the port; a bare IPv6 address as it is
+    remote = [n for n in names if not (n.startswith("/") or zconf.is_loopback_host(n))]
     if remote and query.get("sslmode") not in SECURE_SSLMODES:
         return (f"the database on {remote[0]} is off loopback: add ?sslmode=verify-full (with "
                 "sslrootcert=<CA file>) so that the history travels over TLS to a verified server")
@@ -159,16 +155,6 @@ class MonitorSection(Strict):
                 f"shard {self.shard} (crc32(id) mod n)" if self.shard else "every machine")
 
 
-def is_loopback(host: str) -> bool:
-    """Whether ``host`` is only reachable from this computer: 127.0.0.0/8, ::1 or localhost."""
-    if host.lower() in ("localhost", "localhost."):
-        return True
-    try:
-        return ipaddress.ip_address(host.strip("[]")).is_loopback
-    except ValueError:
-        return False   # a name (or 0.0.0.0, ::): reachable from the network
-
-
 class HttpSection(Strict):
     """[http]: the web dashboard served by ``machdr-cloud run``. On loopback it is open to read
     as shipped; any other host needs TLS (tls_cert, tls_key) and the token, and reads then need a
@@ -194,7 +180,7 @@ class HttpSection(Strict):
             raise ValueError("tls_cert and tls_key go together: set both PEM files, or neither")
         if self.login is True and self.token is None:
             raise ValueError("login = true needs token (the login's secret)")
-        if is_loopback(self.host):
+        if zconf.is_loopback_host(self.host):
             return self
         where = f"host = {self.host!r} is reachable from the network"
         if self.tls_cert is None:
@@ -214,7 +200,7 @@ class HttpSection(Strict):
     @property
     def login_required(self) -> bool:
         """Whether reads need the token or a session (login true, or auto off loopback)."""
-        return self.login is True or (self.login == "auto" and not is_loopback(self.host))
+        return self.login is True or (self.login == "auto" and not zconf.is_loopback_host(self.host))
 
 
 class IngestSection(Strict):

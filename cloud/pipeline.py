@@ -235,8 +235,12 @@ class Pipeline:
         caps = [decoded.get(r["capture_id"]) or capturefile.read(self.data_dir / r["path"])
                 for r in rows]
         masses = self.cfg.machines[machine_id].mass_kg if machine_id in self.cfg.machines else {}
+        ids = {r["capture_id"] for r in rows}
+        done = {m["capture_ids"][0]: Identification.parse(m["model"], "history")   # identified as each came in
+                for a in sub.axes for m in self.store.models(machine_id, a)
+                if len(m["capture_ids"]) == 1 and m["capture_ids"][0] in ids}
         try:
-            return spread.repeat_spreads(sub, caps, models, known_mt=masses, **tune_kw)
+            return spread.repeat_spreads(sub, caps, models, known_mt=masses, identified=done, **tune_kw)
         except MachdrError as exc:
             log.warning("%s: no run-to-run spread: %s", machine_id, exc)
             return {}

@@ -15,7 +15,7 @@ the rest calls the engine on decoded captures (docs/identification.md, "Run-to-r
 from __future__ import annotations
 
 import math
-from typing import Iterable, Sequence
+from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -112,18 +112,21 @@ def repeat_sets(captures: Iterable[capturefile.Capture]) -> dict[str, list[captu
 
 def repeat_spreads(machine: Machine, captures: Iterable[capturefile.Capture],
                    models: Sequence[Identification], known_mt: dict[str, float] | None = None,
+                   identified: Mapping[str, Identification] | None = None,
                    **tune_kw) -> dict[str, Spread]:
     """{axis: Spread} for every axis captured more than once at one position: each set identified
-    alone; set i of every such axis designed with the others' nominal ``models`` by
-    :func:`machdr.cloud.engine.tune_machine` (``tune_kw``: as the recommendation was designed;
-    no python-control check, no circle), so the gains' spread is what repeating the whole
-    measurement would change in the recommendation."""
+    alone (``identified``: the identifications already made of single captures, by capture id,
+    which are not made again); set i of every such axis designed with the others' nominal
+    ``models`` by :func:`machdr.cloud.engine.tune_machine` (``tune_kw``: as the recommendation
+    was designed; no python-control check, no circle), so the gains' spread is what repeating
+    the whole measurement would change in the recommendation."""
     from . import engine
     sets = repeat_sets(captures)
     if not sets:
         return {}
-    ids = {a: [engine.identify_captures(machine, [c], known_mt)[0] for c in caps]
-           for a, caps in sets.items()}
+    known = identified or {}
+    ids = {a: [known.get(c.meta.capture_id) or engine.identify_captures(machine, [c], known_mt)[0]
+               for c in caps] for a, caps in sets.items()}
     nominal = {m.axis.upper(): m for m in models}
     gains: dict[str, list[Gains]] = {a: [] for a in sets}
     for i in range(max(len(v) for v in ids.values())):

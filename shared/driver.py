@@ -7,6 +7,7 @@ from typing import Callable, Protocol, runtime_checkable
 
 import numpy as np
 
+from .errors import DriverError
 from .gains import Gains
 from .machine import Machine
 from .model import Loop
@@ -75,3 +76,14 @@ class Driver(Protocol):
         """Bring the axis to rest at once and end any excitation."""
 
     def close(self) -> None: ...
+
+
+def as_command(command) -> np.ndarray:
+    """A command series as every driver takes it: a finite, non-empty 1-D float array, else
+    DriverError."""
+    cmd = np.asarray(command, dtype=float)
+    if cmd.ndim != 1 or cmd.size == 0:
+        raise DriverError(f"a command must be a non-empty 1-D series, got shape {cmd.shape}")
+    if not np.all(np.isfinite(cmd)):
+        raise DriverError("the command contains NaN or infinite samples")
+    return cmd

@@ -247,18 +247,22 @@ def _host(endpoint: str) -> str:
     return addr.rsplit(":", 1)[0]
 
 
-def is_loopback(endpoint: str) -> bool:
-    """True for endpoints that only this host can reach (127.0.0.0/8, ::1, localhost, sockets)."""
-    proto = endpoint.split("/", 1)[0]
-    if proto in _LOCAL_PROTOCOLS:
-        return True
-    host = _host(endpoint)
-    if host == "localhost":
+def is_loopback_host(host: str) -> bool:
+    """Whether ``host`` is only reachable from this computer: 127.0.0.0/8, ::1 or localhost (a
+    name, 0.0.0.0 or :: is reachable from the network)."""
+    if host.lower() in ("localhost", "localhost."):
         return True
     try:
-        return ipaddress.ip_address(host).is_loopback
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
     except ValueError:
         return False
+
+
+def is_loopback(endpoint: str) -> bool:
+    """True for endpoints that only this host can reach (127.0.0.0/8, ::1, localhost, sockets)."""
+    if endpoint.split("/", 1)[0] in _LOCAL_PROTOCOLS:
+        return True
+    return is_loopback_host(_host(endpoint))
 
 
 def off_host(config: zenoh.Config) -> list[str]:

@@ -37,8 +37,8 @@ from pathlib import Path
 import numpy as np
 import scipy.linalg
 
-from machdr.agent.linuxcnc import (GATE_BUILD, GATE_COMP, INSTALL_HINT, SAMPLE_CFG, SAMPLE_SCALE,
-                                   STREAM_CFG, AxisNames, Hal, hal_settings)
+from machdr.agent.hal import GATE_BUILD, GATE_COMP, INSTALL_HINT, SAMPLE_CFG, SAMPLE_SCALE, STREAM_CFG, Hal
+from machdr.agent.halsettings import AxisNames, hal_settings
 from machdr.agent import halschedule
 from machdr.agent.config import LinuxcncAxis, LinuxcncSection
 from machdr.shared.errors import ConfigError, DriverError
@@ -540,38 +540,41 @@ def _end_rtapi(home: str | None) -> bool:
     return bool(left)
 
 
-def _rtapi_apps() -> list[tuple[int, str]]:
-    """(pid, HOME) of every rtapi_app running."""
+def _procs(read) -> list:
+    """``read(entry)`` of every process in /proc that gives something (None: skip it); a process
+    that ends while it is read is skipped."""
     out = []
     for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            if (entry / "comm").read_text().strip() != "rtapi_app":
+        if entry.name.isdigit():
+            try:
+                got = read(entry)
+            except (OSError, ValueError, IndexError):
                 continue
-            env = dict(x.split("=", 1) for x in (entry / "environ").read_bytes().decode(errors="replace")
-                       .split("\0") if "=" in x)
-            out.append((int(entry.name), env.get("HOME", "")))
-        except (OSError, ValueError):
-            continue
+            if got is not None:
+                out.append(got)
     return out
+
+
+def _rtapi_apps() -> list[tuple[int, str]]:
+    """(pid, HOME) of every rtapi_app running."""
+    def read(entry: Path):
+        if (entry / "comm").read_text().strip() != "rtapi_app":
+            return None
+        env = dict(x.split("=", 1) for x in (entry / "environ").read_bytes().decode(errors="replace")
+                   .split("\0") if "=" in x)
+        return int(entry.name), env.get("HOME", "")
+    return _procs(read)
 
 
 def _session(sid: int) -> list[dict]:
     """Processes of session ``sid`` (from /proc): pid and command line."""
-    out = []
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-            fields = stat[stat.rindex(")") + 2:].split()
-            if int(fields[3]) == sid:
-                cmd = (entry / "cmdline").read_bytes().split(b"\0")
-                out.append({"pid": int(entry.name), "cmd": [c.decode() for c in cmd if c]})
-        except (OSError, ValueError, IndexError):
-            continue
-    return out
+    def read(entry: Path):
+        stat = (entry / "stat").read_text()
+        if int(stat[stat.rindex(")") + 2:].split()[3]) != sid:
+            return None
+        cmd = (entry / "cmdline").read_bytes().split(b"\0")
+        return {"pid": int(entry.name), "cmd": [c.decode() for c in cmd if c]}
+    return _procs(read)
 
 
 def _gone(pid: int, timeout_s: float) -> bool:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from machdr.shared.driver import AxisState, BlockCheck, Loop, Recording
+from machdr.shared.driver import AxisState, BlockCheck, Loop, Recording, as_command
 from machdr.shared.errors import ConfigError, DriverError, GainError, SafetyAbort
 from machdr.shared.files import write_atomic
 from machdr.shared import gains as gainset
@@ -242,7 +242,7 @@ class SimulatedTNC640:
         ax = self._ax(axis)
         if loop not in engine.MODES:
             raise DriverError(f"unknown loop {loop!r}", hint="use 'velocity' or 'position'")
-        cmd = _as_command(command)
+        cmd = as_command(command)
         start = ax.hold
         series = cmd + start if loop == "position" else cmd
         return self._run(ax, loop, series, cmd, check, block, start)
@@ -256,7 +256,7 @@ class SimulatedTNC640:
         reference relative to the start; ``extra["start_position"]`` is the start.
         """
         ax = self._ax(axis)
-        ref = _as_command(reference)
+        ref = as_command(reference)
         start = ax.hold
         absolute = ref + start if relative else ref
         return self._run(ax, "position", absolute, absolute - start, check, block, start)
@@ -368,12 +368,3 @@ class SimulatedTNC640:
                          following_error=cat("following_error"), aborted=bool(reason),
                          reason=reason, extra={"start_position": start})
 
-
-def _as_command(command) -> np.ndarray:
-    """A finite 1-D float array, or DriverError."""
-    cmd = np.asarray(command, dtype=float)
-    if cmd.ndim != 1 or cmd.size == 0:
-        raise DriverError(f"a command must be a non-empty 1-D series, got shape {cmd.shape}")
-    if not np.all(np.isfinite(cmd)):
-        raise DriverError("the command contains NaN or infinite samples")
-    return cmd

@@ -9,7 +9,8 @@ import asyncio
 from machdr.agent import apply as ap
 from machdr.agent.audit import AuditLog
 from machdr.agent.config import LinuxcncSection
-from machdr.agent.linuxcnc import AxisNames, LinuxCNCDriver
+from machdr.agent.halsettings import AxisNames
+from machdr.agent.linuxcnc import LinuxCNCDriver
 from machdr.agent.owner import DriverOwner
 from machdr.agent.policy import Policy, check
 from machdr.cloud import design as cd

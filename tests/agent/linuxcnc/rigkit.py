@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from machdr.agent.linuxcnc import INSTALL_HINT
+from machdr.agent.hal import INSTALL_HINT
 
 HAVE_LINUXCNC = shutil.which("halrun") is not None and shutil.which("halcompile") is not None
 needs_linuxcnc = pytest.mark.skipif(not HAVE_LINUXCNC,

@@ -103,7 +103,7 @@ def test_a_rig_whose_halrun_was_killed_leaves_no_realtime_behind(tmp_path):
     out = cli("simulator", "hal-rig", "--dir", str(tmp_path / "rig"), "--stop")
     assert out.returncode == 0 and json.loads(out.stdout)["stopped"] is True, out.stderr
     assert halrig._rtapi_apps() == []
-    from machdr.agent.linuxcnc import Hal
+    from machdr.agent.hal import Hal
     assert not Hal().alive()                       # HAL's shared memory freed too
 
 
@@ -137,7 +137,8 @@ def test_the_linuxcnc_section_is_strict():
 @needs_linuxcnc
 def test_without_a_session_the_driver_says_how_to_start_one(tmp_path):
     from machdr.agent.config import LinuxcncSection
-    from machdr.agent.linuxcnc import Hal, LinuxCNCDriver
+    from machdr.agent.hal import Hal
+    from machdr.agent.linuxcnc import LinuxCNCDriver
     from machdr.shared.errors import DriverError
     if Hal().alive():
         pytest.skip("a HAL session is running on this computer")
