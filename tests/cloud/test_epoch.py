@@ -10,7 +10,8 @@ import time
 import pytest
 
 from machdr.cloud.cli import main
-from machdr.cloud.store import Store, migrations
+from machdr.cloud.migrations import migrations
+from machdr.cloud.store import Store
 from tests.testkit import run_main
 
 

@@ -101,7 +101,7 @@ def test_an_old_history_gets_its_seqs_and_keeps_one_per_machine(tmp_path):
 
     from sqlite_utils import Database
 
-    from machdr.cloud.store import migrations
+    from machdr.cloud.migrations import migrations
     path = tmp_path / "h.db"
     db = Database(sqlite3.connect(str(path), isolation_level=None))
     migrations.apply(db, stop_before="m003_recommendation_seq")

@@ -8,7 +8,8 @@ import time
 
 import pytest
 
-from machdr.cloud.store import JobLost, Store, StoreError, migrations
+from machdr.cloud.migrations import migrations
+from machdr.cloud.store import JobLost, Store, StoreError
 
 from tests.cloud.fleet.pgkit import pg_server  # noqa: F401  (the session's PostgreSQL server)
 
