@@ -522,22 +522,29 @@ def stop(out_dir: str | Path) -> bool:
 def _end_rtapi(home: str | None) -> bool:
     """End an rtapi_app this rig left (it runs in its own session, so a halrun ended by a signal
     leaves it, and with it "Realtime already running" for the next session): the ones whose HOME
-    is the rig's, SIGTERM then SIGKILL; True if there was one."""
+    is the rig's that have not ended by themselves after a grace period (a halrun that ended
+    normally takes its rtapi_app with it), SIGTERM then SIGKILL; True if there was one."""
     if not home:
         return False
-    left = [p for p in _rtapi_apps() if p[1] == home]
-    for p, _ in left:
+    left = _still([p for p, h in _rtapi_apps() if h == home], 10.0)
+    for p in left:
         with contextlib.suppress(ProcessLookupError):
             os.kill(p, signal.SIGTERM)
-    deadline = time.monotonic() + 5.0
-    while any(Path(f"/proc/{p}").exists() for p, _ in left) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    for p, _ in left:
-        if Path(f"/proc/{p}").exists():
-            log.warning("rtapi_app %d did not end on SIGTERM: killed", p)
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(p, signal.SIGKILL)
+    for p in _still(left, 5.0):
+        log.warning("rtapi_app %d did not end on SIGTERM: killed", p)
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(p, signal.SIGKILL)
     return bool(left)
+
+
+def _still(pids: list[int], timeout_s: float) -> list[int]:
+    """Those of ``pids`` still running after waiting up to ``timeout_s`` for them to end."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        alive = [p for p in pids if Path(f"/proc/{p}").exists()]
+        if not alive or time.monotonic() > deadline:
+            return alive
+        time.sleep(0.1)
 
 
 def _procs(read) -> list:
