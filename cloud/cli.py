@@ -167,8 +167,9 @@ def _load_models(path: Path) -> list:
 
 @app.command()
 def tune(files: Annotated[Optional[list[Path]], typer.Argument(
-             help="Capture files, identified here; an axis captured more than once at one "
-                  "position gets the run-to-run spread (instead of --models).")] = None,
+             help="Capture files, identified here (instead of --models): the newest of each "
+                  "axis gives its model, captures at other positions or payloads are cases the "
+                  "design must hold on too, repeats at one position give the run-to-run spread.")] = None,
          machine: MachineOpt = "mcu5x",
          models: Annotated[Optional[Path], typer.Option(
              "--models", help="Identified models (identify --json); default: the machine file's plant.")] = None,
@@ -208,7 +209,8 @@ def tune(files: Annotated[Optional[list[Path]], typer.Argument(
         raise UsageError("give capture files or --models, not both", hint="one source of models")
     caps = _captures(files) if files else []
     idents = engine.identify_captures(m, caps) if caps else _load_models(models) if models else None
-    kw = dict(method=method.value, circle_test=test, structure=structure.value)
+    kw = dict(method=method.value, circle_test=test, structure=structure.value,
+              measured=engine.identify_positions(m, caps) if caps else None)
     found = engine.tune_machine(m, idents, verify=verify, schedule=schedule, **kw)
     if caps:
         from . import spread

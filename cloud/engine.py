@@ -29,6 +29,7 @@ from machdr.shared.jsonsafe import plain
 from machdr.shared.machine import Machine
 from machdr.shared.model import Drive
 from machdr.shared.recommendation import Infeasible, LoopPrediction, TrackingPrediction, WorstPrediction
+from machdr.shared.schedule import drive_from
 
 from . import identify as idf
 from .identification import Identification, Known
@@ -118,13 +119,43 @@ def identify_captures(machine: Machine, captures: Iterable[capturefile.Capture],
     order = [a for a in machine.axes if a in by_axis]
     def one(a):
         try:
-            return identify_loops(machine, a, by_axis[a], _with_payload(caps, a, known_mt), solver)
+            ident = identify_loops(machine, a, by_axis[a], _with_payload(caps, a, known_mt), solver)
         except idf.IdentificationRefused as exc:
             if refused is None:
                 raise
             refused.append((a, exc))
             return None
+        last = next(c for c in reversed(caps) if c.meta.axis.upper() == a)
+        return ident.model_copy(update={"position": float(last.meta.start_position),
+                                        "payload_kg": float(last.meta.payload_kg or 0.0)})
     return [x for x in _map(one, order) if x is not None]
+
+
+def identify_positions(machine: Machine, captures: Iterable[capturefile.Capture],
+                       known_mt: dict[str, float] | None = None,
+                       identified: "dict[str, Identification] | None" = None
+                       ) -> dict[str, list[Identification]]:
+    """{axis: the identifications of its other measured plants}: per axis, every place (start
+    position within :data:`machdr.shared.capturefile.SAME_POSITION`, payload) where a complete
+    capture of both loops was taken, other than the newest one's (the nominal model's),
+    identified from the newest capture there (``identified``: those already made, by capture
+    id). The robust design meets its limits on each (docs/tuning.md, "Robust design")."""
+    by_axis: dict[str, list[capturefile.Capture]] = {}
+    for c in captures:
+        if not c.meta.aborted and set(model.LOOPS) <= set(c.recordings):
+            by_axis.setdefault(c.meta.axis.upper(), []).append(c)
+    known = identified or {}
+    out: dict[str, list[Identification]] = {}
+    for axis, caps in by_axis.items():
+        places: list[capturefile.Capture] = []
+        for c in reversed(caps):                                   # newest first
+            if not any(capturefile.same_place(c, p) for p in places):
+                places.append(c)
+        for c in places[1:]:
+            ident = known.get(c.meta.capture_id) or identify_captures(machine, [c], known_mt)[0]
+            out.setdefault(axis, []).append(ident.model_copy(update={
+                "position": float(c.meta.start_position), "payload_kg": float(c.meta.payload_kg or 0.0)}))
+    return out
 
 
 def _with_payload(caps: list, axis: str, known_mt: dict[str, float] | None) -> float | None:
@@ -189,7 +220,8 @@ def tune_machine(machine: Machine, models: "list[Identification] | None" = None,
                  method: str = "auto", verify: bool = True, circle: bool = True,
                  max_step_ratio: float | None = None,
                  circle_test: circ.CircleTest = circ.DEFAULT_TEST,
-                 structure: str = "held", schedule: bool | None = None) -> MachineDesign:
+                 structure: str = "held", schedule: bool | None = None,
+                 measured: "dict[str, list[Identification]] | None" = None) -> MachineDesign:
     """The machine's design (``machdr-cloud tune --json``; docs/tuning.md). Each axis's tracking
     and, with ``circle``, every plane of two linear axes are predicted for ``circle_test``.
 
@@ -197,7 +229,9 @@ def tune_machine(machine: Machine, models: "list[Identification] | None" = None,
     the table mode where it helps and the feedforward for the circle test under the axis's
     ``tracking_peak_db`` (:mod:`machdr.cloud.feedforward`); "p-pi": the paper's three gains, no
     filters, no feedforward. Keeping the axis's own feedforward and filters is "p-pi" with them
-    held, as the daemon does until it verifies feedforward (docs/tuning.md)."""
+    held, as the daemon does until it verifies feedforward (docs/tuning.md). ``measured``: {axis:
+    identifications of its plant at other positions or payloads} (:func:`identify_positions`),
+    each a case the design must hold on (:func:`machdr.cloud.robust.measured`)."""
     if structure not in STRUCTURES:
         raise ModelError(f"unknown structure {structure!r}", hint="use held, full or p-pi")
     if method not in ("auto",) + METHODS:
@@ -214,12 +248,18 @@ def tune_machine(machine: Machine, models: "list[Identification] | None" = None,
             box = box.within_step(before, max_step_ratio)
         d = am.drive()
         lim = tune.Constraints.from_tuning(t)
+        sigma = t.robust_sigma or robust.SIGMA
+        at = _place(ident)
+        refs[name] = drive_from(d, machine.axes[name], *at)
+        others = robust.measured((measured or {}).get(name, []), machine.axes[name],
+                                 t.robust_sigma or None)
         cases[name] = robust.cases(machine.axes[name], d, am.stderr if t.robust_sigma else None,
-                                   t.robust_sigma or robust.SIGMA)
+                                   sigma, at=at, measured=others)
         tuning, _, _ = robust.robust_tuning(d, box, lim, cases[name])
         return tune.Candidate(d, box, tuning, before)
 
     cases: dict[str, list] = {}
+    refs: dict[str, Drive] = {}          # each axis's model carried to mid-travel, empty
     found = dict(zip(plant, _map(one, plant)))
     axes, groups = {}, []
     for grp in machine.groups():
@@ -246,19 +286,29 @@ def tune_machine(machine: Machine, models: "list[Identification] | None" = None,
         for a in sync.designs:
             on = machine.tuning_for(a).schedule if schedule is None else schedule
             if on and scheduled.schedulable(machine.axes[a]):
-                axes[a] = _with_schedule(machine, a, plant[a][0], members[a], axes[a], sync.bw_hz)
+                axes[a] = _with_schedule(machine, a, plant[a][0], refs[a], members[a], axes[a],
+                                         sync.bw_hz)
         groups.append(GroupDesign(axes=list(members), bw_hz=sync.bw_hz, limited_by=sync.limited_by))
     out = [axes[a] for a in machine.axes if a in axes]
     return MachineDesign(machine=machine.id, method=method, groups=groups, axes=out,
                          circle=circle_prediction(machine, out, circle_test) if circle else [])
 
 
-def _with_schedule(machine: Machine, name: str, am: AxisModel, cand: "tune.Candidate",
+def _place(ident: "Identification | None") -> tuple[float | None, float]:
+    """(position m or None, payload kg): where an identified model was captured; the machine
+    file's plant (no identification) is the mid-travel, empty one."""
+    if ident is None:
+        return None, 0.0
+    return ident.position, float(ident.payload_kg or 0.0)
+
+
+def _with_schedule(machine: Machine, name: str, am: AxisModel, ref: Drive, cand: "tune.Candidate",
                    design: AxisDesign, bw_hz: float) -> AxisDesign:
-    """``design`` with the axis's settings scheduled along its travel at the group's bandwidth;
-    a point that misses a limit on its worst case is reported infeasible (schedule)."""
+    """``design`` with the axis's settings scheduled along its travel at the group's bandwidth
+    (each point's plant carried from ``ref``, the model at mid-travel, empty); a point that
+    misses a limit on its worst case is reported infeasible (schedule)."""
     t = machine.tuning_for(name)
-    sched, pts = scheduled.design(machine.axes[name], cand.drive, cand.box,
+    sched, pts = scheduled.design(machine.axes[name], ref, cand.box,
                                   tune.Constraints.from_tuning(t), design.after, bw_hz,
                                   am.stderr if t.robust_sigma else None,
                                   t.robust_sigma or robust.SIGMA, run=_map)

@@ -66,6 +66,8 @@ class Identification(BaseModel):
     loops: list[str] = []
     solver: str = "lsq"
     friction: dict | None = None
+    position: float | None = None               # where the axis stood when captured, m or rad
+    payload_kg: float | None = None             # the payload the capture stated (capture --payload-kg)
 
     def as_dict(self) -> dict:
         return self.model_dump(mode="json")

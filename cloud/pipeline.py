@@ -85,7 +85,7 @@ class Pipeline:
         decoded = decoded or {}
         caps = [decoded.get(c["capture_id"]) or capturefile.read(self.data_dir / c["path"])
                 for c in inputs]
-        masses = self.cfg.machines[machine_id].mass_kg if machine_id in self.cfg.machines else {}
+        masses = self._masses(machine_id)
         refused: list = []
         models = engine.identify_captures(m, caps, known_mt=masses, refused=refused)
         if refused:
@@ -178,9 +178,10 @@ class Pipeline:
                   for a in group]
         kw = dict(method=self.cfg.tuning.method, max_step_ratio=self.cfg.tuning.max_step_ratio,
                   structure=self.cfg.tuning.structure)
+        caps, done = self.plan_captures(machine_id, sub, newest, decoded)
+        kw["measured"] = self.measured(machine_id, sub, caps, done)
         found = engine.tune_machine(sub, models=models, verify=True, circle=True, **kw)
-        found = spread.with_spread(found, self.spreads(machine_id, sub, newest, models, decoded,
-                                                       **kw))
+        found = spread.with_spread(found, self.spreads(machine_id, sub, caps, done, models, **kw))
         reason = "; ".join(f"{a}: {latest[a]['drift']['message']}" for a in group
                            if latest[a]["drift"].get("flag")) or "new identification"
         rec = self.recommendation(found, reason)
@@ -221,26 +222,53 @@ class Pipeline:
                 and r["received_at"] <= newest["received_at"]]
         return rows + [newest]
 
-    def spreads(self, machine_id: str, sub: Machine, newest: Mapping[str, dict | None],
-                models: list[Identification],
-                decoded: Mapping[str, capturefile.Capture] | None = None, **tune_kw) -> dict:
-        """{axis: Spread} of each axis of ``sub`` whose newest capture a capture plan repeated
-        at its position: each repeat identified and designed as the recommendation was
-        (:func:`spread.repeat_spreads`, the CLI's rule); {} where none did. A repeat the
-        identification refuses leaves the recommendation without a spread (logged)."""
+    def plan_captures(self, machine_id: str, sub: Machine, newest: Mapping[str, dict | None],
+                      decoded: Mapping[str, capturefile.Capture] | None = None
+                      ) -> tuple[list[capturefile.Capture], dict[str, Identification]]:
+        """(captures, {capture id: its stored identification}) of the capture plans of the
+        newest captures of ``sub``'s axes (:meth:`repeats`), oldest first; ([], {}) outside plans.
+        Each capture's own identification was stored as it came in and is not made again."""
         rows = [r for a in sub.axes for r in self.repeats(machine_id, newest.get(a))]
         if len(rows) < 2:
-            return {}
+            return [], {}
         decoded = decoded or {}
         caps = [decoded.get(r["capture_id"]) or capturefile.read(self.data_dir / r["path"])
                 for r in rows]
-        masses = self.cfg.machines[machine_id].mass_kg if machine_id in self.cfg.machines else {}
         ids = {r["capture_id"] for r in rows}
-        done = {m["capture_ids"][0]: Identification.parse(m["model"], "history")   # identified as each came in
+        done = {m["capture_ids"][0]: Identification.parse(m["model"], "history")
                 for a in sub.axes for m in self.store.models(machine_id, a)
                 if len(m["capture_ids"]) == 1 and m["capture_ids"][0] in ids}
+        return caps, done
+
+    def _masses(self, machine_id: str) -> dict[str, float]:
+        return self.cfg.machines[machine_id].mass_kg if machine_id in self.cfg.machines else {}
+
+    def measured(self, machine_id: str, sub: Machine, caps: list[capturefile.Capture],
+                 done: dict[str, Identification]) -> dict[str, list[Identification]] | None:
+        """{axis: its plants measured by the plan at other positions or payloads}
+        (:func:`engine.identify_positions`), cases the design must hold on; None outside plans.
+        A capture the identification refuses is left out (logged): the design then holds on
+        the places that were measured."""
+        if not caps:
+            return None
         try:
-            return spread.repeat_spreads(sub, caps, models, known_mt=masses, identified=done, **tune_kw)
+            return engine.identify_positions(sub, caps, self._masses(machine_id), identified=done)
+        except MachdrError as exc:
+            log.warning("%s: the plan's other positions are not cases: %s", machine_id, exc)
+            return None
+
+    def spreads(self, machine_id: str, sub: Machine, caps: list[capturefile.Capture],
+                done: dict[str, Identification], models: list[Identification], **tune_kw) -> dict:
+        """{axis: Spread} of each axis of ``sub`` whose newest capture a capture plan repeated
+        at its position (``caps``, ``done``: :meth:`plan_captures`): each repeat identified and
+        designed as the recommendation was (:func:`spread.repeat_spreads`, the CLI's rule); {}
+        where none did. A repeat the identification refuses leaves the recommendation without
+        a spread (logged)."""
+        if len(caps) < 2:
+            return {}
+        try:
+            return spread.repeat_spreads(sub, caps, models, known_mt=self._masses(machine_id),
+                                         identified=done, **tune_kw)
         except MachdrError as exc:
             log.warning("%s: no run-to-run spread: %s", machine_id, exc)
             return {}

@@ -8,12 +8,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import Sequence
 
 from machdr.shared import margins
 from machdr.shared.gains import Gains
 from machdr.shared.machine import Axis
 from machdr.shared.model import Drive
-from machdr.shared.schedule import drive_at
+from machdr.shared.schedule import drive_at, drive_from
+
+from .identification import Known
 
 SIGMA = 2.0              # the identified parameters' box: ±2σ
 PERTURBED = ("jm", "bm", "mt", "ct", "k")
@@ -38,25 +41,55 @@ class Case:
                 "perturbed": self.perturbed}
 
 
-def cases(axis: Axis, nominal: Drive, stderr: dict | None = None, sigma: float = SIGMA) -> list[Case]:
+def cases(axis: Axis, nominal: Drive, stderr: dict | None = None, sigma: float = SIGMA,
+          at: tuple[float | None, float] | None = None, measured: Sequence[Case] = ()) -> list[Case]:
     """The nominal plant; on a linear axis with ``k_at`` the travel's ends and middle, with a
-    payload range its ends (every position × payload); and each identified parameter at ±σ·its
-    error (one at a time, on the nominal). K scales as k_at(x)/k about the nominal model's K
-    (which is taken as the mid-travel one), a payload adds to its Mt."""
-    out = [Case("nominal", nominal)]
+    payload range its ends (every position × payload); each identified parameter at ±σ·its
+    error (one at a time, on the nominal); and the ``measured`` plants (:func:`measured`).
+    ``at`` (position m or None, payload kg): where the nominal model was identified (None: at
+    mid-travel, empty); K scales as k_at(x)/k_at(there), a payload adds to its empty Mt."""
+    pos, pay = at or (None, 0.0)
+    here = None if pos is None else pos * 1e3
+    out = [Case("nominal", nominal, position_mm=here, payload_kg=pay)]
     p = axis.plant
     if nominal.linear:
+        ref = drive_from(nominal, axis, pos, pay)
         xs = [None]
         if p.k_at and axis.travel_mm:
             lo, hi = axis.travel_mm
             xs = [lo, 0.5 * (lo + hi), hi]
+        mid = 0.5 * sum(axis.travel_mm or (0, 0))
         for x in xs:
             for m in _payloads(axis):
-                if x in (None, 0.5 * sum(axis.travel_mm or (0, 0))) and m == 0.0:
+                if _same_case(x, m, mid if here is None else here, pay):
                     continue                                         # that is the nominal
-                out.append(Case(_label(x, m), drive_at(nominal, axis, None if x is None else x * 1e-3, m),
+                out.append(Case(_label(x, m), drive_at(ref, axis, None if x is None else x * 1e-3, m),
                                 position_mm=x, payload_kg=m))
+    out += list(measured)
     return out + perturbed(nominal, stderr, sigma)
+
+
+def _same_case(x: float | None, m: float, here_mm: float, payload: float) -> bool:
+    """Whether the case at (``x`` mm or None, ``m`` kg) is the nominal's place."""
+    return (x is None or abs(x - here_mm) <= 0.1) and abs(m - payload) < 1e-9
+
+
+def measured(idents: Sequence, axis: Axis, stderr_sigma: float | None = None) -> list[Case]:
+    """Cases of plants identified at other places (positions, payloads): each as identified,
+    with its own ±σ·error where ``stderr_sigma`` is given. ``idents``: Identifications
+    carrying ``position`` and ``payload_kg``."""
+    out = []
+    for ident in idents:
+        d = ident.axis_model(Known.from_axis(axis)).drive()
+        x = None if ident.position is None else ident.position * (1e3 if d.linear else 180 / math.pi)
+        unit = "mm" if d.linear else "°"
+        where = ", ".join(([] if x is None else [f"{round(x, 1) + 0.0:g} {unit}"]) +
+                          ([f"payload {ident.payload_kg:g} kg"] if ident.payload_kg else []))
+        out.append(Case(f"measured {where}", d, position_mm=x if d.linear else None,
+                        payload_kg=ident.payload_kg or 0.0))
+        if stderr_sigma:
+            out += perturbed(d, ident.stderr, stderr_sigma, f"measured {where}, ")
+    return out
 
 
 def cases_at(axis: Axis, nominal: Drive, position_mm: float, stderr: dict | None = None,

@@ -7,9 +7,10 @@ parameter and recommended setting over them, with the sets' coherence.
 
 A capture set is one capture file (both loops, as ``machdr-agent capture`` records them). Sets
 repeat one another when they are of the same axis, at the same position (within
-:data:`SAME_POSITION`) and with the same payload as the newest capture of that axis (the one the
-nominal model is identified from). The statistics (:func:`quantity`, :func:`spread_of`) are pure;
-the rest calls the engine on decoded captures (docs/identification.md, "Run-to-run spread").
+:data:`machdr.shared.capturefile.SAME_POSITION`) and with the same payload as the newest
+capture of that axis (the one the nominal model is identified from). The statistics
+(:func:`quantity`, :func:`spread_of`) are pure; the rest calls the engine on decoded captures
+(docs/identification.md, "Run-to-run spread").
 """
 
 from __future__ import annotations
@@ -27,7 +28,6 @@ from machdr.shared.recommendation import SPREAD_TARGETS, QuantitySpread, Spread
 from .design import MachineDesign
 from .identification import Identification
 
-SAME_POSITION = {"linear": 0.1e-3, "rotary": math.radians(0.1)}   # m, rad: one position
 PARAMS = ("je", "be", "mt", "ct", "k", "mode_hz", "damping")
 WORDS = {"je": "Je", "be": "Be", "mt": "Mt", "ct": "Ct", "k": "K", "mode_hz": "table mode",
          "damping": "table damping ratio", "kpp": "Kpp", "kvp": "Kvp", "kvi": "Kvi"}
@@ -87,10 +87,6 @@ def spread_of(axis: str, idents: Sequence[Identification], gains: Sequence[Gains
 
 # --- repeated sets in a list of captures --------------------------------------------------------
 
-def _payload(cap: capturefile.Capture) -> float:
-    return float(getattr(cap.meta, "payload_kg", None) or 0.0)
-
-
 def repeat_sets(captures: Iterable[capturefile.Capture]) -> dict[str, list[capturefile.Capture]]:
     """{axis: its capture sets repeating the newest one} (complete, same loops, position and
     payload), oldest first; only axes with two sets or more."""
@@ -101,10 +97,8 @@ def repeat_sets(captures: Iterable[capturefile.Capture]) -> dict[str, list[captu
     out = {}
     for axis, caps in by_axis.items():
         last = caps[-1]
-        tol = SAME_POSITION[last.meta.axis_kind]
         same = [c for c in caps if set(c.recordings) == set(last.recordings)
-                and abs(c.meta.start_position - last.meta.start_position) <= tol
-                and abs(_payload(c) - _payload(last)) < 1e-9]
+                and capturefile.same_place(c, last)]
         if len(same) >= 2:
             out[axis] = same
     return out

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import math
 import os
 import re
 from dataclasses import dataclass
@@ -517,3 +518,13 @@ def read_meta(path: str | Path) -> CaptureMeta:
         raise CaptureFileError(f"{path}: cannot read capture metadata ({_why(exc)})") from None
     raise CaptureFileError(f"{path}: not a Machine Dr. capture: no capture metadata",
                            hint="give a file written by `machdr-agent capture`")
+
+
+SAME_POSITION = {"linear": 0.1e-3, "rotary": math.radians(0.1)}   # m, rad: one position
+
+
+def same_place(a: "Capture", b: "Capture") -> bool:
+    """Whether two captures of one axis were taken at one place: start positions within
+    :data:`SAME_POSITION` of each other, and the same stated payload."""
+    return (abs(a.meta.start_position - b.meta.start_position) <= SAME_POSITION[a.meta.axis_kind]
+            and abs((a.meta.payload_kg or 0.0) - (b.meta.payload_kg or 0.0)) < 1e-9)

@@ -130,6 +130,16 @@ def drive_at(d, axis, position_m: float | None, payload_kg: float = 0.0):
     return d.replace(k=float(d.k) * k_scale(axis, position_m), mt=float(d.mt) + payload_kg)
 
 
+def drive_from(d, axis, position_m: float | None, payload_kg: float = 0.0):
+    """The mid-travel, empty-table model of a model ``d`` identified with the table at
+    ``position_m`` carrying ``payload_kg`` (the inverse of :func:`drive_at`): K divided by
+    :func:`k_scale` there, the payload taken off Mt (kept where that would leave no table)."""
+    if not d.linear or (k_scale(axis, position_m) == 1.0 and not payload_kg):
+        return d
+    mt = float(d.mt) - payload_kg
+    return d.replace(k=float(d.k) / k_scale(axis, position_m), mt=mt if mt > 0 else float(d.mt))
+
+
 def support_points_mm(axis) -> list[float]:
     """Where a schedule for ``axis`` puts its points: the travel's ends and middle, and every
     ``plant.k_at`` point inside the travel (with ``plant.screw``, whose k_at is a dense derived

@@ -11,6 +11,7 @@ from machdr.cloud import robust, tune
 from machdr.shared import machine, margins
 from machdr.shared.gains import Gains
 from machdr.shared.model import Drive
+from machdr.shared.schedule import drive_at
 
 from tests.simulator.simhelp import MCU5X, with_axis
 
@@ -114,3 +115,48 @@ def test_robust_sigma_adds_the_models_errors_as_cases(tmp_path):
     plain = next(a for a in engine.tune_machine(m, ident, verify=False, circle=False,
                                                 structure="p-pi").axes if a.axis == "X")
     assert not plain.cases                        # off by default
+
+
+def test_a_model_identified_off_mid_travel_is_carried_from_where_it_was_taken():
+    # a plan ends at the stiff end: its newest model is the plant there, with a payload on
+    ax = VARIED.axes["Y"]
+    there = drive_at(Drive.from_axis(ax), ax, 0.25, 100.0)
+    cs = robust.cases(ax, there, at=(0.25, 100.0))
+    assert cs[0].label == "nominal" and cs[0].position_mm == pytest.approx(250.0)
+    by = {(c.position_mm, c.payload_kg): c.drive for c in cs[1:]}
+    assert len(by) == 6                    # 3 positions x 2 payloads: none is the nominal's place
+    for (x, m), d in by.items():           # each is the true plant at that place
+        assert float(d.k) == pytest.approx(ax.plant.k_at_m(x * 1e-3)), (x, m)
+        assert float(d.mt) == pytest.approx(Y.plant.mt + m), (x, m)
+
+
+def test_measured_plants_are_cases_and_the_design_holds_on_them(tmp_path):
+    # captures at three positions of a screw with K +-30 %, on a machine file that does not know
+    # it (no k_at): the plants measured off the newest capture's position are cases too
+    from machdr.cloud import engine
+    from machdr.agent.capture import AxisCapture
+    from machdr.agent.config import AgentConfig
+    from machdr.simulator.tnc640 import SimulatedTNC640
+    truth = with_axis(MCU5X, "Y", plant={**Y.plant.model_dump(), "k_at": K_AT})
+    caps = []
+    for x in (-0.25, 0.0, 0.25):
+        with SimulatedTNC640(truth, realism=True, seed=3) as sim:
+            caps.append(AxisCapture(truth, "Y", ["velocity", "position"], AgentConfig(), position=x,
+                                    duration_s=2.5).run(sim, tmp_path).written.capture)
+    ids = engine.identify_captures(MCU5X, caps)
+    meas = engine.identify_positions(MCU5X, caps)
+    assert ids[0].position == pytest.approx(0.25, abs=1e-5)
+    assert sorted(round(i.position, 3) for i in meas["Y"]) == [-0.25, 0.0]
+    design = engine.tune_machine(MCU5X, ids, verify=False, circle=False, structure="p-pi", measured=meas)
+    y = next(a for a in design.axes if a.axis == "Y")
+    assert [c["label"] for c in y.cases] == ["nominal", "measured 0 mm", "measured -250 mm"]
+    lim = tune.Constraints.from_tuning(MCU5X.tuning_for("Y"))
+    for x_m in (-0.25, 0.0, 0.25):        # the true plant where it was measured
+        d = drive_at(Drive.from_axis(truth.axes["Y"]), truth.axes["Y"], x_m)
+        gm = margins.loop_metrics(d, y.after, "position").as_dict()["gm_db"]
+        assert gm >= lim.pos_gm_db - 0.05, x_m
+    # the newest model alone gives a design that breaks the margin at the soft position
+    alone = next(a for a in engine.tune_machine(MCU5X, ids, verify=False, circle=False,
+                                                structure="p-pi").axes if a.axis == "Y")
+    soft = drive_at(Drive.from_axis(truth.axes["Y"]), truth.axes["Y"], -0.25)
+    assert margins.loop_metrics(soft, alone.after, "position").as_dict()["gm_db"] < lim.pos_gm_db - 1.0

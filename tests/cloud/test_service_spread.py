@@ -150,4 +150,9 @@ def test_a_plan_of_two_positions_is_designed_at_its_last_with_that_positions_spr
     sp = recs[3].axes[0].spread
     assert sp.sets == 2 and sp.capture_ids == [r.capture_id for r in taken[2:]]
     assert sp.position == pytest.approx(0.05, abs=1e-5)        # the newest capture's position
+    # the plan's other position is a case the design holds on (its stored model reused)
+    design = store.recommendations("mcu5x")[0]["design"]["axes"][0]
+    assert [c["label"] for c in design["cases"]] == ["nominal", "measured -50 mm"]
+    assert design["cases"][1]["position_mm"] == pytest.approx(-50.0, abs=0.01)
+    assert design["predicted"]["worst"]["cases"] == 2
     store.close()
