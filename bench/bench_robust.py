@@ -121,10 +121,14 @@ def main() -> bool:
         print(f"  {lim_ax} point {p['position_mm']:+g} mm: best alone {p['best_bw_hz']:.3f} Hz "
               f"({100 * (p['best_bw_hz'] - br) / (bn - br):+.0f} % of the difference), runs "
               f"{p['bw_hz']:.3f} Hz")
-    worst_plant = worst_alone(truth, models, lim_ax)
+    (worst_plant, worst_notch), (nom_plain, nom_notch) = (worst_alone(truth, models, lim_ax, w)
+                                                          for w in (True, False))
     print(f"  bound: {lim_ax} designed on its worst plant alone (soft end, full payload, no "
           f"robustness) reaches {worst_plant:.3f} Hz = {100 * worst_plant / bn:.1f} % of the nominal; "
           "a common bandwidth cannot exceed it, scheduled or not")
+    print(f"  with a notch at the table mode (the best of {len(engine.NOTCH_TRIES)} tried) on both: worst "
+          f"plant {worst_notch:.3f} Hz, nominal plant {nom_notch:.3f} Hz (without: {nom_plain:.3f}): "
+          f"{100 * worst_notch / nom_notch:.1f} % — the bound scales with the table mode, filters or not")
     return ok
 
 
@@ -149,15 +153,26 @@ def scheduled_violation(true_m, design) -> float:
     return worst
 
 
-def worst_alone(true_m, models, name: str) -> float:
-    """The axis's best bandwidth designed on its identified model carried to the soft end with
-    the full payload (one plant: no robustness asked)."""
+def worst_alone(true_m, models, name: str, worst: bool = True) -> tuple[float, float]:
+    """(without filters, with the best notch at its table mode): the axis's best bandwidth
+    designed on its identified model carried to the soft end with the full payload (``worst``;
+    else the nominal model as identified), one plant, no robustness asked."""
+    import dataclasses
+    from machdr.cloud import feedforward as ff
+    from machdr.cloud.identification import Known
+    from machdr.shared.gains import Notch
     from machdr.shared.schedule import drive_at
     ax = true_m.axes[name]
     am = next(m for m in models if m.axis == name)
-    from machdr.cloud.identification import Known
     d = am.axis_model(Known.from_axis(ax)).drive()
-    soft = min(ax.travel_mm, key=lambda x: ax.plant.k_at_m(x * 1e-3))
-    dw = drive_at(d, ax, soft * 1e-3, max(ax.plant.mt_payload_kg or (0.0, 0.0)))
+    if worst:
+        soft = min(ax.travel_mm, key=lambda x: ax.plant.k_at_m(x * 1e-3))
+        d = drive_at(d, ax, soft * 1e-3, max(ax.plant.mt_payload_kg or (0.0, 0.0)))
     t = true_m.tuning_for(name)
-    return tune.tune_axis(dw, tune.Box.of(ax, t), tune.Constraints.from_tuning(t)).best().bw_hz
+    box, lim = tune.Box.of(ax, t), tune.Constraints.from_tuning(t)
+    plain = tune.tune_axis(d, box, lim).best().bw_hz
+    fr = ff.table_mode_hz(d)
+    notched = [tune.tune_axis(d, dataclasses.replace(box, filters=(Notch(
+        freq_hz=fr, bandwidth_hz=width * fr, depth_db=depth),)), lim).best().bw_hz
+        for width, depth in engine.NOTCH_TRIES]
+    return plain, max(notched)
