@@ -167,7 +167,8 @@ class Pipeline:
         newest = {a: self._newest_full(latest[a]) for a in group}
         open_plans = [f"{a}: plan {p.plan_id} at {p.position_index + 1}/{p.positions}, repeat "
                       f"{p.repeat + 1}/{p.repeats}" for a in group
-                      if (p := _plan_of(newest[a])) is not None and not _last_slot(p)]
+                      if (p := _plan_of(newest[a])) is not None and not _last_slot(p)
+                      and not self._cut_off(machine_id, newest[a], p)]
         if open_plans:   # tuned once the plan's last capture is in (docs/daemons.md)
             log.info("%s: waiting for the capture plan's last capture (%s)", machine_id,
                      "; ".join(open_plans))
@@ -202,6 +203,17 @@ class Pipeline:
             elif publish is not None:
                 publish(rec)
         return rec
+
+    def _cut_off(self, machine_id: str, newest: dict, plan: CapturePlan) -> bool:
+        """Whether ``newest``'s capture plan was cut off: a capture of it (this axis) that came
+        in after ``newest`` was aborted, so its last capture will not come (logged once, here)."""
+        rows = self.store.captures(machine_id, newest["axis"], plan_id=plan.plan_id)
+        cut = next((r for r in rows if r["aborted"] and r["received_at"] >= newest["received_at"]
+                    and r["capture_id"] != newest["capture_id"]), None)
+        if cut is not None:
+            log.warning("%s/%s: capture plan %s was cut off (capture %s aborted): tuning from the "
+                        "captures it completed", machine_id, newest["axis"], plan.plan_id, cut["capture_id"])
+        return cut is not None
 
     # --- run-to-run spread over a capture plan's repeats -------------------------------------
     def _newest_full(self, model_row: dict) -> dict | None:

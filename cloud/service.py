@@ -197,10 +197,18 @@ class Work:
         # which would otherwise retune after every verification.
         return not aborted and {"velocity", "position"} <= set(loops)
 
+    @staticmethod
+    def _ends_plan(aborted: bool, meta) -> bool:
+        # an aborted capture of a capture plan cuts the plan off: the captures it completed are
+        # tuned then (Pipeline.tune), rather than waiting for a last capture that never comes
+        return aborted and bool((meta or {}).get("capture_plan"))
+
     def job_for(self, man: CaptureManifest) -> dict | None:
         """The job a new capture queues, stored with its row (None: it starts none); held by
-        this process at once if it runs jobs (role all), else queued for a worker."""
-        if not self._full(man.aborted, man.loops):
+        this process at once if it runs jobs (role all), else queued for a worker. A full capture
+        starts one, and so does an aborted capture of a capture plan (its end)."""
+        if not (self._full(man.aborted, man.loops)
+                or self._ends_plan(man.aborted, man.meta.model_dump(mode="json"))):
             return None
         return {"job_id": f"axis:{man.machine_id}:{man.axis}:{man.capture_id}", "kind": self.KIND,
                 "detail": {"axis": man.axis}, "claim": self.me if self.runs_jobs else None}
@@ -208,8 +216,11 @@ class Work:
     def capture_stored(self, row: StoredCapture, capture: capturefile.Capture | None = None) -> None:
         """A new capture in the history, its job stored with it; ``capture``: as ingest decoded
         it (handed to the identification, which then does not read the file again)."""
-        if row is None or not self._full(row.aborted, row.loops) or not self.runs_jobs:
-            return   # nothing to identify, or a worker process claims the job
+        if row is None or not self.runs_jobs:
+            return   # a worker process claims the job
+        if not self._full(row.aborted, row.loops) and not (
+                row.aborted and self._ends_plan(True, (self.store.has_capture(row.capture_id) or {}).get("meta"))):
+            return   # nothing to identify or tune
         jid = f"axis:{row.machine_id}:{row.axis}:{row.capture_id}"
         decoded = {row.capture_id: capture} if capture is not None else None
         self._start({"job_id": jid, "machine_id": row.machine_id, "detail": {"axis": row.axis},

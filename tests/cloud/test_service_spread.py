@@ -156,3 +156,24 @@ def test_a_plan_of_two_positions_is_designed_at_its_last_with_that_positions_spr
     assert design["cases"][1]["position_mm"] == pytest.approx(-50.0, abs=0.01)
     assert design["predicted"]["worst"]["cases"] == 2
     store.close()
+
+
+def test_a_plan_cut_off_by_an_aborted_capture_is_tuned_from_what_it_completed(captures, tmp_path):
+    root, planned, _ = captures
+    pipe, store, data = _pipe(root, tmp_path)
+    recs = []
+    for res in planned[:2]:
+        store_capture(store, data, res)
+        assert "model_id" in pipe.identify("mcu5x", "X")
+        recs.append(pipe.tune("mcu5x", "X"))
+    assert recs == [None, None]                      # waiting for the plan's third capture
+    # the third comes in aborted (the operator stopped it): the plan is over
+    third = planned[2]
+    store.add_capture("aborted-" + third.capture_id, "mcu5x", "X", ["velocity"], "0" * 64,
+                      "captures/none.mcap", 0, True, third.meta.model_dump(mode="json"))
+    assert pipe.identify("mcu5x", "X") is None       # nothing new to identify ...
+    rec = pipe.tune("mcu5x", "X")                    # ... but the plan's two are tuned
+    assert rec is not None and rec.axes[0].spread.sets == 2
+    assert rec.axes[0].spread.capture_ids == [r.capture_id for r in planned[:2]]
+    assert pipe.tune("mcu5x", "X") is None           # once
+    store.close()

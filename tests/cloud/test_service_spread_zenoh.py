@@ -77,3 +77,50 @@ def test_a_plans_repeats_through_the_daemons_give_the_spread(zenoh_router, tmp_p
     # every repeat where the first began (a chirp leaves the axis off its start)
     starts = [c["meta"]["start_position"] for c in caps[1:]]
     assert max(starts) - min(starts) < 1e-5, starts
+
+
+def test_a_plan_cut_off_by_an_aborted_capture_is_tuned_once_from_what_it_completed(tmp_path):
+    # through the cloud daemon (router in-process, 127.0.0.1) and the agent's uploader: a plan of
+    # two repeats whose second aborts (the current limit) gives one recommendation, from the first
+    from machdr.agent.capture import AxisCapture, new_plan_id, plan_slots
+    from machdr.agent.config import AgentConfig
+    from machdr.agent.publish import flush
+    from machdr.agent.spool import Spool
+    from machdr.cloud import config as cloud_config
+    from machdr.cloud import service
+    from machdr.shared import machine as machines
+    from machdr.shared import zconf
+    from machdr.simulator.tnc640 import SimulatedTNC640
+    from tests.testkit import free_port
+    solo = tmp_path / "mcu5x-solo.toml"
+    solo.write_text(re.sub(r"(?m)^sync_groups = .*$", "sync_groups = []", (MACHINES / "mcu5x.toml").read_text()))
+    m = machines.load(str(solo))
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    ccfg = cloud_config.parse({"cloud": {"data_dir": str(tmp_path / "data")}, "zenoh": {"listen": [ep]},
+                               "monitor": {"summary_s": 3600.0}, "machines": {"mcu5x": {"file": str(solo)}}})
+    base = AgentConfig()
+    tight = base.model_copy(update={"limits": base.limits.model_copy(update={"current_fraction": 0.1})})
+    slots = plan_slots(new_plan_id("mcu5x", "X"), 1, 2)
+    results = []
+    for slot, cfg in zip(slots, (base, tight)):
+        with SimulatedTNC640(m, realism=True, seed=5) as sim:
+            results.append(AxisCapture(m, "X", ["velocity", "position"], cfg, duration_s=1.0,
+                                       capture_plan=slot).run(sim, tmp_path / "caps"))
+    assert not results[0].aborted and results[1].aborted and "current" in results[1].reason
+    daemon, parts = service.build(ccfg)
+    store, spool = parts["store"], Spool(tmp_path / "spool")
+    with running(daemon), zconf.session("client", connect=[ep], connect_timeout_ms=5000) as s:
+        wait_for(lambda: parts["ingest"].ingest is not None, 10, "the cloud's ingest")
+        spool.add(results[0].path)
+        assert all(r.delivered for r in flush(spool, s, "mcu5x", base.upload))
+        wait_for(lambda: store.latest_models("mcu5x").get("X") and not store.open_jobs(), 60,
+                 "the first capture identified")
+        assert store.recommendations("mcu5x") == []        # the plan waits for its second
+        spool.add(results[1].path)                           # which comes in aborted
+        assert all(r.delivered for r in flush(spool, s, "mcu5x", base.upload))
+        rows = wait_for(lambda: store.recommendations("mcu5x"), 60, "the cut-off plan's recommendation")
+        wait_for(lambda: not store.open_jobs(), 30, "every job done")
+        rows = store.recommendations("mcu5x")
+        caps = store.captures("mcu5x", "X")
+    assert [c["aborted"] for c in caps] == [False, True]
+    assert len(rows) == 1 and "spread" not in rows[0]["payload"]["axes"][0]   # one set: no spread
