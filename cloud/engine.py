@@ -308,9 +308,12 @@ def _with_schedule(machine: Machine, name: str, am: AxisModel, ref: Drive, cand:
     (each point's plant carried from ``ref``, the model at mid-travel, empty); a point that
     misses a limit on its worst case is reported infeasible (schedule)."""
     t = machine.tuning_for(name)
+    err = dict(am.stderr or {})
+    if err.get("k") and ref.linear:        # K's error about the mid-travel model
+        err["k"] = float(err["k"]) * float(ref.k) / float(cand.drive.k)
     sched, pts = scheduled.design(machine.axes[name], ref, cand.box,
                                   tune.Constraints.from_tuning(t), design.after, bw_hz,
-                                  am.stderr if t.robust_sigma else None,
+                                  err if t.robust_sigma else None,
                                   t.robust_sigma or robust.SIGMA, run=_map)
     miss = [Infeasible(constraint=n, limit=getattr(tune.Constraints.from_tuning(t), n),
                        relaxed_by=round(v, 4), reason=f"schedule: the point at {p.position_mm:g} mm "
@@ -478,12 +481,13 @@ def _worst(cs: list, after: Gains, lim) -> tuple[dict, list[Infeasible]]:
     if len(cs) <= 1:
         return {}, []
     w = robust.worst(cs, after)
+    count = w["velocity"]["cases"]     # the cases and the box corners checked with them
     worst = WorstPrediction(
         **{lp: LoopPrediction(**{k: w[lp][k] for k in ("gm_db", "pm_deg", "peak_db")},
                               stable=w[lp]["stable"]) for lp in robust.LIMIT},
-        cases=len(cs), case={f"{lp}.{k}": c for lp in robust.LIMIT for k, c in w[lp]["case"].items()})
+        cases=count, case={f"{lp}.{k}": c for lp in robust.LIMIT for k, c in w[lp]["case"].items()})
     miss = [Infeasible(constraint=n, limit=getattr(lim, n), needed=None, relaxed_by=round(v, 4),
-                       reason=f"robust: the worst of {len(cs)} cases misses it by {v:.3g}")
+                       reason=f"robust: the worst of {count} cases misses it by {v:.3g}")
             for n, v in robust.deficits(w, lim).items()]
     return {"worst": worst}, miss
 

@@ -35,6 +35,8 @@ class Case:
     position_mm: float | None = None
     payload_kg: float = 0.0
     perturbed: str | None = None         # "k+2σ", ...
+    about: str | None = None             # a perturbed case: the label of the plant it perturbs
+    delta: tuple[str, float] | None = None   # (parameter, its change) of a perturbed case
 
     def as_dict(self) -> dict:
         return {"label": self.label, "position_mm": self.position_mm, "payload_kg": self.payload_kg,
@@ -65,8 +67,24 @@ def cases(axis: Axis, nominal: Drive, stderr: dict | None = None, sigma: float =
                     continue                                         # that is the nominal
                 out.append(Case(_label(x, m), drive_at(ref, axis, None if x is None else x * 1e-3, m),
                                 position_mm=x, payload_kg=m))
-    out += list(measured)
-    return out + perturbed(nominal, stderr, sigma)
+    return _with_errors(out, nominal, stderr, sigma) + list(measured)
+
+
+def _with_errors(places: list[Case], nominal: Drive, stderr: dict | None, sigma: float,
+                 name_first: bool = False) -> list[Case]:
+    """``places`` (positions x payloads of the model ``nominal``, whose errors ``stderr`` are),
+    each followed by its parameters at ±σ·error: the model's uncertainty holds wherever the table
+    is (K's error scales with K there, the others are absolute). The first place's perturbed
+    cases are named without it unless ``name_first``."""
+    out = []
+    for i, c in enumerate(places):
+        err = dict(stderr or {})
+        if err.get("k") and c.drive.linear and nominal.k:
+            err["k"] = float(err["k"]) * float(c.drive.k) / float(nominal.k)
+        prefix = c.label + ", " if i or name_first else ""
+        out += [c] + [replace(x, position_mm=c.position_mm, payload_kg=c.payload_kg)
+                      for x in perturbed(c.drive, err if stderr else None, sigma, prefix, c.label)]
+    return out
 
 
 def _same_case(x: float | None, m: float, here_mm: float, payload: float) -> bool:
@@ -88,20 +106,21 @@ def measured(idents: Sequence, axis: Axis, stderr_sigma: float | None = None) ->
         out.append(Case(f"measured {where}", d, position_mm=x if d.linear else None,
                         payload_kg=ident.payload_kg or 0.0))
         if stderr_sigma:
-            out += perturbed(d, ident.stderr, stderr_sigma, f"measured {where}, ")
+            out += perturbed(d, ident.stderr, stderr_sigma, f"measured {where}, ", f"measured {where}")
     return out
 
 
 def cases_at(axis: Axis, nominal: Drive, position_mm: float, stderr: dict | None = None,
              sigma: float = SIGMA) -> list[Case]:
-    """The cases of one support point of a schedule: the plant at ``position_mm`` (the nominal
-    model carried there, :func:`machdr.shared.schedule.drive_at`), each end of the payload
-    range there, and each identified parameter at ±σ about it."""
+    """The cases of one support point of a schedule: the plant at ``position_mm`` (the
+    mid-travel, empty model ``nominal``, whose errors ``stderr`` are, carried there by
+    :func:`machdr.shared.schedule.drive_at`), each end of the payload range there, and each
+    identified parameter at ±σ about each of them."""
     d = drive_at(nominal, axis, position_mm * 1e-3)
     out = [Case(_label(position_mm, 0.0), d, position_mm=position_mm)]
     out += [Case(_label(position_mm, m), drive_at(d, axis, None, m), position_mm=position_mm,
                  payload_kg=m) for m in _payloads(axis) if m]
-    return out + perturbed(d, stderr, sigma, f"x {position_mm:g} mm, ")
+    return _with_errors(out, nominal, stderr, sigma, name_first=True)
 
 
 def _payloads(axis: Axis) -> list[float]:
@@ -109,8 +128,10 @@ def _payloads(axis: Axis) -> list[float]:
     return [0.0] if not p.mt_payload_kg else sorted(set(p.mt_payload_kg))
 
 
-def perturbed(nominal: Drive, stderr: dict | None, sigma: float, prefix: str = "") -> list[Case]:
-    """Each identified parameter at ±σ·its standard error, one at a time about ``nominal``."""
+def perturbed(nominal: Drive, stderr: dict | None, sigma: float, prefix: str = "",
+              about: str = "nominal") -> list[Case]:
+    """Each identified parameter at ±σ·its standard error, one at a time about ``nominal`` (the
+    plant of the case labelled ``about``)."""
     out = []
     for name in PERTURBED:
         s = (stderr or {}).get(name)
@@ -121,7 +142,8 @@ def perturbed(nominal: Drive, stderr: dict | None, sigma: float, prefix: str = "
             val = float(v) + sign * sigma * float(s)
             if val > 0 or (name in ("bm", "ct") and val >= 0):
                 out.append(Case(f"{prefix}{name}{'+' if sign > 0 else '-'}{sigma:g}σ",
-                                nominal.replace(**{name: val}), perturbed=f"{name}{sign * sigma:+g}σ"))
+                                nominal.replace(**{name: val}), perturbed=f"{name}{sign * sigma:+g}σ",
+                                about=about, delta=(name, val - float(v))))
     return out
 
 
@@ -130,20 +152,77 @@ def _label(x, m) -> str:
     return ", ".join(parts) or "nominal"
 
 
+PICK = (("gm_db", min), ("pm_deg", min), ("peak_db", max))
+
+
 def worst(cs: list[Case], g: Gains) -> dict[str, dict]:
-    """Per loop, the worst over the cases of GM, PM (smallest) and peak (largest), the case
-    each came from, and whether every case is stable."""
+    """Per loop, the worst over the cases and their box corners (:func:`corners`) of GM, PM
+    (smallest) and peak (largest), the case each came from, whether every case is stable, and
+    ``cases``, how many plants that is."""
+    cs = list(cs)
+    mets = [_metrics(c, g) for c in cs]
+    extra = corners(cs, mets, g)
+    cs, mets = cs + [c for c, _ in extra], mets + [m for _, m in extra]
     out = {}
     for loop in LIMIT:
         w = {"gm_db": math.inf, "pm_deg": math.inf, "peak_db": -math.inf, "stable": True, "case": {}}
-        for c in cs:
-            m = margins.loop_metrics(c.drive, g, loop).as_dict()
-            w["stable"] &= bool(m["stable"])
-            for k, pick in (("gm_db", min), ("pm_deg", min), ("peak_db", max)):
-                v = math.inf if m[k] is None and k != "peak_db" else m[k]
-                if v is not None and pick(v, w[k]) == v and v != w[k]:
+        for c, m in zip(cs, mets):
+            w["stable"] &= bool(m[loop]["stable"])
+            for k, pick in PICK:
+                v = _value(m[loop], k)
+                if pick(v, w[k]) == v and v != w[k]:
                     w[k], w["case"][k] = v, c.label
         out[loop] = {k: (None if isinstance(v, float) and math.isinf(v) else v) for k, v in w.items()}
+        out[loop]["cases"] = len(cs)
+    return out
+
+
+def _metrics(c: Case, g: Gains) -> dict[str, dict]:
+    return {loop: margins.loop_metrics(c.drive, g, loop).as_dict() for loop in LIMIT}
+
+
+def _value(m: dict, k: str) -> float:
+    """A metric for comparison: a margin that is None (never crossed) is +inf, a peak -inf."""
+    v = m[k]
+    return (math.inf if k != "peak_db" else -math.inf) if v is None else float(v)
+
+
+def corners(cs: list[Case], mets: list[dict], g: Gains) -> list[tuple[Case, dict]]:
+    """The box corners a metric is worst at: for every plant with perturbed cases and every
+    metric, each parameter moved all at once to the side (of its ±σ) where alone it makes the
+    metric worse (not moved where neither side does), with their metrics at ``g``. The worst
+    over the box of a metric monotonic in each parameter is at that corner; the one-at-a-time
+    cases alone miss parameters that add up (K down and Mt up both lower the table mode)."""
+    base = {c.label: (c, m) for c, m in zip(cs, mets) if c.about is None}
+    kids: dict[str, list[tuple[Case, dict]]] = {}
+    for c, m in zip(cs, mets):
+        if c.about is not None and c.about in base and c.delta is not None:
+            kids.setdefault(c.about, []).append((c, m))
+    out, seen = [], set()
+    for about, group in kids.items():
+        c0, m0 = base[about]
+        for loop in LIMIT:
+            for k, pick in PICK:
+                v0 = _value(m0[loop], k)
+                sides: dict[str, list[tuple[float, Case]]] = {}
+                for c, m in group:
+                    sides.setdefault(c.delta[0], []).append((_value(m[loop], k), c))
+                move = {}
+                for name, opts in sides.items():
+                    v, c = pick(opts, key=lambda o: o[0])
+                    if pick(v, v0) == v and v != v0:
+                        move[name] = c
+                if len(move) < 2:
+                    continue                    # one parameter: that is a one-at-a-time case
+                tags = sorted(c.perturbed for c in move.values())
+                if (about, tuple(tags)) in seen:
+                    continue
+                seen.add((about, tuple(tags)))
+                vals = {n: float(getattr(c0.drive, n)) + c.delta[1] for n, c in move.items()}
+                corner = replace(c0, label=f"{about}, corner {' '.join(tags)}",
+                                 drive=c0.drive.replace(**vals), perturbed=" ".join(tags),
+                                 about=about, delta=None)
+                out.append((corner, _metrics(corner, g)))
     return out
 
 
@@ -162,13 +241,19 @@ def deficits(w: dict, lim) -> dict[str, float]:
     return out
 
 
+PEAK_FLOOR_DB = 0.0   # a loop with integral action has |T(0)| = 1: no design peaks below 0 dB
+
+
 def tightened(lim, miss: dict[str, float]):
     """The limits moved by what the worst case missed (and a tolerance more): GM and PM up,
-    peaks down."""
+    peaks down, but not below :data:`PEAK_FLOOR_DB` (or the limit, if it is below): a peak
+    limit no gains can meet would make every design infeasible, so a case that misses there
+    is reported instead (``infeasible``, "robust")."""
     kw = {}
     for name, d in miss.items():
         step = d + 2 * TOL["gm_db" if name.endswith("gm_db") else "pm_deg" if name.endswith("pm_deg") else "peak_db"]
-        kw[name] = getattr(lim, name) + (step if not name.endswith("peak_db") else -step)
+        v = getattr(lim, name)
+        kw[name] = v + step if not name.endswith("peak_db") else max(v - step, min(v, PEAK_FLOOR_DB))
     return replace(lim, **kw)
 
 

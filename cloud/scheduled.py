@@ -37,7 +37,7 @@ class PointDesign:
     def as_dict(self) -> dict:
         return {"position_mm": self.position_mm, "best_bw_hz": self.best_bw_hz,
                 "bw_hz": self.bw_hz, "cases": self.cases, "missed": self.missed,
-                "worst": {lp: {k: v for k, v in w.items() if k != "case"}
+                "worst": {lp: {k: v for k, v in w.items() if k not in ("case", "cases")}
                           for lp, w in self.worst.items()}}
 
 

@@ -28,13 +28,18 @@ def test_cases_span_the_positions_payloads_and_the_models_errors():
     cs = robust.cases(ax, d, {"jm": 0.001, "k": 1e6})
     labels = [c.label for c in cs]
     assert labels[0] == "nominal" and len(labels) == len(set(labels))
-    # 3 positions x 2 payloads, less the nominal (mid, empty), and jm, k at +-2 sigma
-    assert len(cs) == 1 + 5 + 4
-    ends = {c.position_mm: float(c.drive.k) for c in cs if c.payload_kg == 0 and c.position_mm is not None}
+    # 3 positions x 2 payloads (the nominal is mid, empty), each with jm, k at +-2 sigma
+    assert len(cs) == 6 * (1 + 4)
+    soft_k = next(c for c in cs if c.label == f"x {LO:g} mm, k+2σ")
+    assert soft_k.about == f"x {LO:g} mm" and soft_k.position_mm == LO
+    assert float(soft_k.drive.k) == pytest.approx(0.7 * (Y.plant.k + 2e6))   # K's error scales with K
+    ends = {c.position_mm: float(c.drive.k) for c in cs
+            if c.payload_kg == 0 and c.position_mm is not None and c.perturbed is None}
     assert ends[LO] == pytest.approx(0.7 * Y.plant.k) and ends[HI] == pytest.approx(1.3 * Y.plant.k)
     heavy = [c for c in cs if c.payload_kg == 250.0]
     assert heavy and all(float(c.drive.mt) == pytest.approx(Y.plant.mt + 250.0) for c in heavy)
     k_up = next(c for c in cs if c.label == "k+2σ")
+    assert k_up.about == "nominal" and k_up.delta == ("k", pytest.approx(2e6))
     assert float(k_up.drive.k) == pytest.approx(Y.plant.k + 2e6)
     # a rotary axis from the machine file has only its nominal plant
     assert [c.label for c in robust.cases(MCU5X.axes["A"], Drive.from_axis(MCU5X.axes["A"]))] == ["nominal"]
@@ -160,3 +165,56 @@ def test_measured_plants_are_cases_and_the_design_holds_on_them(tmp_path):
                                                 structure="p-pi").axes if a.axis == "Y")
     soft = drive_at(Drive.from_axis(truth.axes["Y"]), truth.axes["Y"], -0.25)
     assert margins.loop_metrics(soft, alone.after, "position").as_dict()["gm_db"] < lim.pos_gm_db - 1.0
+
+
+STDERR = {"jm": 2e-4 * Y.plant.jm, "bm": 1e-3 * Y.plant.bm, "mt": 0.02 * Y.plant.mt,
+          "ct": 0.02 * Y.plant.ct, "k": 0.02 * Y.plant.k}      # as a capture with 10x noise gives
+
+
+def test_the_worst_case_includes_the_box_corner_where_errors_add_up():
+    ax = VARIED.axes["Y"]
+    d = Drive.from_axis(ax)
+    cs = robust.cases(ax, d, STDERR)
+    g = Gains(**tune.tune_axis(d, tune.Box.of(ax, VARIED.tuning_for("Y")),
+                               tune.Constraints.from_tuning(VARIED.tuning_for("Y"))).best().gains)
+    w = robust.worst(cs, g)
+    where = w["position"]["case"]["gm_db"]
+    # K down and Mt up both lower the table mode: the corner is worse than either alone
+    assert "corner" in where and "k-2σ" in where and "mt+2σ" in where, where
+    alone = min(margins.loop_metrics(c.drive, g, "position").gm_db for c in cs)
+    assert w["position"]["gm_db"] < alone - 0.05
+    assert w["position"]["cases"] > len(cs)
+
+
+def test_no_plant_inside_the_box_at_any_place_breaks_a_limit_of_the_robust_design():
+    # the "a perturbed plant inside the box never breaks a limit": every corner and
+    # random points of the +-2 sigma box, at every position and payload of the cases
+    import itertools
+    import numpy as np
+    from machdr.cloud import engine
+    from machdr.cloud.identification import Identification
+    data = VARIED.model_dump()
+    data["tuning"] = {**(data.get("tuning") or {}), "robust_sigma": 2.0}
+    m = machine.parse(data, "<robust box>")
+    ax = m.axes["Y"]
+    p = ax.plant
+    ident = Identification(axis="Y", kind="linear", fit_error=0.01, coherence_mean=0.99,
+                           params={"jm": p.jm, "bm": p.bm, "mt": p.mt, "ct": p.ct, "k": p.k},
+                           stderr=STDERR, gains=ax.gains, mt_source="fitted", position=0.0)
+    y = next(a for a in engine.tune_machine(m, [ident], verify=False, circle=False,
+                                            structure="p-pi").axes if a.axis == "Y")
+    lim = tune.Constraints.from_tuning(m.tuning_for("Y"))
+    known = {i.constraint for i in y.infeasible}
+    rng = np.random.default_rng(1)
+    names = list(STDERR)
+    signs = [np.array(s, float) for s in itertools.product((-1, 1), repeat=len(names))]
+    signs += list(rng.uniform(-1, 1, (40, len(names))))
+    d = Drive.from_axis(ax)
+    places = [c for c in robust.cases(ax, d) if c.perturbed is None]
+    assert len(places) == 6
+    for c in places:
+        for sg in signs:
+            kw = {n: float(getattr(c.drive, n)) + 2 * x * STDERR[n] * (float(c.drive.k) / p.k if n == "k" else 1)
+                  for n, x in zip(names, sg)}
+            miss = robust.deficits(robust.worst([robust.Case("x", c.drive.replace(**kw))], y.after), lim)
+            assert not {k: v for k, v in miss.items() if k not in known}, (c.label, sg, miss)
