@@ -122,12 +122,22 @@ def k_scale(axis, position_m: float | None) -> float:
     return p.k_at_m(position_m) / p.k
 
 
+RIGID_SHARE = 1e-4   # Mt·R²/Je below this: a model without a table mass (the rigid-motor limit)
+
+
 def drive_at(d, axis, position_m: float | None, payload_kg: float = 0.0):
     """The model ``d`` (a mid-travel Drive) with the table at ``position_m`` carrying
-    ``payload_kg``: K scaled by :func:`k_scale`, the payload added to Mt."""
+    ``payload_kg``: K scaled by :func:`k_scale`, the payload added to Mt. A model that does not
+    know Mt (identified without it: the rigid-motor limit, whose Mt is a token share of Je)
+    takes the payload as the machine file's table would: its inertia p·R² on the motor and
+    the table mode lowered by √(Mt/(Mt + p)) with the file's Mt."""
     if not d.linear or (k_scale(axis, position_m) == 1.0 and not payload_kg):
         return d
-    return d.replace(k=float(d.k) * k_scale(axis, position_m), mt=float(d.mt) + payload_kg)
+    k = float(d.k) * k_scale(axis, position_m)
+    mt, r2 = float(d.mt), float(d.r) ** 2
+    if payload_kg and mt * r2 < RIGID_SHARE * (float(d.jm) + mt * r2):
+        return d.replace(k=k, jm=float(d.jm) + payload_kg * r2, mt=mt * (1 + payload_kg / axis.plant.mt))
+    return d.replace(k=k, mt=mt + payload_kg)
 
 
 def drive_from(d, axis, position_m: float | None, payload_kg: float = 0.0):
@@ -136,8 +146,12 @@ def drive_from(d, axis, position_m: float | None, payload_kg: float = 0.0):
     :func:`k_scale` there, the payload taken off Mt (kept where that would leave no table)."""
     if not d.linear or (k_scale(axis, position_m) == 1.0 and not payload_kg):
         return d
-    mt = float(d.mt) - payload_kg
-    return d.replace(k=float(d.k) / k_scale(axis, position_m), mt=mt if mt > 0 else float(d.mt))
+    k = float(d.k) / k_scale(axis, position_m)
+    mt, r2 = float(d.mt), float(d.r) ** 2
+    if payload_kg and mt * r2 < RIGID_SHARE * (float(d.jm) + mt * r2):   # as drive_at, undone
+        return d.replace(k=k, jm=max(float(d.jm) - payload_kg * r2, float(d.jm) * 1e-3),
+                         mt=mt / (1 + payload_kg / axis.plant.mt))
+    return d.replace(k=k, mt=mt - payload_kg if mt > payload_kg else mt)
 
 
 def support_points_mm(axis) -> list[float]:

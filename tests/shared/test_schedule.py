@@ -59,3 +59,38 @@ def test_toml_form():
     from machdr.shared.tomlconfig import loads
     m = machine.parse(loads(text, "<t>"), "<t>")
     assert m.axes["Y"].schedule.positions_mm == [-300.0, 300.0]
+
+
+def test_drive_at_and_drive_from_carry_a_model_and_back():
+    from machdr.shared.model import Drive
+    from machdr.shared.schedule import drive_at, drive_from
+    y = MCU5X.axes["Y"]
+    lo, hi = y.travel_mm
+    ax = with_axis(MCU5X, "Y", plant={**y.plant.model_dump(), "k_at": [[lo, 0.7 * y.plant.k],
+                   [0.5 * (lo + hi), y.plant.k], [hi, 1.3 * y.plant.k]]}).axes["Y"]
+    mid = Drive.from_axis(ax)
+    there = drive_at(mid, ax, hi * 1e-3, 100.0)
+    assert float(there.k) == pytest.approx(1.3 * y.plant.k) and float(there.mt) == pytest.approx(y.plant.mt + 100)
+    back = drive_from(there, ax, hi * 1e-3, 100.0)
+    assert float(back.k) == pytest.approx(y.plant.k) and float(back.mt) == pytest.approx(y.plant.mt)
+
+
+def test_a_model_without_a_table_mass_takes_a_payload_as_the_file_s_table_would():
+    # the rigid-motor limit (Mt unknown): Mt is a token 1e-6 of Je, so adding 250 kg to it would
+    # drop the table mode 60-fold; the payload lowers K/Mt by Mt/(Mt + p) with the file's Mt and
+    # adds its inertia p R^2 to the motor
+    from machdr.shared.model import Drive
+    from machdr.shared.schedule import drive_at, drive_from
+    y = MCU5X.axes["Y"]
+    full = Drive.from_axis(y)
+    r2 = float(full.r) ** 2
+    je = float(full.jm) + y.plant.mt * r2
+    limit = full.replace(jm=je * (1 - 1e-6), mt=1e-6 * je / r2)
+    loaded = drive_at(limit, y, None, 250.0)
+    ratio = (float(loaded.k) / float(loaded.mt)) / (float(limit.k) / float(limit.mt))
+    assert ratio == pytest.approx(y.plant.mt / (y.plant.mt + 250.0))
+    assert float(loaded.jm) == pytest.approx(float(limit.jm) + 250.0 * r2)
+    back = drive_from(loaded, y, None, 250.0)
+    assert float(back.mt) == pytest.approx(float(limit.mt)) and float(back.jm) == pytest.approx(float(limit.jm))
+    # a model with its table mass just adds the payload
+    assert float(drive_at(full, y, None, 250.0).mt) == pytest.approx(y.plant.mt + 250.0)
