@@ -18,7 +18,7 @@ from machdr.shared.gains import SETTING_NAMES as SETTINGS
 from machdr.shared.gains import Gains
 from machdr.shared.machine import Machine
 from machdr.shared.recommendation import AxisRecommendation, Recommendation
-from machdr.shared.schedule import GainSchedule, k_scale
+from machdr.shared.schedule import GainSchedule
 
 @dataclass(frozen=True)
 class Policy:
@@ -55,16 +55,18 @@ def _schedule(machine: Machine, rec: AxisRecommendation, current: Gains,
               policy: Policy, running: GainSchedule | None = None) -> list[str]:
     """Each support point checked like one design: inside the travel, bounds, the step from the
     settings the axis runs now at that position (its running schedule's there, else its one
-    set), and its margins on the recommendation's model carried to the point (K scaled by the
-    machine file's k_at, as the cloud's design did)."""
+    set), and its margins on the recommendation's model carried to the point (from where it
+    was identified, K scaled by the machine file's k_at, as the cloud's design did)."""
     ax = machine.axis(rec.axis)
     out = rec.schedule.travel_reasons(ax, rec.axis)
     if out:
         return out
     for p in rec.schedule.points:
         model = rec.model
-        if model.kind == "linear":
-            model = model.model_copy(update={"k": float(model.k) * k_scale(ax, p.position_mm * 1e-3)})
+        if model.kind == "linear":   # from where it was identified to the point, empty table
+            d = model.drive_at(ax, p.position_mm * 1e-3)
+            model = model.model_copy(update={"k": float(d.k), "mt": float(d.mt), "jm": float(d.jm),
+                                             "position": p.position_mm * 1e-3, "payload_kg": 0.0})
         at = rec.model_copy(update={"after": p.gains, "model": model, "schedule": None})
         base = running.at(p.position_mm * 1e-3) if running is not None else current
         why = _bounds(machine, at) + _steps(machine, at, base, policy) or _margins(machine, at, policy)

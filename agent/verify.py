@@ -18,7 +18,6 @@ from machdr.shared import circle as circ
 from machdr.shared import frf, model
 from machdr.shared.gains import Gains
 from machdr.shared.recommendation import Recommendation
-from machdr.shared.schedule import drive_at
 
 from .safety import Envelope
 
@@ -58,8 +57,8 @@ def compare(rec_axis, recording, start: float, tol_db: float, min_coherence: flo
 def plant_at(machine, rec_axis, position: float):
     """The recommendation's model with the table at ``position`` (m) where it carries a schedule
     (K from the machine file's k_at, as the design), else the model as it is."""
-    d = rec_axis.model.drive()
-    return drive_at(d, machine.axis(rec_axis.axis), position) if rec_axis.schedule else d
+    m = rec_axis.model
+    return m.drive_at(machine.axis(rec_axis.axis), position) if rec_axis.schedule else m.drive()
 
 
 def model_bw(rec_axis) -> float:

@@ -101,7 +101,8 @@ class Identification(BaseModel):
         """The plant model this identification stands for (see :func:`drive_of`)."""
         doc = {"axis": self.axis, "params": self.params, "groups": self.groups}
         return AxisModel.from_drive(self.axis.upper(), drive_of(doc, known),
-                                    source="identified", stderr=self.stderr)
+                                    source="identified", stderr=self.stderr,
+                                    position=self.position, payload_kg=self.payload_kg or 0.0)
 
 
 def _number(doc: dict, table: str, key: str, axis, positive: bool) -> float:

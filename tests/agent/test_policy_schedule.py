@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import asyncio
 
+import pytest
+
 from machdr.agent import apply as ap
 from machdr.agent.audit import AuditLog
 from machdr.agent.config import LinuxcncSection
@@ -92,3 +94,24 @@ def test_each_point_s_step_is_taken_from_the_running_schedule_at_that_point():
     alone = check(VARIED, rec, {"Y": here}, policy)
     assert alone and all(f"schedule point {HI:g} mm" in r for r in alone["Y"]), alone
     assert check(VARIED, rec, {"Y": here}, policy, running={"Y": running}) == {}
+
+
+def test_a_model_identified_off_mid_travel_is_carried_from_where_it_was_taken():
+    """The recommendation's model records where it was identified (a plan's last capture is at
+    its stiff end): the agent's per-point margins and its verification carry it from there."""
+    from machdr.agent.policy import _schedule
+    from machdr.agent.verify import plant_at
+    from machdr.shared.axismodel import AxisModel
+    from machdr.shared.schedule import drive_at
+    rec = scheduled_rec()
+    ax = VARIED.axes["Y"]
+    stiff = drive_at(rec.axes[0].model.drive(), ax, HI * 1e-3)
+    there = AxisModel.from_drive("Y", stiff, position=HI * 1e-3)
+    moved = rec.axes[0].model_copy(update={"model": there})
+    soft = plant_at(VARIED, moved, LO * 1e-3)
+    assert float(soft.k) == pytest.approx(ax.plant.k_at_m(LO * 1e-3)) and float(soft.k) < 0.6 * float(stiff.k)
+    assert float(plant_at(VARIED, moved, HI * 1e-3).k) == pytest.approx(float(stiff.k))
+    # the same verdict (none) as on the mid-travel model; the model taken as mid-travel would
+    # see the soft end 1.3 x too stiff
+    assert _schedule(VARIED, moved, Y.gains, Policy(max_step_ratio=5.0)) == []
+    assert "position" in there.model_dump() and "position" not in rec.axes[0].model.model_dump()
