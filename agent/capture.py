@@ -409,6 +409,19 @@ def check_target(env: Envelope, target: float) -> None:
                           hint="pick a position inside the travel less [limits] travel_margin")
 
 
+def _inward(env: Envelope, start: float) -> Envelope:
+    """The envelope of a move from ``start``: where the axis stands in the travel margin (at its
+    home at a travel end, say), widened to it, so that the move into the usable travel is
+    allowed (it goes from ``start`` towards the target, never further out) and its blocks are
+    checked against that; a start outside the machine file's travel stays refused."""
+    lo, hi = env.axis.travel_si or (-math.inf, math.inf)
+    if not lo <= start <= hi or env.travel_lo <= start <= env.travel_hi:
+        return env
+    slack = min(env.following_error, 0.5 * (env.travel_lo - lo))   # noise about the start
+    return replace(env, travel_lo=max(min(env.travel_lo, start - slack), lo),
+                   travel_hi=min(max(env.travel_hi, start + slack), hi))
+
+
 def move_axis(driver: Driver, machine: Machine, cfg: AgentConfig, axis: str, target: float) -> float:
     """Move ``axis`` to ``target`` (m or rad) through its closed position loop at its own
     settings, the profile predicted and checked against the envelope first, every block checked
@@ -416,7 +429,7 @@ def move_axis(driver: Driver, machine: Machine, cfg: AgentConfig, axis: str, tar
     envelope, DriverError if the axis did not arrive."""
     ax = machine.axis(axis)
     start = driver.read_state(axis).position
-    env = Envelope.of(axis, ax, cfg.limits, start)
+    env = _inward(Envelope.of(axis, ax, cfg.limits, start), start)
     scale, unit = (1e3, "mm") if ax.kind == "linear" else (180 / math.pi, "deg")
     check_target(env, target)
     speed = (cfg.excitation.move_speed_mm_min / 6e4 if ax.kind == "linear"

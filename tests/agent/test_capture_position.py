@@ -90,3 +90,22 @@ def test_the_cli_takes_the_position_in_the_axis_unit():
     assert r.returncode != 0 and "use --position-deg for A" in r.stderr
     r = cli("machdr-agent", "capture", "--axis", "Y", "--position-mm", "100", "--dry-run", "--json")
     assert json.loads(r.stdout)["start_position_mm"] == pytest.approx(100.0)   # planned there
+
+
+def test_an_axis_standing_in_the_travel_margin_may_move_inward_only():
+    # an axis at its home at the travel's end (inside the margin): the move into the usable
+    # travel is allowed; a target in the margin, or a start outside the travel, is not
+    from machdr.agent.capture import move_axis
+    m = with_axis(MCU5X, "Y", travel_mm=(-2.0, 600.0))     # 0 mm, where the control starts: its home
+    with SimulatedTNC640(m, realism=True, seed=3) as sim:
+        assert sim.read_state("Y").position == 0.0
+        assert move_axis(sim, m, CFG, "Y", 0.3) == pytest.approx(0.3, abs=1e-4)
+        with pytest.raises(SafetyAbort, match="outside the usable travel"):
+            move_axis(sim, m, CFG, "Y", 0.001)                  # back into the margin
+    # a start off the machine file's travel is not widened to: the move's pre-check refuses it
+    from machdr.agent.capture import _inward
+    from machdr.agent.safety import Envelope, Prediction
+    env = _inward(Envelope.of("Y", m.axes["Y"], CFG.limits, -0.003), -0.003)
+    with pytest.raises(SafetyAbort, match="start position"):
+        env.precheck(Prediction(loop="position", excursion_min=0.0, excursion_max=0.3,
+                                peak_current_a=0.0, peak_following_error=0.0, duration_s=1.0))
