@@ -574,8 +574,17 @@ class AxisCapture:
         plan = replace(plan, start_position=at, envelope=env)
         result = run(driver, plan, out_dir, **kw)
         if not result.aborted and self.return_after:
-            move_axis(driver, self.machine, self.cfg, self.axis, origin)
+            move_axis(driver, self.machine, self.cfg, self.axis, self._back_to(origin, env))
         return result
+
+    def _back_to(self, origin: float, env: Envelope) -> float:
+        """Where the axis returns after a capture at a position: where it was, or, if that was
+        in the travel margin (no move may end there), the nearest end of the usable travel."""
+        back = min(max(origin, env.travel_lo), env.travel_hi)
+        if back != origin:
+            log.info("axis %s returns to %.6g, the usable travel's end nearest where it was (%.6g, "
+                     "in the travel margin)", self.axis, back, origin)
+        return back
 
     def spool_result(self, result: CaptureResult) -> SpoolEntry | None:
         """Spool the finished file for upload (aborted ones too: the cloud keeps them as

@@ -92,7 +92,7 @@ def test_the_cli_takes_the_position_in_the_axis_unit():
     assert json.loads(r.stdout)["start_position_mm"] == pytest.approx(100.0)   # planned there
 
 
-def test_an_axis_standing_in_the_travel_margin_may_move_inward_only():
+def test_an_axis_standing_in_the_travel_margin_may_move_inward_only(tmp_path):
     # an axis at its home at the travel's end (inside the margin): the move into the usable
     # travel is allowed; a target in the margin, or a start outside the travel, is not
     from machdr.agent.capture import move_axis
@@ -102,6 +102,13 @@ def test_an_axis_standing_in_the_travel_margin_may_move_inward_only():
         assert move_axis(sim, m, CFG, "Y", 0.3) == pytest.approx(0.3, abs=1e-4)
         with pytest.raises(SafetyAbort, match="outside the usable travel"):
             move_axis(sim, m, CFG, "Y", 0.001)                  # back into the margin
+    # a capture at a position from there: done, and back at the usable travel's end (the margin
+    # is no place to end a move)
+    with SimulatedTNC640(m, realism=True, seed=4) as sim:
+        res = AxisCapture(m, "Y", ["velocity"], CFG, duration_s=0.5, position=0.3).run(sim, tmp_path)
+        assert not res.aborted and res.meta.start_position == pytest.approx(0.3, abs=1e-4)
+        lo = m.axes["Y"].travel_si[0] + CFG.limits.travel_margin_mm * 1e-3
+        assert sim.read_state("Y").position == pytest.approx(lo, abs=1e-4)
     # a start off the machine file's travel is not widened to: the move's pre-check refuses it
     from machdr.agent.capture import _inward
     from machdr.agent.safety import Envelope, Prediction
