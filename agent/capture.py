@@ -28,13 +28,14 @@ from typing import Callable, Sequence
 import numpy as np
 
 from machdr.shared import model
-from machdr.shared.capturefile import CaptureWriter, Written, _software_version
+from machdr.shared.capturefile import STEADY, CaptureWriter, Written, _software_version
 from machdr.shared.chirp import Chirp, log_chirp
 from machdr.shared.driver import Driver, Recording
 from machdr.shared.errors import ConfigError, DriverError, MachdrError, SafetyAbort, describe
 from machdr.shared.gains import Gains
 from machdr.shared.machine import Axis, Machine
-from machdr.shared.messages import SIGNALS, CaptureMeta, CapturePlan, Excitation, Prediction
+from machdr.shared.messages import (SIGNALS, CaptureMeta, CapturePlan, Excitation, Prediction,
+                                   SteadyRun)
 
 from .config import AgentConfig, SafetyLimits, LoopExcitation
 from .safety import Envelope, GainGuard
@@ -123,6 +124,117 @@ def auto_amplitude(axis: Axis, gains: Gains, loop: str, chirp: Chirp, fs_hz: flo
     return math.floor(a / mant * 10) / 10 * mant  # two significant digits, rounded down
 
 
+# --- constant-speed segments ----------------------------------------------------------------------
+
+SETTLE_TOL = 0.002    # a hold has settled when the predicted current stays this close to its end
+SETTLE_MARGIN = 1.5   # ... times this (friction's step at a reversal is not in the linear model)
+SETTLE_MIN = 0.2      # of the hold, at least
+MIN_WINDOW_S = 0.1    # a hold keeps at least this much steady time after settling
+
+
+@dataclass(frozen=True)
+class SteadyPlan:
+    """The constant-speed run: its speed command (rad/s, velocity loop) and its record."""
+
+    command: np.ndarray
+    run: SteadyRun
+
+    @property
+    def samples(self) -> int:
+        return int(self.command.size)
+
+
+def steady_profile(speeds: Sequence[float], hold_s: float, ramp_s: float,
+                   fs_hz: float) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    """Speed command through ``speeds`` (rad/s, signed, in order): from rest, a cosine ramp
+    of ``ramp_s`` to each speed and a hold of ``hold_s`` there, then a ramp to rest and a
+    hold of one ramp at zero. Returns the command and each hold's [first, end) sample."""
+    nr, nh = max(int(round(ramp_s * fs_hz)), 1), max(int(round(hold_s * fs_hz)), 1)
+    t = np.arange(1, nr + 1) / nr
+    parts, holds, prev, n = [], [], 0.0, 0
+    for v in list(speeds) + [0.0]:
+        parts.append(prev + (v - prev) * 0.5 * (1 - np.cos(np.pi * t)))
+        n += nr
+        hold = nh if v != 0.0 else nr
+        parts.append(np.full(hold, float(v)))
+        if v != 0.0:
+            holds.append((n, n + nh))
+        n += hold
+        prev = v
+    return np.concatenate(parts), holds
+
+
+def steady_speeds(fractions: Sequence[float], top: float) -> list[float]:
+    """Each fraction of ``top`` both ways, alternating the first direction (+a, −a, −b, +b, …)
+    so the excursions to either side stay alike and the run ends near its start."""
+    out: list[float] = []
+    for k, f in enumerate(sorted(fractions)):
+        v = f * top
+        out += [v, -v] if k % 2 == 0 else [-v, v]
+    return out
+
+
+def _settle_s(speed: np.ndarray, holds: list[tuple[int, int]], fs_hz: float, hold_s: float) -> float:
+    """How long the predicted speed takes to stay within SETTLE_TOL of each hold's speed (the
+    worst hold), times SETTLE_MARGIN, at least SETTLE_MIN of the hold."""
+    worst = 0
+    for a, b in holds:
+        seg = speed[a:b]
+        out = np.nonzero(np.abs(seg - seg[-1]) > SETTLE_TOL * max(abs(seg[-1]), 1e-300))[0]
+        worst = max(worst, int(out[-1]) + 1 if out.size else 0)
+    return max(SETTLE_MARGIN * worst / fs_hz, SETTLE_MIN * hold_s)
+
+
+def _speed(axis: Axis, position: np.ndarray, fs_hz: float) -> np.ndarray:
+    """Motor speed (rad/s) from a predicted position (m on the table, or rad)."""
+    return np.gradient(position) * fs_hz / (axis.r_m_rad if axis.kind == "linear" else 1.0)
+
+
+def plan_steady(axis: Axis, gains: Gains, cfg: AgentConfig, fs_hz: float) -> SteadyPlan:
+    """The constant-speed segments of a capture (docs/capture.md, "Constant speeds"): each of
+    ``[excitation.steady] speed_fractions`` of a top speed, both ways, held ``hold_s`` (longer
+    if the velocity loop settles slowly). The top speed is the largest that keeps the
+    predicted excursion within ``[limits] steady_excursion_*``, the peak current within
+    ``auto_current_fraction`` of the limit, the following error within half its envelope, and
+    the speed at most the move speed (``[excitation] move_speed_*``, the motor speed there)."""
+    st, lim, ex = cfg.excitation.steady, cfg.limits, cfg.excitation
+    linear = axis.kind == "linear"
+    r = axis.r_m_rad if linear else 1.0
+    top_speed = (ex.move_speed_mm_min / 6e4 / r if linear
+                 else math.radians(ex.move_speed_deg_min) / 60)
+    speeds = steady_speeds(st.speed_fractions, 1.0)
+    cmd, holds = steady_profile(speeds, st.hold_s, st.ramp_s, fs_hz)
+    unit = predict_series(axis, gains, "velocity", cmd, fs_hz)
+    settle = _settle_s(_speed(axis, unit["position"], fs_hz), holds, fs_hz, st.hold_s)
+    hold = max(st.hold_s, settle + MIN_WINDOW_S)
+    if hold > st.hold_s:            # a slow loop: longer holds, the prediction made again
+        cmd, holds = steady_profile(speeds, hold, st.ramp_s, fs_hz)
+        unit = predict_series(axis, gains, "velocity", cmd, fs_hz)
+    exc_cap = lim.steady_excursion_mm * 1e-3 if linear else math.radians(lim.steady_excursion_deg)
+    caps = [top_speed, exc_cap / max(np.max(np.abs(unit["position"])), 1e-300)]
+    if axis.current_limit_a:
+        caps.append(lim.auto_current_fraction * axis.current_limit_a
+                    / max(np.max(np.abs(unit["current_a"])), 1e-300))
+    if axis.max_following_error_si:
+        caps.append(0.5 * lim.following_error_fraction * axis.max_following_error_si
+                    / max(np.max(np.abs(unit["following_error"])), 1e-300))
+    top = min(caps)
+    mant = 10 ** math.floor(math.log10(top))
+    top = math.floor(top / mant * 10) / 10 * mant            # two significant digits, down
+    speeds = steady_speeds(st.speed_fractions, top)
+    cmd, holds = steady_profile(speeds, hold, st.ramp_s, fs_hz)
+    p = {k: v * top for k, v in unit.items()}
+    cut = int(round(settle * fs_hz))
+    pred = Prediction(loop="velocity", excursion_min=float(min(p["position"].min(), 0.0)),
+                      excursion_max=float(max(p["position"].max(), 0.0)),
+                      peak_current_a=float(np.max(np.abs(p["current_a"]))),
+                      peak_following_error=float(np.max(np.abs(p["following_error"]))),
+                      duration_s=cmd.size / fs_hz)
+    run = SteadyRun(speeds_rad_s=speeds, windows=[(a + cut, b) for a, b in holds], hold_s=hold,
+                    ramp_s=st.ramp_s, settle_s=cut / fs_hz, prediction=pred)
+    return SteadyPlan(cmd, run)
+
+
 # --- planning ----------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -145,13 +257,18 @@ class Plan:
     loops: tuple[LoopPlan, ...]
     envelope: Envelope
     plot_rate_hz: float = 1000.0
+    steady: SteadyPlan | None = None     # the constant-speed segments, run before the chirps
 
     @property
     def duration_s(self) -> float:
-        return sum(lp.prediction.duration_s for lp in self.loops)
+        return sum(lp.prediction.duration_s for lp in self.loops) + (
+            self.steady.run.prediction.duration_s if self.steady else 0.0)
 
     def check(self) -> None:
-        """The safety pre-check: SafetyAbort if any loop's prediction leaves the envelope."""
+        """The safety pre-check: SafetyAbort if any loop's (or the constant-speed run's)
+        prediction leaves the envelope."""
+        if self.steady is not None:
+            self.envelope.precheck(self.steady.run.prediction)
         for lp in self.loops:
             self.envelope.precheck(lp.prediction)
 
@@ -164,6 +281,15 @@ class Plan:
             p = lp.prediction
             loops[lp.loop] = {
                 "excitation": lp.excitation.model_dump(exclude={"schema_version"}),
+                f"excursion_{unit}": [p.excursion_min * scale, p.excursion_max * scale],
+                "peak_current_a": p.peak_current_a,
+                f"peak_following_error_{unit}": p.peak_following_error * scale,
+                "duration_s": p.duration_s}
+        if self.steady is not None:
+            p, sr = self.steady.run.prediction, self.steady.run
+            loops[STEADY] = {
+                "speeds_rad_s": sr.speeds_rad_s, "hold_s": sr.hold_s, "ramp_s": sr.ramp_s,
+                "settle_s": sr.settle_s,
                 f"excursion_{unit}": [p.excursion_min * scale, p.excursion_max * scale],
                 "peak_current_a": p.peak_current_a,
                 f"peak_following_error_{unit}": p.peak_following_error * scale,
@@ -223,9 +349,13 @@ def plan_capture(machine: Machine, axis: str, loops: Sequence[str], cfg: AgentCo
                          gains=None if lg.same(gains) else lg)
         plans.append(LoopPlan(loop, chirp, exc, predict(ax, lg, loop, chirp, fs)))
     env = Envelope.of(name, ax, lim, start_position)
+    # the constant-speed segments go with the velocity loop's chirp; a replay has none to play
+    steady = (plan_steady(ax, gains, cfg, fs)
+              if cfg.excitation.steady.enabled and "velocity" in loops and not fixed else None)
     return Plan(machine=machine, machine_id=machine_id or machine.id, axis=name, gains=gains,
                 sample_rate_hz=fs, block=cfg.excitation.block, start_position=start_position,
-                loops=tuple(plans), envelope=env, plot_rate_hz=cfg.excitation.plot_rate_hz)
+                loops=tuple(plans), envelope=env, plot_rate_hz=cfg.excitation.plot_rate_hz,
+                steady=steady)
 
 
 # --- running -----------------------------------------------------------------------------------
@@ -293,6 +423,7 @@ def run(driver: Driver, plan: Plan, out_dir: str | Path, *, capture_id: str | No
         excitation={lp.loop: lp.excitation for lp in plan.loops},
         predicted={lp.loop: lp.prediction for lp in plan.loops},
         start_position=plan.start_position, payload_kg=payload_kg, capture_plan=capture_plan,
+        steady=plan.steady.run if plan.steady is not None else None,
         units=units(ax),
         software_version=_software_version(),
         created_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), host=socket.gethostname())
@@ -301,7 +432,10 @@ def run(driver: Driver, plan: Plan, out_dir: str | Path, *, capture_id: str | No
     with CaptureWriter(Path(out_dir) / f"{cid}.mcap", meta, plot_rate_hz=plan.plot_rate_hz) as writer:
         aborted, reason, interrupted, pending = False, "", False, None
         try:
-            for lp in plan.loops:
+            if plan.steady is not None:
+                aborted, reason = _excite_run(driver, plan, STEADY, "velocity", plan.steady.command,
+                                              None, writer, progress)
+            for lp in (plan.loops if not aborted else ()):
                 loop_aborted, loop_reason = _excite(driver, plan, lp, writer, progress)
                 aborted, reason = loop_aborted, loop_reason
                 if aborted:
@@ -332,47 +466,57 @@ def run(driver: Driver, plan: Plan, out_dir: str | Path, *, capture_id: str | No
     return CaptureResult(capture_id=cid, path=path, meta=meta, aborted=aborted, reason=reason,
                          written=writer.written, interrupted=interrupted,
                          gains_restored=guard.restored,
-                         samples={lp.loop: writer.samples(lp.loop) for lp in plan.loops})
+                         samples={lp.loop: writer.samples(lp.loop) for lp in plan.loops}
+                         | ({STEADY: writer.samples(STEADY)} if plan.steady else {}))
 
 
 def _excite(driver: Driver, plan: Plan, lp: LoopPlan, writer: CaptureWriter,
             progress: Progress | None) -> tuple[bool, str]:
     """One loop: stream blocks into the writer while checking them; returns (aborted, reason)."""
-    cmd = log_chirp(lp.chirp, plan.sample_rate_hz)
+    return _excite_run(driver, plan, lp.loop, lp.loop, log_chirp(lp.chirp, plan.sample_rate_hz),
+                       lp.excitation.gains, writer, progress)
+
+
+def _excite_run(driver: Driver, plan: Plan, key: str, loop: str, cmd: np.ndarray,
+                gains: Gains | None, writer: CaptureWriter,
+                progress: Progress | None) -> tuple[bool, str]:
+    """One run (a loop's chirp, or the constant-speed segments: ``key`` STEADY, ``loop``
+    velocity), at ``gains`` if given: stream blocks into the writer while checking them
+    against the envelope; returns (aborted, reason)."""
     total = cmd.size
-    writer.begin_loop(lp.loop)
+    writer.begin_loop(key)
     env = plan.envelope
 
     def check(block: Recording) -> str | None:
-        writer.add_block(block)
+        writer.add_block(block, key)
         if progress:
-            progress(lp.loop, writer.samples(lp.loop), total)
+            progress(key, writer.samples(key), total)
         return env.check_block(block)
 
     try:
-        if lp.excitation.gains is not None:   # restored below, or by the run's guard on abort
-            _write_checked(driver, plan.axis, lp.excitation.gains)
-        rec = driver.excite(plan.axis, lp.loop, cmd, check=check, block=plan.block)
-        if lp.excitation.gains is not None:
+        if gains is not None:   # restored below, or by the run's guard on abort
+            _write_checked(driver, plan.axis, gains)
+        rec = driver.excite(plan.axis, loop, cmd, check=check, block=plan.block)
+        if gains is not None:
             _write_checked(driver, plan.axis, plan.gains)
     except KeyboardInterrupt:
-        writer.end_loop(lp.loop, True, "interrupted by the user (Ctrl-C)")
+        writer.end_loop(key, True, "interrupted by the user (Ctrl-C)")
         raise
     except Exception as exc:
-        writer.end_loop(lp.loop, True, f"driver error: {describe(exc)}")
+        writer.end_loop(key, True, f"driver error: {describe(exc)}")
         raise
-    done = writer.samples(lp.loop)
+    done = writer.samples(key)
     if len(rec) > done:  # samples the driver did not pass to check (e.g. a block that tripped)
         for a in range(done, len(rec), plan.block):
-            writer.add_block(_slice(rec, a, min(a + plan.block, len(rec))))
+            writer.add_block(_slice(rec, a, min(a + plan.block, len(rec))), key)
     elif len(rec) < done:
         raise DriverError(f"driver returned {len(rec)} samples but reported {done} in blocks",
                           hint="the driver breaks the protocol; report it")
     aborted = bool(rec.aborted) or len(rec) < total
     reason = rec.reason or ("" if not aborted else f"stopped after {len(rec)} of {total} samples")
-    writer.end_loop(lp.loop, aborted, reason)
+    writer.end_loop(key, aborted, reason)
     if progress:
-        progress(lp.loop, total, total)
+        progress(key, total, total)
     return aborted, reason
 
 

@@ -312,8 +312,9 @@ def _run_with_progress(job, drv, plan, out_dir: Path, show: bool):
     """The capture workflow's excitation, recording and spooling, with a progress bar."""
     if not show:
         return job.run(drv, out_dir, plan=plan)
-    total = sum(lp.chirp.samples(plan.sample_rate_hz) for lp in plan.loops)
-    seen = {lp.loop: 0 for lp in plan.loops}
+    total = sum(lp.chirp.samples(plan.sample_rate_hz) for lp in plan.loops) + (
+        plan.steady.samples if plan.steady else 0)
+    seen = {lp.loop: 0 for lp in plan.loops} | {"steady": 0}
     with typer.progressbar(length=total, label=f"exciting {plan.axis}", file=sys.stderr) as bar:
         def progress(loop: str, done: int, _n: int) -> None:
             bar.update(done - seen[loop])
@@ -335,6 +336,13 @@ def _dry_run(plan, json_: bool) -> None:
         typer.echo(f"dry run: axis {plan.axis} of {plan.machine_id}, {doc['duration_s']:g} s, "
                    f"gains {doc['gains']}")
         for loop, d in doc["loops"].items():
+            if loop == "steady":
+                lo, hi = d[f"excursion_{unit}"]
+                typer.echo(f"  {loop:8} speeds {', '.join(f'{v:.3g}' for v in d['speeds_rad_s'])} "
+                           f"rad/s, {d['duration_s']:.2f} s; excursion [{lo:.4f}, {hi:.4f}] {unit}, "
+                           f"peak current {d['peak_current_a']:.2f} A, following error "
+                           f"{d[f'peak_following_error_{unit}']:.4f} {unit}")
+                continue
             e = d["excitation"]
             lo, hi = d[f"excursion_{unit}"]
             typer.echo(f"  {loop:8} chirp {e['f0_hz']:g}-{e['f1_hz']:g} Hz, {e['duration_s']:g} s, "

@@ -58,11 +58,27 @@ class LoopExcitation(Strict):
     periods: Annotated[int, Field(ge=1, le=20)] = 1
 
 
+class SteadyExcitation(Strict):
+    """[excitation.steady]: constant-speed segments before the velocity loop's chirp, both ways
+    at each speed, for the viscous damping and the Coulomb friction (docs/capture.md)."""
+
+    enabled: bool = True
+    speed_fractions: Annotated[list[Annotated[float, Field(gt=0, le=1)]],
+                               Field(min_length=2, max_length=4)] = Field(
+        [0.3, 1.0], description="the holds' speeds as fractions of the largest one (each speed "
+        "both ways): distinct, so the damping is told from the friction")
+    hold_s: Annotated[float, Field(gt=0, le=5)] = Field(0.25, description="each hold, its "
+                                                        "settling included")
+    ramp_s: Annotated[float, Field(gt=0, le=2)] = Field(0.05, description="each cosine ramp "
+                                                        "between speeds")
+
+
 class ExcitationSection(Strict):
     """[excitation]"""
 
     velocity: LoopExcitation = LoopExcitation()
     position: LoopExcitation = LoopExcitation()
+    steady: SteadyExcitation = SteadyExcitation()
     block: Annotated[int, Field(ge=10, le=100_000)] = 1000
     plot_rate_hz: Annotated[float, Field(ge=0, le=100_000)] = 1000.0
     move_speed_mm_min: Annotated[float, Field(gt=0, le=60_000)] = Field(
@@ -82,6 +98,9 @@ class SafetyLimits(Strict):
     auto_current_fraction: Frac = Field(0.4, description="auto amplitude: target peak current")
     auto_excursion_mm: Pos = Field(2.0, description="auto amplitude: max excursion, linear axes")
     auto_excursion_deg: Pos = Field(2.0, description="auto amplitude: max excursion, rotary axes")
+    steady_excursion_mm: Pos = Field(10.0, description="constant-speed segments: max excursion, "
+                                     "linear axes")
+    steady_excursion_deg: Pos = Field(10.0, description="... rotary axes")
     min_fade_s: Annotated[float, Field(ge=0)] = 0.02
 
 

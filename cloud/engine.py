@@ -36,6 +36,7 @@ from .identification import Identification, Known
 from . import feedforward as ff
 from . import robust
 from . import scheduled
+from . import steady as steadyfit
 from . import sweeps
 from . import tune
 from .design import AxisDesign, GroupDesign, MachineDesign, MethodSummary
@@ -74,9 +75,22 @@ def loops_of(captures: Iterable[capturefile.Capture]) -> dict[str, dict[str, Loo
     return out
 
 
+def steady_of(captures: Iterable[capturefile.Capture]) -> dict[str, tuple[Recording, object]]:
+    """{axis: (recording, SteadyRun)}: the constant-speed run of the capture whose velocity loop
+    is identified (the newest, as :func:`loops_of`), where that capture ran one."""
+    out = {}
+    for cap in captures:
+        if "velocity" in cap.recordings:
+            out[cap.meta.axis.upper()] = ((cap.steady, cap.meta.steady) if cap.steady is not None
+                                          and cap.meta.steady is not None else None)
+    return {a: v for a, v in out.items() if v is not None}
+
+
 def identify_loops(machine: Machine, axis: str, loops: dict[str, LoopData],
-                   known_mt: float | None = None, solver: str = "lsq") -> Identification:
-    """Identify one axis from its loop recordings (Mt used only when ``known_mt`` is given)."""
+                   known_mt: float | None = None, solver: str = "lsq",
+                   steady: "tuple[Recording, object] | None" = None) -> Identification:
+    """Identify one axis from its loop recordings (Mt used only when ``known_mt`` is given);
+    ``steady``: its constant-speed run (recording, SteadyRun), whose Be and Fc join the fit."""
     ax = machine.axis(axis)
     frfs, amps, gains = {}, {}, {}
     for loop, ld in loops.items():
@@ -85,9 +99,18 @@ def identify_loops(machine: Machine, axis: str, loops: dict[str, LoopData],
         amps[loop] = ld.amplitude if ld.amplitude else _amplitude(ld.recording)
         gains[loop] = ld.gains
     ts = 1.0 / next(iter(loops.values())).recording.sample_rate_hz
-    ident = idf.identify_axis(axis.upper(), Known.from_axis(ax, known_mt), gains, frfs,
+    known = Known.from_axis(ax, known_mt)
+    st, note = None, None
+    if steady is not None:
+        try:
+            st = steadyfit.fit(steady[0], steady[1], known)
+        except idf.IdentificationRefused as exc:   # the chirps still identify the axis
+            note = f"constant-speed segments not used: {exc.oneline()}"
+    ident = idf.identify_axis(axis.upper(), known, gains, frfs,
                               solver=solver, amplitudes=amps,
-                              integrator_ts_s=ts if DISCRETE_PI else None)
+                              integrator_ts_s=ts if DISCRETE_PI else None, steady=st)
+    if note:
+        ident = ident.model_copy(update={"warnings": [*ident.warnings, note]})
     running = next((ld.running for ld in loops.values() if ld.running is not None), None)
     # the model's gains are what the axis runs (the tuner's "before"), not the position loop's
     return ident if running is None else ident.model_copy(update={"gains": running})
@@ -117,9 +140,12 @@ def identify_captures(machine: Machine, captures: Iterable[capturefile.Capture],
         raise ModelError(f"captures of axis {', '.join(unknown)}, which machine {machine.id!r} "
                          "does not have", hint="pass the machine file the captures were taken with")
     order = [a for a in machine.axes if a in by_axis]
+    steady = steady_of(caps)
+
     def one(a):
         try:
-            ident = identify_loops(machine, a, by_axis[a], _with_payload(caps, a, known_mt), solver)
+            ident = identify_loops(machine, a, by_axis[a], _with_payload(caps, a, known_mt), solver,
+                                   steady.get(a))
         except idf.IdentificationRefused as exc:
             if refused is None:
                 raise

@@ -156,12 +156,50 @@ def _residuals(space: _Space, gains: Gains, data: list[_Data], x: np.ndarray,
     return np.where(np.isfinite(r), r, 1e6)
 
 
+@dataclass(frozen=True)
+class _Prior:
+    """What the constant-speed segments say of Be and Fc, as residuals of the fit: r =
+    W·(x[idx] − mean) with WᵀW = s²·C⁻¹ (C their covariance in the internal units, s² the FRF
+    residuals' variance), so a 1σ departure costs what one FRF residual of 1σ does."""
+
+    idx: np.ndarray
+    mean: np.ndarray
+    white: np.ndarray
+
+    def residuals(self, X: np.ndarray) -> np.ndarray:
+        return (np.atleast_2d(X)[:, self.idx] - self.mean) @ self.white.T
+
+
+def _prior(space: _Space, gains, data: list[_Data], x: np.ndarray, st) -> _Prior:
+    """The segments' (Be, Fc) as a prior at the FRF residuals' scale (Fc only where the fit has
+    friction: with it left out, Be alone, from its marginal error)."""
+    r = _residuals(space, gains, data, x[None])[0]
+    s2 = float(r @ r) / max(r.size - x.size, 1)
+    with_fric = space.hi[space.names.index("fric")] > 1e-9
+    d = np.array([1.0 / space.b_scale, 1.0 / space.f_scale])
+    mean, cov = np.array([st.be, st.fc]) * d, st.cov * np.outer(d, d)
+    names = ["be", "fric"] if with_fric else ["be"]
+    k = len(names)
+    cov = cov[:k, :k] + np.eye(k) * 1e-30
+    u = np.linalg.cholesky(cov)
+    white = math.sqrt(s2) * np.linalg.inv(u)
+    return _Prior(np.array([space.names.index(n) for n in names]), mean[:k], white)
+
+
+def _all_residuals(space, gains, data, X, rigid=False, prior: _Prior | None = None) -> np.ndarray:
+    """The FRF residuals and, with ``prior``, the segments' after them."""
+    r = _residuals(space, gains, data, X, rigid)
+    return r if prior is None else np.concatenate([r, prior.residuals(X)], axis=-1)
+
+
 def _cost(space, gains, data, rigid=False):
     return lambda X: np.sum(_residuals(space, gains, data, X, rigid) ** 2, axis=-1)
 
 
-def _lsq(space, gains, data, x0, free: np.ndarray, rigid=False) -> np.ndarray:
-    """Bounded least squares over the ``free`` entries of x, the others held at x0."""
+def _lsq(space, gains, data, x0, free: np.ndarray, rigid=False,
+         prior: _Prior | None = None) -> np.ndarray:
+    """Bounded least squares over the ``free`` entries of x, the others held at x0 (with
+    ``prior``, the constant-speed segments' residuals too)."""
     x0 = np.clip(x0, space.lo, space.hi)
     if not np.any(free):
         return x0
@@ -169,14 +207,14 @@ def _lsq(space, gains, data, x0, free: np.ndarray, rigid=False) -> np.ndarray:
     def fun(z):
         x = x0.copy()
         x[free] = z
-        return _residuals(space, gains, data, x[None], rigid)[0]
+        return _all_residuals(space, gains, data, x[None], rigid, prior)[0]
 
     def jac(z):   # forward differences, all perturbed points in one population call
         h = 1e-7 * np.maximum(1.0, np.abs(z))
         X = np.tile(x0, (z.size + 1, 1))
         X[:, free] = z
         X[1:, np.nonzero(free)[0]] += np.diag(h)
-        r = _residuals(space, gains, data, X, rigid)
+        r = _all_residuals(space, gains, data, X, rigid, prior)
         return ((r[1:] - r[0]) / h[:, None]).T
 
     lo, hi = space.lo[free], space.hi[free]
@@ -330,9 +368,10 @@ def _derived(space: _Space, x: np.ndarray) -> dict[str, float]:
     return out
 
 
-def _uncertainty(space, gains, data, x) -> tuple[dict[str, float], np.ndarray]:
+def _uncertainty(space, gains, data, x, prior: _Prior | None = None
+                 ) -> tuple[dict[str, float], np.ndarray]:
     """1-σ standard errors of the derived quantities from the residual Jacobian."""
-    fun = lambda z: _residuals(space, gains, data, z[None])[0]  # noqa: E731
+    fun = lambda z: _all_residuals(space, gains, data, z[None], prior=prior)[0]  # noqa: E731
     jac = _jacobian(fun, x, space.lo, space.hi)
     r = fun(x)
     dof = max(r.size - x.size, 1)
@@ -380,7 +419,7 @@ def _check_data(axis: str, frfs: dict[str, FRF]) -> None:
 def identify_axis(axis: str, known: Known, gains: Gains, frfs: dict[str, FRF],
                   solver: str = "lsq", pso_settings: dict | None = None,
                   seed: int = 0, amplitudes: dict[str, float] | None = None,
-                  integrator_ts_s: float | None = None) -> Identification:
+                  integrator_ts_s: float | None = None, steady=None) -> Identification:
     """Identify one axis from its closed-loop FRFs measured at ``gains``.
 
     Parameters
@@ -394,6 +433,9 @@ def identify_axis(axis: str, known: Known, gains: Gains, frfs: dict[str, FRF],
     integrator_ts_s : sample time of a backward-Euler PI integrator (the TNC's, and the
         simulator's): its z/(z−1) acts as Kvi/s plus Kvi·Ts/2 added to Kvp, which the fit then
         uses (without it Je comes out low by Kvi·Ts/(2·Kvp), 0.5 % on mcu5x).
+    steady : a :class:`machdr.cloud.steady.SteadyFit` of the capture's constant-speed segments:
+        its Be and Fc join the fit as a prior (a last stage on every loop with their residuals
+        added), and ``friction["steady"]`` reports them; None: the fit is as without segments.
     """
     _check_data(axis, frfs)
     fit_gains = gains
@@ -401,8 +443,15 @@ def identify_axis(axis: str, known: Known, gains: Gains, frfs: dict[str, FRF],
         per = gains if isinstance(gains, dict) else {lp: gains for lp in frfs}
         fit_gains = {lp: pi_as_run(g, integrator_ts_s) for lp, g in per.items()}
     space, x, data = fit(known, fit_gains, frfs, solver, pso_settings, seed, amplitudes)
+    prior, frf_only = None, None
+    if steady is not None:
+        frf_only = _derived(space, x)
+        prior = _prior(space, gains, data, x, steady)
+        free = (np.ones(len(space.names), bool) if "position" in frfs
+                else space.mask("je", "be", "fric"))
+        x = _lsq(space, gains, data, x, free, prior=prior)
     der = _derived(space, x)
-    err, _ = _uncertainty(space, gains, data, x)
+    err, _ = _uncertainty(space, gains, data, x, prior)
     d = _scalar(space.drive(x[None]))
     wts = np.concatenate([dd.wt for dd in data])
     r = _residuals(space, gains, data, x[None])[0]
@@ -510,6 +559,19 @@ def identify_axis(axis: str, known: Known, gains: Gains, frfs: dict[str, FRF],
         bw_hz=one(mets["position"]["bw_hz"]) if mets["position"]["bw_hz"] is not None else None,
         margins=plain(mets), gains=gains,
         loops=sorted(frfs), solver=solver, warnings=warnings,
-        friction=({"coulomb": der["fric"], "stderr": err["fric"],
-                   "unit": "N (table)" if linear else "N·m (motor)"}
-                  if space.hi[space.names.index("fric")] > 1e-9 else None))
+        friction=_friction(space, der, err, linear, steady, frf_only))
+
+
+def _friction(space, der, err, linear, steady, frf_only) -> dict | None:
+    """The Coulomb friction reported; with segments, what they and the FRF alone measured."""
+    fitted = space.hi[space.names.index("fric")] > 1e-9
+    if not fitted and steady is None:
+        return None
+    out = ({"coulomb": der["fric"], "stderr": err["fric"],
+            "unit": "N (table)" if linear else "N·m (motor)"} if fitted
+           else {"coulomb": steady.fc, "stderr": steady.fc_stderr,
+                 "unit": "N (table)" if linear else "N·m (motor)"})
+    if steady is not None:
+        out["steady"] = steady.as_dict(linear)
+        out["frf"] = {"be": frf_only["be"], "coulomb": frf_only["fric"]}
+    return out

@@ -6,6 +6,8 @@ from :mod:`machdr.shared.messages`::
     /capture/meta              CaptureMeta   (first message; also metadata record "machdr.capture")
     /axis/<A>/<loop>/series    SeriesBlock   (``block`` samples per message, the source of truth)
     /axis/<A>/<loop>/plot      PlotSample    (decimated, one sample per message, for Foxglove plots)
+    /axis/<A>/steady/series    SeriesBlock   (the constant-speed segments, a velocity-loop run; and
+    /axis/<A>/steady/plot      PlotSample     its plot; only in captures that ran them)
     /capture/end               CaptureEnd    (last message; also metadata record "machdr.capture_end")
 
 zstd chunks, chunk and data-section CRCs on. The writer flushes a chunk after every block, so a
@@ -41,11 +43,13 @@ from .messages import (SIGNALS, CaptureEnd, CaptureMeta, LoopEnd, MessageError, 
 PROFILE = "machdr.capture"
 META_TOPIC = "/capture/meta"
 END_TOPIC = "/capture/end"
-_SERIES = re.compile(r"^/axis/([A-Za-z]+)/(velocity|position)/series$")
+STEADY = "steady"   # the run name (topic part, writer key) of the constant-speed segments
+_SERIES = re.compile(r"^/axis/([A-Za-z]+)/(velocity|position|steady)/series$")
 _RECORD_LIMIT = 256 << 20  # a corrupt length field must not make us allocate gigabytes
 
 
 def series_topic(axis: str, loop: str) -> str:
+    """The series topic of a loop's chirp, or of the constant-speed run (``loop`` = STEADY)."""
     return f"/axis/{axis}/{loop}/series"
 
 
@@ -185,15 +189,18 @@ class CaptureWriter:
                             sequence=seq, data=msg.to_bytes())
 
     def begin_loop(self, loop: str) -> None:
+        """Start a loop's series (or, ``loop`` = STEADY, the constant-speed run's)."""
         if loop in self._loops:
             raise CaptureFileError(f"loop {loop!r} is already in this capture")
         self._loops[loop] = _LoopState(time_ns())
 
-    def add_block(self, rec: Recording) -> None:
-        """Append the samples of ``rec`` (one block) to its loop's series."""
-        if rec.loop not in self._loops:
-            self.begin_loop(rec.loop)
-        st = self._loops[rec.loop]
+    def add_block(self, rec: Recording, run: str | None = None) -> None:
+        """Append the samples of ``rec`` (one block) to its loop's series, or to the run ``run``
+        (STEADY: the constant-speed segments, recorded in the velocity loop)."""
+        key = run or rec.loop
+        if key not in self._loops:
+            self.begin_loop(key)
+        st = self._loops[key]
         arrays = {s: np.asarray(getattr(rec, s), dtype=float).ravel() for s in SIGNALS}
         n = arrays["command"].size
         if any(a.size != n for a in arrays.values()):
@@ -206,9 +213,9 @@ class CaptureWriter:
         block = SeriesBlock.model_construct(loop=rec.loop, seq=st.seq, start=st.n, t0_ns=t0,
                                             sample_rate_hz=fs,
                                             **{s: arrays[s].tolist() for s in SIGNALS})
-        self._put(series_topic(self.meta.axis, rec.loop), SeriesBlock, block, t0, st.seq)
+        self._put(series_topic(self.meta.axis, key), SeriesBlock, block, t0, st.seq)
         if self._step:
-            self._plot(rec.loop, st, arrays, n)
+            self._plot(key, rec.loop, st, arrays, n)
         for s in SIGNALS:
             st.parts[s].append(arrays[s])
         st.n += n
@@ -216,10 +223,10 @@ class CaptureWriter:
         if self._flush:
             self._w.flush()
 
-    def _plot(self, loop: str, st: _LoopState, arrays: dict, n: int) -> None:
+    def _plot(self, key: str, loop: str, st: _LoopState, arrays: dict, n: int) -> None:
         fs = self.meta.sample_rate_hz
         first = (-st.n) % self._step
-        topic = plot_topic(self.meta.axis, loop)
+        topic = plot_topic(self.meta.axis, key)
         idx = np.arange(first, n, self._step)
         cols = [arrays[s][idx].tolist() for s in SIGNALS]
         for j, i in enumerate(idx.tolist()):
@@ -233,7 +240,7 @@ class CaptureWriter:
         if loop not in self._loops:
             self.begin_loop(loop)
         st = self._loops[loop]
-        st.end = LoopEnd(loop=loop, n_samples=st.n, n_blocks=st.seq, aborted=aborted,
+        st.end = LoopEnd(loop="velocity" if loop == STEADY else loop, n_samples=st.n, n_blocks=st.seq, aborted=aborted,
                          reason=reason, digest=digest(st.arrays()))
         return st.end
 
@@ -250,10 +257,12 @@ class CaptureWriter:
         for loop, st in self._loops.items():
             if st.end is None:
                 self.end_loop(loop, aborted=True, reason=reason or "not ended")
+        steady = self._loops.get(STEADY)
         end = CaptureEnd(capture_id=self.meta.capture_id,
-                         loops={lp: st.end for lp, st in self._loops.items()},
+                         loops={lp: st.end for lp, st in self._loops.items() if lp != STEADY},
                          aborted=aborted, reason=reason, gains_after=gains_after,
-                         gains_restored=gains_restored)
+                         gains_restored=gains_restored,
+                         steady=steady.end if steady is not None else None)
         self._put(END_TOPIC, CaptureEnd, end, time_ns(), 0)
         self._w.add_metadata("machdr.capture_end", {"capture_id": end.capture_id,
                                                     "aborted": str(aborted).lower(),
@@ -272,12 +281,13 @@ class CaptureWriter:
         """What :func:`read` returns for the finished file (the loops with blocks, in order)."""
         m = self.meta
         recordings = {
-            loop: Recording(axis=m.axis, loop=loop, sample_rate_hz=m.sample_rate_hz,
+            loop: Recording(axis=m.axis, loop=st.end.loop, sample_rate_hz=m.sample_rate_hz,
                             aborted=st.end.aborted, reason=st.end.reason,
                             extra={"capture_id": m.capture_id, "t0_ns": st.t0_ns}, **st.arrays())
             for loop, st in self._loops.items() if st.seq}
+        steady = recordings.pop(STEADY, None)
         return Capture(meta=m.model_copy(update={"aborted": end.aborted, "reason": end.reason}),
-                       recordings=recordings, end=end, path=self.path)
+                       recordings=recordings, end=end, path=self.path, steady=steady)
 
     def close_incomplete(self) -> Path:
         """Close without an end record (only when finish itself failed); leaves ``.part``.
@@ -301,13 +311,15 @@ def time_ns() -> int:
 
 @dataclass(frozen=True)
 class Capture:
-    """A capture read back: metadata and one Recording per loop name ("velocity", "position")."""
+    """A capture read back: metadata and one Recording per loop name ("velocity", "position");
+    ``steady``: the constant-speed run (``meta.steady`` says where its holds are), if any."""
 
     meta: CaptureMeta
     recordings: dict[str, Recording]
     end: CaptureEnd | None
     path: Path
     recovered: bool = False
+    steady: Recording | None = None
 
 
 @dataclass(frozen=True)
@@ -443,14 +455,15 @@ def _message(path, rec, channels, schemas, meta, end, series):
     m = _SERIES.match(ch.topic)
     if m and name == SeriesBlock.NAME:
         blk = SeriesBlock.from_bytes(rec.data, f"{path} {ch.topic}")
-        b = series.setdefault(blk.loop, _Blocks())
+        b = series.setdefault(m[2], _Blocks())
         if not b.broken:
             want_seq = len(b.blocks)
             want_start = b.n
             lens = {len(getattr(blk, s)) for s in SIGNALS}
             if blk.seq != want_seq or blk.start != want_start:
                 b.broken = f"block {blk.seq} starts at {blk.start}, expected {want_seq}/{want_start}"
-            elif len(lens) != 1 or blk.sample_rate_hz != meta.sample_rate_hz or m[2] != blk.loop:
+            elif (len(lens) != 1 or blk.sample_rate_hz != meta.sample_rate_hz
+                  or ("velocity" if m[2] == STEADY else m[2]) != blk.loop):
                 b.broken = f"block {blk.seq} is inconsistent (lengths/rate/loop)"
             else:
                 b.blocks.append(blk)
@@ -466,7 +479,7 @@ def _assemble(path: Path, meta: CaptureMeta, end: CaptureEnd | None, series: dic
             raise CaptureFileError(f"{path}: loop {loop}: {b.broken}", hint=_RECOVER_HINT)
         arrays = {s: np.concatenate([np.asarray(getattr(blk, s), dtype=float) for blk in b.blocks])
                   if b.blocks else np.zeros(0) for s in SIGNALS}
-        le = end.loops.get(loop) if end else None
+        le = (end.steady if loop == STEADY else end.loops.get(loop)) if end else None
         ok = le is not None and le.n_samples == arrays["command"].size and le.digest == digest(arrays)
         if strict and not ok:
             raise CaptureFileError(f"{path}: loop {loop}: samples do not match the end record "
@@ -477,7 +490,8 @@ def _assemble(path: Path, meta: CaptureMeta, end: CaptureEnd | None, series: dic
             aborted, reason = True, f"recovered {arrays['command'].size} samples from an " \
                                     f"incomplete file ({b.broken or why})"
         recordings[loop] = Recording(
-            axis=meta.axis, loop=loop, sample_rate_hz=meta.sample_rate_hz, aborted=aborted,
+            axis=meta.axis, loop="velocity" if loop == STEADY else loop,
+            sample_rate_hz=meta.sample_rate_hz, aborted=aborted,
             reason=reason, extra={"capture_id": meta.capture_id,
                                   "t0_ns": b.blocks[0].t0_ns if b.blocks else 0}, **arrays)
     if strict and end is not None:
@@ -487,13 +501,18 @@ def _assemble(path: Path, meta: CaptureMeta, end: CaptureEnd | None, series: dic
                                    "have no samples", hint=_RECOVER_HINT)
     recovered = not strict and (end is None or any(r.aborted and r.reason.startswith("recovered")
                                                    for r in recordings.values()) or bool(why))
+    steady = recordings.pop(STEADY, None)
+    if strict and end is not None and end.steady is not None and end.steady.n_samples and steady is None:
+        raise CaptureFileError(f"{path}: the constant-speed run is in the end record but has no "
+                               "samples", hint=_RECOVER_HINT)
     if recovered and not recordings:
         raise CaptureFileError(f"{path}: nothing recoverable ({why})", hint="re-record the capture")
     if end is not None and not recovered:
         meta = meta.model_copy(update={"aborted": end.aborted, "reason": end.reason})
     else:
         meta = meta.model_copy(update={"aborted": True, "reason": f"incomplete file ({why})"})
-    return Capture(meta=meta, recordings=recordings, end=end, path=path, recovered=recovered)
+    return Capture(meta=meta, recordings=recordings, end=end, path=path, recovered=recovered,
+                   steady=steady)
 
 
 def read_meta(path: str | Path) -> CaptureMeta:

@@ -119,6 +119,24 @@ class CapturePlan(Message):
     repeats: int = Field(ge=1, description="how many captures the plan takes at each position")
 
 
+class SteadyRun(Message):
+    """The constant-speed segments a capture runs before its chirps (docs/capture.md, "Constant
+    speeds"): the velocity loop (position loop open) commanded through cosine ramps to holds at
+    the speeds ``speeds_rad_s`` (motor, signed, in order), each hold ``windows[k]`` =
+    [first, end) sample of its steady part, after the loop settled. The cloud fits the current
+    there, i = (Be·ω + Fc·sign ω)/kt + offset, for the viscous damping and the Coulomb friction
+    (docs/identification.md, "Constant speeds")."""
+
+    NAME: ClassVar[str] = "machdr.SteadyRun"
+    speeds_rad_s: list[float] = Field(min_length=1)
+    windows: list[tuple[int, int]] = Field(min_length=1, description="per hold: its steady part, "
+                                           "[first, end) sample of the run")
+    hold_s: float = Field(gt=0, description="each hold, settling included")
+    ramp_s: float = Field(gt=0, description="each cosine ramp between speeds")
+    settle_s: float = Field(ge=0, description="cut from each hold's start (the loop settling)")
+    prediction: Prediction
+
+
 class CaptureMeta(Message):
     """Everything known about a capture when it starts (plus its final abort state on read)."""
 
@@ -141,6 +159,8 @@ class CaptureMeta(Message):
                                      "--payload-kg), added to its mass by the identification")
     capture_plan: CapturePlan | None = Field(None, description="the capture plan this capture "
                                              "belongs to; absent for a single capture")
+    steady: SteadyRun | None = Field(None, description="the constant-speed segments run before "
+                                     "the chirps; absent in a capture without them")
     units: dict[str, str] = {}
     software_version: str
     created_utc: str
@@ -150,11 +170,12 @@ class CaptureMeta(Message):
 
     @model_serializer(mode="wrap")
     def _without_none(self, handler):
-        """Serialised without ``payload_kg`` when none was stated and without ``capture_plan``
-        outside a plan: files of a single capture keep their old shape and bytes."""
+        """Serialised without ``payload_kg`` when none was stated, without ``capture_plan``
+        outside a plan and without ``steady`` when no constant-speed segments were run: files
+        of a single capture keep their old shape and bytes."""
         out = handler(self)
         if isinstance(out, dict):
-            for k in ("payload_kg", "capture_plan"):
+            for k in ("payload_kg", "capture_plan", "steady"):
                 if getattr(self, k) is None:
                     out.pop(k, None)
         return out
@@ -212,6 +233,16 @@ class CaptureEnd(Message):
     gains_after: Gains | None = None
     gains_restored: bool = Field(False, description="the capture found changed gains and wrote "
                                  "the snapshot back (read back and verified)")
+    steady: LoopEnd | None = Field(None, description="how the constant-speed run ended (a "
+                                   "velocity-loop run); absent without one")
+
+    @model_serializer(mode="wrap")
+    def _without_none(self, handler):
+        """Serialised without ``steady`` when there was none: old shape and bytes."""
+        out = handler(self)
+        if isinstance(out, dict) and self.steady is None:
+            out.pop("steady", None)
+        return out
 
 
 class CaptureManifest(Message):
@@ -261,5 +292,5 @@ class CaptureAck(Message):
         return self.status in ("stored", "duplicate")
 
 
-ALL = (Excitation, Prediction, CapturePlan, CaptureMeta, SeriesBlock, PlotSample, LoopEnd, CaptureEnd,
+ALL = (Excitation, Prediction, CapturePlan, SteadyRun, CaptureMeta, SeriesBlock, PlotSample, LoopEnd, CaptureEnd,
        CaptureManifest, CaptureChunk, CaptureAck)
