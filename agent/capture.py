@@ -257,7 +257,7 @@ class Plan:
     loops: tuple[LoopPlan, ...]
     envelope: Envelope
     plot_rate_hz: float = 1000.0
-    steady: SteadyPlan | None = None     # the constant-speed segments, run before the chirps
+    steady: SteadyPlan | None = None     # the constant-speed segments, run after the chirps
 
     @property
     def duration_s(self) -> float:
@@ -268,7 +268,13 @@ class Plan:
         """The safety pre-check: SafetyAbort if any loop's (or the constant-speed run's)
         prediction leaves the envelope."""
         if self.steady is not None:
-            self.envelope.precheck(self.steady.run.prediction)
+            try:
+                self.envelope.precheck(self.steady.run.prediction)
+            except SafetyAbort as exc:
+                raise SafetyAbort(f"constant-speed segments: {exc}".replace(" velocity loop", ""),
+                                  hint="move the axis towards mid-travel, lower [limits] "
+                                  "steady_excursion_mm/_deg, or set [excitation.steady] "
+                                  "enabled = false") from None
         for lp in self.loops:
             self.envelope.precheck(lp.prediction)
 
@@ -285,9 +291,10 @@ class Plan:
                 "peak_current_a": p.peak_current_a,
                 f"peak_following_error_{unit}": p.peak_following_error * scale,
                 "duration_s": p.duration_s}
+        steady = None
         if self.steady is not None:
             p, sr = self.steady.run.prediction, self.steady.run
-            loops[STEADY] = {
+            steady = {
                 "speeds_rad_s": sr.speeds_rad_s, "hold_s": sr.hold_s, "ramp_s": sr.ramp_s,
                 "settle_s": sr.settle_s,
                 f"excursion_{unit}": [p.excursion_min * scale, p.excursion_max * scale],
@@ -297,7 +304,8 @@ class Plan:
         return {"machine_id": self.machine_id, "axis": self.axis, "gains": self.gains.model_dump(),
                 "sample_rate_hz": self.sample_rate_hz, "duration_s": self.duration_s,
                 f"start_position_{unit}": self.start_position * scale,
-                "current_limit_a": ax.current_limit_a, "loops": loops}
+                "current_limit_a": ax.current_limit_a, "loops": loops,
+                **({STEADY: steady} if steady is not None else {})}
 
 
 def loop_names(which: str) -> list[str]:
@@ -432,14 +440,14 @@ def run(driver: Driver, plan: Plan, out_dir: str | Path, *, capture_id: str | No
     with CaptureWriter(Path(out_dir) / f"{cid}.mcap", meta, plot_rate_hz=plan.plot_rate_hz) as writer:
         aborted, reason, interrupted, pending = False, "", False, None
         try:
-            if plan.steady is not None:
-                aborted, reason = _excite_run(driver, plan, STEADY, "velocity", plan.steady.command,
-                                              None, writer, progress)
-            for lp in (plan.loops if not aborted else ()):
+            for lp in plan.loops:
                 loop_aborted, loop_reason = _excite(driver, plan, lp, writer, progress)
                 aborted, reason = loop_aborted, loop_reason
                 if aborted:
                     break
+            if plan.steady is not None and not aborted:   # after the chirps: they run as before
+                aborted, reason = _excite_run(driver, plan, STEADY, "velocity", plan.steady.command,
+                                              None, writer, progress)
         except KeyboardInterrupt:
             aborted, reason, interrupted = True, "interrupted by the user (Ctrl-C)", True
         except MachdrError as exc:
@@ -466,8 +474,7 @@ def run(driver: Driver, plan: Plan, out_dir: str | Path, *, capture_id: str | No
     return CaptureResult(capture_id=cid, path=path, meta=meta, aborted=aborted, reason=reason,
                          written=writer.written, interrupted=interrupted,
                          gains_restored=guard.restored,
-                         samples={lp.loop: writer.samples(lp.loop) for lp in plan.loops}
-                         | ({STEADY: writer.samples(STEADY)} if plan.steady else {}))
+                         samples={lp.loop: writer.samples(lp.loop) for lp in plan.loops})
 
 
 def _excite(driver: Driver, plan: Plan, lp: LoopPlan, writer: CaptureWriter,
@@ -592,7 +599,8 @@ PLAN_INSET = 0.05   # of the usable travel: how far inside it a plan's ends lie 
 def plan_positions(job: "AxisCapture", start: "Start") -> list[float]:
     """The default capture plan (``capture --plan``): the ends of the usable travel (the travel
     less ``[limits] travel_margin``), each inset by :data:`PLAN_INSET` of it or by twice the
-    chirps' predicted excursion towards that end, whichever is more, and its middle; m or rad.
+    chirps' (and the constant-speed segments') predicted excursion towards that end, whichever
+    is more, and its middle; m or rad.
     ConfigError if the axis has no travel (or one too short for a plan)."""
     ax = job.machine.axis(job.axis)
     env = Envelope.of(job.axis, ax, job.cfg.limits, start.position)
@@ -600,9 +608,10 @@ def plan_positions(job: "AxisCapture", start: "Start") -> list[float]:
     if not (math.isfinite(env.travel_lo) and math.isfinite(env.travel_hi)):
         raise ConfigError(f"axis {job.axis} has no travel in the machine file, so a plan has no ends",
                           hint=f"give the positions: --position-{unit} P (repeatable)")
-    loops = replace(job, position=None).plan(start, check=False).loops   # excursions: any start
-    below = -min(lp.prediction.excursion_min for lp in loops)
-    above = max(lp.prediction.excursion_max for lp in loops)
+    here = replace(job, position=None).plan(start, check=False)   # excursions: any start
+    preds = [lp.prediction for lp in here.loops] + ([here.steady.run.prediction] if here.steady else [])
+    below = -min(p.excursion_min for p in preds)
+    above = max(p.excursion_max for p in preds)
     inset = PLAN_INSET * (env.travel_hi - env.travel_lo)
     lo, hi = env.travel_lo + max(inset, 2 * below), env.travel_hi - max(inset, 2 * above)
     if not lo < hi:

@@ -335,14 +335,14 @@ def _dry_run(plan, json_: bool) -> None:
         unit = "mm" if plan.machine.axis(plan.axis).kind == "linear" else "deg"
         typer.echo(f"dry run: axis {plan.axis} of {plan.machine_id}, {doc['duration_s']:g} s, "
                    f"gains {doc['gains']}")
+        if "steady" in doc:
+            d = doc["steady"]
+            lo, hi = d[f"excursion_{unit}"]
+            typer.echo(f"  steady   speeds {', '.join(f'{v:.3g}' for v in d['speeds_rad_s'])} "
+                       f"rad/s, {d['duration_s']:.2f} s; excursion [{lo:.4f}, {hi:.4f}] {unit}, "
+                       f"peak current {d['peak_current_a']:.2f} A, following error "
+                       f"{d[f'peak_following_error_{unit}']:.4f} {unit}")
         for loop, d in doc["loops"].items():
-            if loop == "steady":
-                lo, hi = d[f"excursion_{unit}"]
-                typer.echo(f"  {loop:8} speeds {', '.join(f'{v:.3g}' for v in d['speeds_rad_s'])} "
-                           f"rad/s, {d['duration_s']:.2f} s; excursion [{lo:.4f}, {hi:.4f}] {unit}, "
-                           f"peak current {d['peak_current_a']:.2f} A, following error "
-                           f"{d[f'peak_following_error_{unit}']:.4f} {unit}")
-                continue
             e = d["excitation"]
             lo, hi = d[f"excursion_{unit}"]
             typer.echo(f"  {loop:8} chirp {e['f0_hz']:g}-{e['f1_hz']:g} Hz, {e['duration_s']:g} s, "
@@ -411,6 +411,10 @@ def inspect(file: Annotated[Path, typer.Argument(help="A capture file (.mcap or 
            "axis": c.meta.axis, "driver": c.meta.driver, "sample_rate_hz": c.meta.sample_rate_hz,
            "gains": c.meta.gains.model_dump(), "aborted": c.meta.aborted, "reason": c.meta.reason,
            "recovered": c.recovered, "loops": loops}
+    if c.steady is not None:    # the constant-speed segments
+        doc["steady"] = {"samples": len(c.steady), "aborted": c.steady.aborted,
+                         "reason": c.steady.reason,
+                         "speeds_rad_s": c.meta.steady.speeds_rad_s if c.meta.steady else None}
     if json_:
         emit_json(doc)
         return
@@ -419,6 +423,9 @@ def inspect(file: Annotated[Path, typer.Argument(help="A capture file (.mcap or 
                + (" [recovered]" if c.recovered else ""))
     for k, v in loops.items():
         typer.echo(f"  {k:8} {v['samples']} samples" + (f", aborted: {v['reason']}" if v["aborted"] else ""))
+    if "steady" in doc:
+        v = doc["steady"]
+        typer.echo(f"  steady   {v['samples']} samples" + (f", aborted: {v['reason']}" if v["aborted"] else ""))
 
 
 @app.command()

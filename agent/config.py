@@ -59,8 +59,8 @@ class LoopExcitation(Strict):
 
 
 class SteadyExcitation(Strict):
-    """[excitation.steady]: constant-speed segments before the velocity loop's chirp, both ways
-    at each speed, for the viscous damping and the Coulomb friction (docs/capture.md)."""
+    """[excitation.steady]: constant-speed segments after the chirps (with the velocity loop),
+    both ways at each speed, for the viscous damping and the Coulomb friction (docs/capture.md)."""
 
     enabled: bool = True
     speed_fractions: Annotated[list[Annotated[float, Field(gt=0, le=1)]],

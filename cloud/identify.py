@@ -563,15 +563,13 @@ def identify_axis(axis: str, known: Known, gains: Gains, frfs: dict[str, FRF],
 
 
 def _friction(space, der, err, linear, steady, frf_only) -> dict | None:
-    """The Coulomb friction reported; with segments, what they and the FRF alone measured."""
+    """The Coulomb friction reported (the fit's, with the segments' prior where they were run),
+    and with segments what they and the FRF alone measured."""
     fitted = space.hi[space.names.index("fric")] > 1e-9
-    if not fitted and steady is None:
-        return None
-    out = ({"coulomb": der["fric"], "stderr": err["fric"],
-            "unit": "N (table)" if linear else "N·m (motor)"} if fitted
-           else {"coulomb": steady.fc, "stderr": steady.fc_stderr,
-                 "unit": "N (table)" if linear else "N·m (motor)"})
-    if steady is not None:
-        out["steady"] = steady.as_dict(linear)
-        out["frf"] = {"be": frf_only["be"], "coulomb": frf_only["fric"]}
-    return out
+    unit = "N (table)" if linear else "N·m (motor)"
+    if steady is None:
+        return {"coulomb": der["fric"], "stderr": err["fric"], "unit": unit} if fitted else None
+    out = ({"coulomb": der["fric"], "stderr": err["fric"]} if fitted
+           else {"coulomb": steady.fc, "stderr": steady.fc_stderr})
+    return {**out, "unit": unit, "steady": steady.as_dict(linear),
+            "frf": {"be": frf_only["be"], "coulomb": frf_only["fric"]}}

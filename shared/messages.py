@@ -120,7 +120,7 @@ class CapturePlan(Message):
 
 
 class SteadyRun(Message):
-    """The constant-speed segments a capture runs before its chirps (docs/capture.md, "Constant
+    """The constant-speed segments a capture runs after its chirps (docs/capture.md, "Constant
     speeds"): the velocity loop (position loop open) commanded through cosine ramps to holds at
     the speeds ``speeds_rad_s`` (motor, signed, in order), each hold ``windows[k]`` =
     [first, end) sample of its steady part, after the loop settled. The cloud fits the current
@@ -159,7 +159,7 @@ class CaptureMeta(Message):
                                      "--payload-kg), added to its mass by the identification")
     capture_plan: CapturePlan | None = Field(None, description="the capture plan this capture "
                                              "belongs to; absent for a single capture")
-    steady: SteadyRun | None = Field(None, description="the constant-speed segments run before "
+    steady: SteadyRun | None = Field(None, description="the constant-speed segments run after "
                                      "the chirps; absent in a capture without them")
     units: dict[str, str] = {}
     software_version: str

@@ -56,7 +56,9 @@ def test_dry_run_moves_nothing(capsys, tmp_path):
     v = doc["loops"]["velocity"]
     limit = doc["current_limit_a"]  # auto amplitude: at most 25 % of the limit predicted
     assert 0 < v["peak_current_a"] <= 0.251 * limit
-    assert v["duration_s"] == 10 and doc["duration_s"] == 20
+    st = doc["steady"]       # the constant-speed segments, before the chirps
+    assert v["duration_s"] == 10 and doc["duration_s"] == pytest.approx(20 + st["duration_s"])
+    assert 0 < st["duration_s"] <= 1.5 and 0 < st["peak_current_a"] <= 0.401 * limit
     assert v["excitation"]["amplitude_source"] == "auto" and v["excitation"]["f1_hz"] == 2000
     assert list(tmp_path.iterdir()) == []
     rc, out, _ = run(capsys, "capture", "-a", "X", "--dry-run")
@@ -113,9 +115,11 @@ def test_inspect_reports_and_recovers(capsys, tmp_path):
                      "--out", str(tmp_path), "--json")
     path = Path(json.loads(out)["files"][0])
     rc, out, _ = run(capsys, "inspect", str(path), "--json")
-    assert rc == 0 and json.loads(out)["loops"]["velocity"]["samples"] == 10000
+    doc = json.loads(out)
+    assert rc == 0 and doc["loops"]["velocity"]["samples"] == 10000
+    assert doc["steady"]["samples"] > 0 and not doc["steady"]["aborted"]   # the segments after it
     cut = tmp_path / "cut.mcap"
-    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 4])   # inside the chirp
     rc, _, err = run(capsys, "inspect", str(cut))
     assert rc == 1 and "--recover" in err
     rc, out, _ = run(capsys, "inspect", str(cut), "--recover", "--json")
