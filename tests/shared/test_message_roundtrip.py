@@ -152,6 +152,8 @@ def strategy(tp: Any, metadata=(), finite_only: bool = False) -> st.SearchStrate
     if origin is tuple and len(args) == 2 and args[1] is Ellipsis:   # a variable-length tuple
         return st.lists(strategy(args[0], (), finite_only), min_size=c.get("min_length", 0),
                         max_size=min(c.get("max_length", 4), 4)).map(tuple)
+    if origin is tuple:                                              # a fixed-length tuple
+        return st.tuples(*(strategy(a, (), finite_only) for a in args))
     if origin is dict:
         return st.dictionaries(strategy(args[0]), strategy(args[1], (), finite_only),
                                min_size=c.get("min_length", 0), max_size=3)
