@@ -55,10 +55,14 @@ def compare(rec_axis, recording, start: float, tol_db: float, min_coherence: flo
 
 
 def plant_at(machine, rec_axis, position: float):
-    """The recommendation's model with the table at ``position`` (m) where it carries a schedule
-    (K from the machine file's k_at, as the design), else the model as it is."""
+    """The recommendation's model with the table at ``position`` (m or rad), where the
+    verification runs: carried from where the model was identified (K from the machine file's
+    k_at, as the design; the payload it carried then kept), else the model as it is."""
     m = rec_axis.model
-    return m.drive_at(machine.axis(rec_axis.axis), position) if rec_axis.schedule else m.drive()
+    ax = machine.axis(rec_axis.axis)
+    if m.kind != "linear" or not (ax.plant.k_at and ax.travel_mm):
+        return m.drive()
+    return m.drive_at(ax, position, m.payload_kg)
 
 
 def model_bw(rec_axis) -> float:

@@ -132,7 +132,7 @@ def stiffness(files: Annotated[list[Path], typer.Argument(help="Captures of one 
     if ax.kind != "linear":
         raise ConfigError(f"axis {axis} is rotary: it has no screw", hint="give a linear axis")
     pts = [stf.point(engine.identify_captures(m, [c], {axis: ax.plant.mt})[0], c.meta.start_position,
-                     c.meta.capture_id) for c in caps]
+                     c.meta.capture_id, c.meta.payload_kg or 0.0, ax.plant.mt) for c in caps]
     f = stf.fit(axis, pts, ax.plant.mt)
     lo, hi = ax.travel_mm or (min(p.position_mm for p in pts), max(p.position_mm for p in pts))
     doc = {**f.as_dict(), "variation_over_travel": f.variation(lo, hi),

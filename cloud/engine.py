@@ -159,13 +159,15 @@ def identify_captures(machine: Machine, captures: Iterable[capturefile.Capture],
 
 def identify_positions(machine: Machine, captures: Iterable[capturefile.Capture],
                        known_mt: dict[str, float] | None = None,
-                       identified: "dict[str, Identification] | None" = None
-                       ) -> dict[str, list[Identification]]:
+                       identified: "dict[str, Identification] | None" = None,
+                       refused: list | None = None) -> dict[str, list[Identification]]:
     """{axis: the identifications of its other measured plants}: per axis, every place (start
     position within :data:`machdr.shared.capturefile.SAME_POSITION`, payload) where a complete
     capture of both loops was taken, other than the newest one's (the nominal model's),
     identified from the newest capture there (``identified``: those already made, by capture
-    id). The robust design meets its limits on each (docs/tuning.md, "Robust design")."""
+    id). The robust design meets its limits on each (docs/tuning.md, "Robust design").
+    ``refused``: if a list is given, a place whose capture the identification refuses is left
+    out and (capture id, IdentificationRefused) appended; otherwise the refusal is raised."""
     by_axis: dict[str, list[capturefile.Capture]] = {}
     for c in captures:
         if not c.meta.aborted and set(model.LOOPS) <= set(c.recordings):
@@ -178,7 +180,13 @@ def identify_positions(machine: Machine, captures: Iterable[capturefile.Capture]
             if not any(capturefile.same_place(c, p) for p in places):
                 places.append(c)
         for c in places[1:]:
-            ident = known.get(c.meta.capture_id) or identify_captures(machine, [c], known_mt)[0]
+            got: list = []
+            found = [known[c.meta.capture_id]] if c.meta.capture_id in known else \
+                identify_captures(machine, [c], known_mt, refused=got if refused is not None else None)
+            if not found:
+                refused.append((c.meta.capture_id, got[0][1]))
+                continue
+            ident = found[0]
             out.setdefault(axis, []).append(ident.model_copy(update={
                 "position": float(c.meta.start_position), "payload_kg": float(c.meta.payload_kg or 0.0)}))
     return out
@@ -229,8 +237,23 @@ def plants(machine: Machine, models: "list[Identification] | None" = None) -> Pl
         if ident.kind != ax.kind:
             raise ModelError(f"model of axis {name} is {ident.kind}, the machine file says {ax.kind}",
                              hint="identify with the same machine file")
+        _check_place(name, ax, ident)
         out[name] = (ident.axis_model(Known.from_axis(ax)), ident)
     return out
+
+
+def _check_place(name: str, ax, ident: Identification) -> None:
+    """A model's ``position`` must lie on the axis's travel (m or rad: a position in mm would
+    put the model far off it, and carry it from a place it never was)."""
+    if ident.position is None or not ax.travel_si:
+        return
+    lo, hi = ax.travel_si
+    slack = 0.1 * (hi - lo)
+    if not lo - slack <= ident.position <= hi + slack:
+        unit = "m" if ax.kind == "linear" else "rad"
+        raise ModelError(f"model of axis {name}: position {ident.position:g} {unit} is off the travel "
+                         f"[{lo:g}, {hi:g}] {unit}", hint=f"positions are in {unit} (SI), as identify "
+                         "--json prints them")
 
 
 def _before(machine: Machine, name: str, ident) -> Gains:

@@ -8,7 +8,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from machdr.shared.axismodel import AxisModel
 from machdr.shared.errors import ModelError
@@ -66,8 +66,8 @@ class Identification(BaseModel):
     loops: list[str] = []
     solver: str = "lsq"
     friction: dict | None = None
-    position: float | None = None               # where the axis stood when captured, m or rad
-    payload_kg: float | None = None             # the payload the capture stated (capture --payload-kg)
+    position: float | None = Field(None, allow_inf_nan=False)   # where the axis stood when captured, m or rad
+    payload_kg: float | None = Field(None, ge=0, allow_inf_nan=False)   # the payload it stated (--payload-kg)
 
     def as_dict(self) -> dict:
         return self.model_dump(mode="json")
@@ -89,6 +89,7 @@ class Identification(BaseModel):
             for key, v in (doc.get(table) or {}).items():
                 if v is not None and not key.endswith("_stderr"):
                     _number(doc, table, key, axis, key not in ("bm", "ct", "ct_mt"))
+        _check_errors(doc, axis)
         try:
             return cls.model_validate(doc)
         except ValidationError as exc:
@@ -103,6 +104,35 @@ class Identification(BaseModel):
         return AxisModel.from_drive(self.axis.upper(), drive_of(doc, known),
                                     source="identified", stderr=self.stderr,
                                     position=self.position, payload_kg=self.payload_kg or 0.0)
+
+
+ERROR_SPAN = 1e3     # a standard error above this many times its value bounds nothing
+
+
+def _check_errors(doc: dict, axis) -> None:
+    """Each standard error finite, >= 0 and at most ERROR_SPAN times its parameter (for a
+    damping that is zero: times the inertia or mass it goes with); a payload below the
+    identified table mass, which includes it. A one-line ModelError otherwise: the robust
+    design perturbs the model by these, so a NaN would silently drop a case and 1e300 break it."""
+    hint = "pass the JSON that `machdr-cloud identify --json` prints"
+    p, err = doc["params"], doc.get("stderr") or {}
+    if not isinstance(err, dict):
+        raise ModelError(f"model of axis {axis!r}: stderr must be a table", hint=hint)
+    scale = {"bm": p.get("jm"), "ct": p.get("mt")}
+    for key, s in err.items():
+        if s is None:
+            continue
+        ok = isinstance(s, (int, float)) and not isinstance(s, bool) and math.isfinite(s) and s >= 0
+        v = p.get(key)
+        ref = v if isinstance(v, (int, float)) and v else scale.get(key)
+        if not ok or (isinstance(ref, (int, float)) and ref > 0 and s > ERROR_SPAN * ref):
+            raise ModelError(f"model of axis {axis!r}: stderr.{key} = {s!r} is not a standard error "
+                             f"of {key} = {v!r} (finite, >= 0, at most {ERROR_SPAN:g} times the value)",
+                             hint=hint)
+    pay, mt = doc.get("payload_kg"), p.get("mt")
+    if isinstance(pay, (int, float)) and isinstance(mt, (int, float)) and pay >= mt:
+        raise ModelError(f"model of axis {axis!r}: payload_kg = {pay!r} is not below the identified "
+                         f"table mass mt = {mt!r}, which includes it", hint=hint)
 
 
 def _number(doc: dict, table: str, key: str, axis, positive: bool) -> float:

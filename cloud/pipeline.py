@@ -263,11 +263,17 @@ class Pipeline:
         the places that were measured."""
         if not caps:
             return None
+        refused: list = []
         try:
-            return engine.identify_positions(sub, caps, self._masses(machine_id), identified=done)
+            out = engine.identify_positions(sub, caps, self._masses(machine_id), identified=done,
+                                            refused=refused)
         except MachdrError as exc:
             log.warning("%s: the plan's other positions are not cases: %s", machine_id, exc)
             return None
+        for cid, exc in refused:
+            log.warning("%s: capture %s is not a case of the design (identification refused: %s)",
+                        machine_id, cid, exc)
+        return out
 
     def spreads(self, machine_id: str, sub: Machine, caps: list[capturefile.Capture],
                 done: dict[str, Identification], models: list[Identification], **tune_kw) -> dict:

@@ -14,7 +14,7 @@ from machdr.shared import margins
 from machdr.shared.gains import Gains
 from machdr.shared.machine import Axis
 from machdr.shared.model import Drive
-from machdr.shared.schedule import drive_at, drive_from
+from machdr.shared.schedule import drive_at, drive_from, extreme_points_mm
 
 from .identification import Known
 
@@ -51,15 +51,14 @@ def cases(axis: Axis, nominal: Drive, stderr: dict | None = None, sigma: float =
     ``at`` (position m or None, payload kg): where the nominal model was identified (None: at
     mid-travel, empty); K scales as k_at(x)/k_at(there), a payload adds to its empty Mt."""
     pos, pay = at or (None, 0.0)
-    here = None if pos is None else pos * 1e3
+    here = None if pos is None or not nominal.linear else pos * 1e3
     out = [Case("nominal", nominal, position_mm=here, payload_kg=pay)]
     p = axis.plant
     if nominal.linear:
         ref = drive_from(nominal, axis, pos, pay)
         xs = [None]
-        if p.k_at and axis.travel_mm:
-            lo, hi = axis.travel_mm
-            xs = [lo, 0.5 * (lo + hi), hi]
+        if p.k_at and axis.travel_mm:       # the ends, middle and every extreme of K(x)
+            xs = extreme_points_mm(axis)
         mid = 0.5 * sum(axis.travel_mm or (0, 0))
         for x in xs:
             for m in _payloads(axis):
@@ -148,8 +147,10 @@ def perturbed(nominal: Drive, stderr: dict | None, sigma: float, prefix: str = "
 
 
 def _label(x, m) -> str:
+    """A case's place in words; never "nominal" (the model's own place has that label, and a
+    case is known by its label: :func:`corners`)."""
     parts = ([] if x is None else [f"x {x:g} mm"]) + ([f"payload {m:g} kg"] if m else [])
-    return ", ".join(parts) or "nominal"
+    return ", ".join(parts) or "empty table"
 
 
 PICK = (("gm_db", min), ("pm_deg", min), ("peak_db", max))

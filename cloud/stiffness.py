@@ -58,14 +58,25 @@ class Fit:
                             "k": p.k, "capture_id": p.capture_id} for p in self.points]}
 
 
-def point(ident, position_m: float, capture_id: str = "") -> Point:
-    """The table of one identification (of a linear axis with its table mode resolved)."""
+def point(ident, position_m: float, capture_id: str = "", payload_kg: float = 0.0,
+          mt: float | None = None) -> Point:
+    """The table of one identification (of a linear axis with its table mode resolved), taken
+    to the empty table: a capture carrying ``payload_kg`` measured K/(Mt + m), so its K/Mt is
+    K/(Mt + m)·(Mt + m)/Mt with the empty table's ``mt`` (K does not change with the payload)."""
     g = ident.groups or {}
     if "k_mt" not in g:
         raise ModelError(f"axis {ident.axis}: no table mode identified at {1e3 * position_m:g} mm",
                          hint="capture both loops of a linear axis")
-    return Point(position_mm=1e3 * position_m, k_mt=float(g["k_mt"]),
-                 k_mt_stderr=float(g.get("k_mt_stderr") or 0.0),
+    scale = 1.0
+    if payload_kg:
+        if not mt:
+            raise ModelError(f"axis {ident.axis}: the capture at {1e3 * position_m:g} mm carried "
+                             f"{payload_kg:g} kg, and without the table's mass K/Mt cannot be taken "
+                             "to the empty table", hint="give the axis's plant.mt, or captures "
+                             "without a payload")
+        scale = (mt + payload_kg) / mt
+    return Point(position_mm=1e3 * position_m, k_mt=float(g["k_mt"]) * scale,
+                 k_mt_stderr=float(g.get("k_mt_stderr") or 0.0) * scale,
                  k=ident.params.get("k"), capture_id=capture_id)
 
 

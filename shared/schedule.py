@@ -154,13 +154,35 @@ def drive_from(d, axis, position_m: float | None, payload_kg: float = 0.0):
     return d.replace(k=k, mt=mt - payload_kg if mt > payload_kg else mt)
 
 
+def extreme_points_mm(axis) -> list[float]:
+    """The travel's ends and middle and every local minimum and maximum of K(x) inside the
+    travel: K is piecewise linear between the ``plant.k_at`` points, so its extremes over any
+    stretch of travel lie among these (the softest place of a screw fixed at both ends is its
+    span's centre, which need not be mid-travel)."""
+    lo, hi = axis.travel_mm
+    xs = {lo, 0.5 * (lo + hi), hi}
+    pts = [(float(x), float(k)) for x, k in (axis.plant.k_at or []) if lo < x < hi]
+    if pts:
+        ks = [axis.plant.k_at_m(lo * 1e-3)] + [k for _, k in pts] + [axis.plant.k_at_m(hi * 1e-3)]
+        for i, (x, _) in enumerate(pts, start=1):
+            d1, d2 = ks[i] - ks[i - 1], ks[i + 1] - ks[i]
+            if d1 * d2 <= 0 and (d1 or d2):          # the slope turns (or starts/ends a flat)
+                xs.add(x)
+    return sorted(xs)
+
+
 def support_points_mm(axis) -> list[float]:
     """Where a schedule for ``axis`` puts its points: the travel's ends and middle, and every
     ``plant.k_at`` point inside the travel (with ``plant.screw``, whose k_at is a dense derived
-    grid, its quarters instead)."""
+    grid, its quarters and the extremes of K instead); at most :data:`MAX_POINTS`, the extremes
+    of K kept and the rest thinned evenly."""
     lo, hi = axis.travel_mm
+    must = set(extreme_points_mm(axis))
     if axis.plant.screw is not None:
-        return [lo + f * (hi - lo) for f in (0.0, 0.25, 0.5, 0.75, 1.0)]
-    xs = {lo, 0.5 * (lo + hi), hi} | {float(x) for x, _ in (axis.plant.k_at or []) if lo < x < hi}
-    return sorted(xs)
+        return sorted(must | {lo + f * (hi - lo) for f in (0.25, 0.75)})[:MAX_POINTS]
+    rest = sorted({float(x) for x, _ in (axis.plant.k_at or []) if lo < x < hi} - must)
+    room = max(MAX_POINTS - len(must), 0)
+    if len(rest) > room:
+        rest = [rest[int(i * len(rest) / room)] for i in range(room)] if room else []
+    return sorted(must | set(rest))[:MAX_POINTS]
 

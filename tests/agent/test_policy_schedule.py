@@ -111,6 +111,10 @@ def test_a_model_identified_off_mid_travel_is_carried_from_where_it_was_taken():
     soft = plant_at(VARIED, moved, LO * 1e-3)
     assert float(soft.k) == pytest.approx(ax.plant.k_at_m(LO * 1e-3)) and float(soft.k) < 0.6 * float(stiff.k)
     assert float(plant_at(VARIED, moved, HI * 1e-3).k) == pytest.approx(float(stiff.k))
+    # the same without a schedule: the verification runs where the axis stands, not where the
+    # model was identified
+    plain = moved.model_copy(update={"schedule": None})
+    assert float(plant_at(VARIED, plain, 0.0).k) == pytest.approx(ax.plant.k_at_m(0.0))
     # the same verdict (none) as on the mid-travel model; the model taken as mid-travel would
     # see the soft end 1.3 x too stiff
     assert _schedule(VARIED, moved, Y.gains, Policy(max_step_ratio=5.0)) == []

@@ -218,3 +218,36 @@ def test_no_plant_inside_the_box_at_any_place_breaks_a_limit_of_the_robust_desig
                   for n, x in zip(names, sg)}
             miss = robust.deficits(robust.worst([robust.Case("x", c.drive.replace(**kw))], y.after), lim)
             assert not {k: v for k, v in miss.items() if k not in known}, (c.label, sg, miss)
+
+
+@pytest.mark.parametrize("key, value, match", [
+    ("stderr.k", float("nan"), "stderr.k"), ("stderr.k", float("inf"), "stderr.k"),
+    ("stderr.jm", 1e300, "stderr.jm"), ("stderr.k", -5e5, "stderr.k"),
+    ("position", float("nan"), "position"), ("payload_kg", -50.0, "payload_kg"),
+    ("payload_kg", 1000.0, "not below the identified table mass")])
+def test_a_models_files_errors_and_place_are_checked_in_one_line(key, value, match):
+    # the robust design perturbs a model by its errors and carries it from its place: a NaN
+    # would silently drop a case, 1e300 break the numerics, a payload above Mt undo nothing
+    from machdr.cloud.identification import Identification
+    from machdr.shared.errors import ModelError
+    p = Y.plant
+    doc = {"axis": "Y", "kind": "linear", "fit_error": 0.01, "coherence_mean": 0.99,
+           "params": {"jm": p.jm, "bm": p.bm, "mt": p.mt, "ct": p.ct, "k": p.k},
+           "stderr": dict(STDERR), "gains": Y.gains.model_dump(), "position": 0.0}
+    assert Identification.parse(doc).position == 0.0
+    table, _, name = key.rpartition(".")
+    (doc[table] if table else doc)[name] = value
+    with pytest.raises(ModelError, match=match):
+        Identification.parse(doc)
+
+
+def test_a_models_position_in_mm_is_refused():
+    from machdr.cloud import engine
+    from machdr.cloud.identification import Identification
+    from machdr.shared.errors import ModelError
+    p = Y.plant
+    ident = Identification(axis="Y", kind="linear", fit_error=0.01, coherence_mean=0.99,
+                           params={"jm": p.jm, "bm": p.bm, "mt": p.mt, "ct": p.ct, "k": p.k},
+                           stderr=STDERR, gains=Y.gains, position=250.0)    # 250 mm meant
+    with pytest.raises(ModelError, match="off the travel"):
+        engine.plants(VARIED, [ident])

@@ -71,3 +71,19 @@ def test_a_line_through_known_points_is_recovered_with_its_errors():
     assert f.k_mt_0 == pytest.approx(1e5) and f.k_mt_slope == pytest.approx(20.0)
     assert 0 < f.k_mt_slope_stderr < 1.0
     assert f.k_at([0.0])[0][1] == pytest.approx(600.0 * 1e5)
+
+
+def test_a_capture_with_a_payload_is_taken_to_the_empty_table():
+    # the table mode of a loaded table is K/(Mt + m); K itself does not change with the payload
+    from types import SimpleNamespace
+
+    import pytest
+
+    from machdr.cloud import stiffness as stf
+    from machdr.shared.errors import ModelError
+    k, mt, m = 7e7, 600.0, 250.0
+    loaded = SimpleNamespace(axis="Y", groups={"k_mt": k / (mt + m), "k_mt_stderr": 1.0}, params={"k": k})
+    p = stf.point(loaded, 0.2, "c", payload_kg=m, mt=mt)
+    assert p.k_mt == pytest.approx(k / mt) and p.k_mt_stderr == pytest.approx((mt + m) / mt)
+    with pytest.raises(ModelError, match="table's mass"):
+        stf.point(loaded, 0.2, "c", payload_kg=m, mt=None)

@@ -94,3 +94,17 @@ def test_a_model_without_a_table_mass_takes_a_payload_as_the_file_s_table_would(
     assert float(back.mt) == pytest.approx(float(limit.mt)) and float(back.jm) == pytest.approx(float(limit.jm))
     # a model with its table mass just adds the payload
     assert float(drive_at(full, y, None, 250.0).mt) == pytest.approx(y.plant.mt + 250.0)
+
+
+def test_support_points_keep_the_extremes_of_k_and_at_most_max_points():
+    from machdr.shared.schedule import MAX_POINTS, extreme_points_mm, support_points_mm
+    y = MCU5X.axes["Y"]
+    k = y.plant.k
+    dip = with_axis(MCU5X, "Y", plant={**y.plant.model_dump(), "k_at": [
+        [-300, k], [-150, 0.5 * k], [0, k], [300, k]]}).axes["Y"]
+    assert extreme_points_mm(dip) == [-300, -150, 0, 300]      # the softest place is not the middle
+    xs = [-300 + 30 * i for i in range(21)]                      # 19 points inside the travel
+    dense = with_axis(MCU5X, "Y", plant={**y.plant.model_dump(), "k_at": [
+        [x, k * (1 + 0.3 * x / 300) if x != 60 else 0.6 * k] for x in xs]}).axes["Y"]
+    pts = support_points_mm(dense)
+    assert len(pts) == MAX_POINTS and {-300, 0, 60, 300} <= set(pts) and pts == sorted(pts)
