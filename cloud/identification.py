@@ -110,8 +110,8 @@ ERROR_SPAN = 1e3     # a standard error above this many times its value bounds n
 
 
 def _check_errors(doc: dict, axis) -> None:
-    """Each standard error finite, >= 0 and at most ERROR_SPAN times its parameter (for a
-    damping that is zero: times the inertia or mass it goes with); a payload below the
+    """Each standard error finite, >= 0 and at most ERROR_SPAN times its parameter (a damping's,
+    which may be ~0: times the inertia or mass it goes with, per second); a payload below the
     identified table mass, which includes it. A one-line ModelError otherwise: the robust
     design perturbs the model by these, so a NaN would silently drop a case and 1e300 break it."""
     hint = "pass the JSON that `machdr-cloud identify --json` prints"
@@ -124,10 +124,11 @@ def _check_errors(doc: dict, axis) -> None:
             continue
         ok = isinstance(s, (int, float)) and not isinstance(s, bool) and math.isfinite(s) and s >= 0
         v = p.get(key)
-        ref = v if isinstance(v, (int, float)) and v else scale.get(key)
+        ref = scale[key] if key in scale else v    # a damping may be ~0: its inertia sets the scale
         if not ok or (isinstance(ref, (int, float)) and ref > 0 and s > ERROR_SPAN * ref):
             raise ModelError(f"model of axis {axis!r}: stderr.{key} = {s!r} is not a standard error "
-                             f"of {key} = {v!r} (finite, >= 0, at most {ERROR_SPAN:g} times the value)",
+                             f"of {key} = {v!r} (finite, >= 0, at most {ERROR_SPAN:g} times "
+                             f"{'the value' if key not in scale else 'jm' if key == 'bm' else 'mt'})",
                              hint=hint)
     pay, mt = doc.get("payload_kg"), p.get("mt")
     if isinstance(pay, (int, float)) and isinstance(mt, (int, float)) and pay >= mt:

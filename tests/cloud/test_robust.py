@@ -235,6 +235,9 @@ def test_a_models_files_errors_and_place_are_checked_in_one_line(key, value, mat
            "params": {"jm": p.jm, "bm": p.bm, "mt": p.mt, "ct": p.ct, "k": p.k},
            "stderr": dict(STDERR), "gains": Y.gains.model_dump(), "position": 0.0}
     assert Identification.parse(doc).position == 0.0
+    # a damping of ~0 (a rotary table without friction) has an error far above its value: fine
+    ok = {**doc, "params": {**doc["params"], "bm": 8e-19}, "stderr": {**STDERR, "bm": 1.3e-3}}
+    assert Identification.parse(ok).params["bm"] == 8e-19
     table, _, name = key.rpartition(".")
     (doc[table] if table else doc)[name] = value
     with pytest.raises(ModelError, match=match):
