@@ -259,6 +259,13 @@ def tune(files: Annotated[Optional[list[Path]], typer.Argument(
                        + json.dumps(a["verified"]["diff"]))
         for line in _spread_lines(a.get("spread")):
             typer.echo("     " + line)
+        k = a.get("stiffness")
+        if k:
+            typer.echo(f"     K along the travel (measured at {', '.join(f'{x:g}' for x in k['positions_mm'])} "
+                       f"mm): {100 * k['variation_over_travel']:+.1f} % ± {100 * k['variation_stderr']:.1f} % "
+                       f"over the travel (machine file {100 * k['machine_file_variation']:+.1f} %)")
+            for w in k["warnings"]:
+                typer.echo(f"     ! {w}")
     for c in doc["circle"]:
         sim = c.get("simulated")
         if sim:

@@ -57,6 +57,7 @@ class AxisDesign(_Result):
     spread: Spread | None = None          # run-to-run spread over repeated capture sets
     schedule: GainSchedule | None = None  # settings along the travel ([tuning] schedule)
     schedule_points: list[dict] = []      # per point: best_bw_hz, bw_hz, worst, missed, cases
+    stiffness: dict = {}                  # K along the travel measured at several positions
 
     @model_serializer(mode="wrap")
     def _without_empty(self, handler):
@@ -64,7 +65,8 @@ class AxisDesign(_Result):
         scheduled, keeps exactly its old shape (``tune --json``, the history)."""
         out = handler(self)
         if isinstance(out, dict):
-            for k in ("spread", "schedule", "schedule_points", "tightened_limits", "robustness"):
+            for k in ("spread", "schedule", "schedule_points", "tightened_limits", "robustness",
+                      "stiffness"):
                 if not getattr(self, k):
                     out.pop(k, None)
         return out

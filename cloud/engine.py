@@ -36,6 +36,7 @@ from .identification import Identification, Known
 from . import feedforward as ff
 from . import robust
 from . import scheduled
+from . import stiffness
 from . import steady as steadyfit
 from . import sweeps
 from . import tune
@@ -333,6 +334,10 @@ def tune_machine(machine: Machine, models: "list[Identification] | None" = None,
                  tune.Constraints.from_tuning(machine.tuning_for(a))) for a, design in designs.items()]
         axes.update(zip(sync.designs, _map(lambda x: _axis_design(*x), jobs)))
         for a in sync.designs:
+            if measured and measured.get(a) and plant[a][1] is not None and machine.axes[a].kind == "linear":
+                k = stiffness.along_travel(a, machine.axes[a], [plant[a][1], *measured[a]])
+                if k:
+                    axes[a] = axes[a].model_copy(update={"stiffness": k})
             on = machine.tuning_for(a).schedule if schedule is None else schedule
             if on and scheduled.schedulable(machine.axes[a]):
                 axes[a] = _with_schedule(machine, a, plant[a][0], refs[a], members[a], axes[a],

@@ -99,3 +99,33 @@ def fit(axis: str, points: list[Point], mt: float | None = None) -> Fit:
         cov = cov * max(float(r @ r) / dof, 1.0)
     return Fit(axis=axis, points=list(points), k_mt_0=float(coef[0]), k_mt_slope=float(coef[1]),
                k_mt_0_stderr=math.sqrt(cov[0, 0]), k_mt_slope_stderr=math.sqrt(cov[1, 1]), mt=mt)
+
+
+def along_travel(axis_name: str, axis, idents) -> dict:
+    """K along the travel from identifications at several positions (each carrying its
+    ``position`` and ``payload_kg``; those without a table mode left out), for a design's
+    ``stiffness``: the fit, its variation over the travel with its 1-σ error, the machine
+    file's (from ``k_at``; 0 without), suggested ``k_at`` support points, and a warning where
+    the two differ by more than 3σ and 5 % of K. {} with fewer than two positions."""
+    pts = [point(i, i.position, payload_kg=i.payload_kg or 0.0, mt=axis.plant.mt)
+           for i in idents if i.position is not None and "k_mt" in (i.groups or {})]
+    if len({round(p.position_mm, 3) for p in pts}) < 2 or not axis.travel_mm:
+        return {}
+    f = fit(axis_name, pts, axis.plant.mt)
+    lo, hi = axis.travel_mm
+    mid = f.k_mt_at(0.5 * (lo + hi))
+    var = f.variation(lo, hi)
+    var_err = (hi - lo) * f.k_mt_slope_stderr / abs(mid)
+    p = axis.plant
+    file_var = (p.k_at_m(hi * 1e-3) - p.k_at_m(lo * 1e-3)) / p.k if p.k_at else 0.0
+    out = {"positions_mm": sorted(x.position_mm for x in pts), "variation_over_travel": var,
+           "variation_stderr": var_err, "machine_file_variation": file_var,
+           "k_at": f.k_at([lo, 0.5 * (lo + hi), hi]), "fit": f.as_dict(), "warnings": []}
+    if abs(var - file_var) > max(3 * var_err, 0.05):
+        have = f"the machine file's k_at says {100 * file_var:+.0f} %" if p.k_at else \
+            "the machine file has no k_at"
+        out["warnings"].append(
+            f"axis {axis_name}: K measured along the travel changes {100 * var:+.0f} % "
+            f"(± {100 * var_err:.1f} %) and {have}: between and beyond the measured positions the "
+            "robust cases follow the file; put the measured k_at in it (machdr-cloud stiffness)")
+    return out

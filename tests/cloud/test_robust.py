@@ -155,6 +155,12 @@ def test_measured_plants_are_cases_and_the_design_holds_on_them(tmp_path):
     design = engine.tune_machine(MCU5X, ids, verify=False, circle=False, structure="p-pi", measured=meas)
     y = next(a for a in design.axes if a.axis == "Y")
     assert [c["label"] for c in y.cases] == ["nominal", "measured 0 mm", "measured -250 mm"]
+    # K along the travel as measured: +60 % (k_at 0.7 -> 1.3 k), which the machine file does not say
+    k = y.stiffness
+    assert k["positions_mm"] == pytest.approx([-250, 0, 250], abs=0.01)
+    assert k["variation_over_travel"] == pytest.approx(0.6, abs=3 * k["variation_stderr"] + 0.02)
+    assert k["machine_file_variation"] == 0.0 and "has no k_at" in k["warnings"][0]
+    assert float(k["k_at"][0][1]) == pytest.approx(0.7 * Y.plant.k, rel=0.03)
     lim = tune.Constraints.from_tuning(MCU5X.tuning_for("Y"))
     for x_m in (-0.25, 0.0, 0.25):        # the true plant where it was measured
         d = drive_at(Drive.from_axis(truth.axes["Y"]), truth.axes["Y"], x_m)
