@@ -45,9 +45,11 @@ class Case:
 
 def cases(axis: Axis, nominal: Drive, stderr: dict | None = None, sigma: float = SIGMA,
           at: tuple[float | None, float] | None = None, measured: Sequence[Case] = ()) -> list[Case]:
-    """The nominal plant; on a linear axis with ``k_at`` the travel's ends and middle, with a
-    payload range its ends (every position × payload); each identified parameter at ±σ·its
-    error (one at a time, on the nominal); and the ``measured`` plants (:func:`measured`).
+    """The nominal plant; on a linear axis with ``k_at`` the travel's ends and middle and every
+    extreme of K(x) inside it, with a payload range its ends (every position × payload); at
+    each of these places each identified parameter at ±σ·its error (:func:`perturbed`; their
+    corners are added where a metric is evaluated, :func:`worst`); and the ``measured`` plants
+    (:func:`measured`).
     ``at`` (position m or None, payload kg): where the nominal model was identified (None: at
     mid-travel, empty); K scales as k_at(x)/k_at(there), a payload adds to its empty Mt."""
     pos, pay = at or (None, 0.0)
@@ -130,7 +132,8 @@ def _payloads(axis: Axis) -> list[float]:
 def perturbed(nominal: Drive, stderr: dict | None, sigma: float, prefix: str = "",
               about: str = "nominal") -> list[Case]:
     """Each identified parameter at ±σ·its standard error, one at a time about ``nominal`` (the
-    plant of the case labelled ``about``)."""
+    plant of the case labelled ``about``); a damping (Bm, Ct) whose box reaches below zero at
+    zero, a positive parameter's side that would not be positive left out."""
     out = []
     for name in PERTURBED:
         s = (stderr or {}).get(name)
@@ -139,7 +142,9 @@ def perturbed(nominal: Drive, stderr: dict | None, sigma: float, prefix: str = "
             continue
         for sign in (1, -1):
             val = float(v) + sign * sigma * float(s)
-            if val > 0 or (name in ("bm", "ct") and val >= 0):
+            if name in ("bm", "ct"):
+                val = max(val, 0.0)          # a damping's box ends at none, not below
+            if val > 0 or (name in ("bm", "ct") and val != float(v)):
                 out.append(Case(f"{prefix}{name}{'+' if sign > 0 else '-'}{sigma:g}σ",
                                 nominal.replace(**{name: val}), perturbed=f"{name}{sign * sigma:+g}σ",
                                 about=about, delta=(name, val - float(v))))

@@ -260,3 +260,11 @@ def test_a_models_position_in_mm_is_refused():
                            stderr=STDERR, gains=Y.gains, position=250.0)    # 250 mm meant
     with pytest.raises(ModelError, match="off the travel"):
         engine.plants(VARIED, [ident])
+
+
+def test_a_damping_whose_box_reaches_below_zero_is_checked_at_zero():
+    ax = MCU5X.axes["A"]
+    d = Drive.from_axis(ax)
+    cs = {c.label: c for c in robust.cases(ax, d, {"bm": 2 * float(d.bm)})}
+    assert float(cs["bm-2σ"].drive.bm) == 0.0 and cs["bm-2σ"].delta == ("bm", -float(d.bm))
+    assert float(cs["bm+2σ"].drive.bm) == pytest.approx(5 * float(d.bm))
