@@ -136,7 +136,7 @@ def continuous(axis: Axis) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return a, np.array([0.0, 0.0, wc]), np.array([0.0, 1.0 / p.jm, 0.0])
 
 
-def _zoh(a: np.ndarray, b: np.ndarray, h_s: float) -> tuple[np.ndarray, np.ndarray]:
+def zoh(a: np.ndarray, b: np.ndarray, h_s: float) -> tuple[np.ndarray, np.ndarray]:
     """(e^(A h), ∫0^h e^(A σ) dσ B) from one exponential of the augmented matrix."""
     n = a.shape[0]
     m = np.zeros((n + 1, n + 1))
@@ -201,9 +201,9 @@ def discretise_at(axis: Axis, ts_s: float) -> DiscretePlant:
     """
     a, bu, bf = continuous(axis)
     d, frac = split_delay(axis.delay_s, ts_s)
-    phi, gamma_f = _zoh(a, bf, ts_s)
-    phi_late, gamma_b = _zoh(a, bu, ts_s - frac)
-    _, g_early = _zoh(a, bu, frac)
+    phi, gamma_f = zoh(a, bf, ts_s)
+    phi_late, gamma_b = zoh(a, bu, ts_s - frac)
+    _, g_early = zoh(a, bu, frac)
     return DiscretePlant(phi=phi, gamma_a=phi_late @ g_early, gamma_b=gamma_b, gamma_f=gamma_f,
                  ts_s=ts_s, delay_samples=d, delay_frac_s=frac, r_m_rad=axis.r_m_rad,
                  linear=axis.kind == "linear")

@@ -34,8 +34,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-import scipy.linalg
 
 from machdr.agent.hal import GATE_BUILD, GATE_COMP, INSTALL_HINT, SAMPLE_CFG, SAMPLE_SCALE, STREAM_CFG, Hal
 from machdr.agent.halsettings import AxisNames, hal_settings
@@ -171,15 +169,6 @@ FUNCTION(_) {
 
 # --- the plant's discretisation ------------------------------------------------------------------
 
-def _zoh(a: np.ndarray, b: np.ndarray, h_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """(e^(A h), ∫0^h e^(A σ) dσ · b) from one exponential of the augmented matrix."""
-    n = a.shape[0]
-    m = np.zeros((n + 1, n + 1))
-    m[:n, :n], m[:n, n] = a * h_s, b * h_s
-    e = scipy.linalg.expm(m)
-    return e[:n, :n], e[:n, n]
-
-
 def plant_params(axis: Axis, fs_hz: float, substeps: int, realism: bool = True) -> dict[str, float]:
     """machdr_plant's parameters for one axis: the model of docs/model.md at h = Ts/substeps.
 
@@ -201,9 +190,9 @@ def plant_params(axis: Axis, fs_hz: float, substeps: int, realism: bool = True) 
     if d > MAX_DELAY_SUBSTEPS:
         raise ConfigError(f"delay_s {axis.delay_s:g} s is {d} substeps; the rig holds at most "
                           f"{MAX_DELAY_SUBSTEPS}", hint="lower --substeps")
-    phi, gf = _zoh(a, bf, h)
-    phi_late, gb = _zoh(a, bu, h - frac)
-    _, g_early = _zoh(a, bu, frac)
+    phi, gf = engine.zoh(a, bf, h)
+    phi_late, gb = engine.zoh(a, bu, h - frac)
+    _, g_early = engine.zoh(a, bu, frac)
     ga = phi_late @ g_early
     n = a.shape[0]
     linear = axis.kind == "linear"

@@ -70,7 +70,7 @@ def test_split_step_adds_up_to_the_whole_step():
     axis = MCU5X.axes["Y"]
     p = engine.discretise(axis, TS_S)
     a, bu, _ = engine.continuous(axis)
-    _, gamma = engine._zoh(a, bu, TS_S)
+    _, gamma = engine.zoh(a, bu, TS_S)
     assert p.delay_frac_s == pytest.approx(0.5e-4)
     np.testing.assert_allclose(p.gamma_a + p.gamma_b, gamma, rtol=1e-10, atol=1e-15)
     assert np.all(np.abs(p.gamma_a) > 0) == np.all(np.abs(gamma) > 0)
