@@ -106,7 +106,7 @@ def control_per_candidate(d: Drive, n: int = 20) -> float:
     margins of both, peaks on a 400-point response, bandwidth)."""
     import control as ct
 
-    from machdr.cloud.engine import control_loops
+    from machdr.cloud.crosscheck import control_loops
     w = 2 * math.pi * np.geomspace(0.2, 4000.0, 400)
     rng = np.random.default_rng(0)
     t0 = time.perf_counter()

@@ -40,6 +40,7 @@ from . import stiffness
 from . import steady as steadyfit
 from . import sweeps
 from . import tune
+from .crosscheck import check_with_control
 from .design import AxisDesign, GroupDesign, MachineDesign, MethodSummary
 
 METHODS = ("two-step", "joint")
@@ -299,7 +300,7 @@ def tune_machine(machine: Machine, models: "list[Identification] | None" = None,
         d = am.drive()
         lim = tune.Constraints.from_tuning(t)
         sigma = t.robust_sigma or robust.SIGMA
-        at = _place(ident)
+        at = (am.position, am.payload_kg)    # where the model was identified (file: mid, empty)
         refs[name] = drive_from(d, machine.axes[name], *at)
         others = robust.measured((measured or {}).get(name, []), machine.axes[name],
                                  t.robust_sigma or None)
@@ -346,14 +347,6 @@ def tune_machine(machine: Machine, models: "list[Identification] | None" = None,
     out = [axes[a] for a in machine.axes if a in axes]
     return MachineDesign(machine=machine.id, method=method, groups=groups, axes=out,
                          circle=circle_prediction(machine, out, circle_test) if circle else [])
-
-
-def _place(ident: "Identification | None") -> tuple[float | None, float]:
-    """(position m or None, payload kg): where an identified model was captured; the machine
-    file's plant (no identification) is the mid-travel, empty one."""
-    if ident is None:
-        return None, 0.0
-    return ident.position, float(ident.payload_kg or 0.0)
 
 
 def _with_schedule(machine: Machine, name: str, am: AxisModel, ref: Drive, cand: "tune.Candidate",
@@ -580,108 +573,7 @@ def _axis_design(name: str, plant, cand: "tune.Candidate", design: "tune.Design"
         verified=plain(check_with_control(d, after, design)) if verify else None)
 
 
-# --- python-control cross-check -------------------------------------------------------------------
-
-def control_loops(d: Drive, g: Gains, pade_order: int = 3):
-    """(L_v, L_p) as python-control transfer functions, dead time by a Padé approximant.
-
-    Built from the polynomials of docs/model.md independently of :mod:`machdr.shared.model`,
-    with C = Cn/s and A = An/Ad (filters F = Fn/Fd folded in: Cn·Fn, Ad·Fd):
-    L_v = Cn·An·N/(s·Ad·Q), L_p = Kpp·K·Cn·An/(s·(s·Ad·Q + Cn·An·N))
-    (rotary: N = 1, Q = Jm·s + Bm, K = 1).
-    """
-    import control as ct
-    s = ct.tf("s")
-    num, den = ct.pade(float(d.delay_s), pade_order) if d.delay_s > 0 else ([1.0], [1.0])
-    poly = lambda c: ct.tf(np.atleast_1d(c), [1.0])  # noqa: E731  (a polynomial as a tf)
-    An = float(d.kt) * poly(num)
-    Ad = poly(den) * poly([1 / (2 * math.pi * float(d.current_loop_hz)), 1.0])
-    Cn = float(g.kvp) * s + float(g.kvi)          # C = Cn / s
-    for f in getattr(g, "filters", ()):           # current-setpoint filters: C·F = Cn·Fn/(s·Fd)
-        fn, fd = f.sections()
-        Cn = Cn * poly(list(reversed(fn)))
-        Ad = Ad * poly(list(reversed(fd)))
-    jm, bm = float(d.jm), float(d.bm)
-    if d.linear:
-        mt, c, k, r2 = float(d.mt), float(d.ct), float(d.k), float(d.r) ** 2
-        N = mt * s ** 2 + c * s + k
-        Q = jm * mt * s ** 3 + (jm * c + bm * mt) * s ** 2 + (jm * k + bm * c + r2 * k * mt) * s \
-            + (bm * k + r2 * k * c)
-    else:
-        N, Q, k = poly(1.0), jm * s + bm, 1.0
-    Lv = _ratio(Cn * An * N, s * Ad * Q)
-    Lp = _ratio(float(g.kpp) * k * Cn * An, s * (s * Ad * Q + Cn * An * N))
-    return Lv, Lp
-
-
-def _ratio(num, den):
-    """num/den of two polynomial tfs as one tf (no spurious common factors)."""
-    import control as ct
-    n = np.atleast_1d(np.squeeze(num.num[0][0])) / float(np.squeeze(num.den[0][0]))
-    d = np.atleast_1d(np.squeeze(den.num[0][0])) / float(np.squeeze(den.den[0][0]))
-    return ct.tf(n, d)
-
-
-def check_with_control(d: Drive, g: Gains, design=None, pade_order: int = 3) -> dict:
-    """Margins, peaks, bandwidths and stability of the design by python-control, and whether
-    they agree with the engine's (GM 0.1 dB, PM 0.5°, peak 0.05 dB, bandwidth 1 %)."""
-    import control as ct
-    Lv, Lp = control_loops(d, g, pade_order)
-    w = 2 * math.pi * margins.grid_for(d, g.kvp, fmin_hz=0.05, per_decade=800)
-    out = {}
-    for name, L in (("velocity", Lv), ("position", Lp)):
-        T = ct.feedback(L, 1)
-        gm, pm = ct.stability_margins(L)[:2]
-        mag = np.abs(T(1j * w))
-        bw = ct.bandwidth(T)
-        out[name] = {"gm_db": 20 * math.log10(gm) if np.isfinite(gm) and gm > 0 else None,
-                     "pm_deg": float(pm) if np.isfinite(pm) else None,
-                     "peak_db": float(20 * np.log10(mag.max())),
-                     "bw_hz": float(bw) / (2 * math.pi) if np.isfinite(bw) else None,
-                     "stable": bool(np.all(np.real(ct.poles(T)) < 0))}
-    if design is not None:
-        tol = {"gm_db": 0.1, "pm_deg": 0.5, "peak_db": 0.05}
-        diffs, agree = {}, True
-        for lp in ("velocity", "position"):
-            ours = getattr(design, lp)
-            for k in ("gm_db", "pm_deg", "peak_db", "bw_hz"):
-                a, b = ours.get(k), out[lp][k]
-                if a is None or b is None:
-                    ok = a is None and b is None
-                    diffs[f"{lp}.{k}"] = None
-                else:
-                    diffs[f"{lp}.{k}"] = b - a
-                    ok = abs(b - a) <= (tol[k] if k in tol else 0.01 * abs(a))
-                agree &= ok
-            agree &= out[lp]["stable"] == ours.get("stable")
-        out["agree"], out["diff"] = bool(agree), diffs
-    return out
-
-
 # --- circular test prediction ------------------------------------------------------------------
-
-def circle_path(d1: Drive, g1: Gains, d2: Drive, g2: Gains, radius_m: float,
-                freq_hz: float, points: int = 721) -> tuple[np.ndarray, np.ndarray, complex, complex]:
-    """Steady-state path (x, y) about the centre of a circle x = R cos ωt, y = R sin ωt followed
-    by two axes with tracking responses G1, G2 (over one period), and G1, G2 at ω
-    (:mod:`machdr.shared.circle`)."""
-    w = 2 * math.pi * freq_hz
-    G1, G2 = circ.tracking_response(d1, g1, w), circ.tracking_response(d2, g2, w)
-    x, y = circ.model_path(G1, G2, radius_m, points)
-    return x, y, G1, G2
-
-
-def circle_error(d1: Drive, g1: Gains, d2: Drive, g2: Gains, radius_m: float,
-                 freq_hz: float) -> dict:
-    """Steady-state radial (contour) error r(t) − R of :func:`circle_path`, and each axis's
-    tracking error R·|1 − G|, in µm."""
-    x, y, G1, G2 = circle_path(d1, g1, d2, g2, radius_m, freq_hz)
-    e = np.hypot(x, y) - radius_m
-    track = [circ.axis_figures(g, radius_m)["following_um"] for g in (G1, G2)]
-    return {"radial_error_um_mean": float(1e6 * e.mean()),
-            "radial_error_um_max_abs": float(1e6 * np.abs(e).max()),
-            "tracking_error_um": [float(v) for v in track]}
-
 
 def circle_prediction(machine: Machine, axes: list[AxisDesign],
                       test: circ.CircleTest = circ.DEFAULT_TEST) -> list[dict]:
@@ -694,6 +586,6 @@ def circle_prediction(machine: Machine, axes: list[AxisDesign],
             da, db = by[a].model.drive(), by[b].model.drive()
             spec = {"radius_m": test.radius_m, "freq_hz": test.freq_hz}
             out.append({"plane": a + b, **test.summary(), "source": "analytic steady state",
-                        "before": circle_error(da, by[a].before, db, by[b].before, **spec),
-                        "after": circle_error(da, by[a].after, db, by[b].after, **spec)})
+                        "before": circ.circle_error(da, by[a].before, db, by[b].before, **spec),
+                        "after": circ.circle_error(da, by[a].after, db, by[b].after, **spec)})
     return out

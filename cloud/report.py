@@ -351,12 +351,12 @@ def axis_part(store: Store, data_dir: Path, m: Machine, axis: str) -> AxisPart:
 
 def _circle_model(doc: dict, a: str, b: str, which: str, radius_m: float, freq_hz: float
                   ) -> np.ndarray:
-    """Steady-state path (n, 2) about the centre, from the tuner's models (engine.circle_path)."""
+    """Steady-state path (n, 2) about the centre, from the tuner's models (circle.circle_path)."""
     import numpy as np
 
-    from . import engine
+    from machdr.shared import circle
     axes = {x["axis"]: x for x in doc["axes"]}
-    x, y, _, _ = engine.circle_path(_tuned_drive(axes[a]["model"]), _gains(axes[a][which]),
+    x, y, _, _ = circle.circle_path(_tuned_drive(axes[a]["model"]), _gains(axes[a][which]),
                                     _tuned_drive(axes[b]["model"]), _gains(axes[b][which]),
                                     radius_m, freq_hz)
     return np.column_stack([x, y])

@@ -245,3 +245,26 @@ def model_deviation(t1: complex, t2: complex, radius_m: float) -> dict[str, floa
     return {"max_radial_um": 1e6 * (r_max - radius_m), "min_radial_um": 1e6 * (r_min - radius_m),
             "roundness_um": 1e6 * (r_max - r_min),
             "mean_radial_um": 1e6 * float(np.mean(np.hypot(x[:-1], y[:-1]) - radius_m))}
+
+
+def circle_path(d1: Drive, g1: Gains, d2: Drive, g2: Gains, radius_m: float,
+                freq_hz: float, points: int = 721) -> tuple[np.ndarray, np.ndarray, complex, complex]:
+    """Steady-state path (x, y) about the centre of a circle x = R cos ωt, y = R sin ωt followed
+    by two axes with tracking responses G1, G2 (over one period), and G1, G2 at ω
+    (:func:`model_path`)."""
+    w = 2 * math.pi * freq_hz
+    G1, G2 = tracking_response(d1, g1, w), tracking_response(d2, g2, w)
+    x, y = model_path(G1, G2, radius_m, points)
+    return x, y, G1, G2
+
+
+def circle_error(d1: Drive, g1: Gains, d2: Drive, g2: Gains, radius_m: float,
+                 freq_hz: float) -> dict:
+    """Steady-state radial (contour) error r(t) − R of :func:`circle_path`, and each axis's
+    tracking error R·|1 − G|, in µm."""
+    x, y, G1, G2 = circle_path(d1, g1, d2, g2, radius_m, freq_hz)
+    e = np.hypot(x, y) - radius_m
+    track = [axis_figures(g, radius_m)["following_um"] for g in (G1, G2)]
+    return {"radial_error_um_mean": float(1e6 * e.mean()),
+            "radial_error_um_max_abs": float(1e6 * np.abs(e).max()),
+            "tracking_error_um": [float(v) for v in track]}

@@ -11,7 +11,7 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from machdr.cloud import engine, kpp, tune
+from machdr.cloud import crosscheck, engine, kpp, tune
 from machdr.shared import circle, machine, margins, model
 from machdr.shared.gains import GainArray
 from machdr.shared.model import Drive
@@ -69,7 +69,7 @@ def test_recommendation_meets_every_constraint_it_does_not_report(plant_doc):
     """Checked independently: python-control's margins of the recommended gains."""
     for a in plant_doc.axes:
         d = Drive.from_axis(M.axes[a.axis])
-        ctl = engine.check_with_control(d, a.after)
+        ctl = crosscheck.check_with_control(d, a.after)
         reported = {i.constraint for i in a.infeasible}
         base = tune.Constraints.from_tuning(M.tuning_for(a.axis)).__dict__
         for c, ok in limits_hold(base, ctl).items():
@@ -231,7 +231,7 @@ def test_full_design_meets_every_constraint_with_its_filters_in_the_loops(full_a
     for a in full.axes:
         t = M.tuning_for(a.axis)
         d = a.model.drive()
-        ctl = engine.check_with_control(d, a.after)   # python-control, with the filters
+        ctl = crosscheck.check_with_control(d, a.after)   # python-control, with the filters
         lim = tune.Constraints.from_tuning(t).__dict__
         held = limits_hold(lim, ctl)
         relaxed = {i.constraint for i in a.infeasible}

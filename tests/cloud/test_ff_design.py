@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from machdr.cloud import engine, tune
+from machdr.cloud import crosscheck, engine, tune
 from machdr.cloud import feedforward as ff
 from machdr.shared import circle, machine, margins, model
 from machdr.shared.axismodel import AxisModel
@@ -108,7 +108,7 @@ def test_matched_axes_track_alike(full):
 def test_the_synchronised_group_still_meets_every_constraint_with_the_notch(full):
     for a in full.axes:
         lim = tune.Constraints.from_tuning(M.tuning_for(a.axis))
-        ctl = engine.check_with_control(a.model.drive(), a.after)
+        ctl = crosscheck.check_with_control(a.model.drive(), a.after)
         relaxed = {i.constraint for i in a.infeasible}
         for loop, key in (("velocity", "vel"), ("position", "pos")):
             m = ctl[loop]
@@ -130,9 +130,9 @@ def test_a_notch_added_for_the_feedforward_is_in_the_predicted_loops():
     fr = ff.table_mode_hz(d)
     after = engine.Gains(**design.gains).update(
         filters=(Notch(freq_hz=fr, bandwidth_hz=0.3 * fr, depth_db=-20.0),), vel_ff=0.8)
-    assert not engine.check_with_control(d, after, design)["agree"]    # the stale prediction
+    assert not crosscheck.check_with_control(d, after, design)["agree"]    # the stale prediction
     redone = engine._refiltered(cand, design, after)
-    assert engine.check_with_control(d, after, redone)["agree"]
+    assert crosscheck.check_with_control(d, after, redone)["agree"]
     pos = margins.loop_metrics(d, after, "position").as_dict()
     assert redone.position["peak_db"] == pytest.approx(pos["peak_db"], abs=1e-9)
     assert engine._refiltered(cand, design, engine.Gains(**design.gains)) is design
