@@ -27,18 +27,19 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from machdr.shared import model
 from machdr.shared.capturefile import STEADY, CaptureWriter, Written, _software_version
 from machdr.shared.chirp import Chirp, log_chirp
 from machdr.shared.driver import Driver, Recording
 from machdr.shared.errors import ConfigError, DriverError, MachdrError, SafetyAbort, describe
 from machdr.shared.gains import Gains
 from machdr.shared.machine import Axis, Machine
-from machdr.shared.messages import (SIGNALS, CaptureMeta, CapturePlan, Excitation, Prediction,
-                                   SteadyRun)
+from machdr.shared.messages import SIGNALS, CaptureMeta, CapturePlan, Excitation, Prediction
 
-from .config import AgentConfig, SafetyLimits, LoopExcitation
+from .config import AgentConfig, LoopExcitation
+from .move import check_target, move_axis, move_back
+from .prediction import auto_amplitude, predict
 from .safety import Envelope, GainGuard
+from .steady import SteadyPlan, plan_steady
 from .spool import Spool, SpoolEntry
 
 log = logging.getLogger("machdr.agent.capture")
@@ -58,181 +59,6 @@ def units(axis: Axis) -> dict[str, str]:
     return {"command": f"rad/s (velocity loop) or {pos} relative to start (position loop)",
             "speed_rad_s": "rad/s (motor)", "position": f"{pos} (absolute)", "current_a": "A",
             "following_error": pos}
-
-
-# --- prediction ------------------------------------------------------------------------------
-
-def predict_series(axis: Axis, gains: Gains, loop: str, command: np.ndarray,
-                   fs_hz: float) -> dict[str, np.ndarray]:
-    """Linear-model time series of a command: position relative to start, current, following error.
-
-    Velocity loop (position loop open): speed = T_v·u, position = R·∫T_v·T_x·u, current =
-    T_v·Q/(N·kt)·u, following error = R·∫(1 - T_v·T_x)·u. Position loop: position = T_p·u,
-    current = T_p·s·Q/(R·T_x·N·kt)·u, following error = (1 - T_p)·u. Zero-padded by 1 s so the
-    response settles without wrapping.
-    """
-    n = command.size
-    nfft = 1 << int(math.ceil(math.log2(n + int(fs_hz) + 1)))
-    U = np.fft.rfft(command, nfft)
-    w = 2 * math.pi * np.fft.rfftfreq(nfft, 1 / fs_hz)
-    w[0] = 1e-6  # the responses are finite at DC; avoid 0/0 in the model's 1/s terms
-    d, g = model.Drive.from_axis(axis), gains
-    s = 1j * w
-    nn, q, tx = (np.broadcast_to(a, w.shape) for a in model.mechanics(d, s))
-    r = axis.r_m_rad
-    inv = lambda H: np.fft.irfft(H * U, nfft)[:n + int(fs_hz)]  # noqa: E731
-    if loop == "velocity":
-        tv = model.velocity_closed(d, g, w)
-        pos = r * np.cumsum(inv(tv * tx)) / fs_hz
-        cur = inv(tv * q / (nn * axis.kt))
-        fe = r * np.cumsum(inv(1 - tv * tx)) / fs_hz
-    elif loop == "position":
-        tp = model.tracking(d, g, w)       # position_closed when the feedforward is off
-        pos = inv(tp)
-        cur = inv(tp * s * q / (r * tx * nn * axis.kt))
-        fe = inv(1 - tp)
-    else:
-        raise ConfigError(f"unknown loop {loop!r}", hint="use velocity, position or both")
-    return {"position": pos, "current_a": cur, "following_error": fe}
-
-
-def predict(axis: Axis, gains: Gains, loop: str, chirp: Chirp, fs_hz: float) -> Prediction:
-    p = predict_series(axis, gains, loop, log_chirp(chirp, fs_hz), fs_hz)
-    return Prediction(loop=loop, excursion_min=float(min(p["position"].min(), 0.0)),
-                      excursion_max=float(max(p["position"].max(), 0.0)),
-                      peak_current_a=float(np.max(np.abs(p["current_a"]))),
-                      peak_following_error=float(np.max(np.abs(p["following_error"]))),
-                      duration_s=chirp.duration_s * chirp.periods)
-
-
-def auto_amplitude(axis: Axis, gains: Gains, loop: str, chirp: Chirp, fs_hz: float,
-                   limits: SafetyLimits) -> float:
-    """The largest amplitude keeping the predicted excursion, peak current and following error
-    under the ``auto_*`` targets (linear model: everything scales with the amplitude)."""
-    unit = predict(axis, gains, loop, replace(chirp, amplitude=1.0), fs_hz)
-    exc_cap = (limits.auto_excursion_mm * 1e-3 if axis.kind == "linear"
-               else math.radians(limits.auto_excursion_deg))
-    caps = [exc_cap / max(abs(unit.excursion_min), abs(unit.excursion_max), 1e-300)]
-    if axis.current_limit_a:
-        caps.append(limits.auto_current_fraction * axis.current_limit_a
-                    / max(unit.peak_current_a, 1e-300))
-    if axis.max_following_error_si:
-        caps.append(0.5 * limits.following_error_fraction * axis.max_following_error_si
-                    / max(unit.peak_following_error, 1e-300))
-    a = min(caps)
-    mant = 10 ** math.floor(math.log10(a))
-    return math.floor(a / mant * 10) / 10 * mant  # two significant digits, rounded down
-
-
-# --- constant-speed segments ----------------------------------------------------------------------
-
-SETTLE_TOL = 0.002    # a hold has settled when the predicted current stays this close to its end
-SETTLE_MARGIN = 1.5   # ... times this (friction's step at a reversal is not in the linear model)
-SETTLE_MIN = 0.2      # of the hold, at least
-MIN_WINDOW_S = 0.1    # a hold keeps at least this much steady time after settling
-
-
-@dataclass(frozen=True)
-class SteadyPlan:
-    """The constant-speed run: its speed command (rad/s, velocity loop) and its record."""
-
-    command: np.ndarray
-    run: SteadyRun
-
-    @property
-    def samples(self) -> int:
-        return int(self.command.size)
-
-
-def steady_profile(speeds: Sequence[float], hold_s: float, ramp_s: float,
-                   fs_hz: float) -> tuple[np.ndarray, list[tuple[int, int]]]:
-    """Speed command through ``speeds`` (rad/s, signed, in order): from rest, a cosine ramp
-    of ``ramp_s`` to each speed and a hold of ``hold_s`` there, then a ramp to rest and a
-    hold of one ramp at zero. Returns the command and each hold's [first, end) sample."""
-    nr, nh = max(int(round(ramp_s * fs_hz)), 1), max(int(round(hold_s * fs_hz)), 1)
-    t = np.arange(1, nr + 1) / nr
-    parts, holds, prev, n = [], [], 0.0, 0
-    for v in list(speeds) + [0.0]:
-        parts.append(prev + (v - prev) * 0.5 * (1 - np.cos(np.pi * t)))
-        n += nr
-        hold = nh if v != 0.0 else nr
-        parts.append(np.full(hold, float(v)))
-        if v != 0.0:
-            holds.append((n, n + nh))
-        n += hold
-        prev = v
-    return np.concatenate(parts), holds
-
-
-def steady_speeds(fractions: Sequence[float], top: float) -> list[float]:
-    """Each fraction of ``top`` both ways, alternating the first direction (+a, −a, −b, +b, …)
-    so the excursions to either side stay alike and the run ends near its start."""
-    out: list[float] = []
-    for k, f in enumerate(sorted(fractions)):
-        v = f * top
-        out += [v, -v] if k % 2 == 0 else [-v, v]
-    return out
-
-
-def _settle_s(speed: np.ndarray, holds: list[tuple[int, int]], fs_hz: float, hold_s: float) -> float:
-    """How long the predicted speed takes to stay within SETTLE_TOL of each hold's speed (the
-    worst hold), times SETTLE_MARGIN, at least SETTLE_MIN of the hold."""
-    worst = 0
-    for a, b in holds:
-        seg = speed[a:b]
-        out = np.nonzero(np.abs(seg - seg[-1]) > SETTLE_TOL * max(abs(seg[-1]), 1e-300))[0]
-        worst = max(worst, int(out[-1]) + 1 if out.size else 0)
-    return max(SETTLE_MARGIN * worst / fs_hz, SETTLE_MIN * hold_s)
-
-
-def _speed(axis: Axis, position: np.ndarray, fs_hz: float) -> np.ndarray:
-    """Motor speed (rad/s) from a predicted position (m on the table, or rad)."""
-    return np.gradient(position) * fs_hz / (axis.r_m_rad if axis.kind == "linear" else 1.0)
-
-
-def plan_steady(axis: Axis, gains: Gains, cfg: AgentConfig, fs_hz: float) -> SteadyPlan:
-    """The constant-speed segments of a capture (docs/capture.md, "Constant speeds"): each of
-    ``[excitation.steady] speed_fractions`` of a top speed, both ways, held ``hold_s`` (longer
-    if the velocity loop settles slowly). The top speed is the largest that keeps the
-    predicted excursion within ``[limits] steady_excursion_*``, the peak current within
-    ``auto_current_fraction`` of the limit, the following error within half its envelope, and
-    the speed at most the move speed (``[excitation] move_speed_*``, the motor speed there)."""
-    st, lim, ex = cfg.excitation.steady, cfg.limits, cfg.excitation
-    linear = axis.kind == "linear"
-    r = axis.r_m_rad if linear else 1.0
-    top_speed = (ex.move_speed_mm_min / 6e4 / r if linear
-                 else math.radians(ex.move_speed_deg_min) / 60)
-    speeds = steady_speeds(st.speed_fractions, 1.0)
-    cmd, holds = steady_profile(speeds, st.hold_s, st.ramp_s, fs_hz)
-    unit = predict_series(axis, gains, "velocity", cmd, fs_hz)
-    settle = _settle_s(_speed(axis, unit["position"], fs_hz), holds, fs_hz, st.hold_s)
-    hold = max(st.hold_s, settle + MIN_WINDOW_S)
-    if hold > st.hold_s:            # a slow loop: longer holds, the prediction made again
-        cmd, holds = steady_profile(speeds, hold, st.ramp_s, fs_hz)
-        unit = predict_series(axis, gains, "velocity", cmd, fs_hz)
-    exc_cap = lim.steady_excursion_mm * 1e-3 if linear else math.radians(lim.steady_excursion_deg)
-    caps = [top_speed, exc_cap / max(np.max(np.abs(unit["position"])), 1e-300)]
-    if axis.current_limit_a:
-        caps.append(lim.auto_current_fraction * axis.current_limit_a
-                    / max(np.max(np.abs(unit["current_a"])), 1e-300))
-    if axis.max_following_error_si:
-        caps.append(0.5 * lim.following_error_fraction * axis.max_following_error_si
-                    / max(np.max(np.abs(unit["following_error"])), 1e-300))
-    top = min(caps)
-    mant = 10 ** math.floor(math.log10(top))
-    top = math.floor(top / mant * 10) / 10 * mant            # two significant digits, down
-    speeds = steady_speeds(st.speed_fractions, top)
-    cmd, holds = steady_profile(speeds, hold, st.ramp_s, fs_hz)
-    p = {k: v * top for k, v in unit.items()}
-    cut = int(round(settle * fs_hz))
-    pred = Prediction(loop="velocity", excursion_min=float(min(p["position"].min(), 0.0)),
-                      excursion_max=float(max(p["position"].max(), 0.0)),
-                      peak_current_a=float(np.max(np.abs(p["current_a"]))),
-                      peak_following_error=float(np.max(np.abs(p["following_error"]))),
-                      duration_s=cmd.size / fs_hz)
-    run = SteadyRun(speeds_rad_s=speeds, windows=[(a + cut, b) for a, b in holds], hold_s=hold,
-                    ramp_s=st.ramp_s, settle_s=cut / fs_hz, prediction=pred)
-    return SteadyPlan(cmd, run)
 
 
 # --- planning ----------------------------------------------------------------------------------
@@ -537,75 +363,6 @@ def _write_checked(driver: Driver, axis: str, gains: Gains) -> None:
     log.info("axis %s: capture runs with %s", axis, gains)
 
 
-# --- moving to a capture position ---------------------------------------------------------------
-
-MOVE_TOLERANCE = 0.05   # of the way: the move must end this close to its target (after its hold)
-
-
-def move_profile(distance: float, speed: float, fs_hz: float) -> np.ndarray:
-    """x(t) = d/2·(1 − cos(πt/T)) relative to the start, T = π|d|/(2v) (at least 0.2 s): peak
-    speed v, no step in speed or position at either end; samples at ``fs_hz``, the last = d."""
-    t_end = max(math.pi * abs(distance) / (2 * speed), 0.2)
-    n = int(math.ceil(t_end * fs_hz)) + 1
-    return 0.5 * distance * (1 - np.cos(math.pi * np.minimum(np.arange(n) / fs_hz / t_end, 1.0)))
-
-
-def check_target(env: Envelope, target: float) -> None:
-    """SafetyAbort unless ``target`` (m or rad) lies inside the envelope's usable travel."""
-    scale, unit = (1e3, "mm") if env.axis.kind == "linear" else (180 / math.pi, "deg")
-    if not env.travel_lo <= target <= env.travel_hi:
-        raise SafetyAbort(f"axis {env.axis_name}: capture position {target * scale:.3f} {unit} is "
-                          f"outside the usable travel [{env.travel_lo * scale:.3f}, "
-                          f"{env.travel_hi * scale:.3f}] {unit}",
-                          hint="pick a position inside the travel less [limits] travel_margin")
-
-
-def _inward(env: Envelope, start: float) -> Envelope:
-    """The envelope of a move from ``start``: where the axis stands in the travel margin (at its
-    home at a travel end, say), widened to it, so that the move into the usable travel is
-    allowed (it goes from ``start`` towards the target, never further out) and its blocks are
-    checked against that; a start outside the machine file's travel stays refused."""
-    lo, hi = env.axis.travel_si or (-math.inf, math.inf)
-    if not lo <= start <= hi or env.travel_lo <= start <= env.travel_hi:
-        return env
-    slack = min(env.following_error, 0.5 * (env.travel_lo - lo))   # noise about the start
-    return replace(env, travel_lo=max(min(env.travel_lo, start - slack), lo),
-                   travel_hi=min(max(env.travel_hi, start + slack), hi))
-
-
-def move_axis(driver: Driver, machine: Machine, cfg: AgentConfig, axis: str, target: float) -> float:
-    """Move ``axis`` to ``target`` (m or rad) through its closed position loop at its own
-    settings, the profile predicted and checked against the envelope first, every block checked
-    during it; returns the position reached. SafetyAbort if the move would leave (or left) the
-    envelope, DriverError if the axis did not arrive."""
-    ax = machine.axis(axis)
-    start = driver.read_state(axis).position
-    env = _inward(Envelope.of(axis, ax, cfg.limits, start), start)
-    scale, unit = (1e3, "mm") if ax.kind == "linear" else (180 / math.pi, "deg")
-    check_target(env, target)
-    speed = (cfg.excitation.move_speed_mm_min / 6e4 if ax.kind == "linear"
-             else math.radians(cfg.excitation.move_speed_deg_min) / 60)
-    fs = float(machine.machine.sample_rate_hz)
-    path = move_profile(target - start, speed, fs)
-    # predicted there and back: the FFT's zero padding would otherwise step from d back to 0
-    p = predict_series(ax, driver.read_gains(axis), "position", np.concatenate([path, path[::-1]]), fs)
-    env.precheck(Prediction(loop="position", excursion_min=float(min(path.min(), 0.0)),
-                            excursion_max=float(max(path.max(), 0.0)),
-                            peak_current_a=float(np.max(np.abs(p["current_a"]))),
-                            peak_following_error=float(np.max(np.abs(p["following_error"]))),
-                            duration_s=path.size / fs))
-    rec = driver.excite(axis, "position", path, check=env.check_block)
-    if rec.aborted:
-        raise SafetyAbort(f"axis {axis}: the move to {target * scale:.3f} {unit} stopped: {rec.reason}",
-                          hint=f"lower [excitation] move_speed_{unit}_min or check the axis")
-    reached = driver.read_state(axis).position
-    if abs(reached - target) > MOVE_TOLERANCE * abs(target - start) + 1e-6:
-        raise DriverError(f"axis {axis}: moved to {reached * scale:.4f} {unit}, not {target * scale:.4f}",
-                          hint="the driver does not hold a position reference's end; report it")
-    log.info("axis %s moved %.4f -> %.4f %s", axis, start * scale, reached * scale, unit)
-    return reached
-
-
 PLAN_INSET = 0.05   # of the usable travel: how far inside it a plan's ends lie (at least)
 
 
@@ -727,17 +484,8 @@ class AxisCapture:
         plan = replace(plan, start_position=at, envelope=env)
         result = run(driver, plan, out_dir, **kw)
         if not result.aborted and self.return_after:
-            move_axis(driver, self.machine, self.cfg, self.axis, self._back_to(origin, env))
+            move_back(driver, self.machine, self.cfg, self.axis, origin)
         return result
-
-    def _back_to(self, origin: float, env: Envelope) -> float:
-        """Where the axis returns after a capture at a position: where it was, or, if that was
-        in the travel margin (no move may end there), the nearest end of the usable travel."""
-        back = min(max(origin, env.travel_lo), env.travel_hi)
-        if back != origin:
-            log.info("axis %s returns to %.6g, the usable travel's end nearest where it was (%.6g, "
-                     "in the travel margin)", self.axis, back, origin)
-        return back
 
     def spool_result(self, result: CaptureResult) -> SpoolEntry | None:
         """Spool the finished file for upload (aborted ones too: the cloud keeps them as

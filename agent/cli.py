@@ -232,6 +232,7 @@ def _run_plan(job, drv, start, positions: list[float], repeat: int, out_dir: Pat
     the axis goes back where it was at the end (not after an aborted capture: it rests where it
     stopped). Stops at the first abort."""
     from . import capture as cap
+    from . import move
     jobs = [replace(job, position=p, return_after=False) for p in positions]
     plans = [j.plan(start) for j in jobs]          # SafetyAbort here: nothing has moved
     slots = iter(cap.plan_slots(cap.new_plan_id(job.machine_id or job.machine.id, job.axis),
@@ -243,7 +244,7 @@ def _run_plan(job, drv, start, positions: list[float], repeat: int, out_dir: Pat
             results.append(r)
             if r.aborted:
                 return results
-    cap.move_axis(drv, job.machine, job.cfg, job.axis, start.position)
+    move.move_axis(drv, job.machine, job.cfg, job.axis, start.position)
     return results
 
 

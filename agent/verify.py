@@ -19,6 +19,7 @@ from machdr.shared import frf, model
 from machdr.shared.gains import Gains
 from machdr.shared.recommendation import Recommendation
 
+from .prediction import predict_series
 from .safety import Envelope
 
 from . import capture as cap
@@ -161,7 +162,7 @@ def tracking_run(driver, machine, cfg, rec_axis) -> dict:
     gains = driver.read_gains(name)
     start = driver.read_state(name).position
     env = Envelope.of(name, ax, cfg.limits, start)
-    amp, sign = tracking_amplitude(env, cap.predict_series(ax, gains, "position", shape, fs),
+    amp, sign = tracking_amplitude(env, predict_series(ax, gains, "position", shape, fs),
                                    test.radius_m, start)
     scale, unit = (1e6, "um") if ax.kind == "linear" else (1e6, "urad")
     base = {"axis": name, "radius_mm": test.radius_m * 1e3, "feed_mm_min": test.feed_m_s * 6e4,

@@ -9,7 +9,8 @@ import math
 
 import pytest
 
-from machdr.agent.capture import AxisCapture, move_profile
+from machdr.agent.capture import AxisCapture
+from machdr.agent.move import move_profile
 from machdr.agent.config import AgentConfig
 from machdr.agent.handlers import _position
 from machdr.cloud import engine
@@ -95,7 +96,7 @@ def test_the_cli_takes_the_position_in_the_axis_unit():
 def test_an_axis_standing_in_the_travel_margin_may_move_inward_only(tmp_path):
     # an axis at its home at the travel's end (inside the margin): the move into the usable
     # travel is allowed; a target in the margin, or a start outside the travel, is not
-    from machdr.agent.capture import move_axis
+    from machdr.agent.move import move_axis
     m = with_axis(MCU5X, "Y", travel_mm=(-2.0, 600.0))     # 0 mm, where the control starts: its home
     with SimulatedTNC640(m, realism=True, seed=3) as sim:
         assert sim.read_state("Y").position == 0.0
@@ -110,7 +111,7 @@ def test_an_axis_standing_in_the_travel_margin_may_move_inward_only(tmp_path):
         lo = m.axes["Y"].travel_si[0] + CFG.limits.travel_margin_mm * 1e-3
         assert sim.read_state("Y").position == pytest.approx(lo, abs=1e-4)
     # a start off the machine file's travel is not widened to: the move's pre-check refuses it
-    from machdr.agent.capture import _inward
+    from machdr.agent.move import _inward
     from machdr.agent.safety import Envelope, Prediction
     env = _inward(Envelope.of("Y", m.axes["Y"], CFG.limits, -0.003), -0.003)
     with pytest.raises(SafetyAbort, match="start position"):
