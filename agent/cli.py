@@ -244,7 +244,7 @@ def _run_plan(job, drv, start, positions: list[float], repeat: int, out_dir: Pat
             results.append(r)
             if r.aborted:
                 return results
-    move.move_axis(drv, job.machine, job.cfg, job.axis, start.position)
+    move.move_back(drv, job.machine, job.cfg, job.axis, start.position)
     return results
 
 
